@@ -1,0 +1,60 @@
+"""csmbrl: contact-safe model-based reinforcement learning on robot arms.
+
+The maths core (features, LGM-FF, moment matching, dynamics, limits, kinematics, pMPC) is
+imported lazily so that ``import csmbrl`` stays cheap and never pulls in MuJoCo; importing the
+package registers the gymnasium environments ``csmbrl/Mixing-v0`` and ``csmbrl/Scooping-v0``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS = {
+    "FastfoodFeatures": "csmbrl.features",
+    "LGMFF": "csmbrl.lgmff",
+    "MomentParams": "csmbrl.moments",
+    "build_moment_function": "csmbrl.moments",
+    "moment_match_numpy": "csmbrl.moments",
+    "StateLayout": "csmbrl.dynamics",
+    "DynamicsModel": "csmbrl.dynamics",
+    "LimitsConfig": "csmbrl.limits",
+    "limits_function": "csmbrl.limits",
+    "control_limits": "csmbrl.limits",
+    "Robot": "csmbrl.kinematics",
+    "load_robot": "csmbrl.kinematics",
+    "PMPC": "csmbrl.pmpc",
+    "PMPCConfig": "csmbrl.pmpc",
+    "PMPCResult": "csmbrl.pmpc",
+    "MBRLConfig": "csmbrl.mbrl",
+    "run_mbrl": "csmbrl.mbrl",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'csmbrl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__
+
+
+def _register_envs() -> None:
+    try:
+        from csmbrl.envs.registration import register_envs
+    except ImportError:  # gymnasium missing: the maths core still works
+        return
+    register_envs()
+
+
+_register_envs()
