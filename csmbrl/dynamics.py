@@ -1,0 +1,251 @@
+"""Deterministic reformulated dynamics f_d (paper Eq. 9) on the sin/cos/velocity state (Eq. 10).
+
+State of a k-joint arm: mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)], D = 3k, and
+s = [mu; diag(Sigma)] (2D,); control u = delta(theta_dot)/dt (U = k, deterministic). One LGM-FF
+output per state entry is moment matched on z = [x; u] ~ N([mu; u], blkdiag(diag(var), 0)):
+
+    "absolute" targets y = x_{t+1}:  mu' = E[f],       var' = var(f)
+    "delta"    targets y = x_{t+1} - x_t:
+                                     mu' = mu + E[f],  var'_i = var_i + var(f_i) + 2 Cov(x_i, f_i)
+
+with Cov(x, f) from Stein's lemma (csmbrl.moments). The covariance stays diagonal, as in the
+paper. The sin/cos means are not projected onto the unit circle: a moment-matched mean of
+sin(theta) has |.| < 1 under uncertainty, and kinematics reads the angle with atan2.
+
+Default targets = "delta": a velocity-controlled arm moves little per step, so x_{t+1} - x_t is
+small and smooth in (x, u) while x_{t+1} carries the whole state; on held-out transitions of a
+simulated two-joint arm the delta model's error was lower (benchmarks/model.py reports it).
+
+The model's numbers enter f_d only through the input ``theta`` (P,), so one ``casadi.Function``
+serves every retrained model.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+
+from csmbrl.lgmff import LGMFF
+from csmbrl.moments import MomentParams, build_moment_function, n_params_per_output
+
+__all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function"]
+
+Targets = Literal["delta", "absolute"]
+
+
+class StateLayout:
+    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 10), D = 3k."""
+
+    def __init__(self, n_joints: int) -> None:
+        if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)):
+            raise TypeError(f"n_joints must be an int, got {type(n_joints).__name__}")
+        if n_joints < 1:
+            raise ValueError(f"n_joints must be >= 1, got {n_joints}")
+        k = int(n_joints)
+        self.n_joints = k
+        self.D = 3 * k
+        self.U = k
+        self.sin = slice(0, k)
+        self.cos = slice(k, 2 * k)
+        self.pos = slice(0, 2 * k)
+        self.vel = slice(2 * k, 3 * k)
+
+    def __repr__(self) -> str:
+        return f"StateLayout(n_joints={self.n_joints})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, StateLayout) and other.n_joints == self.n_joints
+
+    def __hash__(self) -> int:
+        return hash(("StateLayout", self.n_joints))
+
+    def from_angles(self, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """mu (..., D) = [sin theta, cos theta, theta_dot] from theta, theta_dot (..., k)."""
+        theta = np.asarray(theta, dtype=float)
+        theta_dot = np.asarray(theta_dot, dtype=float)
+        if theta.shape[-1:] != (self.n_joints,) or theta_dot.shape != theta.shape:
+            raise ValueError(f"theta and theta_dot must have the same shape (..., "
+                             f"{self.n_joints}), got {theta.shape} and {theta_dot.shape}")
+        return np.concatenate([np.sin(theta), np.cos(theta), theta_dot], axis=-1)
+
+    def angles(self, mu: Any) -> Any:
+        """theta = atan2(mu_sin, mu_cos) from mu (..., D) numpy, or (D,) CasADi."""
+        if isinstance(mu, (ca.SX, ca.MX, ca.DM)):
+            if mu.shape != (self.D, 1):
+                raise ValueError(f"mu must have shape ({self.D}, 1), got {mu.shape}")
+            return ca.atan2(mu[self.sin], mu[self.cos])
+        mu = np.asarray(mu, dtype=float)
+        if mu.shape[-1:] != (self.D,):
+            raise ValueError(f"mu must have shape (..., {self.D}), got {mu.shape}")
+        return np.arctan2(mu[..., self.sin], mu[..., self.cos])
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Settings of the reformulated dynamics f_d (Eq. 9)."""
+
+    n_features: int = 65
+    """M: Fastfood frequencies per state output (paper Sec. V: M = 65)."""
+    targets: Targets = "delta"
+    """Regression targets: "delta" (x_{t+1} - x_t, default) or "absolute" (x_{t+1}, paper)."""
+    include_noise: bool = False
+    """Add the learned observation noise sigma_n^2 to the predicted variances (Eq. 3)."""
+    prior_signal_var: float = 1.0
+    """sigma_f^2 of the untrained model (output units): its predicted variance per step."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_features, bool) or not isinstance(self.n_features, (int, np.integer)):
+            raise TypeError(f"n_features must be an int, got {type(self.n_features).__name__}")
+        if self.n_features < 1:
+            raise ValueError(f"n_features (M) must be >= 1, got {self.n_features}")
+        if self.targets not in ("delta", "absolute"):
+            raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
+        if not isinstance(self.include_noise, bool):
+            raise TypeError("include_noise must be a bool")
+        if not np.isfinite(self.prior_signal_var) or self.prior_signal_var <= 0:
+            raise ValueError(f"prior_signal_var must be finite and > 0, got "
+                             f"{self.prior_signal_var}")
+
+
+def _n_params(layout: StateLayout, n_features: int) -> int:
+    """P = D P_1 (moment parameters of D outputs on D + U inputs) + D (noise variances)."""
+    return layout.D * n_params_per_output(n_features, layout.D + layout.U) + layout.D
+
+
+@functools.lru_cache(maxsize=32)
+def build_fd_function(
+    n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX"
+) -> ca.Function:
+    """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 9), cached per settings.
+
+    theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)].
+    """
+    layout = StateLayout(n_joints)
+    D, U = layout.D, layout.U
+    sym = ca.MX if kind == "MX" else ca.SX
+    if kind not in ("MX", "SX"):
+        raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
+    n_moment = D * n_params_per_output(n_features, D + U)
+    mm = build_moment_function(D, n_features, D + U, n_uncertain=D, kind=kind,  # type: ignore[arg-type]
+                               name="f_d_moments")
+    s = sym.sym("s", 2 * D)
+    u = sym.sym("u", U)
+    theta = sym.sym("theta", n_moment + D)
+    mu, var = s[:D], s[D:]
+    mean, out_var, cov = mm(ca.vertcat(mu, u), var, theta[:n_moment])
+    if targets == "delta":
+        mu_next = mu + mean
+        var_next = var + out_var + 2 * ca.diag(cov)
+    else:
+        mu_next = mean
+        var_next = out_var
+    if include_noise:
+        var_next = var_next + theta[n_moment:]
+    # var(x_i + f_i) = E_x[var_w f_i] + var_x(x_i + E_w f_i) >= 0 exactly; only round-off of the
+    # sum of signed terms can go below 0.
+    var_next = ca.fmax(var_next, 0)
+    return ca.Function("f_d", [s, u, theta], [ca.vertcat(mu_next, var_next)],
+                       ["s", "u", "theta"], ["s_next"])
+
+
+class DynamicsModel:
+    """LGM-FF dynamics of a k-joint arm and its reformulated f_d (Eq. 9).
+
+    Args:
+        layout: the state layout (``StateLayout(k)``).
+        n_features: M per output; seed: Fastfood seed; targets: "delta" | "absolute";
+        include_noise: add sigma_n^2 to the predicted variances;
+        **lgmff_kwargs: further ``LGMFFConfig`` fields, and ``prior_signal_var``.
+    """
+
+    def __init__(
+        self,
+        layout: StateLayout,
+        n_features: int = 65,
+        seed: int | np.random.Generator = 0,
+        targets: Targets = "delta",
+        include_noise: bool = False,
+        **lgmff_kwargs: Any,
+    ) -> None:
+        if not isinstance(layout, StateLayout):
+            raise TypeError(f"layout must be a StateLayout, got {type(layout).__name__}")
+        prior = lgmff_kwargs.pop("prior_signal_var", 1.0)
+        self.layout = layout
+        self.config = DynamicsConfig(n_features=n_features, targets=targets,
+                                     include_noise=include_noise, prior_signal_var=prior)
+        self.model = LGMFF(n_features=n_features, seed=seed, **lgmff_kwargs)
+        self.n_samples = 0
+
+    @property
+    def is_trained(self) -> bool:
+        """True once ``fit`` has run on at least one sample."""
+        return self.model.is_fitted
+
+    @property
+    def n_params(self) -> int:
+        """P, the length of ``parameters()``."""
+        return _n_params(self.layout, self.config.n_features)
+
+    def _check_states(self, S: np.ndarray, name: str, width: int) -> np.ndarray:
+        S = np.asarray(S, dtype=float)
+        if S.ndim != 2 or S.shape[1] != width:
+            raise ValueError(f"{name} must have shape (N, {width}), got {S.shape}")
+        if not np.all(np.isfinite(S)):
+            raise ValueError(f"{name} contains NaN or inf")
+        return S
+
+    def fit(self, S: np.ndarray, U: np.ndarray, S_next: np.ndarray) -> DynamicsModel:
+        """Fit on transitions: states S (N, D), controls U (N, U), next states S_next (N, D)."""
+        D, Ud = self.layout.D, self.layout.U
+        S = self._check_states(S, "S", D)
+        U = self._check_states(U, "U", Ud)
+        S_next = self._check_states(S_next, "S_next", D)
+        if not S.shape[0] == U.shape[0] == S_next.shape[0]:
+            raise ValueError(f"S, U, S_next need the same number of rows, got {S.shape[0]}, "
+                             f"{U.shape[0]}, {S_next.shape[0]}")
+        if S.shape[0] == 0:
+            raise ValueError("cannot fit on zero samples")
+        Y = S_next - S if self.config.targets == "delta" else S_next
+        self.model.fit(np.hstack([S, U]), Y)
+        self.n_samples = S.shape[0]
+        return self
+
+    def moment_params(self) -> MomentParams:
+        """Trained (or prior, when untrained) moment parameters of the D outputs."""
+        if self.is_trained:
+            return self.model.moment_params()
+        return self.model.prior_params(self.layout.D + self.layout.U, self.layout.D,
+                                       self.config.prior_signal_var)
+
+    def parameters(self) -> np.ndarray:
+        """theta (P,) for ``fd_function``; the prior (no change, variance sigma_f^2) untrained."""
+        noise = self.model.noise_var_ if self.is_trained else np.zeros(self.layout.D)
+        return np.concatenate([self.moment_params().pack(), noise])
+
+    def fd_function(self, kind: str = "MX") -> ca.Function:
+        """``f_d``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,); the same object after refits."""
+        return build_fd_function(self.layout.n_joints, self.config.n_features,
+                                 self.config.targets, self.config.include_noise, kind)
+
+    def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """s_next (2D,) = f_d(s, u, parameters()) for s (2D,), u (U,); or (N, 2D) for (N, .)."""
+        D, Ud = self.layout.D, self.layout.U
+        s = np.asarray(s, dtype=float)
+        u = np.asarray(u, dtype=float)
+        single = s.ndim == 1
+        s2, u2 = np.atleast_2d(s), np.atleast_2d(u)
+        if s2.ndim != 2 or s2.shape[1] != 2 * D:
+            raise ValueError(f"s must have shape ({2 * D},) or (N, {2 * D}), got {s.shape}")
+        if u2.ndim != 2 or u2.shape != (s2.shape[0], Ud) or u.ndim != s.ndim:
+            raise ValueError(f"u must have shape ({Ud},) or (N, {Ud}) matching s, got {u.shape}")
+        if not (np.all(np.isfinite(s2)) and np.all(np.isfinite(u2))):
+            raise ValueError("s or u contains NaN or inf")
+        if np.any(s2[:, D:] < 0):
+            raise ValueError("the variance entries of s (last D) must be >= 0")
+        f = self.fd_function()
+        out = np.array(f.map(s2.shape[0])(s2.T, u2.T, self.parameters())).T
+        return out[0] if single else out

@@ -1,0 +1,319 @@
+"""Analytic moment matching of LGM-FF outputs under a Gaussian input (paper Eqs. 7-8).
+
+For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z ~ N(mu, Sigma):
+
+    m = W mu + b,  S = W Sigma W',  s = diag(S),  e = exp(-s/2),  c = cos m,  sn = sin m
+    q = E[phi]      = M^-1/2 [e*c; e*sn]                                        (2M,)
+    Q = E[phi phi'] = (1/M) [C+ * v v' + C- * u u'],  v = [c; sn],  u = [sn; -c]   (2M, 2M)
+        with Cp = (E+ + E-)/2, Cm = (E+ - E-)/2, C+- = [[Cp, Cp], [Cp, Cp]] / [[Cm..]],
+        E+-_ij = exp(+-S_ij - (s_i + s_j)/2)  (<= 1 by Cauchy-Schwarz, so never overflows)
+    mean = y_mean + w'q                                                          (Eq. 7)
+    var  = <Q, Gamma> - (w'q)^2,  Gamma = y_std^2 (w_bar w_bar' + A^-1)           (Eq. 8)
+    cov  = Cov(z, f) = Sigma E[grad f] = Sigma W' (e * (w_s*c - w_c*sn)) / sqrt(M)  (Stein)
+
+The product-to-sum identities give Q because var(w_i'z -+ w_j'z) = s_i + s_j -+ 2 S_ij. The
+CasADi version contracts Q with Gamma directly (two weighted sums over M x M matrices, no 2M x 2M
+Q is formed); the numpy twin builds q and Q explicitly, so the two are independent checks.
+
+Parameters of E outputs travel as one flat vector theta (``MomentParams.pack``), so a retrained
+model changes numbers, never the CasADi graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+__all__ = [
+    "MomentParams",
+    "build_moment_function",
+    "feature_moments_numpy",
+    "moment_match_numpy",
+    "n_params_per_output",
+]
+
+SymKind = Literal["MX", "SX"]
+# docs/design.md names an input and an output "var" (input variance, output variance).
+_IO_OPTS = {"allow_duplicate_io_names": True}
+
+
+def n_params_per_output(M: int, D: int) -> int:
+    """P_1 = M D (W) + M (b) + 2M (w) + 4 M^2 (Gamma) + 1 (y_mean)."""
+    return M * D + 3 * M + 4 * M * M + 1
+
+
+def _check_dims(E: int, M: int, D: int) -> None:
+    for label, val in (("E (outputs)", E), ("M (frequencies)", M), ("D (inputs)", D)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)):
+            raise TypeError(f"{label} must be an int, got {type(val).__name__}")
+        if val < 1:
+            raise ValueError(f"{label} must be >= 1, got {val}")
+
+
+@dataclass(frozen=True)
+class MomentParams:
+    """Numbers of E moment-matched LGM-FF outputs with M frequencies on D inputs.
+
+    Attributes:
+        W: (E, M, D) effective frequencies, including 1/lengthscale and 1/input-std.
+        b: (E, M) phase offsets (= -W_i x_mean).
+        w: (E, 2M) posterior mean weights in output units (y_std * w_bar).
+        Gamma: (E, 2M, 2M) = y_std^2 (w_bar w_bar' + A^-1), symmetric PSD (Eq. 8).
+        y_mean: (E,) output offsets.
+    """
+
+    W: np.ndarray
+    b: np.ndarray
+    w: np.ndarray
+    Gamma: np.ndarray
+    y_mean: np.ndarray
+
+    def __post_init__(self) -> None:
+        arrays = {}
+        for name in ("W", "b", "w", "Gamma", "y_mean"):
+            arr = np.array(getattr(self, name), dtype=float)
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"MomentParams.{name} contains NaN or inf")
+            arr.setflags(write=False)
+            arrays[name] = arr
+        W = arrays["W"]
+        if W.ndim != 3:
+            raise ValueError(f"MomentParams.W must have shape (E, M, D), got {W.shape}")
+        E, M, _ = W.shape
+        expected = {"b": (E, M), "w": (E, 2 * M), "Gamma": (E, 2 * M, 2 * M), "y_mean": (E,)}
+        for name, shape in expected.items():
+            if arrays[name].shape != shape:
+                raise ValueError(f"MomentParams.{name} must have shape {shape}, got "
+                                 f"{arrays[name].shape}")
+        G = arrays["Gamma"]
+        tol = 1e-12 * max(1.0, float(np.abs(G).max()) if G.size else 1.0)
+        if not np.allclose(G, np.swapaxes(G, 1, 2), rtol=1e-10, atol=tol):
+            raise ValueError("MomentParams.Gamma must be symmetric")
+        for name, arr in arrays.items():
+            object.__setattr__(self, name, arr)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(E, M, D)."""
+        E, M, D = self.W.shape
+        return E, M, D
+
+    @staticmethod
+    def n_params(E: int, M: int, D: int) -> int:
+        """P = E * P_1, the length of ``pack()``."""
+        _check_dims(E, M, D)
+        return E * n_params_per_output(M, D)
+
+    def pack(self) -> np.ndarray:
+        """theta (P,): per output [vec(W), b, w, vec(Gamma), y_mean], column-major vec, outputs
+        one after another (the layout the CasADi functions reshape to (P_1, E))."""
+        E, _, _ = self.shape
+        parts = []
+        for i in range(E):
+            parts += [
+                self.W[i].ravel(order="F"),
+                self.b[i],
+                self.w[i],
+                self.Gamma[i].ravel(order="F"),
+                self.y_mean[i : i + 1],
+            ]
+        return np.concatenate(parts)
+
+    @classmethod
+    def unpack(cls, theta: np.ndarray, E: int, M: int, D: int) -> MomentParams:
+        """Inverse of ``pack`` for theta (P,)."""
+        P = cls.n_params(E, M, D)
+        theta = np.asarray(theta, dtype=float)
+        if theta.shape != (P,):
+            raise ValueError(f"theta must have shape ({P},) for E={E}, M={M}, D={D}, got "
+                             f"{theta.shape}")
+        cols = theta.reshape(E, n_params_per_output(M, D))
+        o1, o2, o3, o4 = M * D, M * D + M, M * D + 3 * M, M * D + 3 * M + 4 * M * M
+        return cls(
+            W=np.stack([c[:o1].reshape(M, D, order="F") for c in cols]),
+            b=cols[:, o1:o2],
+            w=cols[:, o2:o3],
+            Gamma=np.stack([c[o3:o4].reshape(2 * M, 2 * M, order="F") for c in cols]),
+            y_mean=cols[:, o4],
+        )
+
+
+def _sym(kind: SymKind) -> type[ca.SX] | type[ca.MX]:
+    if kind == "MX":
+        return ca.MX
+    if kind == "SX":
+        return ca.SX
+    raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
+
+
+def _single_output_function(
+    M: int, D: int, n_uncertain: int, full_cov: bool, kind: SymKind
+) -> ca.Function:
+    """One output: (mu (D,), var (Dv,) | Sigma (Dv, Dv), theta_1 (P_1,)) -> (mean, var, cov (Dv,)).
+
+    Only the first Dv = n_uncertain inputs carry variance (the control of f_d is deterministic),
+    which keeps S = W_v Sigma W_v' at M^2 Dv work.
+    """
+    sym = _sym(kind)
+    Dv = n_uncertain
+    mu = sym.sym("mu", D)
+    spread = sym.sym("Sigma", Dv, Dv) if full_cov else sym.sym("var", Dv)
+    p = sym.sym("theta", n_params_per_output(M, D))
+    o1, o2, o3, o4 = M * D, M * D + M, M * D + 3 * M, M * D + 3 * M + 4 * M * M
+    W = ca.reshape(p[:o1], M, D)
+    b = p[o1:o2]
+    w = p[o2:o3]
+    G = ca.reshape(p[o3:o4], 2 * M, 2 * M)
+    y_mean = p[o4]
+
+    Wv = W[:, :Dv]
+    m = ca.mtimes(W, mu) + b
+    if full_cov:
+        WS = ca.mtimes(Wv, spread)
+    else:
+        WS = Wv * ca.repmat(spread.T, M, 1)
+    S = ca.mtimes(WS, Wv.T)
+    s = ca.sum2(WS * Wv)
+    e = ca.exp(-s / 2)
+    c = ca.cos(m)
+    sn = ca.sin(m)
+    h = (ca.repmat(s, 1, M) + ca.repmat(s.T, M, 1)) / 2
+    E_plus = ca.exp(S - h)
+    E_minus = ca.exp(-S - h)
+    CC = ca.mtimes(c, c.T)
+    SS = ca.mtimes(sn, sn.T)
+    CS = ca.mtimes(c, sn.T)
+    SC = CS.T
+    Gcc, Gss, Gcs = G[:M, :M], G[M:, M:], G[:M, M:]
+    # <Q, Gamma> regrouped by E+ and E- (Gamma symmetric): cos(m_i -+ m_j) and sin terms.
+    T_plus = (CC + SS) * (Gcc + Gss) / 2 + (CS - SC) * Gcs
+    T_minus = (CC - SS) * (Gcc - Gss) / 2 + (CS + SC) * Gcs
+    quad = (ca.dot(E_plus, T_plus) + ca.dot(E_minus, T_minus)) / M
+    wc, ws = w[:M], w[M:]
+    f_bar = (ca.dot(wc, e * c) + ca.dot(ws, e * sn)) / np.sqrt(M)
+    # Exact value is E_x[var_w f] + Var_x(E_w f) >= 0; the difference of two O(|Gamma|) terms
+    # can leave a round-off-level negative only, which fmax removes.
+    var_out = ca.fmax(quad - f_bar**2, 0)
+    grad_w = ca.mtimes(Wv.T, e * (ws * c - wc * sn)) / np.sqrt(M)
+    cov = ca.mtimes(spread, grad_w) if full_cov else spread * grad_w
+    return ca.Function(
+        "moment_match_1",
+        [mu, spread, p],
+        [y_mean + f_bar, var_out, cov],
+        ["mu", "Sigma" if full_cov else "var", "theta"],
+        ["mean", "var", "cov"],
+        _IO_OPTS,
+    )
+
+
+def build_moment_function(
+    E: int,
+    M: int,
+    D: int,
+    full_cov: bool = False,
+    name: str = "moment_match",
+    n_uncertain: int | None = None,
+    kind: SymKind = "MX",
+) -> ca.Function:
+    """Moment matching of E outputs as one ``casadi.Function`` (Eqs. 7-8 and Stein's lemma).
+
+    Inputs: ``mu`` (D,), ``var`` (Dv,) (or ``Sigma`` (Dv, Dv) when ``full_cov``), ``theta`` (P,);
+    outputs: ``mean`` (E,), ``var`` (E,), ``cov`` (Dv, E) = Cov(z_{:Dv}, f). Dv = n_uncertain
+    (default D): the inputs after the first Dv are deterministic. The one-output graph is built
+    once and applied to the E parameter columns with ``Function.map``; ``kind="SX"`` gives a
+    fully expanded scalar graph (bigger, no virtual-machine call overhead).
+    """
+    _check_dims(E, M, D)
+    Dv = D if n_uncertain is None else n_uncertain
+    if isinstance(Dv, bool) or not isinstance(Dv, (int, np.integer)) or not 1 <= Dv <= D:
+        raise ValueError(f"n_uncertain must be an int in [1, D={D}], got {n_uncertain!r}")
+    sym = _sym(kind)
+    one = _single_output_function(M, D, int(Dv), full_cov, kind)
+    mapped = one.map(E, "serial")
+    mu = sym.sym("mu", D)
+    spread = sym.sym("Sigma", Dv, Dv) if full_cov else sym.sym("var", Dv)
+    theta = sym.sym("theta", E * n_params_per_output(M, D))
+    mean, var, cov = mapped(mu, spread, ca.reshape(theta, n_params_per_output(M, D), E))
+    return ca.Function(
+        name,
+        [mu, spread, theta],
+        [mean.T, var.T, cov],
+        ["mu", "Sigma" if full_cov else "var", "theta"],
+        ["mean", "var", "cov"],
+        _IO_OPTS,
+    )
+
+
+def _check_gaussian(mu: np.ndarray, spread: np.ndarray, D: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate mu (D,) and a variance (D,) or covariance (D, D); return mu, Sigma."""
+    mu = np.asarray(mu, dtype=float)
+    spread = np.asarray(spread, dtype=float)
+    if mu.shape != (D,):
+        raise ValueError(f"mu must have shape ({D},), got {mu.shape}")
+    if not np.all(np.isfinite(mu)):
+        raise ValueError("mu contains NaN or inf")
+    if not np.all(np.isfinite(spread)):
+        raise ValueError("variance/covariance contains NaN or inf")
+    if spread.shape == (D,):
+        if np.any(spread < 0):
+            raise ValueError(f"variances must be >= 0, got {spread}")
+        return mu, np.diag(spread)
+    if spread.shape == (D, D):
+        if not np.allclose(spread, spread.T):
+            raise ValueError("covariance Sigma must be symmetric")
+        if np.linalg.eigvalsh(spread).min() < -1e-12 * max(1.0, np.abs(spread).max()):
+            raise ValueError("covariance Sigma must be positive semi-definite")
+        return mu, spread
+    raise ValueError(f"variance must have shape ({D},) or covariance ({D}, {D}), got "
+                     f"{spread.shape}")
+
+
+def feature_moments_numpy(
+    W: np.ndarray, b: np.ndarray, mu: np.ndarray, Sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """q = E[phi(z)] (2M,) and Q = E[phi phi'] (2M, 2M) for z ~ N(mu, Sigma), W (M, D), b (M,)."""
+    W = np.asarray(W, dtype=float)
+    M, D = W.shape
+    mu, Sigma = _check_gaussian(mu, Sigma, D)
+    m = W @ mu + np.asarray(b, dtype=float)
+    S = W @ Sigma @ W.T
+    s = np.diag(S)
+    e = np.exp(-s / 2)
+    c, sn = np.cos(m), np.sin(m)
+    h = (s[:, None] + s[None, :]) / 2
+    E_plus, E_minus = np.exp(S - h), np.exp(-S - h)
+    Cp, Cm = (E_plus + E_minus) / 2, (E_plus - E_minus) / 2
+    v = np.concatenate([c, sn])
+    u = np.concatenate([sn, -c])
+    Q = (np.kron(np.ones((2, 2)), Cp) * np.outer(v, v)
+         + np.kron(np.ones((2, 2)), Cm) * np.outer(u, u)) / M
+    q = np.concatenate([e * c, e * sn]) / np.sqrt(M)
+    return q, Q
+
+
+def moment_match_numpy(
+    params: MomentParams, mu: np.ndarray, var_or_Sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean (E,), var (E,), cov (D, E)) of the latent outputs for z ~ N(mu, diag(var) | Sigma).
+
+    Numpy twin of ``build_moment_function``: builds q and Q explicitly (see module docstring).
+    """
+    E, M, D = params.shape
+    mu, Sigma = _check_gaussian(mu, var_or_Sigma, D)
+    mean = np.empty(E)
+    var = np.empty(E)
+    cov = np.empty((D, E))
+    for i in range(E):
+        W = params.W[i]
+        q, Q = feature_moments_numpy(W, params.b[i], mu, Sigma)
+        f_bar = params.w[i] @ q
+        mean[i] = params.y_mean[i] + f_bar
+        var[i] = max(float(np.sum(Q * params.Gamma[i])) - f_bar**2, 0.0)
+        m = W @ mu + params.b[i]
+        e = np.exp(-np.einsum("md,de,me->m", W, Sigma, W) / 2)
+        wc, ws = params.w[i, :M], params.w[i, M:]
+        cov[:, i] = Sigma @ W.T @ (e * (ws * np.cos(m) - wc * np.sin(m))) / np.sqrt(M)
+    return mean, var, cov
