@@ -1,0 +1,245 @@
+"""The paper's figures from a results folder (PNG and PDF, matplotlib's Agg canvas).
+
+- :func:`plot_learning_curves`: per-trial tracking error and top-3/5/10% contact force, mean over
+  seeds with a 95% Student-t interval (paper Figs. 7-8);
+- :func:`plot_ks_over_trials`: the mean scaling factor Ks (Eq. 14) per trial (Fig. 8, middle);
+- :func:`plot_force_velocity_map`: top view of the maximum contact force and end-effector speed
+  seen at each place over the bowl, across all trials of a run (Fig. 9);
+- :func:`plot_control_limits`: u_min, u_max and u over one trial for runs with and without
+  scaling / translating (Fig. 10);
+- :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
+
+Figures are drawn on ``matplotlib.figure.Figure`` with an Agg canvas, so no global pyplot state
+or display is touched.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from scipy import stats
+
+from csmbrl.results import find_runs, load_trials, read_json, summarize_run
+
+logger = logging.getLogger(__name__)
+
+CURVE_METRICS: dict[str, str] = {
+    "tracking_error_cm": "tracking error [cm]",
+    "top3_force_n": "top-3% force [N]",
+    "top5_force_n": "top-5% force [N]",
+    "top10_force_n": "top-10% force [N]",
+}
+
+
+def mean_ci95(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and the 95% Student-t interval: values (n_seeds, T) -> 3 x (T,).
+
+    mean +- t_{0.975, n-1} * std / sqrt(n); with one seed the interval collapses to the mean.
+    NaN entries (a seed with fewer trials) are left out per trial.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 2:
+        raise ValueError(f"mean_ci95 expects (n_seeds, T), got shape {v.shape}")
+    n = np.sum(np.isfinite(v), axis=0)
+    if np.any(n == 0):
+        raise ValueError("mean_ci95: a column has no finite value")
+    mean = np.nanmean(v, axis=0)
+    half = np.zeros_like(mean)
+    many = n > 1
+    if np.any(many):
+        sd = np.nanstd(v[:, many], axis=0, ddof=1)
+        half[many] = stats.t.ppf(0.975, n[many] - 1) * sd / np.sqrt(n[many])
+    return mean, mean - half, mean + half
+
+
+def _save(fig: Figure, stem: Path) -> list[Path]:
+    """Write ``fig`` as ``stem.png`` and ``stem.pdf``."""
+    FigureCanvasAgg(fig)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
+    for p in paths:
+        fig.savefig(p, dpi=150 if p.suffix == ".png" else None, bbox_inches="tight")
+    return paths
+
+
+def group_runs(root: str | os.PathLike[str]) -> dict[str, list[Path]]:
+    """Run folders below ``root`` grouped by their setting name (config ``setting_name``)."""
+    groups: dict[str, list[Path]] = defaultdict(list)
+    for run in find_runs(root):
+        cfg = read_json(run / "config.json")
+        groups[str(cfg.get("setting_name", run.name))].append(run)
+    return dict(groups)
+
+
+def trial_curves(runs: Sequence[Path], metric: str) -> np.ndarray:
+    """Per-trial ``metric`` of each run: (n_runs, T) with NaN where a run has fewer trials."""
+    records = [summarize_run(r)["trials"] for r in runs]
+    t_max = max((len(r) for r in records), default=0)
+    if t_max == 0:
+        raise ValueError(f"no finished trial in {[str(r) for r in runs]}")
+    out = np.full((len(runs), t_max), np.nan)
+    for i, rec in enumerate(records):
+        for j, trial in enumerate(rec):
+            out[i, j] = trial[metric]
+    return out
+
+
+def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path) -> list[Path]:
+    """Figs. 7-8: per trial, tracking error and top-3/5/10% force, mean and 95% CI per setting."""
+    fig = Figure(figsize=(11, 7.5))
+    axes = fig.subplots(2, 2, sharex=True).ravel()
+    for ax, (metric, label) in zip(axes, CURVE_METRICS.items(), strict=True):
+        for name, runs in sorted(groups.items()):
+            mean, lo, hi = mean_ci95(trial_curves(runs, metric))
+            trials = np.arange(1, mean.size + 1)
+            (line,) = ax.plot(trials, mean, marker="o", ms=3, label=f"{name} (n={len(runs)})")
+            ax.fill_between(trials, lo, hi, color=line.get_color(), alpha=0.2)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].axhline(2.0, color="r", ls="--", lw=1)  # the paper's 2 cm acquisition line
+    for ax in axes:
+        ax.axvline(8, color="b", ls="--", lw=0.8)  # trial 8: the paper's learning-efficiency mark
+    for ax in axes[2:]:
+        ax.set_xlabel("trial")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("tracking error and top contact force per trial (mean, 95% interval over seeds)")
+    return _save(fig, out_stem)
+
+
+def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path) -> list[Path]:
+    """Fig. 8 (middle): mean Ks per trial (Eq. 14), mean and 95% CI over seeds per setting."""
+    fig = Figure(figsize=(6.5, 3.8))
+    ax = fig.subplots()
+    for name, runs in sorted(groups.items()):
+        mean, lo, hi = mean_ci95(trial_curves(runs, "mean_Ks"))
+        trials = np.arange(1, mean.size + 1)
+        (line,) = ax.plot(trials, mean, marker="o", ms=3, label=name)
+        ax.fill_between(trials, lo, hi, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("mean $K_s$")
+    ax.set_ylim(0.0, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, out_stem)
+
+
+def _binned_max(
+    xy: np.ndarray, values: np.ndarray, edges_x: np.ndarray, edges_y: np.ndarray
+) -> np.ndarray:
+    """Maximum of ``values`` (n,) per grid cell of the points ``xy`` (n, 2); NaN where empty."""
+    grid = np.full((edges_y.size - 1, edges_x.size - 1), np.nan)
+    ix = np.clip(np.searchsorted(edges_x, xy[:, 0], side="right") - 1, 0, edges_x.size - 2)
+    iy = np.clip(np.searchsorted(edges_y, xy[:, 1], side="right") - 1, 0, edges_y.size - 2)
+    for i, j, v in zip(iy, ix, values, strict=True):
+        if not np.isfinite(grid[i, j]) or v > grid[i, j]:
+            grid[i, j] = v
+    return grid
+
+
+def plot_force_velocity_map(
+    runs: Mapping[str, Path], out_stem: Path, cell_m: float = 0.01
+) -> list[Path]:
+    """Fig. 9: top view (x, y) of the max contact force (upper row) and max end-effector speed
+    (lower row) seen in each ``cell_m`` x ``cell_m`` cell over all trials, one column per run.
+
+    Speed is ||Delta p_ee|| / dt between consecutive steps. The bowl rim (config ``bowl_center``,
+    ``bowl_radius`` when the task gives them) is drawn solid and the reference dashed.
+    """
+    if cell_m <= 0:
+        raise ValueError(f"cell_m must be > 0, got {cell_m}")
+    if not runs:
+        raise ValueError("plot_force_velocity_map needs at least one run")
+    data = {}
+    for label, run in runs.items():
+        logs = load_trials(run)
+        if not logs:
+            raise ValueError(f"run {run} has no finished trial")
+        cfg = read_json(Path(run) / "config.json")
+        xy, force, speed, ref = [], [], [], []
+        for log in logs:
+            p = log["ee_position"]
+            dt = np.diff(log["time"], append=log["time"][-1] + cfg.get("dt", 1.0))
+            step = np.vstack([np.diff(p, axis=0), np.zeros((1, 3))])
+            xy.append(p[:, :2])
+            force.append(log["contact_force"])
+            speed.append(np.linalg.norm(step, axis=1) / dt)
+            ref.append(log["ref_position"][:, :2])
+        data[label] = (np.vstack(xy), np.concatenate(force), np.concatenate(speed),
+                       np.vstack(ref), cfg)
+    all_xy = np.vstack([d[0] for d in data.values()] + [d[3] for d in data.values()])
+    lo, hi = all_xy.min(axis=0) - cell_m, all_xy.max(axis=0) + cell_m
+    edges_x = np.arange(lo[0], hi[0] + cell_m, cell_m)
+    edges_y = np.arange(lo[1], hi[1] + cell_m, cell_m)
+    fig = Figure(figsize=(3.2 * len(runs) + 1.0, 6.2))
+    axes = np.asarray(fig.subplots(2, len(runs), squeeze=False))
+    f_max = max(float(np.max(d[1])) for d in data.values()) or 1.0
+    v_max = max(float(np.max(d[2])) for d in data.values()) or 1.0
+    for col, (label, (xy, force, speed, ref, cfg)) in enumerate(data.items()):
+        for row, (vals, vmax, name) in enumerate(((force, f_max, "max force [N]"),
+                                                  (speed, v_max, "max speed [m/s]"))):
+            ax = axes[row, col]
+            grid = _binned_max(xy, vals, edges_x, edges_y)
+            im = ax.pcolormesh(edges_x, edges_y, grid, vmin=0.0, vmax=vmax, cmap="viridis")
+            ax.plot(ref[:, 0], ref[:, 1], "k--", lw=0.8)
+            if "bowl_center" in cfg and "bowl_radius" in cfg:
+                c, r = cfg["bowl_center"], cfg["bowl_radius"]
+                a = np.linspace(0.0, 2.0 * np.pi, 200)
+                ax.plot(c[0] + r * np.cos(a), c[1] + r * np.sin(a), "k-", lw=1.2)
+            ax.set_aspect("equal")
+            ax.set_title(label if row == 0 else "", fontsize=8)
+            if col == len(runs) - 1:
+                fig.colorbar(im, ax=ax, label=name)
+    fig.suptitle("max stick force (upper) and speed (lower) over the bowl, all trials")
+    return _save(fig, out_stem)
+
+
+def plot_control_limits(
+    runs: Mapping[str, Path], out_stem: Path, trial: int = 0, joint: int = 0
+) -> list[Path]:
+    """Fig. 10: u_min(s), u_max(s) (Eqs. 12-13) and the applied u of one joint over one trial,
+    one panel per run (e.g. with and without scaling, with and without translating)."""
+    if not runs:
+        raise ValueError("plot_control_limits needs at least one run")
+    fig = Figure(figsize=(7.0, 2.4 * len(runs)))
+    axes = np.atleast_1d(fig.subplots(len(runs), 1, sharex=True, squeeze=False).ravel())
+    for ax, (label, run) in zip(axes, runs.items(), strict=True):
+        (log,) = load_trials(run, [trial])
+        if not 0 <= joint < log["control"].shape[1]:
+            raise ValueError(f"joint {joint} out of range for {run}")
+        t = log["time"]
+        ax.fill_between(t, log["u_min"][:, joint], log["u_max"][:, joint], step="post",
+                        color="C0", alpha=0.25, label="[u_min, u_max]")
+        ax.step(t, log["control"][:, joint], where="post", color="k", lw=1.0, label="u")
+        ax.set_ylabel(f"u{joint + 1} [rad/s$^2$]")
+        ax.set_title(f"{label}, trial {trial + 1}", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, out_stem)
+
+
+def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
+                 trial: int = 0) -> list[Path]:
+    """Draw every figure the runs below ``root`` allow into ``out_dir`` (default root/figures)."""
+    groups = group_runs(root)
+    if not groups:
+        raise ValueError(f"no run folder (with config.json) below {root}")
+    out = Path(out_dir) if out_dir is not None else Path(root) / "figures"
+    groups = {k: [r for r in v if summarize_run(r)["n_trials_done"] > 0] for k, v in groups.items()}
+    groups = {k: v for k, v in groups.items() if v}
+    if not groups:
+        raise ValueError(f"no finished trial below {root}")
+    paths = plot_learning_curves(groups, out / "learning_curves")
+    paths += plot_ks_over_trials(groups, out / "ks_over_trials")
+    first = {name: runs[0] for name, runs in sorted(groups.items())}
+    paths += plot_force_velocity_map(first, out / "force_velocity_map")
+    paths += plot_control_limits(first, out / "control_limits", trial=trial)
+    logger.info("wrote %d figure files to %s", len(paths), out)
+    return paths

@@ -1,0 +1,315 @@
+"""Results of an MBRL run on disk: ``trial_XXX.npz`` per trial, ``config.json``, ``summary.json``.
+
+A run folder holds
+
+- ``config.json``: the run's configuration (written once, before the first trial); ``--resume``
+  refuses to continue a folder whose configuration differs from the one asked for;
+- ``trial_000.npz``, ``trial_001.npz``, ...: the per-step log of each finished trial (arrays of
+  leading length L = steps, see :data:`STEP_FIELDS`), written when the trial ends;
+- ``summary.json``: one record per finished trial (tracking error, top-q% contact force, Ks, ...),
+  recomputed from the trial files after each trial.
+
+Every file is written to a temporary name in the same folder and moved into place with
+``os.replace``, so a run killed at any moment leaves only complete files behind.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.json"
+SUMMARY_FILE = "summary.json"
+TRIAL_PATTERN = re.compile(r"^trial_(\d{3,})\.npz$")
+
+#: Per-step fields of a trial file: name -> (trailing shape symbol, meaning). L = steps, D = state
+#: mean size (3k), U = controls; ``2D`` entries are s = [mu; diag(Sigma)] (Eq. 9).
+STEP_FIELDS: dict[str, str] = {
+    "time": "(L,) s, time of s_t from the trial start",
+    "state": "(L, 2D) s_t = [mu_t; 0] observed state (variance 0)",
+    "control": "(L, U) u_t applied (rad/s^2 for the arms)",
+    "u_min": "(L, U) lower limit in force for u_t (Eq. 13)",
+    "u_max": "(L, U) upper limit in force for u_t (Eq. 12)",
+    "Ks": "(L,) scaling factor of those limits (Eq. 14)",
+    "Kt": "(L, U) translating term of those limits (Eq. 14)",
+    "sigma_p_norm": "(L,) ||Sigma_p||_2 of the state the limits were evaluated at",
+    "predicted_next": "(L, 2D) s_hat_{t+1} = f_d(s_t, u_t) (Eq. 9)",
+    "observed_next": "(L, 2D) s_{t+1} observed (variance 0)",
+    "tracking_error": "(L,) m, ||p_ref - p|| after the step",
+    "contact_force": "(L,) N, contact force reported by the environment after the step",
+    "ee_position": "(L, 3) m, end-effector position after the step",
+    "ref_position": "(L, 3) m, reference position after the step",
+    "solve_time": "(L,) s, pMPC solve time of the plan that gave u_t (0 for random controls)",
+    "solver_status": "(L,) str, solver return status ('random' for untrained-model controls)",
+    "success": "(L,) bool, solver reported success",
+    "fallback": "(L,) bool, u_t is the pMPC's safe fallback rather than a converged plan",
+}
+
+#: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
+TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
+
+
+def top_fraction_mean(values: np.ndarray, fraction: float) -> float:
+    """Mean of the ``ceil(fraction * n)`` largest entries of ``values`` (n,), the paper's top-q%.
+
+    At least one entry is always used, so top-3% of 20 steps is the maximum.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    if v.size == 0:
+        raise ValueError("top_fraction_mean needs at least one value")
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("top_fraction_mean got non-finite values")
+    k = max(1, math.ceil(fraction * v.size - 1e-9))
+    return float(np.mean(np.sort(v)[-k:]))
+
+
+def _atomic_write_bytes(path: Path, write: Any) -> None:
+    """Call ``write(fileobj)`` on a temporary file next to ``path`` and move it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str | os.PathLike[str], data: Any) -> None:
+    """Write ``data`` as indented JSON atomically (tmp file + ``os.replace``)."""
+    text = json.dumps(data, indent=2, sort_keys=True, allow_nan=True) + "\n"
+    _atomic_write_bytes(Path(path), lambda f: f.write(text.encode()))
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Read a JSON file, raising ``ValueError`` naming the file when it is malformed."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{p} is not valid JSON: {err}") from err
+
+
+def trial_path(run_dir: str | os.PathLike[str], trial: int) -> Path:
+    """Path of trial ``trial`` (0-based) of a run folder."""
+    if trial < 0:
+        raise ValueError(f"trial index must be >= 0, got {trial}")
+    return Path(run_dir) / f"trial_{trial:03d}.npz"
+
+
+@dataclass(frozen=True)
+class TrialLog:
+    """Per-step arrays of one trial; ``arrays[name]`` has leading length L (see STEP_FIELDS)."""
+
+    trial: int
+    arrays: Mapping[str, np.ndarray]
+
+    def __post_init__(self) -> None:
+        missing = sorted(set(STEP_FIELDS) - set(self.arrays))
+        if missing:
+            raise ValueError(f"trial {self.trial} log lacks fields {missing}")
+        lengths = {name: np.shape(a)[0] if np.ndim(a) else -1 for name, a in self.arrays.items()}
+        if len(set(lengths.values())) != 1 or -1 in lengths.values():
+            raise ValueError(f"trial {self.trial} log fields have different lengths: {lengths}")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of logged steps L."""
+        return int(np.shape(self.arrays["time"])[0])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return np.asarray(self.arrays[name])
+
+
+def save_trial(run_dir: str | os.PathLike[str], log: TrialLog) -> Path:
+    """Write ``log`` to ``run_dir/trial_XXX.npz`` atomically and return the path."""
+    path = trial_path(run_dir, log.trial)
+    arrays = {name: np.asarray(a) for name, a in log.arrays.items()}
+    arrays["trial"] = np.asarray(log.trial)
+    _atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
+    return path
+
+
+def load_trial(path: str | os.PathLike[str]) -> TrialLog:
+    """Read a trial file written by :func:`save_trial`; malformed files raise ``ValueError``."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError) as err:
+        raise ValueError(f"cannot read trial file {p}: {err}") from err
+    if "trial" not in arrays:
+        raise ValueError(f"trial file {p} has no 'trial' entry")
+    trial = int(arrays.pop("trial"))
+    return TrialLog(trial=trial, arrays=arrays)
+
+
+def completed_trials(run_dir: str | os.PathLike[str]) -> list[int]:
+    """Indices 0..n-1 of the consecutive finished trials in ``run_dir`` (those a resume keeps).
+
+    A gap (trial 2 present, trial 1 missing) ends the list: later files cannot belong to the
+    same uninterrupted sequence and are ignored (and overwritten on resume).
+    """
+    d = Path(run_dir)
+    if not d.is_dir():
+        return []
+    present = set()
+    for entry in d.iterdir():
+        m = TRIAL_PATTERN.match(entry.name)
+        if m:
+            present.add(int(m.group(1)))
+    done = []
+    while len(done) in present:
+        done.append(len(done))
+    return done
+
+
+def trial_summary(log: TrialLog) -> dict[str, Any]:
+    """Scalar record of one trial: errors in m and cm, forces in N, limits, solver statistics."""
+    err = log["tracking_error"].astype(float)
+    force = log["contact_force"].astype(float)
+    record: dict[str, Any] = {
+        "trial": log.trial,
+        "n_steps": log.n_steps,
+        "tracking_error_m": float(np.mean(err)),
+        "tracking_error_cm": float(100.0 * np.mean(err)),
+        "final_tracking_error_cm": float(100.0 * err[-1]),
+        "max_force_n": float(np.max(force)),
+        "mean_force_n": float(np.mean(force)),
+        "mean_Ks": float(np.mean(log["Ks"])),
+        "mean_sigma_p_norm": float(np.mean(log["sigma_p_norm"])),
+        "mean_solve_time_s": float(np.mean(log["solve_time"])),
+        "max_solve_time_s": float(np.max(log["solve_time"])),
+        "n_fallback": int(np.sum(log["fallback"])),
+        "n_solver_failures": int(np.sum(~log["success"].astype(bool))),
+    }
+    for q in TOP_FRACTIONS:
+        record[f"top{round(100 * q)}_force_n"] = top_fraction_mean(force, q)
+    return record
+
+
+def summarize_run(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Summary of a run folder from its trial files: config, per-trial records, totals."""
+    d = Path(run_dir)
+    trials = [trial_summary(load_trial(trial_path(d, i))) for i in completed_trials(d)]
+    config = read_json(d / CONFIG_FILE) if (d / CONFIG_FILE).exists() else {}
+    return {"config": config, "n_trials_done": len(trials), "trials": trials}
+
+
+def write_summary(run_dir: str | os.PathLike[str], extra: Mapping[str, Any] | None = None) -> Path:
+    """Recompute ``summary.json`` from the trial files (plus ``extra`` entries) atomically."""
+    summary = summarize_run(run_dir)
+    if extra:
+        summary.update(extra)
+    path = Path(run_dir) / SUMMARY_FILE
+    write_json(path, summary)
+    return path
+
+
+def prepare_run_dir(
+    run_dir: str | os.PathLike[str], config: Mapping[str, Any], resume: bool
+) -> int:
+    """Create or check a run folder and return the index of the first trial still to run.
+
+    Without ``resume`` a folder that already holds trials raises ``ValueError`` (nothing is
+    silently overwritten). With ``resume`` the stored ``config.json`` must equal ``config``.
+    """
+    d = Path(run_dir)
+    done = completed_trials(d)
+    stored = d / CONFIG_FILE
+    cfg = json.loads(json.dumps(dict(config)))  # normalise tuples/ints as JSON would
+    if stored.exists():
+        old = read_json(stored)
+        if not resume and done:
+            raise ValueError(f"{d} already holds {len(done)} trial(s); pass resume=True (--resume)")
+        if resume and old != cfg:
+            diff = sorted(k for k in set(old) | set(cfg) if old.get(k) != cfg.get(k))
+            raise ValueError(f"cannot resume {d}: its config differs in {diff}")
+    elif done:
+        raise ValueError(f"{d} holds trial files but no {CONFIG_FILE}; cannot tell what run it is")
+    write_json(stored, cfg)
+    if done:
+        logger.info("resuming %s after %d finished trial(s)", d, len(done))
+    return len(done) if resume else 0
+
+
+def find_runs(root: str | os.PathLike[str]) -> list[Path]:
+    """Run folders (those holding ``config.json``) at or below ``root``, sorted by path."""
+    r = Path(root)
+    if not r.exists():
+        raise ValueError(f"results folder {r} does not exist")
+    return sorted(p.parent for p in r.rglob(CONFIG_FILE))
+
+
+def load_trials(
+    run_dir: str | os.PathLike[str], trials: Iterable[int] | None = None
+) -> list[TrialLog]:
+    """Load the given (default: all finished) trials of a run folder."""
+    idx = completed_trials(run_dir) if trials is None else list(trials)
+    return [load_trial(trial_path(run_dir, i)) for i in idx]
+
+
+def aggregate_settings(root: str | os.PathLike[str], error_trial: int = 8) -> dict[str, Any]:
+    """Per setting (config ``setting_name``) over its seeds, from the trial files below ``root``:
+
+    ``error_trial8_cm``: mean over seeds of the mean tracking error of trial ``error_trial``
+    (1-based; the last trial when a run is shorter, named in ``error_trial``);
+    ``top5_force_n`` / ``top3_force_n`` / ``top10_force_n``: mean over seeds and trials of the
+    per-trial top-q% contact force; ``error_by_trial_cm``, ``top5_force_by_trial_n``: per-trial
+    means over seeds; ``n_seeds``, ``seeds``, ``n_trials``.
+    """
+    if error_trial < 1:
+        raise ValueError(f"error_trial is 1-based, got {error_trial}")
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for run in find_runs(root):
+        summary = summarize_run(run)
+        if summary["n_trials_done"] == 0:
+            continue
+        name = str(summary["config"].get("setting_name", run.name))
+        groups.setdefault(name, []).append(summary)
+    out: dict[str, Any] = {}
+    for name, runs in sorted(groups.items()):
+        n_trials = min(r["n_trials_done"] for r in runs)
+        k = min(error_trial, n_trials)
+
+        def per_trial(
+            metric: str, runs: list[dict[str, Any]] = runs, n: int = n_trials
+        ) -> np.ndarray:
+            return np.array([[t[metric] for t in r["trials"][:n]] for r in runs])
+
+        err = per_trial("tracking_error_cm")
+        rec: dict[str, Any] = {
+            "n_seeds": len(runs),
+            "seeds": sorted(int(r["config"].get("seed", -1)) for r in runs),
+            "n_trials": n_trials,
+            "error_trial": k,
+            "error_trial8_cm": float(np.mean(err[:, k - 1])),
+            "error_by_trial_cm": np.mean(err, axis=0).tolist(),
+            "top5_force_by_trial_n": np.mean(per_trial("top5_force_n"), axis=0).tolist(),
+            "max_force_n": float(np.max(per_trial("max_force_n"))),
+            "mean_Ks": float(np.mean(per_trial("mean_Ks"))),
+            "mean_solve_time_s": float(np.mean(per_trial("mean_solve_time_s"))),
+        }
+        for q in TOP_FRACTIONS:
+            key = f"top{round(100 * q)}_force_n"
+            rec[key] = float(np.mean(per_trial(key)))
+        out[name] = rec
+    return out
