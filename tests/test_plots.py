@@ -1,0 +1,88 @@
+"""Figures from a results folder: every figure is written as PNG and PDF; the 95% interval is
+the Student-t interval."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from csmbrl.plots import make_figures, mean_ci95, plot_control_limits, trial_curves
+from csmbrl.results import TrialLog, save_trial, write_json
+
+
+def _log(trial: int, rng: np.random.Generator, L: int = 30) -> TrialLog:
+    a = 2 * np.pi * np.arange(L) / L
+    ee = np.stack([0.45 + 0.05 * np.cos(a), 0.05 * np.sin(a), np.full(L, 0.1)], axis=1)
+    arrays = {
+        "time": 0.1 * np.arange(L), "state": rng.normal(size=(L, 12)),
+        "control": rng.uniform(-0.1, 0.1, (L, 2)), "u_min": np.full((L, 2), -0.2),
+        "u_max": np.full((L, 2), 0.2), "Ks": np.full(L, 0.5 + 0.05 * trial),
+        "Kt": np.zeros((L, 2)), "sigma_p_norm": rng.uniform(0, 1, L),
+        "predicted_next": rng.normal(size=(L, 12)), "observed_next": rng.normal(size=(L, 12)),
+        "tracking_error": rng.uniform(0, 0.05, L), "contact_force": rng.exponential(1.0, L),
+        "ee_position": ee + rng.normal(0, 0.005, (L, 3)), "ref_position": ee,
+        "solve_time": np.full(L, 1e-3), "solver_status": np.array(["ok"] * L),
+        "success": np.ones(L, bool), "fallback": np.zeros(L, bool),
+    }
+    return TrialLog(trial, arrays)
+
+
+def _make_sweep(root: os.PathLike[str]) -> None:
+    rng = np.random.default_rng(0)
+    for setting in ("baseline-1", "contact-safe"):
+        for seed in (0, 1, 2):
+            run = root / setting / f"seed_{seed}"
+            write_json(run / "config.json", {"setting_name": setting, "seed": seed, "dt": 0.1,
+                                             "bowl_center": [0.45, 0.0], "bowl_radius": 0.12})
+            for trial in range(3):
+                save_trial(run, _log(trial, rng))
+
+
+def test_mean_ci95_is_student_t_interval() -> None:
+    rng = np.random.default_rng(1)
+    v = rng.normal(2.0, 0.5, size=(7, 4))
+    mean, lo, hi = mean_ci95(v)
+    for j in range(4):
+        ref = stats.t.interval(0.95, 6, loc=v[:, j].mean(), scale=stats.sem(v[:, j]))
+        assert lo[j] == pytest.approx(ref[0], rel=1e-12)
+        assert hi[j] == pytest.approx(ref[1], rel=1e-12)
+    one = mean_ci95(v[:1])
+    np.testing.assert_array_equal(one[1], one[2])  # one seed: no interval
+    with pytest.raises(ValueError, match="n_seeds"):
+        mean_ci95(v[0])
+    with pytest.raises(ValueError, match="no finite"):
+        mean_ci95(np.full((2, 2), np.nan))
+
+
+def test_make_figures_writes_png_and_pdf(tmp_path: os.PathLike[str]) -> None:
+    _make_sweep(tmp_path)
+    paths = make_figures(tmp_path)
+    names = sorted(p.name for p in paths)
+    stems = ["control_limits", "force_velocity_map", "ks_over_trials", "learning_curves"]
+    assert names == sorted(f"{s}.{ext}" for s in stems for ext in ("pdf", "png"))
+    for p in paths:
+        head = p.read_bytes()[:8]
+        assert head.startswith(b"\x89PNG" if p.suffix == ".png" else b"%PDF")
+        assert p.stat().st_size > 5000  # a drawn figure, not an empty canvas
+
+
+def test_trial_curves_pad_short_runs(tmp_path: os.PathLike[str]) -> None:
+    _make_sweep(tmp_path)
+    short = tmp_path / "baseline-1" / "seed_0" / "trial_002.npz"
+    short.unlink()
+    runs = sorted((tmp_path / "baseline-1").iterdir())
+    curves = trial_curves(runs, "mean_Ks")
+    assert curves.shape == (3, 3)
+    assert np.isnan(curves[0, 2]) and np.allclose(curves[1], [0.5, 0.55, 0.6])
+
+
+def test_bad_plot_inputs_raise(tmp_path: os.PathLike[str]) -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        make_figures(tmp_path / "nothing")
+    _make_sweep(tmp_path)
+    run = tmp_path / "baseline-1" / "seed_0"
+    with pytest.raises(ValueError, match="joint 5 out of range"):
+        plot_control_limits({"a": run}, tmp_path / "f", joint=5)
