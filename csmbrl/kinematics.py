@@ -39,45 +39,26 @@ log = logging.getLogger(__name__)
 _PROJECT_ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
 _PROJECT_ROBOTS = ("mixing_arm", "scooping_arm")
 
-# Short names of example-robot-data robots -> URDF path under share/example-robot-data/robots.
-# Any other URDF of the package is found by its file stem (e.g. "ur5_joint_limited_robot").
+# example-robot-data: every URDF is known by its file stem ("panda", "kinova", "double_pendulum",
+# "ur5_joint_limited_robot", ...); these usual short names override or add to the stems.
 _EXAMPLE_ROBOT_DATA = {
     **{f"ur{n}": f"ur_description/urdf/ur{n}_robot.urdf" for n in (3, 5, 10)},
     **{f"ur{n}_limited": f"ur_description/urdf/ur{n}_joint_limited_robot.urdf" for n in (3, 5, 10)},
-    **{
-        f"double_pendulum{v}": f"double_pendulum_description/urdf/double_pendulum{v}.urdf"
-        for v in ("", "_continuous", "_simple")
-    },
-    "panda": "panda_description/urdf/panda.urdf",
     "talos_arm": "talos_data/robots/talos_left_arm.urdf",
     "talos": "talos_data/robots/talos_reduced.urdf",
-    "kinova": "kinova_description/robots/kinova.urdf",
-    "xarm7": "xarm_description/urdf/xarm7.urdf",
-    "z1": "z1_description/urdf/z1.urdf",
-    "so100": "so_arm_description/urdf/so100.urdf",
-    "finger_edu": "finger_edu_description/robots/finger_edu.urdf",
-    "asr_twodof": "asr_twodof_description/urdf/TwoDofs.urdf",
-    "baxter": "baxter_description/urdf/baxter.urdf",
-    "tiago": "tiago_description/robots/tiago.urdf",
-    "solo": "solo_description/robots/solo.urdf",
     "anymal": "anymal_b_simple_description/robots/anymal.urdf",
-    "icub": "icub_description/robots/icub.urdf",
+    "anymal_c": "anymal_c_simple_description/urdf/anymal.urdf",
+    "asr_twodof": "asr_twodof_description/urdf/TwoDofs.urdf",
 }
 
 # Pinocchio joint models the symbolic chain implements -> (kind, fixed axis or None).
 _UNIT = np.eye(3)
 _JOINT_KINDS: dict[str, tuple[str, np.ndarray | None]] = {
-    "JointModelRX": ("revolute", _UNIT[0]),
-    "JointModelRY": ("revolute", _UNIT[1]),
-    "JointModelRZ": ("revolute", _UNIT[2]),
+    **{f"JointModelR{a}": ("revolute", _UNIT[i]) for i, a in enumerate("XYZ")},
+    **{f"JointModelRUB{a}": ("continuous", _UNIT[i]) for i, a in enumerate("XYZ")},
+    **{f"JointModelP{a}": ("prismatic", _UNIT[i]) for i, a in enumerate("XYZ")},
     "JointModelRevoluteUnaligned": ("revolute", None),
-    "JointModelRUBX": ("continuous", _UNIT[0]),
-    "JointModelRUBY": ("continuous", _UNIT[1]),
-    "JointModelRUBZ": ("continuous", _UNIT[2]),
     "JointModelRevoluteUnboundedUnaligned": ("continuous", None),
-    "JointModelPX": ("prismatic", _UNIT[0]),
-    "JointModelPY": ("prismatic", _UNIT[1]),
-    "JointModelPZ": ("prismatic", _UNIT[2]),
     "JointModelPrismaticUnaligned": ("prismatic", None),
 }
 
@@ -137,11 +118,18 @@ def _resolve_urdf(name_or_urdf_path: str | os.PathLike[str]) -> tuple[Path, str]
     if text in urdfs:
         return urdfs[text], text
     known = sorted(set(_PROJECT_ROBOTS) | set(urdfs))
-    hint = difflib.get_close_matches(text, known, n=3)
     raise ValueError(
-        f"unknown robot {text!r}: not a file and not a known name"
+        _unknown(f"unknown robot {text!r}: not a file and not a known name", text, known)
+    )
+
+
+def _unknown(message: str, name: str, known: list[str]) -> str:
+    """Error text with close matches and the list of valid names."""
+    hint = difflib.get_close_matches(name, known, n=3)
+    return (
+        message
         + (f" (did you mean {', '.join(hint)}?)" if hint else "")
-        + f"; known names: {', '.join(known)}"
+        + (f"; valid: {', '.join(known)}")
     )
 
 
@@ -171,12 +159,8 @@ def _rotation(kind: str, axis: np.ndarray, q: ca.SX, idx: int) -> ca.SX:
         i = int(aligned[0])
         j, k = (i + 1) % 3, (i + 2) % 3
         sgn = float(axis[i])
-        R = ca.SX.zeros(3, 3)
-        R[i, i] = 1.0
-        R[j, j] = c
-        R[k, k] = c
-        R[j, k] = -sgn * s
-        R[k, j] = sgn * s
+        R = ca.SX.eye(3)
+        R[j, j], R[k, k], R[j, k], R[k, j] = c, c, -sgn * s, sgn * s
         return R
     skew = ca.DM([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     return c * ca.SX.eye(3) + s * skew + (1 - c) * ca.DM(np.outer(axis, axis))
@@ -203,7 +187,8 @@ class Robot:
         self.name = name
         self.locked_joints = dict(locked_joints)
         self.package_dirs = list(package_dirs)
-        self._kinds: list[tuple[str, np.ndarray]] = []
+        # per active joint: (kind, unit axis, index in q, index in theta)
+        self._joints: list[tuple[str, np.ndarray, int, int]] = []
         for j in range(1, model.njoints):
             joint = model.joints[j]
             kind, axis = _JOINT_KINDS.get(joint.shortname(), (None, None))
@@ -218,7 +203,8 @@ class Robot:
                 joint.calc(jdata, np.array([1.0, 0.0] if kind == "continuous" else [0.0]))
                 S = np.asarray(jdata.S, dtype=float).ravel()
                 axis = S[:3] if kind == "prismatic" else S[3:]
-            self._kinds.append((kind, axis / np.linalg.norm(axis)))
+            iq, iv = int(model.idx_qs[j]), int(model.idx_vs[j])
+            self._joints.append((kind, axis / np.linalg.norm(axis), iq, iv))
         self._fk_cache: dict[tuple[str, str], ca.Function] = {}
 
     # ----------------------------------------------------------------- names and sizes
@@ -240,7 +226,7 @@ class Robot:
     @property
     def joint_types(self) -> list[str]:
         """``"revolute"``, ``"continuous"`` or ``"prismatic"`` per active joint."""
-        return [kind for kind, _ in self._kinds]
+        return [kind for kind, *_ in self._joints]
 
     @property
     def frame_names(self) -> list[str]:
@@ -251,11 +237,12 @@ class Robot:
     def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """(lower (nv,), upper (nv,)) of theta from the URDF; +-inf for continuous joints."""
         lo, hi = np.full(self.nv, -np.inf), np.full(self.nv, np.inf)
-        for j, (kind, _) in enumerate(self._kinds, start=1):
+        for kind, _, iq, iv in self._joints:
             if kind != "continuous":
-                iq, iv = self.model.idx_qs[j], self.model.idx_vs[j]
-                lo[iv] = self.model.lowerPositionLimit[iq]
-                hi[iv] = self.model.upperPositionLimit[iq]
+                lo[iv], hi[iv] = (
+                    self.model.lowerPositionLimit[iq],
+                    self.model.upperPositionLimit[iq],
+                )
         return lo, hi
 
     def frame_id(self, frame_name: str) -> int:
@@ -263,33 +250,21 @@ class Robot:
         if not isinstance(frame_name, str):
             raise TypeError(f"frame_name must be a str, got {type(frame_name).__name__}")
         if not self.model.existFrame(frame_name):
-            hint = difflib.get_close_matches(frame_name, self.frame_names, n=3)
-            raise ValueError(
-                f"{self.name} has no frame {frame_name!r}"
-                + (f" (did you mean {', '.join(hint)}?)" if hint else "")
-                + f"; frames: {', '.join(self.frame_names)}"
-            )
+            msg = f"{self.name} has no frame {frame_name!r}"
+            raise ValueError(_unknown(msg, frame_name, self.frame_names))
         return int(self.model.getFrameId(frame_name))
 
     # ----------------------------------------------------------------- coordinates
     def configuration(self, theta: np.ndarray) -> np.ndarray:
         """q (nq,) from joint coordinates theta (nv,): continuous joints -> (cos, sin)."""
         theta = self._check_vector(theta, self.nv, "theta")
-        q = np.empty(self.nq)
-        for j, (kind, _) in enumerate(self._kinds, start=1):
-            iq, iv = self.model.idx_qs[j], self.model.idx_vs[j]
-            if kind == "continuous":
-                q[iq], q[iq + 1] = math.cos(theta[iv]), math.sin(theta[iv])
-            else:
-                q[iq] = theta[iv]
-        return q
+        return np.asarray(self._symbolic_configuration(ca.DM(theta)), dtype=float).ravel()
 
     def angles(self, q: np.ndarray) -> np.ndarray:
         """theta (nv,) from q (nq,): atan2(sin, cos) for continuous joints."""
         q = self._check_vector(q, self.nq, "q")
         theta = np.empty(self.nv)
-        for j, (kind, _) in enumerate(self._kinds, start=1):
-            iq, iv = self.model.idx_qs[j], self.model.idx_vs[j]
+        for kind, _, iq, iv in self._joints:
             theta[iv] = math.atan2(q[iq + 1], q[iq]) if kind == "continuous" else q[iq]
         return theta
 
@@ -306,8 +281,7 @@ class Robot:
         p: ca.SX = ca.SX.zeros(3)
         for j in reversed(chain):
             placement = self.model.jointPlacements[j]
-            kind, axis = self._kinds[j - 1]
-            iq = int(self.model.idx_qs[j])
+            kind, axis, iq, _ = self._joints[j - 1]
             p = p + ca.mtimes(R, ca.DM(placement.translation))
             R = ca.mtimes(R, ca.DM(placement.rotation))
             if kind == "prismatic":
@@ -383,13 +357,12 @@ class Robot:
         p, R = self.fk_function(frame_name)(q)
         return np.asarray(p, dtype=float).reshape(3), np.asarray(R, dtype=float)
 
-    def _symbolic_configuration(self, theta: ca.SX) -> ca.SX:
-        cos, sin = ca.cos(theta), ca.sin(theta)
+    def _symbolic_configuration(self, theta: Any) -> Any:
+        """q (nq,) from theta (nv,), SX or DM: continuous joints -> (cos, sin)."""
         entries: list[Any] = [None] * self.nq
-        for j, (kind, _) in enumerate(self._kinds, start=1):
-            iq, iv = int(self.model.idx_qs[j]), int(self.model.idx_vs[j])
+        for kind, _, iq, iv in self._joints:
             if kind == "continuous":
-                entries[iq], entries[iq + 1] = cos[iv], sin[iv]
+                entries[iq], entries[iq + 1] = ca.cos(theta[iv]), ca.sin(theta[iv])
             else:
                 entries[iq] = theta[iv]
         return ca.vertcat(*entries)
@@ -471,12 +444,8 @@ def load_robot(
     lock_ids = []
     for joint_name, value in locked.items():
         if not isinstance(joint_name, str) or not full.existJointName(joint_name):
-            hint = difflib.get_close_matches(str(joint_name), list(full.names)[1:], n=3)
-            raise ValueError(
-                f"{name} has no joint {joint_name!r} to lock"
-                + (f" (did you mean {', '.join(hint)}?)" if hint else "")
-                + f"; joints: {', '.join(list(full.names)[1:])}"
-            )
+            msg = f"{name} has no joint {joint_name!r} to lock"
+            raise ValueError(_unknown(msg, str(joint_name), list(full.names)[1:]))
         if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
             raise TypeError(f"locked value of {joint_name!r} must be a real number, got {value!r}")
         if not math.isfinite(float(value)):
@@ -523,23 +492,19 @@ def orientation_error(R: Any, R_ref: Any) -> Any:
     subgradient) instead of 0 * inf = NaN, and it is smooth everywhere else. e^2 = 4 (1 - cos phi)
     is smooth everywhere if a solver prefers it.
     """
-    numeric = isinstance(R, np.ndarray | list) and isinstance(R_ref, np.ndarray | list)
-    if numeric:
-        R, R_ref = np.asarray(R, dtype=float), np.asarray(R_ref, dtype=float)
-        for what, M in (("R", R), ("R_ref", R_ref)):
-            if M.shape != (3, 3):
-                raise ValueError(f"{what} must have shape (3, 3), got {M.shape}")
-            if not np.all(np.isfinite(M)):
-                raise ValueError(f"{what} contains NaN or inf")
-        return float(np.linalg.norm(R - R_ref))
+    numeric = True
     mats = []
     for what, M in (("R", R), ("R_ref", R_ref)):
         if isinstance(M, np.ndarray | list):
-            M = ca.DM(np.asarray(M, dtype=float))
+            M = np.asarray(M, dtype=float)
+            if M.shape == (3, 3) and not np.all(np.isfinite(M)):
+                raise ValueError(f"{what} contains NaN or inf")
+            M = ca.DM(M) if M.ndim == 2 else M
+        numeric = numeric and isinstance(M, ca.DM)
         if not isinstance(M, ca.SX | ca.MX | ca.DM) or tuple(M.shape) != (3, 3):
             raise ValueError(f"{what} must be a (3, 3) matrix, got {getattr(M, 'shape', M)!r}")
         mats.append(M)
-    R, R_ref = mats
-    d2 = ca.sumsqr(R - R_ref)
+    d2 = ca.sumsqr(mats[0] - mats[1])
     positive = d2 > 0
-    return ca.if_else(positive, ca.sqrt(ca.if_else(positive, d2, 1.0)), 0.0)
+    e = ca.if_else(positive, ca.sqrt(ca.if_else(positive, d2, 1.0)), 0.0)
+    return float(e) if numeric else e

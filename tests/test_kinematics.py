@@ -363,6 +363,12 @@ def test_errors_are_clear(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="Pinocchio cannot build it"):
         load_robot(bad)
+    bad.write_text(
+        "<robot name='x'><link name='a'/><link name='b'/><joint name='j' type='planar'>"
+        "<parent link='a'/><child link='b'/><axis xyz='0 0 1'/></joint></robot>"
+    )
+    with pytest.raises(ValueError, match="joint 'j' has Pinocchio type JointModelPlanar"):
+        load_robot(bad)
     bad.write_text("<robot name='x'><link name='a'/></robot>")
     with pytest.raises(ValueError, match="no movable joint"):
         load_robot(bad)
