@@ -342,6 +342,30 @@ def test_load_by_path_and_example_robot_data_location(tmp_path: Path) -> None:
         panda.resolve_uri("package://example-robot-data/robots/no_such_mesh.stl")
 
 
+def test_user_package_dirs_and_relative_mesh_paths(tmp_path: Path) -> None:
+    """package://pkg/rel resolves as dir/pkg/rel in the given package_dirs; plain paths next to
+    the URDF."""
+    (tmp_path / "pkgs" / "my_arm" / "meshes").mkdir(parents=True)
+    (tmp_path / "pkgs" / "my_arm" / "meshes" / "link.stl").write_text("solid x\nendsolid x\n")
+    (tmp_path / "urdf").mkdir()
+    (tmp_path / "urdf" / "tip.obj").write_text("v 0 0 0\n")
+    urdf = tmp_path / "urdf" / "arm.urdf"
+    urdf.write_text(
+        "<robot name='arm'><link name='a'/><link name='b'><visual><geometry>"
+        "<mesh filename='package://my_arm/meshes/link.stl'/></geometry></visual><collision>"
+        "<geometry><mesh filename='tip.obj'/></geometry></collision></link>"
+        "<joint name='j' type='continuous'><parent link='a'/><child link='b'/>"
+        "<axis xyz='0 0 1'/></joint></robot>"
+    )
+    with pytest.raises(FileNotFoundError, match="package://my_arm"):
+        load_robot(urdf).mesh_paths()
+    robot = load_robot(urdf, package_dirs=[tmp_path / "pkgs"])
+    assert robot.mesh_paths() == {
+        "package://my_arm/meshes/link.stl": tmp_path / "pkgs" / "my_arm" / "meshes" / "link.stl",
+        "tip.obj": tmp_path / "urdf" / "tip.obj",
+    }
+
+
 def test_errors_are_clear(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="not found"):
         load_robot(tmp_path / "missing.urdf")
@@ -376,6 +400,8 @@ def test_errors_are_clear(tmp_path: Path) -> None:
     arm = load_robot("mixing_arm")
     with pytest.raises(ValueError, match="no frame 'stick_tipp'.*stick_tip"):
         arm.fk_function("stick_tipp")
+    with pytest.raises(TypeError, match="frame_name must be a str"):
+        arm.fk_function(3)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="no joint 'joint3'"):
         load_robot("mixing_arm", {"joint3": 0.0})
     with pytest.raises(ValueError, match="leaves mixing_arm with no joint"):
