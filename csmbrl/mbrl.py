@@ -1,0 +1,319 @@
+"""Contact-safe MBRL, the paper's Algorithm 1, with one-step-ahead pMPC planning (Sec. IV-A.4).
+
+For n = 1..N_trial: reset; observe s_1; plan u* from s_1; then for j = 1..L_step:
+apply u_j = u*(1); predict s_hat_{j+1} = f_d(s_j, u_j) (Eq. 9); plan u* from s_hat_{j+1} (Eq. 10
+with the limits of Eqs. 11-14 at the planned states); observe s_{j+1}; store (s_j, u_j, s_{j+1}).
+At the end of each trial the LGM-FF model is retrained on all samples so far (hyperparameters
+included) and the trial's log is written (:mod:`csmbrl.results`).
+
+Conventions (docs/design.md):
+
+- the environment observes [theta; theta_dot]; the state is mu = [sin theta; cos theta;
+  theta_dot] with variance 0, s = [mu; 0] (2D,);
+- **untrained model** (first trial, no samples): the controls are seeded uniformly random
+  inside the limits in force at the planning state (Ks, Kt from the prior variance of
+  s_hat_{j+1}), because a zero-data model predicts no effect of u and the pMPC has no gradient;
+- settings: ``baseline-1`` (alpha_s = alpha_t = 0), ``baseline-2`` (||Sigma_p|| replaced by 1/N,
+  N = samples collected so far, N = 0 counted as 1), ``contact-safe`` (the paper's method);
+  ln alpha = None means alpha = 0 (that mechanism off);
+- determinism and resume: every random draw of trial n comes from ``SeedSequence([seed, n])``,
+  each retraining builds a fresh model from the seed and all samples, and the pMPC's warm start
+  is cleared at every trial start, so trial n depends only on (seed, samples of trials < n).
+  A resumed run retrains from the saved samples and gives the same results as an uninterrupted
+  one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.results import (
+    TrialLog,
+    load_trials,
+    prepare_run_dir,
+    save_trial,
+    trial_summary,
+    write_summary,
+)
+from csmbrl.tasks import Task
+
+logger = logging.getLogger(__name__)
+
+SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
+_MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
+
+
+@dataclass(frozen=True)
+class MBRLConfig:
+    """Settings of Algorithm 1 (paper Sec. V defaults for the simulated mixing task)."""
+
+    #: N_trial, number of trials (Algorithm 1)
+    n_trials: int = 12
+    #: L_step, steps per trial (Algorithm 1); one step lasts the task's dt
+    n_steps: int = 100
+    #: H, pMPC horizon in steps (Eq. 10)
+    horizon: int = 3
+    #: M, Fastfood frequencies per output model (docs/design.md: F = 2M features)
+    n_features: int = 65
+    #: "baseline-1" | "baseline-2" | "contact-safe" (Sec. V-B.2)
+    setting: str = "contact-safe"
+    #: ln alpha_s of Eq. 14 (1/variance, log); None: alpha_s = 0, scaling off
+    ln_alpha_s: float | None = 6.0
+    #: ln alpha_t of Eq. 14 (1/variance, log); None: alpha_t = 0, translating off
+    ln_alpha_t: float | None = 6.0
+    #: beta_s, minimum scaling (dimensionless), Eq. 14
+    beta_s: float = 0.3
+    #: gamma_t, velocity sensitivity (1/s), Eq. 14
+    gamma_t: float = 0.2
+    #: seed of the run: model features, environment resets, random first-trial controls
+    seed: int = 0
+    #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
+    targets: str = "delta"
+    #: NLP solver of the pMPC (a name csmbrl.pmpc knows)
+    solver: str = "ipopt"
+
+    def __post_init__(self) -> None:
+        for name in ("n_trials", "n_steps", "horizon", "n_features"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        if self.setting not in SETTINGS:
+            raise ValueError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
+        for name in ("ln_alpha_s", "ln_alpha_t"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number or None (off), got {v!r}")
+        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.targets not in ("delta", "absolute"):
+            raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
+        # beta_s, gamma_t are checked by LimitsConfig
+        self.limits_config(-0.2, 0.2)
+
+    @property
+    def setting_name(self) -> str:
+        """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``."""
+        if self.setting == "baseline-1":
+            return "baseline-1"
+
+        def fmt(v: float | None) -> str:
+            return "off" if v is None else f"{v:g}"
+
+        return f"{self.setting}(ln_as={fmt(self.ln_alpha_s)},ln_at={fmt(self.ln_alpha_t)})"
+
+    def limits_config(
+        self, u_min: float | Sequence[float], u_max: float | Sequence[float]
+    ) -> LimitsConfig:
+        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14)."""
+        lo = u_min if np.isscalar(u_min) else tuple(u_min)  # type: ignore[arg-type]
+        hi = u_max if np.isscalar(u_max) else tuple(u_max)  # type: ignore[arg-type]
+        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": self.gamma_t}
+        if self.setting == "baseline-1":
+            return LimitsConfig.unsafe(**common)
+        return LimitsConfig.from_log(
+            self.ln_alpha_s, self.ln_alpha_t, mode=_MODES[self.setting], **common
+        )
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Outcome of :func:`run_mbrl`: one summary record per trial (see results.trial_summary)
+    and the per-step logs of the trials run or loaded."""
+
+    trials: list[dict[str, Any]]
+    logs: list[TrialLog]
+    wall_time_s: float
+
+
+def _trial_rng(seed: int, trial: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(trial)]))
+
+
+class _Loop:
+    """State shared by the trials of one run (model, pMPC, samples)."""
+
+    def __init__(self, task: Task, config: MBRLConfig) -> None:
+        self.task, self.config = task, config
+        self.layout = StateLayout(task.n_joints)
+        self.limits = config.limits_config(task.u_min, task.u_max)
+        self.model = self._new_model()
+        self.fd = self.model.fd_function()
+        pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver)
+        self.pmpc = PMPC(self.fd, task.loss, self.limits, pmpc_config)
+        self.theta = self.model.parameters()
+        self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def _new_model(self) -> DynamicsModel:
+        return DynamicsModel(
+            self.layout, n_features=self.config.n_features, seed=self.config.seed,
+            targets=self.config.targets,
+        )
+
+    @property
+    def n_samples(self) -> int:
+        return sum(s[0].shape[0] for s in self.samples)
+
+    def add_samples(self, mu: np.ndarray, u: np.ndarray, mu_next: np.ndarray) -> None:
+        self.samples.append((mu, u, mu_next))
+
+    def retrain(self) -> float:
+        """Fit a fresh model on all samples (Algorithm 1: trainLGM); returns seconds taken."""
+        t0 = time.perf_counter()
+        S = np.vstack([s[0] for s in self.samples])
+        U = np.vstack([s[1] for s in self.samples])
+        S1 = np.vstack([s[2] for s in self.samples])
+        self.model = self._new_model()
+        self.model.fit(S, U, S1)
+        self.theta = self.model.parameters()
+        return time.perf_counter() - t0
+
+    def state(self, obs: np.ndarray) -> np.ndarray:
+        """s = [mu; 0] (2D,) of an observation."""
+        theta, theta_dot = self.task.observe(obs)
+        mu = self.layout.from_angles(np.asarray(theta, float), np.asarray(theta_dot, float))
+        if not np.all(np.isfinite(mu)):
+            raise ValueError(f"observation gives a non-finite state: {mu}")
+        return np.concatenate([mu, np.zeros_like(mu)])
+
+    def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """s_hat_{t+1} = f_d(s_t, u_t) (Eq. 9), numpy (2D,)."""
+        return np.asarray(self.fd(s, u, self.theta)).ravel()
+
+    def plan(self, s_plan: np.ndarray, step: int, env: Any, rng: np.random.Generator,
+             trained: bool) -> dict[str, Any]:
+        """Control u_step planned from ``s_plan`` (s_1 observed, or s_hat_step) and its log entry.
+
+        Baseline-2's 1/N counts the samples collected before u_step is applied: those of the
+        earlier trials plus ``step`` of this trial (N = 0 counts as 1).
+        """
+        n_inv = 1.0 / max(self.n_samples + step, 1)
+        lim = control_limits(self.layout, self.limits, s_plan, n_inv)
+        if not trained:
+            u = rng.uniform(lim.u_min, lim.u_max)
+            return {"control": u, "u_min": lim.u_min, "u_max": lim.u_max, "Ks": lim.Ks,
+                    "Kt": lim.Kt, "sigma_p_norm": lim.sigma_p_norm, "solve_time": 0.0,
+                    "solver_status": "random", "success": True, "fallback": False}
+        H, dt = self.config.horizon, self.task.dt
+        # the loss of Eq. 10 is on s_hat_2..s_hat_{H+1}: the states after u_step .. u_{step+H-1}
+        refs = np.vstack([self.task.reference(env, (step + k + 1) * dt) for k in range(H)])
+        res = self.pmpc.solve(s_plan, refs, self.theta, n_inv=n_inv)
+        u = np.asarray(res.u0, dtype=float).ravel()
+        return {"control": u, "u_min": np.asarray(res.u_min)[0], "u_max": np.asarray(res.u_max)[0],
+                "Ks": float(np.ravel(res.Ks)[0]), "Kt": np.asarray(res.Kt).reshape(H, -1)[0],
+                "sigma_p_norm": lim.sigma_p_norm, "solve_time": float(res.solve_time_s),
+                "solver_status": str(res.status), "success": bool(res.success),
+                "fallback": bool(res.fallback)}
+
+    def run_trial(self, env: Any, trial: int, progress: tqdm | None) -> TrialLog:
+        """One trial of Algorithm 1; returns its log and stores its samples."""
+        cfg, dt = self.config, self.task.dt
+        rng = _trial_rng(cfg.seed, trial)
+        env_seed = int(rng.integers(2**31 - 1))
+        trained = self.model.is_trained
+        self.pmpc.reset()
+        obs, _ = env.reset(seed=env_seed)
+        s = self.state(obs)
+        entry = self.plan(s, 0, env, rng, trained)  # u* from the observed s_1
+        rows: list[dict[str, Any]] = []
+        for j in range(cfg.n_steps):
+            u = entry["control"]
+            obs_next, _, terminated, truncated, info = env.step(u.astype(env.action_space.dtype))
+            t_next = (j + 1) * dt
+            s_hat = self.predict(s, u)
+            nxt = self.plan(s_hat, j + 1, env, rng, trained)  # one-step-ahead (Sec. IV-A.4)
+            s_next = self.state(obs_next)
+            m = self.task.metrics(obs_next, info, self.task.reference(env, t_next))
+            rows.append({**entry, "time": j * dt, "state": s, "predicted_next": s_hat,
+                         "observed_next": s_next, "tracking_error": float(m.tracking_error),
+                         "contact_force": float(m.contact_force),
+                         "ee_position": np.asarray(m.ee_position, float).reshape(3),
+                         "ref_position": np.asarray(m.ref_position, float).reshape(3)})
+            s, entry = s_next, nxt
+            if progress is not None:
+                progress.update(1)
+            if (terminated or truncated) and j + 1 < cfg.n_steps:
+                logger.warning("trial %d ended by the environment after %d of %d steps",
+                               trial, j + 1, cfg.n_steps)
+                break
+        arrays = {name: np.asarray([r[name] for r in rows]) for name in rows[0]}
+        arrays["success"] = arrays["success"].astype(bool)
+        arrays["fallback"] = arrays["fallback"].astype(bool)
+        D = self.layout.D
+        self.add_samples(arrays["state"][:, :D], arrays["control"], arrays["observed_next"][:, :D])
+        return TrialLog(trial=trial, arrays=arrays)
+
+
+def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:
+    """What ``config.json`` of a run holds: the MBRL config, the task and its metadata."""
+    return {**asdict(config), "task": task.name, "dt": task.dt, "n_joints": task.n_joints,
+            "u_min": task.u_min, "u_max": task.u_max, "setting_name": config.setting_name,
+            **dict(task.metadata)}
+
+
+def run_mbrl(
+    task: Task,
+    config: MBRLConfig,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+) -> RunResult:
+    """Run Algorithm 1 on ``task``; write each finished trial to ``out_dir`` when given.
+
+    With ``resume`` the finished trials in ``out_dir`` are loaded, the model is retrained from
+    their samples and the run continues with the next trial (same results as uninterrupted).
+    Returns the per-trial summaries and logs of all trials (loaded and new).
+    """
+    if not isinstance(task, Task):
+        raise TypeError(f"task must be a csmbrl.tasks.Task, got {type(task).__name__}")
+    if not isinstance(config, MBRLConfig):
+        raise TypeError(f"config must be an MBRLConfig, got {type(config).__name__}")
+    if resume and out_dir is None:
+        raise ValueError("resume needs an out_dir to resume from")
+    t0 = time.perf_counter()
+    loop = _Loop(task, config)
+    logs: list[TrialLog] = []
+    start = 0
+    if out_dir is not None:
+        start = prepare_run_dir(out_dir, run_config_dict(task, config), resume)
+        if start:
+            logs = load_trials(out_dir, range(start))
+            D = loop.layout.D
+            for log in logs:
+                loop.add_samples(log["state"][:, :D], log["control"], log["observed_next"][:, :D])
+            loop.retrain()
+    if start >= config.n_trials:
+        logger.info("run already complete (%d trials)", start)
+    env = task.make_env(config.n_steps)
+    try:
+        task.check_env(env)
+        total = (config.n_trials - start) * config.n_steps
+        with tqdm(total=total, disable=not progress, desc=config.setting_name, unit="step",
+                  leave=False) as bar:
+            for trial in range(start, config.n_trials):
+                t_trial = time.perf_counter()
+                log = loop.run_trial(env, trial, bar)
+                train_s = loop.retrain()
+                logs.append(log)
+                if out_dir is not None:
+                    save_trial(out_dir, log)
+                    write_summary(out_dir)
+                rec = trial_summary(log)
+                logger.info("trial %d: error %.2f cm, top-5%% force %.2f N, train %.2f s, %.1f s",
+                            trial + 1, rec["tracking_error_cm"], rec["top5_force_n"], train_s,
+                            time.perf_counter() - t_trial)
+    finally:
+        env.close()
+    return RunResult(trials=[trial_summary(log) for log in logs], logs=logs,
+                     wall_time_s=time.perf_counter() - t0)

@@ -1,0 +1,214 @@
+"""Settings x seeds sweeps of Algorithm 1 on local processes or an existing cluster engine.
+
+Each job is one :class:`RunSpec` (task name, MBRLConfig, run folder) executed by
+:func:`run_job` in a worker. Jobs are handed to an existing executor, never to a scheduler of
+our own:
+
+- ``engine="local"`` (default): ``concurrent.futures.ProcessPoolExecutor`` (spawned processes,
+  so MuJoCo/CasADi threads are never forked); one worker runs the jobs in this process;
+- ``engine="ray"``: ``ray.init(address)`` and one ``ray.remote`` task per job;
+- ``engine="dask"``: ``dask.distributed.Client(address)`` and ``client.map``.
+
+Ray and Dask are imported only when asked for (``pip install csmbrl[cluster]``). Every run
+writes its trials to its own folder as they finish, so a sweep can be resumed job by job.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import math
+import multiprocessing
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from csmbrl.mbrl import SETTINGS, MBRLConfig
+
+logger = logging.getLogger(__name__)
+
+ENGINES = ("auto", "local", "ray", "dask")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: task name, config, run folder and environment options."""
+
+    #: task name known to csmbrl.tasks.make_task ("mixing", "scooping")
+    task: str
+    config: MBRLConfig
+    out_dir: str
+    #: particles in the bowl (None: the environment's default)
+    n_particles: int | None = None
+    resume: bool = False
+
+
+def parse_setting(text: str) -> tuple[str, float | None, float | None]:
+    """``"baseline-1"``, ``"baseline-2[:LS:LT]"`` or ``"contact-safe:LS:LT"`` -> (setting,
+    ln alpha_s, ln alpha_t); ``off`` (or ``-inf``) for LS / LT means alpha = 0.
+
+    Baseline-2 defaults to ln alpha = 6 (paper Fig. 8). Raises ValueError on anything else.
+    """
+    parts = text.strip().split(":")
+    name = parts[0]
+    if name not in SETTINGS:
+        raise ValueError(f"unknown setting {name!r} in {text!r}; use one of {SETTINGS}")
+
+    def ln(v: str) -> float | None:
+        if v.lower() in ("off", "-inf", "none"):
+            return None
+        try:
+            x = float(v)
+        except ValueError as err:
+            raise ValueError(f"bad ln alpha {v!r} in setting {text!r}") from err
+        if not math.isfinite(x):
+            raise ValueError(f"ln alpha must be finite or 'off', got {v!r} in {text!r}")
+        return x
+
+    if name == "baseline-1":
+        if len(parts) != 1:
+            raise ValueError(f"baseline-1 takes no ln alpha values, got {text!r}")
+        return name, None, None
+    if len(parts) == 1 and name == "baseline-2":
+        return name, 6.0, 6.0
+    if len(parts) != 3:
+        raise ValueError(f"setting {text!r} needs the form {name}:LN_ALPHA_S:LN_ALPHA_T")
+    return name, ln(parts[1]), ln(parts[2])
+
+
+def setting_slug(config: MBRLConfig) -> str:
+    """Folder name of a setting, e.g. ``contact-safe_as6_at6``, ``baseline-1``."""
+    if config.setting == "baseline-1":
+        return "baseline-1"
+
+    def fmt(v: float | None) -> str:
+        return "off" if v is None else f"{v:g}"
+
+    return f"{config.setting}_as{fmt(config.ln_alpha_s)}_at{fmt(config.ln_alpha_t)}"
+
+
+def sweep_specs(
+    task: str,
+    settings: Sequence[str],
+    seeds: Sequence[int],
+    base: MBRLConfig,
+    out_dir: str | os.PathLike[str],
+    n_particles: int | None = None,
+    resume: bool = False,
+) -> list[RunSpec]:
+    """The settings x seeds grid as RunSpecs in ``out_dir/<setting>/seed_XXX``."""
+    if not settings:
+        raise ValueError("a sweep needs at least one setting")
+    if not seeds:
+        raise ValueError("a sweep needs at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {list(seeds)}")
+    specs = []
+    for text in settings:
+        name, ls, lt = parse_setting(text)
+        for seed in seeds:
+            cfg = replace(base, setting=name, ln_alpha_s=ls, ln_alpha_t=lt, seed=int(seed))
+            run_dir = Path(out_dir) / setting_slug(cfg) / f"seed_{int(seed):03d}"
+            specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume))
+    return specs
+
+
+def run_job(spec: RunSpec) -> dict[str, Any]:
+    """Worker entry point: run one spec and return {out_dir, setting_name, seed, trials}."""
+    from csmbrl.mbrl import run_mbrl
+    from csmbrl.tasks import make_task
+
+    task = make_task(spec.task, n_particles=spec.n_particles)
+    result = run_mbrl(task, spec.config, out_dir=spec.out_dir, resume=spec.resume)
+    return {"out_dir": spec.out_dir, "setting_name": spec.config.setting_name,
+            "seed": spec.config.seed, "trials": result.trials, "wall_time_s": result.wall_time_s}
+
+
+def _resolve_engine(engine: str, address: str | None) -> str:
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    if engine != "auto":
+        if engine != "local" and not address:
+            raise ValueError(f"engine {engine!r} needs a cluster address")
+        return engine
+    if not address:
+        return "local"
+    if address.startswith("ray://") or address == "ray":
+        return "ray"
+    if address.startswith(("tcp://", "tls://")):
+        return "dask"
+    raise ValueError(f"cannot tell the engine from address {address!r}; pass engine='ray'/'dask'")
+
+
+def _local(specs: Sequence[RunSpec], workers: int) -> Iterator[dict[str, Any]]:
+    if workers == 1:
+        for spec in specs:
+            yield run_job(spec)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_job, spec) for spec in specs]
+        for fut in cf.as_completed(futures):
+            yield fut.result()
+
+
+def _ray(specs: Sequence[RunSpec], address: str) -> Iterator[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError("engine 'ray' needs ray: pip install 'csmbrl[cluster]'") from err
+    ray.init(address=address, ignore_reinit_error=True)
+    remote = ray.remote(run_job)
+    pending = [remote.remote(spec) for spec in specs]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+def _dask(specs: Sequence[RunSpec], address: str) -> Iterator[dict[str, Any]]:
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError as err:
+        msg = "engine 'dask' needs dask.distributed: pip install 'csmbrl[cluster]'"
+        raise ImportError(msg) from err
+    with Client(address) as client:
+        futures = client.map(run_job, list(specs), pure=False)
+        for fut in as_completed(futures):
+            yield fut.result()
+
+
+def run_sweep(
+    specs: Sequence[RunSpec],
+    engine: str = "auto",
+    address: str | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run every spec and return their results (in completion order).
+
+    ``workers`` (local engine) defaults to ``os.cpu_count()``; with ``address`` and
+    ``engine="auto"`` the engine follows the address (``ray://`` Ray, ``tcp://`` Dask).
+    """
+    if not specs:
+        raise ValueError("run_sweep got no runs")
+    kind = _resolve_engine(engine, address)
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if kind == "local":
+        stream = _local(specs, min(n, len(specs)))
+    elif kind == "ray":
+        stream = _ray(specs, str(address))
+    else:
+        stream = _dask(specs, str(address))
+    results = []
+    with tqdm(total=len(specs), disable=not progress, desc="sweep", unit="run") as bar:
+        for res in stream:
+            results.append(res)
+            bar.update(1)
+            logger.info("finished %s seed %d", res["setting_name"], res["seed"])
+    return results

@@ -1,0 +1,271 @@
+"""What Algorithm 1 needs to know about a task: an environment, how its observation maps to the
+state of Eq. 9, the stage loss of Eq. 10 and the reference over time.
+
+:class:`Task` is the one object the MBRL loop (:func:`csmbrl.mbrl.run_mbrl`) talks to. It wraps
+any gymnasium environment with a ``Box`` action space:
+
+- ``observe(obs) -> (theta (k,), theta_dot (k,))``: the joint angles and velocities (the loop
+  forms mu = [sin theta; cos theta; theta_dot], variance 0 for an observed state);
+- ``loss``: a ``casadi.Function`` l(s (2D,), ref (R,)) -> (1,), the stage loss of Eq. 10;
+- ``reference(env, t) -> ref (R,)``: the reference at time t (s) from the trial start;
+- ``metrics(obs, info, ref) -> StepMetrics``: tracking error, contact force and the end-effector
+  and reference positions after a step, for the logs and figures.
+
+:func:`mixing_task` and :func:`scooping_task` build the paper's two tasks on the ``csmbrl``
+MuJoCo environments; :func:`gym_task` builds one for any other gymnasium environment from the
+indices of its angle and velocity entries (see ``examples/pendulum_mbrl.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+
+
+class StepMetrics(NamedTuple):
+    """Quantities logged after each step: ``tracking_error`` (m for the arms, task units
+    otherwise), ``contact_force`` (N), ``ee_position`` (3,) and ``ref_position`` (3,) (m)."""
+
+    tracking_error: float
+    contact_force: float
+    ee_position: np.ndarray
+    ref_position: np.ndarray
+
+
+def index_observer(
+    angle_indices: Sequence[int], velocity_indices: Sequence[int]
+) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Observation map obs -> (obs[angle_indices], obs[velocity_indices]) for envs whose
+    observation holds the joint angles (rad) and velocities (rad/s) directly."""
+    a = np.asarray(angle_indices, dtype=int)
+    v = np.asarray(velocity_indices, dtype=int)
+    if a.ndim != 1 or a.size == 0 or a.shape != v.shape:
+        raise ValueError(
+            f"need as many angle as velocity indices (>= 1), got {a.tolist()} and {v.tolist()}"
+        )
+
+    def observe(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        o = np.asarray(obs, dtype=float).ravel()
+        if max(a.max(), v.max()) >= o.size:
+            raise ValueError(f"observation of size {o.size} has no entry {max(a.max(), v.max())}")
+        return o[a].copy(), o[v].copy()
+
+    return observe
+
+
+@dataclass(frozen=True)
+class Task:
+    """A task for Algorithm 1 (see the module docstring for the callables' contracts)."""
+
+    #: name used in results folders and configs (e.g. "mixing")
+    name: str
+    #: factory of a fresh environment that runs at least ``n_steps`` steps per episode;
+    #: called once per run (and once per resumed run)
+    make_env: Callable[[int], gym.Env]
+    #: k, number of actuated joints; the state mean has D = 3k entries (Eq. 9)
+    n_joints: int
+    #: stage loss l(s (2D,), ref (R,)) -> (1,) of Eq. 10
+    loss: ca.Function
+    #: ref (R,) at time t (s) from the trial start
+    reference: Callable[[gym.Env, float], np.ndarray]
+    #: obs -> (theta (k,) rad, theta_dot (k,) rad/s)
+    observe: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    #: (obs, info, ref) -> StepMetrics after a step
+    metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics]
+    #: Delta t, the step interval (s)
+    dt: float
+    #: base control limits u_min, u_max (Eqs. 12-13), in the action's units (rad/s^2 for the arms)
+    u_min: float | tuple[float, ...] = -0.2
+    u_max: float | tuple[float, ...] = 0.2
+    #: JSON-able facts stored in the run's config.json (e.g. bowl_center, bowl_radius for Fig. 9)
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.name or not isinstance(self.name, str):
+            raise ValueError("task name must be a non-empty string")
+        if not isinstance(self.n_joints, int) or self.n_joints < 1:
+            raise ValueError(f"n_joints must be a positive int, got {self.n_joints!r}")
+        if not isinstance(self.loss, ca.Function):
+            raise TypeError(f"loss must be a casadi.Function, got {type(self.loss).__name__}")
+        D = 3 * self.n_joints
+        if self.loss.n_in() != 2 or self.loss.n_out() < 1:
+            raise ValueError("loss must take (s, ref) and return the stage loss first")
+        if self.loss.size1_in(0) * self.loss.size2_in(0) != 2 * D:
+            raise ValueError(
+                f"loss input s must have {2 * D} entries for {self.n_joints} joints, "
+                f"got {self.loss.size_in(0)}"
+            )
+        if self.loss.numel_out(0) != 1:
+            raise ValueError(f"loss output must be a scalar, got {self.loss.size_out(0)}")
+        if not (isinstance(self.dt, (int, float)) and np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        lo = np.broadcast_to(np.asarray(self.u_min, dtype=float), (self.n_joints,))
+        hi = np.broadcast_to(np.asarray(self.u_max, dtype=float), (self.n_joints,))
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ValueError(f"need finite u_min < u_max, got {self.u_min}, {self.u_max}")
+
+    @property
+    def ref_size(self) -> int:
+        """R, the number of entries of a reference."""
+        return int(self.loss.numel_in(1))
+
+    def check_env(self, env: gym.Env) -> None:
+        """Raise ValueError when ``env``'s action space cannot carry this task's controls."""
+        space = env.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise ValueError(f"task {self.name}: need a Box action space, got {space}")
+        if space.shape != (self.n_joints,):
+            raise ValueError(
+                f"task {self.name}: action shape {space.shape} != ({self.n_joints},) joints"
+            )
+        lo = np.broadcast_to(np.asarray(self.u_min, dtype=float), space.shape)
+        hi = np.broadcast_to(np.asarray(self.u_max, dtype=float), space.shape)
+        if np.any(lo < space.low) or np.any(hi > space.high):
+            raise ValueError(
+                f"task {self.name}: limits [{self.u_min}, {self.u_max}] exceed the action space "
+                f"[{space.low}, {space.high}]"
+            )
+
+
+@dataclass(frozen=True)
+class _GymFactory:
+    """Environment factory of :func:`gym_task`: ``gym.make`` with the trial length as limit."""
+
+    env_id: str
+    env_kwargs: Mapping[str, Any]
+    wrapper: Callable[[gym.Env], gym.Env] | None
+
+    def __call__(self, n_steps: int) -> gym.Env:
+        env = gym.make(self.env_id, max_episode_steps=n_steps, **self.env_kwargs)
+        return env if self.wrapper is None else self.wrapper(env)
+
+
+def gym_task(
+    env_id: str,
+    loss: ca.Function,
+    reference: Callable[[gym.Env, float], np.ndarray],
+    observe: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics],
+    dt: float | None = None,
+    u_min: float | tuple[float, ...] | None = None,
+    u_max: float | tuple[float, ...] | None = None,
+    name: str | None = None,
+    wrapper: Callable[[gym.Env], gym.Env] | None = None,
+    **env_kwargs: Any,
+) -> Task:
+    """Task on any registered gymnasium environment with a Box action space.
+
+    ``dt`` defaults to ``env.unwrapped.dt`` and the limits to the action space's bounds;
+    ``wrapper`` (e.g. a ``gym.Wrapper`` class changing the reset) is applied to every env made.
+    """
+    probe = gym.make(env_id, **env_kwargs)
+    try:
+        space = probe.action_space
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"{env_id}: need a 1-D Box action space, got {space}")
+        k = int(space.shape[0])
+        if dt is None:
+            dt = getattr(probe.unwrapped, "dt", None)
+            if dt is None:
+                raise ValueError(f"{env_id} has no unwrapped.dt; pass dt")
+        lo = tuple(float(x) for x in space.low) if u_min is None else u_min
+        hi = tuple(float(x) for x in space.high) if u_max is None else u_max
+    finally:
+        probe.close()
+    return Task(
+        name=name or env_id.replace("/", "_"),
+        make_env=_GymFactory(env_id, env_kwargs, wrapper),
+        n_joints=k,
+        loss=loss,
+        reference=reference,
+        observe=observe,
+        metrics=metrics,
+        dt=float(dt),
+        u_min=lo,
+        u_max=hi,
+    )
+
+
+def _arm_metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepMetrics:
+    """Metrics of the csmbrl arm envs, read from their step info (docs/design.md)."""
+    return StepMetrics(float(info["tracking_error"]), float(info["contact_force"]),
+                       np.asarray(info["ee_position"], float),
+                       np.asarray(info["ref_position"], float))
+
+
+def _arm_reference(env: gym.Env, t: float) -> np.ndarray:
+    """ref (12,) = [p_ref; vec(R_ref)] of the env's reference pose at time t."""
+    from csmbrl.losses import reference_vector
+
+    position, rotation = env.unwrapped.reference(t)  # type: ignore[attr-defined]
+    return reference_vector(position, rotation)
+
+
+@dataclass(frozen=True)
+class _ArmEnvFactory:
+    """Picklable factory of a csmbrl arm env that runs ``n_steps`` steps per trial."""
+
+    env_id: str
+    n_particles: int | None
+
+    def __call__(self, n_steps: int) -> gym.Env:
+        kwargs: dict[str, Any] = {"max_episode_steps": n_steps}
+        if self.n_particles is not None:
+            kwargs["n_particles"] = self.n_particles
+        # the env's own step limit and gymnasium's TimeLimit wrapper both get n_steps
+        env = gym.make(self.env_id, **kwargs)
+        return env
+
+
+def _arm_task(name: str, env_id: str, robot: str, frame: str, n_particles: int | None,
+              metadata: Mapping[str, Any]) -> Task:
+    from csmbrl.kinematics import load_robot
+    from csmbrl.losses import pose_loss
+
+    rob = load_robot(robot)
+    k = rob.nv
+    factory = _ArmEnvFactory(env_id, n_particles)
+    probe = factory(1)
+    try:
+        dt = float(probe.unwrapped.dt)  # type: ignore[attr-defined]
+    finally:
+        probe.close()
+    loss = pose_loss(rob.fk_from_sincos(frame), k)
+    return Task(name=name, make_env=factory, n_joints=k, loss=loss,
+                reference=_arm_reference, observe=index_observer(range(k), range(k, 2 * k)),
+                metrics=_arm_metrics, dt=dt, u_min=-0.2, u_max=0.2,
+                metadata={"n_particles": n_particles, **metadata})
+
+
+def mixing_task(n_particles: int | None = None) -> Task:
+    """The simulated bowl-mixing task (paper Sec. V-A) on ``csmbrl/Mixing-v0``: 2-DoF arm, stick
+    tip tracking a 0.1 m circle, loss Eq. 15 on the ``stick_tip`` frame, limits +-0.2 rad/s^2."""
+    from csmbrl.envs.mixing import MixingConfig
+
+    cfg = MixingConfig() if n_particles is None else MixingConfig(n_particles=n_particles)
+    meta = {"bowl_center": [cfg.bowl_center_x, 0.0], "bowl_radius": cfg.bowl_diameter / 2}
+    return _arm_task("mixing", "csmbrl/Mixing-v0", "mixing_arm", "stick_tip", n_particles, meta)
+
+
+def scooping_task(n_particles: int | None = None) -> Task:
+    """The scooping task (paper Sec. V-C) on ``csmbrl/Scooping-v0``: 4-DoF arm, spoon pose
+    tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-0.2 rad/s^2."""
+    return _arm_task("scooping", "csmbrl/Scooping-v0", "scooping_arm", "spoon_bowl",
+                     n_particles, {})
+
+
+TASKS: dict[str, Callable[..., Task]] = {"mixing": mixing_task, "scooping": scooping_task}
+
+
+def make_task(name: str, n_particles: int | None = None) -> Task:
+    """Task by name: ``"mixing"`` or ``"scooping"``."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}")
+    if n_particles is not None and (not isinstance(n_particles, int) or n_particles < 1):
+        raise ValueError(f"n_particles must be a positive int, got {n_particles!r}")
+    return TASKS[name](n_particles=n_particles)
