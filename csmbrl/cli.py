@@ -20,10 +20,15 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from csmbrl.mbrl import SETTINGS, MBRLConfig, run_mbrl
 from csmbrl.results import aggregate_settings, write_json
+
+if TYPE_CHECKING:
+    from csmbrl.mbrl import MBRLConfig
+
+#: the settings of csmbrl.mbrl (kept here so that ``csmbrl plot`` / ``--help`` import no solver)
+SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
@@ -78,6 +83,8 @@ def format_settings_table(agg: dict[str, Any]) -> str:
 
 
 def _config(args: argparse.Namespace, setting: str = "contact-safe") -> MBRLConfig:
+    from csmbrl.mbrl import MBRLConfig
+
     trials, steps = TASK_DEFAULTS[args.task]
     return MBRLConfig(
         n_trials=args.trials or trials, n_steps=args.steps or steps, horizon=args.horizon,
@@ -86,6 +93,7 @@ def _config(args: argparse.Namespace, setting: str = "contact-safe") -> MBRLConf
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from csmbrl.mbrl import run_mbrl
     from csmbrl.tasks import make_task
 
     cfg = replace(_config(args, args.setting), ln_alpha_s=args.ln_alpha_s,
@@ -123,6 +131,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from csmbrl.mbrl import MBRLConfig, run_mbrl
     from csmbrl.plots import make_figures
     from csmbrl.tasks import make_task
 
