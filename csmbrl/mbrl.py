@@ -232,7 +232,8 @@ class _Loop:
             obs_next, _, terminated, truncated, info = env.step(u.astype(env.action_space.dtype))
             t_next = (j + 1) * dt
             s_hat = self.predict(s, u)
-            nxt = self.plan(s_hat, j + 1, env, rng, trained)  # one-step-ahead (Sec. IV-A.4)
+            # one-step-ahead (Sec. IV-A.4): u_{j+1} from s_hat_{j+1} (none after the last step)
+            nxt = self.plan(s_hat, j + 1, env, rng, trained) if j + 1 < cfg.n_steps else entry
             s_next = self.state(obs_next)
             m = self.task.metrics(obs_next, info, self.task.reference(env, t_next))
             rows.append({**entry, "time": j * dt, "state": s, "predicted_next": s_hat,
