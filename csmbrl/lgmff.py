@@ -53,8 +53,9 @@ class LGMFFConfig:
     """Lower bound of sigma_n^2 in standardised target units (keeps Abar well conditioned)."""
     jitter: float = 1e-10
     """First jitter added to diag(Abar) relative to its mean diagonal on Cholesky failure."""
-    init_lengthscale: float = 1.0
-    """Initial l in standardised input units (Eq. 4 features)."""
+    init_lengthscale: float | None = None
+    """Initial l in standardised input units; None: sqrt(D), the typical distance between
+    standardised inputs (starting there took about half the L-BFGS-B iterations of l = 1)."""
     init_noise_var: float = 1e-2
     """Initial sigma_n^2 in standardised target units."""
     lengthscale_bounds: tuple[float, float] = (1e-2, 1e3)
@@ -79,6 +80,8 @@ class LGMFFConfig:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
         for name in ("noise_floor", "jitter", "init_lengthscale", "init_noise_var",
                      "noise_var_max"):
+            if name == "init_lengthscale" and self.init_lengthscale is None:
+                continue
             val = float(getattr(self, name))
             if not np.isfinite(val) or val <= 0:
                 raise ValueError(f"{name} must be finite and > 0, got {val}")
@@ -135,8 +138,11 @@ def log_marginal_likelihood(
     sn2 = float(np.exp(log_hyp[D + 1]))
     W = omega / ell[None, :]
     arg = Z @ W.T
-    cos_a, sin_a = np.cos(arg), np.sin(arg)
-    Phi = np.hstack([cos_a, sin_a]) / np.sqrt(M)
+    Phi = np.empty((N, F))
+    cos_a, sin_a = Phi[:, :M], Phi[:, M:]
+    np.cos(arg, out=cos_a)
+    np.sin(arg, out=sin_a)
+    Phi *= 1.0 / np.sqrt(M)
     r = sn2 / sf2
     Abar = Phi.T @ Phi
     Abar[np.diag_indices(F)] += r
@@ -154,8 +160,13 @@ def log_marginal_likelihood(
     grad[D + 1] = 0.5 * sn2 * (alpha @ alpha - (N - F + r * tr_ainv) / sn2)
     Pa = Phi.T @ alpha
     grad[D] = 0.5 * sf2 * (Pa @ Pa - (F - r * tr_ainv) / sf2)
-    R = np.outer(alpha, Pa) - (Phi @ Ainv) / sf2
-    G = (R[:, :M] * sin_a - R[:, M:] * cos_a) / np.sqrt(M)
+    # R = (alpha alpha' - C^-1) Phi = alpha (Phi'alpha)' - Phi Abar^-1 / sf2; the length-scale
+    # gradient is sf2 <dPhi/dlog l_d, R>, with dPhi from d(W z)/dlog l_d = -z_d W_:,d.
+    PA = Phi @ Ainv
+    PA *= -1.0 / sf2
+    PA += alpha[:, None] * Pa[None, :]
+    G = PA[:, :M] * sin_a
+    G -= PA[:, M:] * cos_a
     grad[:D] = sf2 * np.sum((Z.T @ G) * W.T, axis=1)
     return float(value), grad
 
@@ -270,7 +281,8 @@ class LGMFF:
                   + [(np.log(cfg.noise_floor), np.log(cfg.noise_var_max))])
         lo = np.array([b[0] for b in bounds])
         hi = np.array([b[1] for b in bounds])
-        x0 = np.concatenate([np.full(D, np.log(cfg.init_lengthscale)), [0.0],
+        ell0 = np.sqrt(D) if cfg.init_lengthscale is None else cfg.init_lengthscale
+        x0 = np.concatenate([np.full(D, np.log(ell0)), [0.0],
                              [np.log(cfg.init_noise_var)]])
         fits = []
         for i in range(E):

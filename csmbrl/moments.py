@@ -12,8 +12,10 @@ For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z 
     cov  = Cov(z, f) = Sigma E[grad f] = Sigma W' (e * (w_s*c - w_c*sn)) / sqrt(M)  (Stein)
 
 The product-to-sum identities give Q because var(w_i'z -+ w_j'z) = s_i + s_j -+ 2 S_ij. The
-CasADi version contracts Q with Gamma directly (two weighted sums over M x M matrices, no 2M x 2M
-Q is formed); the numpy twin builds q and Q explicitly, so the two are independent checks.
+CasADi version never forms Q: E+- are symmetric, so <Q, Gamma> is a weighted sum over the
+M (M + 1) / 2 pairs i <= j of E+_p and E-_p against the symmetric parts of Gamma's blocks, packed
+in that pair form (``MomentParams.pack``). The numpy twin builds q, Q and <Q, Gamma> explicitly
+from the full Gamma, so the two are independent checks.
 
 Parameters of E outputs travel as one flat vector theta (``MomentParams.pack``), so a retrained
 model changes numbers, never the CasADi graph.
@@ -40,9 +42,14 @@ SymKind = Literal["MX", "SX"]
 _IO_OPTS = {"allow_duplicate_io_names": True}
 
 
+def _pairs(M: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row/column indices (i <= j) of the upper triangle of an M x M matrix, row-major order."""
+    return np.triu_indices(M)
+
+
 def n_params_per_output(M: int, D: int) -> int:
-    """P_1 = M D (W) + M (b) + 2M (w) + 4 M^2 (Gamma) + 1 (y_mean)."""
-    return M * D + 3 * M + 4 * M * M + 1
+    """P_1 = M D (W) + M (b) + 2M (w) + 1 (y_mean) + 4 M (M + 1) / 2 (Gamma in pair form)."""
+    return M * D + 3 * M + 1 + 2 * M * (M + 1)
 
 
 def _check_dims(E: int, M: int, D: int) -> None:
@@ -108,17 +115,30 @@ class MomentParams:
         return E * n_params_per_output(M, D)
 
     def pack(self) -> np.ndarray:
-        """theta (P,): per output [vec(W), b, w, vec(Gamma), y_mean], column-major vec, outputs
-        one after another (the layout the CasADi functions reshape to (P_1, E))."""
-        E, _, _ = self.shape
+        """theta (P,): per output [vec(W) (M D), b (M), w (2M), y_mean (1), gp, ka, gm, ks], the
+        outputs one after another (CasADi reshapes theta to (P_1, E)); vec is column-major.
+
+        Gamma enters in the pair form the CasADi graph contracts with: over the upper triangle
+        p = (i <= j) (``numpy.triu_indices``), with weight omega_p = 1 on the diagonal and 2 off it,
+        gp = omega Gp, ka = omega Ka, gm = omega Gm, ks = omega Ks, where Gp, Gm = (Gcc +- Gss)/2
+        and Ks, Ka = (Gcs +- Gcs')/2 are the (anti)symmetric parts of Gamma's blocks.
+        """
+        E, M, _ = self.shape
+        I, J = _pairs(M)
+        weight = np.where(I == J, 1.0, 2.0)
         parts = []
         for i in range(E):
+            G = self.Gamma[i]
+            Gcc, Gss, Gcs = G[:M, :M], G[M:, M:], G[:M, M:]
             parts += [
                 self.W[i].ravel(order="F"),
                 self.b[i],
                 self.w[i],
-                self.Gamma[i].ravel(order="F"),
                 self.y_mean[i : i + 1],
+                weight * ((Gcc + Gss) / 2)[I, J],
+                weight * ((Gcs - Gcs.T) / 2)[I, J],
+                weight * ((Gcc - Gss) / 2)[I, J],
+                weight * ((Gcs + Gcs.T) / 2)[I, J],
             ]
         return np.concatenate(parts)
 
@@ -131,14 +151,30 @@ class MomentParams:
             raise ValueError(f"theta must have shape ({P},) for E={E}, M={M}, D={D}, got "
                              f"{theta.shape}")
         cols = theta.reshape(E, n_params_per_output(M, D))
-        o1, o2, o3, o4 = M * D, M * D + M, M * D + 3 * M, M * D + 3 * M + 4 * M * M
-        return cls(
-            W=np.stack([c[:o1].reshape(M, D, order="F") for c in cols]),
-            b=cols[:, o1:o2],
-            w=cols[:, o2:o3],
-            Gamma=np.stack([c[o3:o4].reshape(2 * M, 2 * M, order="F") for c in cols]),
-            y_mean=cols[:, o4],
-        )
+        I, J = _pairs(M)
+        weight = np.where(I == J, 1.0, 2.0)
+        n_pair = len(I)
+        o = _offsets(M, D)
+        Ws, Gs = [], []
+        for c in cols:
+            blocks = []
+            for k in range(4):
+                sym = np.zeros((M, M))
+                sym[I, J] = c[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair] / weight
+                sign = -1.0 if k == 1 else 1.0
+                sym[J, I] = sign * sym[I, J]
+                blocks.append(sym)
+            Gp, Ka, Gm, Ks = blocks
+            Gcs = Ks + Ka
+            Ws.append(c[: o["b"]].reshape(M, D, order="F"))
+            Gs.append(np.block([[Gp + Gm, Gcs], [Gcs.T, Gp - Gm]]))
+        return cls(W=np.stack(Ws), b=cols[:, o["b"] : o["w"]], w=cols[:, o["w"] : o["y_mean"]],
+                   Gamma=np.stack(Gs), y_mean=cols[:, o["y_mean"]])
+
+
+def _offsets(M: int, D: int) -> dict[str, int]:
+    """Start of each block inside one output's P_1 parameters (see ``MomentParams.pack``)."""
+    return {"b": M * D, "w": M * D + M, "y_mean": M * D + 3 * M, "pairs": M * D + 3 * M + 1}
 
 
 def _sym(kind: SymKind) -> type[ca.SX] | type[ca.MX]:
@@ -162,36 +198,36 @@ def _single_output_function(
     mu = sym.sym("mu", D)
     spread = sym.sym("Sigma", Dv, Dv) if full_cov else sym.sym("var", Dv)
     p = sym.sym("theta", n_params_per_output(M, D))
-    o1, o2, o3, o4 = M * D, M * D + M, M * D + 3 * M, M * D + 3 * M + 4 * M * M
-    W = ca.reshape(p[:o1], M, D)
-    b = p[o1:o2]
-    w = p[o2:o3]
-    G = ca.reshape(p[o3:o4], 2 * M, 2 * M)
-    y_mean = p[o4]
+    o = _offsets(M, D)
+    I, J = (list(map(int, idx)) for idx in _pairs(M))
+    n_pair = len(I)
+    W = ca.reshape(p[: o["b"]], M, D)
+    b = p[o["b"] : o["w"]]
+    w = p[o["w"] : o["y_mean"]]
+    y_mean = p[o["y_mean"]]
+    gp, ka, gm, ks = (p[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
+                      for k in range(4))
 
     Wv = W[:, :Dv]
     m = ca.mtimes(W, mu) + b
-    if full_cov:
-        WS = ca.mtimes(Wv, spread)
-    else:
-        WS = Wv * ca.repmat(spread.T, M, 1)
-    S = ca.mtimes(WS, Wv.T)
+    WS = ca.mtimes(Wv, spread) if full_cov else Wv * ca.repmat(spread.T, M, 1)
     s = ca.sum2(WS * Wv)
     e = ca.exp(-s / 2)
     c = ca.cos(m)
     sn = ca.sin(m)
-    h = (ca.repmat(s, 1, M) + ca.repmat(s.T, M, 1)) / 2
-    E_plus = ca.exp(S - h)
-    E_minus = ca.exp(-S - h)
-    CC = ca.mtimes(c, c.T)
-    SS = ca.mtimes(sn, sn.T)
-    CS = ca.mtimes(c, sn.T)
-    SC = CS.T
-    Gcc, Gss, Gcs = G[:M, :M], G[M:, M:], G[:M, M:]
-    # <Q, Gamma> regrouped by E+ and E- (Gamma symmetric): cos(m_i -+ m_j) and sin terms.
-    T_plus = (CC + SS) * (Gcc + Gss) / 2 + (CS - SC) * Gcs
-    T_minus = (CC - SS) * (Gcc - Gss) / 2 + (CS + SC) * Gcs
-    quad = (ca.dot(E_plus, T_plus) + ca.dot(E_minus, T_minus)) / M
+    # Exponents +-S_ij - (s_i + s_j)/2 as one product each, [+-WS, -s/2, 1] [Wv, 1, -s/2]';
+    # only the upper triangle of the symmetric E+- is kept (half the exponentials).
+    pairs = list(map(int, _pair_linear_index(M)))
+    ones = sym.ones(M, 1)
+    right = ca.horzcat(Wv, ones, -s / 2).T
+    E_plus = ca.exp(ca.mtimes(ca.horzcat(WS, -s / 2, ones), right)[pairs])
+    E_minus = ca.exp(ca.mtimes(ca.horzcat(-WS, -s / 2, ones), right)[pairs])
+    cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
+    cc, ss, cs, sc = cI * cJ, sI * sJ, cI * sJ, sI * cJ
+    # <Q, Gamma> = sum_p E+_p [cos(m_i - m_j) gp - sin(m_i - m_j) ka]
+    #            + E-_p [cos(m_i + m_j) gm + sin(m_i + m_j) ks]   (all over M)
+    quad = (ca.dot(E_plus, (cc + ss) * gp + (cs - sc) * ka)
+            + ca.dot(E_minus, (cc - ss) * gm + (cs + sc) * ks)) / M
     wc, ws = w[:M], w[M:]
     f_bar = (ca.dot(wc, e * c) + ca.dot(ws, e * sn)) / np.sqrt(M)
     # Exact value is E_x[var_w f] + Var_x(E_w f) >= 0; the difference of two O(|Gamma|) terms
@@ -207,6 +243,12 @@ def _single_output_function(
         ["mean", "var", "cov"],
         _IO_OPTS,
     )
+
+
+def _pair_linear_index(M: int) -> np.ndarray:
+    """Column-major linear indices of the upper-triangle pairs (i, j) of an M x M matrix."""
+    I, J = _pairs(M)
+    return (I + M * J).astype(int)
 
 
 def build_moment_function(
