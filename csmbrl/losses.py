@@ -61,7 +61,7 @@ def reference_vector(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 def pose_loss(fk_sincos: ca.Function, n_joints: int, config: PoseLossConfig | None = None,
               name: str = "stage_loss") -> ca.Function:
     """Eq. 15 as casadi.Function ``name``: inputs ``s`` (6k,) = [mu (3k); diag Sigma (3k)],
-    ``ref`` (12,); outputs ``l`` (1,), ``position_error`` (1,) = ||p_ref - p_ee|| (m, unsmoothed).
+    ``ref`` (12,); output ``l`` (1,).
 
     ``fk_sincos`` maps [sin theta; cos theta] (2k,) to the tool frame's ``position`` (3,) and
     ``rotation`` (3, 3) (``Robot.fk_from_sincos(frame)``).
@@ -86,5 +86,4 @@ def pose_loss(fk_sincos: ca.Function, n_joints: int, config: PoseLossConfig | No
     l_pos = ca.sqrt(ca.sumsqr(dp) + eps**2) - eps
     l_ori = ca.sqrt(e_ori**2 + eps**2) - eps
     loss = cfg.k_s * l_pos + cfg.k_o * l_ori
-    return ca.Function(name, [s, ref], [loss, ca.norm_2(dp)], ["s", "ref"],
-                       ["l", "position_error"])
+    return ca.Function(name, [s, ref], [loss], ["s", "ref"], ["l"])

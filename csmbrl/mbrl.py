@@ -81,8 +81,10 @@ class MBRLConfig:
     seed: int = 0
     #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
     targets: str = "delta"
-    #: NLP solver of the pMPC (a name csmbrl.pmpc knows)
+    #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS)
     solver: str = "ipopt"
+    #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig
+    pmpc_variant: str = "MX"
 
     def __post_init__(self) -> None:
         for name in ("n_trials", "n_steps", "horizon", "n_features"):
@@ -97,6 +99,8 @@ class MBRLConfig:
                 raise ValueError(f"{name} must be a finite number or None (off), got {v!r}")
         if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.pmpc_variant not in ("MX", "SX", "compiled"):
+            raise ValueError(f"pmpc_variant must be MX, SX or compiled, got {self.pmpc_variant!r}")
         if self.targets not in ("delta", "absolute"):
             raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
         # beta_s, gamma_t are checked by LimitsConfig
@@ -150,8 +154,9 @@ class _Loop:
         self.limits = config.limits_config(task.u_min, task.u_max)
         self.model = self._new_model()
         self.fd = self.model.fd_function()
-        pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver)
-        self.pmpc = PMPC(self.fd, task.loss, self.limits, pmpc_config)
+        pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
+                                 variant=config.pmpc_variant, brake_dt=task.dt)
+        self.pmpc = PMPC(self.fd, task.loss, self.limits, pmpc_config, layout=self.layout)
         self.theta = self.model.parameters()
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
@@ -189,7 +194,7 @@ class _Loop:
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_hat_{t+1} = f_d(s_t, u_t) (Eq. 9), numpy (2D,)."""
-        return np.asarray(self.fd(s, u, self.theta)).ravel()
+        return self.pmpc.predict(s, u, self.theta)
 
     def plan(self, s_plan: np.ndarray, step: int, env: Any, rng: np.random.Generator,
              trained: bool) -> dict[str, Any]:
@@ -214,7 +219,7 @@ class _Loop:
                 "Ks": float(np.ravel(res.Ks)[0]), "Kt": np.asarray(res.Kt).reshape(H, -1)[0],
                 "sigma_p_norm": lim.sigma_p_norm, "solve_time": float(res.solve_time_s),
                 "solver_status": str(res.status), "success": bool(res.success),
-                "fallback": bool(res.fallback)}
+                "fallback": res.fallback is not None}
 
     def run_trial(self, env: Any, trial: int, progress: tqdm | None) -> TrialLog:
         """One trial of Algorithm 1; returns its log and stores its samples."""

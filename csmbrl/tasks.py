@@ -93,8 +93,8 @@ class Task:
         if not isinstance(self.loss, ca.Function):
             raise TypeError(f"loss must be a casadi.Function, got {type(self.loss).__name__}")
         D = 3 * self.n_joints
-        if self.loss.n_in() != 2 or self.loss.n_out() < 1:
-            raise ValueError("loss must take (s, ref) and return the stage loss first")
+        if self.loss.n_in() != 2 or self.loss.n_out() != 1:
+            raise ValueError("loss must take (s, ref) and return the stage loss only")
         if self.loss.size1_in(0) * self.loss.size2_in(0) != 2 * D:
             raise ValueError(
                 f"loss input s must have {2 * D} entries for {self.n_joints} joints, "

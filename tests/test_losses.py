@@ -35,12 +35,11 @@ def test_loss_equals_pinocchio_pose_error(robot: str, frame: str) -> None:
         e_o = np.linalg.norm(R - R_ref)  # chordal distance, Frobenius
         expected = cfg.k_s * (np.hypot(e_p, cfg.eps) - cfg.eps) \
             + cfg.k_o * (np.hypot(e_o, cfg.eps) - cfg.eps)
-        l_val, pos_err = loss(_state(theta, rng), reference_vector(p_ref, R_ref))
+        l_val = loss(_state(theta, rng), reference_vector(p_ref, R_ref))
         # FK of the same angles through two code paths (CasADi SX vs Pinocchio): round-off only
         assert float(l_val) == pytest.approx(expected, rel=1e-9, abs=1e-12)
-        assert float(pos_err) == pytest.approx(e_p, rel=1e-9, abs=1e-12)
         # at the reference pose itself the loss vanishes exactly (sqrt(eps^2) - eps = 0)
-        l0, _ = loss(_state(theta_ref, rng), reference_vector(p_ref, R_ref))
+        l0 = loss(_state(theta_ref, rng), reference_vector(p_ref, R_ref))
         assert abs(float(l0)) < 1e-12
 
 
@@ -51,7 +50,7 @@ def test_loss_gradient_matches_central_differences(robot: str, frame: str) -> No
     loss = pose_loss(rob.fk_from_sincos(frame), k)
     s = ca.SX.sym("s", 6 * k)
     ref = ca.SX.sym("ref", 12)
-    grad = ca.Function("g", [s, ref], [ca.gradient(loss(s, ref)[0], s)])
+    grad = ca.Function("g", [s, ref], [ca.gradient(loss(s, ref), s)])
     rng = np.random.default_rng(1)
     theta = rng.uniform(-1, 1, k)
     p_ref, R_ref = rob.forward_kinematics(frame, rob.configuration(theta + 0.4))
@@ -59,7 +58,7 @@ def test_loss_gradient_matches_central_differences(robot: str, frame: str) -> No
     s0 = _state(theta, rng)
     g = np.asarray(grad(s0, r)).ravel()
     h = 1e-5
-    fd = np.array([(float(loss(s0 + h * e, r)[0]) - float(loss(s0 - h * e, r)[0])) / (2 * h)
+    fd = np.array([(float(loss(s0 + h * e, r)) - float(loss(s0 - h * e, r))) / (2 * h)
                    for e in np.eye(6 * k)])
     # central differences: truncation h^2 |l'''| / 6 ~ 1e-10 and round-off 1e-16 / h ~ 1e-11
     # for |l'''| = O(1) away from the reference; 1e-7 leaves three orders of margin
