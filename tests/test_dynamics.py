@@ -1,0 +1,224 @@
+"""Reformulated dynamics f_d (csmbrl.dynamics, paper Eq. 9) against Monte Carlo and limits."""
+
+from __future__ import annotations
+
+import functools
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmbrl.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+
+N_SIGMA = 5.0  # 5 standard errors: a false failure is a < 1e-6 event per checked number
+EPS = np.finfo(float).eps
+LAYOUT = StateLayout(2)
+
+
+def arm_transitions(rng: np.random.Generator, n: int, dt: float = 0.1
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, U, S_next) of a damped two-joint arm in the paper's state layout."""
+    th = rng.uniform(-np.pi, np.pi, (n, 2))
+    v = rng.uniform(-1.0, 1.0, (n, 2))
+    u = rng.uniform(-0.2, 0.2, (n, 2))
+    acc = u - 0.5 * np.sin(th) - 0.1 * v
+    v_next = v + acc * dt
+    th_next = th + 0.5 * (v + v_next) * dt
+    return LAYOUT.from_angles(th, v), u, LAYOUT.from_angles(th_next, v_next)
+
+
+@functools.lru_cache(maxsize=4)
+def trained(targets: str = "delta", seed: int = 0, n: int = 300) -> DynamicsModel:
+    S, U, S_next = arm_transitions(np.random.default_rng(seed), n)
+    return DynamicsModel(LAYOUT, n_features=20, seed=seed, targets=targets,
+                         max_iter=40).fit(S, U, S_next)
+
+
+def test_state_layout_indices_and_angles() -> None:
+    lay = StateLayout(3)
+    assert (lay.D, lay.U) == (9, 3)
+    assert (lay.pos, lay.vel) == (slice(0, 6), slice(6, 9))
+    th = np.array([0.3, -2.0, 3.0])
+    mu = lay.from_angles(th, np.array([0.1, 0.2, 0.3]))
+    np.testing.assert_allclose(mu[:3], np.sin(th), rtol=0, atol=0)
+    np.testing.assert_allclose(lay.angles(mu), th, rtol=0, atol=4 * EPS)
+    # a mean off the unit circle (moment matching shrinks it) still gives the angle
+    np.testing.assert_allclose(lay.angles(np.concatenate([0.5 * mu[:6], mu[6:]])), th, atol=4 * EPS)
+    x = ca.MX.sym("mu", 9)
+    f = ca.Function("angles", [x], [lay.angles(x)])
+    np.testing.assert_allclose(np.array(f(mu)).ravel(), th, rtol=0, atol=4 * EPS)
+    with pytest.raises(ValueError, match="n_joints"):
+        StateLayout(0)
+    with pytest.raises(ValueError, match="shape"):
+        lay.angles(np.zeros(4))
+
+
+@pytest.mark.parametrize("targets", ["delta", "absolute"])
+def test_untrained_model_predicts_prior(targets: str) -> None:
+    model = DynamicsModel(LAYOUT, n_features=10, targets=targets, prior_signal_var=0.5)
+    assert not model.is_trained and model.n_samples == 0
+    theta = model.parameters()
+    assert theta.shape == (model.n_params,)
+    mu = LAYOUT.from_angles(np.array([0.4, -1.0]), np.array([0.2, -0.1]))
+    var = np.full(6, 0.01)
+    s_next = model.predict(np.concatenate([mu, var]), np.array([0.1, -0.1]))
+    # zero weights: no predicted change; tr(Q) = 1 so the latent variance is sigma_f^2 exactly,
+    # up to exp(S_ii - s_i) = exp(round-off of s_i) on the diagonal
+    expect_mu = mu if targets == "delta" else np.zeros(6)
+    expect_var = var + 0.5 if targets == "delta" else np.full(6, 0.5)
+    np.testing.assert_allclose(s_next[:6], expect_mu, rtol=0, atol=0)
+    np.testing.assert_allclose(s_next[6:], expect_var, rtol=0, atol=1e3 * EPS)
+
+
+@pytest.mark.parametrize("targets", ["delta", "absolute"])
+def test_fd_matches_monte_carlo_through_trained_model(targets: str) -> None:
+    model = trained(targets)
+    rng = np.random.default_rng(21)
+    mu = LAYOUT.from_angles(np.array([0.7, -2.2]), np.array([0.4, -0.3]))
+    var = np.array([0.004, 0.01, 0.006, 0.003, 0.02, 0.03])
+    u = np.array([0.1, -0.15])
+    s_next = model.predict(np.concatenate([mu, var]), u)
+    # x ~ N(mu, diag var); the latent next state given x is N(base + m(x), v(x)) with base = x
+    # (delta) or 0 (absolute), so its mean and variance are those of base + m + sqrt(v) eps
+    n, n_chunk = 1_000_000, 100_000
+    m1, m2, m3, m4 = (np.zeros(6) for _ in range(4))
+    for _ in range(n // n_chunk):
+        X = mu + np.sqrt(var) * rng.standard_normal((n_chunk, 6))
+        mean, lat = model.model.predict(np.hstack([X, np.tile(u, (n_chunk, 1))]))
+        y = (X if targets == "delta" else 0.0) + mean + np.sqrt(lat) * rng.standard_normal(
+            (n_chunk, 6))
+        m1 += y.sum(0)
+        m2 += (y**2).sum(0)
+        m3 += (y**3).sum(0)
+        m4 += (y**4).sum(0)
+    m1, m2, m3, m4 = m1 / n, m2 / n, m3 / n, m4 / n
+    v_mc = m2 - m1**2
+    mu4 = m4 - 4 * m1 * m3 + 6 * m1**2 * m2 - 3 * m1**4  # central 4th moment
+    assert np.all(np.abs(s_next[:6] - m1) <= N_SIGMA * np.sqrt(v_mc / n))
+    # standard error of a sample variance: sqrt((mu4 - var^2) / n)
+    assert np.all(np.abs(s_next[6:] - v_mc) <= N_SIGMA * np.sqrt((mu4 - v_mc**2) / n))
+
+
+def test_zero_variance_limit_is_deterministic_prediction() -> None:
+    model = trained("delta")
+    rng = np.random.default_rng(22)
+    S, U, _ = arm_transitions(rng, 5)
+    out = model.predict(np.hstack([S, np.zeros((5, 6))]), U)
+    mean, lat = model.model.predict(np.hstack([S, U]))
+    Gmax = np.abs(model.moment_params().Gamma).max()
+    tol = 1e3 * EPS * 4 * 20**2 * max(1.0, Gmax)  # 4M^2 terms of size <= max|Gamma|
+    np.testing.assert_allclose(out[:, :6], S + mean, rtol=0, atol=tol)
+    np.testing.assert_allclose(out[:, 6:], lat, rtol=0, atol=tol)
+
+
+def test_theta_is_an_input_retraining_keeps_the_function() -> None:
+    rng = np.random.default_rng(23)
+    model = DynamicsModel(LAYOUT, n_features=12, seed=1, max_iter=20)
+    f0 = model.fd_function()
+    S, U, S_next = arm_transitions(rng, 150)
+    model.fit(S, U, S_next)
+    f1 = model.fd_function()
+    theta1 = model.parameters()
+    s = np.concatenate([S[0], np.full(6, 1e-3)])
+    first = np.array(f1(s, U[0], theta1)).ravel()
+    S2, U2, S2_next = arm_transitions(rng, 150)
+    model.fit(S2, U2, 0.9 * S2_next)  # a different system
+    assert model.fd_function() is f1 is f0
+    theta2 = model.parameters()
+    assert not np.array_equal(theta1, theta2)
+    second = np.array(f1(s, U[0], theta2)).ravel()
+    assert np.abs(second - first).max() > 1e-3
+    np.testing.assert_array_equal(np.array(f1(s, U[0], theta1)).ravel(), first)
+    np.testing.assert_allclose(model.predict(s, U[0]), second, rtol=0, atol=0)
+
+
+def test_sx_and_mx_fd_agree_and_jacobian_matches_central_differences() -> None:
+    model = trained("delta")
+    theta = model.parameters()
+    f_mx = model.fd_function("MX")
+    f_sx = model.fd_function("SX")
+    assert f_mx.name() == "f_d" and f_mx.name_in() == ["s", "u", "theta"]
+    assert f_mx.name_out() == ["s_next"]
+    s = np.concatenate([LAYOUT.from_angles(np.array([1.0, 0.3]), np.array([0.2, 0.5])),
+                        np.array([0.01, 0.02, 0.01, 0.005, 0.03, 0.01])])
+    u = np.array([0.05, -0.1])
+    a = np.array(f_mx(s, u, theta)).ravel()
+    b = np.array(f_sx(s, u, theta)).ravel()
+    Gmax = np.abs(model.moment_params().Gamma).max()
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e3 * EPS * 4 * 20**2 * max(1.0, Gmax))
+    s_sym, u_sym = ca.MX.sym("s", 12), ca.MX.sym("u", 2)
+    x = ca.vertcat(s_sym, u_sym)
+    jac = ca.Function("jac_fd", [s_sym, u_sym],
+                      [ca.jacobian(f_mx(s_sym, u_sym, theta), x)])
+    J = np.array(jac(s, u))
+    h = 1e-6
+    x0 = np.concatenate([s, u])
+    J_fd = np.empty_like(J)
+    for k in range(14):
+        d = np.zeros(14)
+        d[k] = h
+        up = np.array(f_mx((x0 + d)[:12], (x0 + d)[12:], theta)).ravel()
+        dn = np.array(f_mx((x0 - d)[:12], (x0 - d)[12:], theta)).ravel()
+        J_fd[:, k] = (up - dn) / (2 * h)
+    # truncation h^2 |f'''| / 6 ~ 1e-12, round-off eps |f| / h ~ 1e-10 for |f| ~ 1
+    np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-7 * max(1.0, np.abs(J).max()))
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    th=st.lists(st.floats(-np.pi, np.pi), min_size=2, max_size=2),
+    vel=st.lists(st.floats(-2.0, 2.0), min_size=2, max_size=2),
+    var=st.lists(st.floats(0.0, 2.0), min_size=6, max_size=6),
+    u=st.lists(st.floats(-0.5, 0.5), min_size=2, max_size=2),
+)
+def test_fd_variance_never_negative(th: list, vel: list, var: list, u: list) -> None:
+    model = trained("delta")
+    s = np.concatenate([LAYOUT.from_angles(np.array(th), np.array(vel)), var])
+    out = model.predict(s, np.array(u))
+    assert np.all(np.isfinite(out))
+    assert np.all(out[6:] >= 0)
+
+
+def test_include_noise_adds_learned_noise() -> None:
+    S, U, S_next = arm_transitions(np.random.default_rng(0), 300)
+    noisy = DynamicsModel(LAYOUT, n_features=20, seed=0, include_noise=True,
+                          max_iter=40).fit(S, U, S_next)
+    s = np.concatenate([S[3], np.full(6, 1e-3)])
+    diff = noisy.predict(s, U[3])[6:] - trained("delta").predict(s, U[3])[6:]
+    np.testing.assert_allclose(diff, noisy.model.noise_var_, rtol=1e-9, atol=1e-15)
+
+
+def test_bad_inputs_raise() -> None:
+    model = DynamicsModel(LAYOUT, n_features=5)
+    S, U, S_next = arm_transitions(np.random.default_rng(1), 10)
+    with pytest.raises(TypeError, match="StateLayout"):
+        DynamicsModel(2)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="targets"):
+        DynamicsConfig(targets="next")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="prior_signal_var"):
+        DynamicsModel(LAYOUT, prior_signal_var=0.0)
+    with pytest.raises(ValueError, match="n_features"):
+        DynamicsModel(LAYOUT, n_features=0)
+    with pytest.raises(ValueError, match="S must have shape"):
+        model.fit(S[:, :4], U, S_next)
+    with pytest.raises(ValueError, match="U must have shape"):
+        model.fit(S, U[:, :1], S_next)
+    with pytest.raises(ValueError, match="same number of rows"):
+        model.fit(S, U[:5], S_next)
+    with pytest.raises(ValueError, match="zero samples"):
+        model.fit(S[:0], U[:0], S_next[:0])
+    with pytest.raises(ValueError, match="NaN"):
+        model.fit(S, U, np.where(S_next > 0.5, np.nan, S_next))
+    s = np.concatenate([S[0], np.zeros(6)])
+    with pytest.raises(ValueError, match="s must have shape"):
+        model.predict(s[:10], U[0])
+    with pytest.raises(ValueError, match="u must have shape"):
+        model.predict(s, U[0, :1])
+    with pytest.raises(ValueError, match="variance"):
+        model.predict(np.concatenate([S[0], -np.ones(6)]), U[0])
+    with pytest.raises(ValueError, match="NaN"):
+        model.predict(np.full(12, np.nan), U[0])
+    with pytest.raises(ValueError, match="kind"):
+        model.fd_function("DM")
