@@ -349,6 +349,12 @@ class LGMFF:
         return np.array([np.exp(f.log_hyp[D + 1]) for f in self._fits]) * self.y_std_**2
 
     @property
+    def n_iter_(self) -> np.ndarray:
+        """(E,) L-BFGS-B iterations of the best run per output."""
+        self._require_fitted()
+        return np.array([f.n_iter for f in self._fits], dtype=int)
+
+    @property
     def log_marginal_likelihood_(self) -> np.ndarray:
         """(E,) log evidence of each output at the learned hyperparameters (standardised)."""
         self._require_fitted()
