@@ -1,0 +1,121 @@
+"""C code generation of CasADi functions, compiled once and cached on disk by a hash of the source.
+
+``casadi.CodeGenerator`` (or ``nlpsol.generate_dependencies``) writes C; ``gcc -O2 -shared`` turns
+it into a shared library; ``casadi.external`` / ``casadi.nlpsol(name, plugin, library)`` load it.
+The library is stored as ``<cache>/<name>_<sha256[:16]>.so`` with the hash taken over the C source,
+the compiler command and the casadi version, so an unchanged problem is never recompiled (also
+across processes) and a changed one never reuses a stale binary. The cache folder is
+``$CSMBRL_CACHE`` if set, else ``~/.cache/csmbrl``.
+
+Generated code does not depend on numeric parameter values (the model weights are NLP parameters),
+so retraining the model reuses the same library.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+
+__all__ = ["cache_dir", "compile_source", "compile_function", "compile_nlpsol"]
+
+_log = logging.getLogger(__name__)
+
+DEFAULT_FLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared")
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def cache_dir() -> Path:
+    """Folder of the compiled libraries: ``$CSMBRL_CACHE`` or ``~/.cache/csmbrl`` (created)."""
+    root = os.environ.get("CSMBRL_CACHE")
+    path = Path(root).expanduser() if root else Path.home() / ".cache" / "csmbrl"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _compiler() -> str:
+    cc = os.environ.get("CC", "gcc")
+    if shutil.which(cc) is None:
+        raise RuntimeError(f"C compiler {cc!r} not found; install gcc or set CC")
+    return cc
+
+
+def compile_source(source: str, name: str, flags: Sequence[str] = DEFAULT_FLAGS) -> Path:
+    """Shared library built from C ``source``, from the cache when the same source was built before.
+
+    The build goes to a temporary file that is renamed into place, so concurrent processes never
+    load a half-written library.
+    """
+    if not _NAME_RE.match(name):
+        raise ValueError(f"name must be a C identifier, got {name!r}")
+    cc = _compiler()
+    key = hashlib.sha256()
+    for part in (source, cc, " ".join(flags), ca.__version__):
+        key.update(part.encode())
+        key.update(b"\0")
+    lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"
+    if lib.exists():
+        _log.debug("codegen cache hit %s", lib)
+        return lib
+    with tempfile.TemporaryDirectory(dir=cache_dir()) as tmp:
+        src = Path(tmp) / f"{name}.c"
+        src.write_text(source)
+        out = Path(tmp) / f"{name}.so"
+        cmd = [cc, *flags, str(src), "-o", str(out), "-lm"]
+        _log.info("compiling %s (%d kB of C)", name, len(source) // 1024)
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"compilation of {name} failed:\n{proc.stderr[-4000:]}")
+        os.replace(out, lib)
+    return lib
+
+
+def _generate(write: Any, name: str) -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)  # casadi writes the file into the working directory
+        try:
+            write(f"{name}.c")
+            return Path(tmp, f"{name}.c").read_text()
+        finally:
+            os.chdir(cwd)
+
+
+def compile_function(
+    f: ca.Function, extra: Sequence[ca.Function] = (), flags: Sequence[str] = DEFAULT_FLAGS
+) -> ca.Function:
+    """``casadi.external`` of ``f`` compiled to C (with ``extra`` functions in the same library,
+    e.g. derivative functions named ``fwd1_<name>``/``jac_<name>`` that casadi then uses)."""
+    name = f.name()
+
+    def write(fname: str) -> None:
+        cg = ca.CodeGenerator(fname, {"with_header": False})
+        cg.add(f)
+        for g in extra:
+            cg.add(g)
+        cg.generate()
+
+    lib = compile_source(_generate(write, name), name, flags)
+    return ca.external(name, str(lib))
+
+
+def compile_nlpsol(
+    solver: ca.Function,
+    plugin: str,
+    options: Mapping[str, Any],
+    flags: Sequence[str] = DEFAULT_FLAGS,
+) -> ca.Function:
+    """The same NLP solver with its oracle functions (objective, constraints and the derivatives
+    the plugin asks for) compiled to C: ``solver.generate_dependencies`` -> gcc -> ``nlpsol``."""
+    name = solver.name()
+    lib = compile_source(_generate(solver.generate_dependencies, name), name, flags)
+    return ca.nlpsol(name, plugin, str(lib), dict(options))

@@ -1,0 +1,242 @@
+"""Uncertainty-aware control limits (paper Eqs. 11-14).
+
+For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
+:class:`csmbrl.dynamics.StateLayout`) the admissible controls are
+
+    Ks(s) = (1 - beta_s) exp(-alpha_s r) + beta_s                      (Eq. 13)
+    Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)
+    u_max(s) = Ks(s) u_max - Kt(s),   u_min(s) = Ks(s) u_min - Kt(s)   (Eqs. 11-12)
+
+with the uncertainty measure ``r`` chosen by the mode:
+
+- ``"unsafe"`` (baseline-1): r = 0, so Ks = 1, Kt = 0 and the limits are the base limits;
+- ``"model"`` (the paper's contact-safe MBRL): r = ||Sigma_p||_2, the Euclidean norm of the
+  2k position variances (the sin/cos entries) of s_hat;
+- ``"global"`` (baseline-2): r = 1/N, N the number of samples collected so far.
+
+Since Ks >= beta_s > 0 and u_min < u_max, u_min(s) < u_max(s) at every state: the feasible set of
+one step is never empty.
+
+The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: it is exact at
+Sigma_p = 0 (the measured state has zero variance), differs from the norm by at most eps elsewhere,
+and has a finite gradient everywhere, which the NLP solvers need.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "NORM_EPS"]
+
+#: smoothing of ||Sigma_p||_2 at zero (see the module docstring)
+NORM_EPS = 1e-12
+
+_MODES = ("unsafe", "model", "global")
+
+
+class _Layout(Protocol):
+    """What the limits need from :class:`csmbrl.dynamics.StateLayout`."""
+
+    D: int
+    U: int
+    pos: slice
+    vel: slice
+
+
+def _as_float_tuple(value: float | Sequence[float], name: str) -> tuple[float, ...]:
+    arr = np.atleast_1d(np.asarray(value, dtype=float))
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(
+            f"{name} must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    return tuple(float(x) for x in arr)
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Settings of the uncertainty-aware control limits (paper Eqs. 11-14, Sec. V defaults).
+
+    ``u_min``/``u_max`` are a scalar (same for every joint) or one value per joint; they are
+    broadcast to (U,) by :meth:`base_limits`. The defaults are the paper's best setting
+    (ln alpha_s = ln alpha_t = 6); :meth:`unsafe` gives baseline-1 and ``mode="global"`` baseline-2.
+    """
+
+    #: u_min, base lower control limit per joint (rad/s^2), Eq. 12; scalar or (U,)
+    u_min: float | tuple[float, ...] = -0.2
+    #: u_max, base upper control limit per joint (rad/s^2), Eq. 11; scalar or (U,)
+    u_max: float | tuple[float, ...] = 0.2
+    #: alpha_s >= 0, uncertainty awareness of the scaling Ks (1/variance), Eq. 13
+    alpha_s: float = math.exp(6.0)
+    #: alpha_t >= 0, uncertainty awareness of the translation Kt (1/variance), Eq. 14
+    alpha_t: float = math.exp(6.0)
+    #: beta_s in (0, 1], minimum scaling of the limits (dimensionless), Eq. 13
+    beta_s: float = 0.3
+    #: gamma_t >= 0, velocity sensitivity of the translation (1/s), Eq. 14
+    gamma_t: float = 0.2
+    #: uncertainty measure r: "unsafe" (r = 0), "model" (||Sigma_p||_2), "global" (1/N)
+    mode: str = "model"
+
+    def __post_init__(self) -> None:
+        lo = _as_float_tuple(self.u_min, "u_min")
+        hi = _as_float_tuple(self.u_max, "u_max")
+        object.__setattr__(self, "u_min", lo if len(lo) > 1 else lo[0])
+        object.__setattr__(self, "u_max", hi if len(hi) > 1 else hi[0])
+        if len(lo) > 1 and len(hi) > 1 and len(lo) != len(hi):
+            raise ValueError(f"u_min has {len(lo)} entries but u_max has {len(hi)}")
+        lo_b, hi_b = np.broadcast_arrays(np.asarray(lo), np.asarray(hi))
+        if not np.all(lo_b < hi_b):
+            raise ValueError(f"need u_min < u_max for every joint, got u_min={lo}, u_max={hi}")
+        for name in ("alpha_s", "alpha_t", "gamma_t"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        b = self.beta_s
+        if not isinstance(b, (int, float)) or not (0.0 < b <= 1.0):
+            raise ValueError(f"beta_s must lie in (0, 1], got {b!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+
+    @classmethod
+    def from_log(
+        cls, ln_alpha_s: float | None, ln_alpha_t: float | None, **kwargs: object
+    ) -> LimitsConfig:
+        """Config from ln alpha_s, ln alpha_t as the paper quotes them; ``None`` means alpha = 0."""
+        a_s = 0.0 if ln_alpha_s is None else math.exp(ln_alpha_s)
+        a_t = 0.0 if ln_alpha_t is None else math.exp(ln_alpha_t)
+        return cls(alpha_s=a_s, alpha_t=a_t, **kwargs)  # type: ignore[arg-type]
+
+    @classmethod
+    def unsafe(cls, **kwargs: object) -> LimitsConfig:
+        """Baseline-1, the contact-unsafe MBRL: alpha_s = alpha_t = 0, base limits everywhere."""
+        return cls(alpha_s=0.0, alpha_t=0.0, mode="unsafe", **kwargs)  # type: ignore[arg-type]
+
+    @property
+    def ln_alpha_s(self) -> float:
+        """ln alpha_s (-inf when alpha_s = 0)."""
+        return math.log(self.alpha_s) if self.alpha_s > 0 else -math.inf
+
+    @property
+    def ln_alpha_t(self) -> float:
+        """ln alpha_t (-inf when alpha_t = 0)."""
+        return math.log(self.alpha_t) if self.alpha_t > 0 else -math.inf
+
+    @property
+    def is_unsafe(self) -> bool:
+        """True when the limits are the base limits at every state (baseline-1)."""
+        return self.mode == "unsafe" or (self.alpha_s == 0.0 and self.alpha_t == 0.0)
+
+    def base_limits(self, n_controls: int) -> tuple[np.ndarray, np.ndarray]:
+        """(u_min (U,), u_max (U,)) broadcast to ``n_controls`` joints."""
+        if not isinstance(n_controls, (int, np.integer)) or n_controls < 1:
+            raise ValueError(f"n_controls must be a positive int, got {n_controls!r}")
+        out = []
+        for name in ("u_min", "u_max"):
+            v = np.atleast_1d(np.asarray(getattr(self, name), dtype=float))
+            if v.size not in (1, n_controls):
+                raise ValueError(
+                    f"{name} has {v.size} entries, the robot has {n_controls} controls"
+                )
+            out.append(np.broadcast_to(v, (n_controls,)).copy())
+        return out[0], out[1]
+
+
+@dataclass(frozen=True)
+class ControlLimits:
+    """Limits at one state (numpy): ``u_min``, ``u_max``, ``Kt`` (U,), ``Ks`` and
+    ``sigma_p_norm`` (floats)."""
+
+    u_min: np.ndarray
+    u_max: np.ndarray
+    Ks: float
+    Kt: np.ndarray
+    sigma_p_norm: float
+
+    def contains(self, u: np.ndarray, tol: float = 0.0) -> bool:
+        """True when ``u_min - tol <= u <= u_max + tol`` for every joint."""
+        u = np.asarray(u, dtype=float)
+        return bool(np.all(u >= self.u_min - tol) and np.all(u <= self.u_max + tol))
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        """Projection of ``u`` (U,) onto [u_min, u_max]; NaN entries map to the bound nearest 0."""
+        u = np.asarray(u, dtype=float)
+        u = np.where(np.isfinite(u), u, 0.0)
+        return np.minimum(np.maximum(u, self.u_min), self.u_max)
+
+
+def _check_layout(layout: _Layout) -> None:
+    for attr in ("D", "U", "pos", "vel"):
+        if not hasattr(layout, attr):
+            raise TypeError(f"layout must provide .{attr} like csmbrl.dynamics.StateLayout")
+
+
+def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:
+    """casadi.Function of Eqs. 11-14.
+
+    Inputs ``s`` (2D,) and ``n_inv`` (1,) (= 1/N, used by mode "global" only); outputs
+    ``u_min`` (U,), ``u_max`` (U,), ``Ks`` (1,), ``Kt`` (U,), ``sigma_p_norm`` (1,) (the smoothed
+    ||Sigma_p||_2 of the position variances, whatever the mode).
+    """
+    _check_layout(layout)
+    D, U = int(layout.D), int(layout.U)
+    lo, hi = config.base_limits(U)
+    s = ca.SX.sym("s", 2 * D)
+    n_inv = ca.SX.sym("n_inv", 1)
+    var = s[D:]
+    var_p = var[layout.pos]
+    mu_v = s[: D][layout.vel]
+    norm = ca.sqrt(ca.sumsqr(var_p) + NORM_EPS**2) - NORM_EPS
+    if config.mode == "unsafe":
+        r: ca.SX = ca.SX(0.0)
+    elif config.mode == "model":
+        r = norm
+    else:
+        r = n_inv
+    Ks = (1.0 - config.beta_s) * ca.exp(-config.alpha_s * r) + config.beta_s
+    Kt = (1.0 - ca.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
+    u_max = Ks * ca.DM(hi) - Kt
+    u_min = Ks * ca.DM(lo) - Kt
+    return ca.Function(
+        name,
+        [s, n_inv],
+        [u_min, u_max, Ks, Kt, norm],
+        ["s", "n_inv"],
+        ["u_min", "u_max", "Ks", "Kt", "sigma_p_norm"],
+    )
+
+
+def control_limits(
+    layout: _Layout, config: LimitsConfig, s: np.ndarray, n_inv: float = 0.0
+) -> ControlLimits:
+    """Numpy twin of :func:`limits_function` at one state ``s`` (2D,).
+
+    Raises ValueError on a wrong shape or a non-finite state / n_inv (the limits at a NaN state
+    are undefined; the pMPC handles that case with its braking fallback).
+    """
+    _check_layout(layout)
+    D, U = int(layout.D), int(layout.U)
+    s = np.asarray(s, dtype=float)
+    if s.shape != (2 * D,):
+        raise ValueError(f"state s must have shape ({2 * D},), got {s.shape}")
+    if not np.all(np.isfinite(s)):
+        raise ValueError("state s contains NaN or inf: the limits are undefined there")
+    n_inv = float(n_inv)
+    if not math.isfinite(n_inv) or n_inv < 0:
+        raise ValueError(f"n_inv must be a finite number >= 0, got {n_inv}")
+    lo, hi = config.base_limits(U)
+    var_p = s[D:][layout.pos]
+    mu_v = s[:D][layout.vel]
+    norm = float(np.sqrt(np.sum(var_p**2) + NORM_EPS**2) - NORM_EPS)
+    r = {"unsafe": 0.0, "model": norm, "global": n_inv}[config.mode]
+    Ks = (1.0 - config.beta_s) * math.exp(-config.alpha_s * r) + config.beta_s
+    Kt = (1.0 - math.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
+    return ControlLimits(
+        u_min=Ks * lo - Kt, u_max=Ks * hi - Kt, Ks=float(Ks), Kt=np.asarray(Kt), sigma_p_norm=norm
+    )

@@ -1,0 +1,173 @@
+"""Uncertainty-aware control limits (Eqs. 11-14): closed forms, limits, derivatives, modes."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from csmbrl.dynamics import StateLayout
+from csmbrl.limits import NORM_EPS, LimitsConfig, control_limits, limits_function
+
+LAYOUT = StateLayout(2)
+D = LAYOUT.D
+
+
+def _state(theta: np.ndarray, v: np.ndarray, var: np.ndarray) -> np.ndarray:
+    return np.concatenate([LAYOUT.from_angles(theta, v), var])
+
+
+def _closed_form(cfg: LimitsConfig, s: np.ndarray, n_inv: float = 0.0):
+    """Eqs. 11-14 written out directly from the paper (independent of csmbrl.limits)."""
+    var_p = s[D:D + 4]  # sin, cos variances of the 2 joints
+    v = s[4:6]
+    r = {"unsafe": 0.0, "model": float(np.linalg.norm(var_p)), "global": n_inv}[cfg.mode]
+    Ks = (1 - cfg.beta_s) * math.exp(-cfg.alpha_s * r) + cfg.beta_s
+    Kt = (1 - math.exp(-cfg.alpha_t * r)) * cfg.gamma_t * v
+    return Ks * cfg.u_min - Kt, Ks * cfg.u_max - Kt, Ks, Kt
+
+
+states = st.builds(
+    lambda th, v, lv: _state(np.array(th), np.array(v), 10.0 ** np.array(lv)),
+    st.lists(st.floats(-math.pi, math.pi), min_size=2, max_size=2),
+    st.lists(st.floats(-3.0, 3.0), min_size=2, max_size=2),
+    st.lists(st.floats(-9.0, 1.0), min_size=6, max_size=6),
+)
+configs = st.builds(
+    lambda la_s, la_t, b, g, mode: LimitsConfig(alpha_s=math.exp(la_s), alpha_t=math.exp(la_t),
+                                                beta_s=b, gamma_t=g, mode=mode),
+    st.floats(-2.0, 10.0), st.floats(-2.0, 10.0), st.floats(0.05, 1.0), st.floats(0.0, 1.0),
+    st.sampled_from(["unsafe", "model", "global"]),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(cfg=configs, s=states, n_inv=st.floats(0.0, 1.0))
+def test_numpy_and_casadi_match_the_closed_form(cfg: LimitsConfig, s: np.ndarray,
+                                                n_inv: float) -> None:
+    lo, hi, Ks, Kt = _closed_form(cfg, s, n_inv)
+    f = limits_function(LAYOUT, cfg)(s=s, n_inv=n_inv)
+    lim = control_limits(LAYOUT, cfg, s, n_inv)
+    # the smoothed norm differs from the norm by < NORM_EPS; alpha <= e^10 scales that to
+    # < 2.3e-8 relative in the exponentials; round-off is ~1e-15
+    tol = 3e-8
+    for ref, num, sym in ((lo, lim.u_min, f["u_min"]), (hi, lim.u_max, f["u_max"]),
+                          (Ks, lim.Ks, f["Ks"]), (Kt, lim.Kt, f["Kt"])):
+        np.testing.assert_allclose(num, ref, rtol=0, atol=tol)
+        np.testing.assert_allclose(np.asarray(sym).ravel(), np.ravel(num), rtol=0, atol=1e-14)
+    # the feasible interval of one step is never empty (Ks >= beta_s > 0)
+    assert np.all(lim.u_min < lim.u_max)
+    assert cfg.beta_s - 1e-15 <= lim.Ks <= 1.0 + 1e-15
+
+
+def test_large_alpha_s_and_high_variance_shrink_to_beta_s_times_base() -> None:
+    cfg = LimitsConfig(alpha_s=math.exp(10), alpha_t=0.0, beta_s=0.3)
+    s = _state(np.array([0.4, -1.0]), np.array([0.7, -0.5]), np.full(6, 0.5))
+    lim = control_limits(LAYOUT, cfg, s)
+    # exp(-e^10 * 1) underflows to exactly 0: Ks = beta_s
+    assert lim.Ks == 0.3
+    np.testing.assert_allclose(lim.u_min, 0.3 * np.array([-0.2, -0.2]), rtol=1e-15)
+    np.testing.assert_allclose(lim.u_max, 0.3 * np.array([0.2, 0.2]), rtol=1e-15)
+
+
+def test_zero_variance_gives_the_base_limits() -> None:
+    cfg = LimitsConfig()  # ln alpha = 6
+    s = _state(np.array([0.1, 0.2]), np.array([2.0, -2.0]), np.zeros(6))
+    lim = control_limits(LAYOUT, cfg, s)
+    assert lim.Ks == 1.0 and np.all(lim.Kt == 0.0) and lim.sigma_p_norm == 0.0
+    np.testing.assert_array_equal(lim.u_min, [-0.2, -0.2])
+    np.testing.assert_array_equal(lim.u_max, [0.2, 0.2])
+
+
+def test_translation_pushes_the_limits_against_the_velocity() -> None:
+    cfg = LimitsConfig(alpha_s=0.0, alpha_t=math.exp(10), gamma_t=0.2)
+    s = _state(np.zeros(2), np.array([1.5, -1.5]), np.full(6, 0.1))
+    lim = control_limits(LAYOUT, cfg, s)
+    # Kt = gamma_t v at saturated uncertainty: joint 1 (v > 0) shifted down, joint 2 up
+    np.testing.assert_allclose(lim.Kt, [0.3, -0.3], rtol=1e-15)
+    assert lim.u_max[0] < 0.0 < lim.u_min[1]  # only decelerating controls remain
+    np.testing.assert_allclose(lim.u_max - lim.u_min, [0.4, 0.4], rtol=1e-14)
+
+
+def test_unsafe_mode_ignores_the_variance_and_global_mode_uses_n_inv() -> None:
+    s = _state(np.zeros(2), np.array([1.0, 1.0]), np.full(6, 0.3))
+    base = control_limits(LAYOUT, LimitsConfig.unsafe(), s)
+    assert base.Ks == 1.0 and np.all(base.Kt == 0)
+    g = LimitsConfig(alpha_s=math.exp(6), alpha_t=math.exp(6), mode="global")
+    n_inv = 1.0 / 400.0
+    lim = control_limits(LAYOUT, g, s, n_inv=n_inv)
+    assert lim.Ks == pytest.approx(0.7 * math.exp(-math.exp(6) * n_inv) + 0.3, rel=1e-14)
+    # the variance does not enter the global mode
+    s2 = s.copy()
+    s2[D:] = 1e-9
+    assert control_limits(LAYOUT, g, s2, n_inv=n_inv).Ks == lim.Ks
+
+
+@pytest.mark.parametrize("mode", ["model", "global"])
+def test_jacobian_matches_central_differences(mode: str) -> None:
+    cfg = LimitsConfig(alpha_s=math.exp(5), alpha_t=math.exp(6), mode=mode)
+    f = limits_function(LAYOUT, cfg)
+    s_sym, n_sym = ca.SX.sym("s", 2 * D), ca.SX.sym("n", 1)
+    out = f(s=s_sym, n_inv=n_sym)
+    y = ca.vertcat(out["u_min"], out["u_max"], out["Ks"], out["Kt"])
+    x = ca.vertcat(s_sym, n_sym)
+    J = ca.Function("J", [x], [ca.jacobian(y, x)])
+    F = ca.Function("F", [x], [y])
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x0 = np.concatenate([_state(rng.uniform(-3, 3, 2), rng.uniform(-1, 1, 2),
+                                    rng.uniform(1e-4, 2e-3, 6)), [rng.uniform(1e-4, 2e-3)]])
+        # step h = 1e-7 on inputs ~1e-3: truncation ~h^2 |f'''| ~ 1e-14 * alpha^3 |..| ~ 1e-6,
+        # round-off ~ eps / h ~ 1e-9; tolerance 1e-5 of the largest entry (~alpha ~ 400)
+        h = 1e-7
+        fd = np.column_stack([
+            (np.asarray(F(x0 + h * e)).ravel() - np.asarray(F(x0 - h * e)).ravel()) / (2 * h)
+            for e in np.eye(x0.size)
+        ])
+        Jn = np.asarray(J(x0))
+        np.testing.assert_allclose(Jn, fd, rtol=0, atol=1e-5 * max(1.0, np.abs(Jn).max()))
+
+
+def test_gradient_is_finite_at_zero_variance() -> None:
+    f = limits_function(LAYOUT, LimitsConfig())
+    s_sym = ca.SX.sym("s", 2 * D)
+    g = ca.Function("g", [s_sym], [ca.jacobian(f(s=s_sym, n_inv=0)["Ks"], s_sym)])
+    val = np.asarray(g(_state(np.zeros(2), np.zeros(2), np.zeros(6))))
+    assert np.all(np.isfinite(val))
+    assert NORM_EPS < 1e-9
+
+
+def test_config_validation_and_helpers() -> None:
+    cfg = LimitsConfig.from_log(6.0, None)
+    assert cfg.alpha_s == pytest.approx(math.exp(6)) and cfg.alpha_t == 0.0
+    assert cfg.ln_alpha_s == pytest.approx(6.0) and cfg.ln_alpha_t == -math.inf
+    assert LimitsConfig.unsafe().is_unsafe and not LimitsConfig().is_unsafe
+    lo, hi = LimitsConfig(u_min=(-0.1, -0.3), u_max=0.2).base_limits(2)
+    np.testing.assert_array_equal(lo, [-0.1, -0.3])
+    np.testing.assert_array_equal(hi, [0.2, 0.2])
+    bad = [dict(u_min=0.2, u_max=0.1), dict(u_min=(-1, -1), u_max=(1, 1, 1)),
+           dict(alpha_s=-1.0), dict(alpha_t=math.nan), dict(beta_s=0.0), dict(beta_s=1.5),
+           dict(gamma_t=-0.1), dict(mode="safe"), dict(u_max=math.inf), dict(u_min=[])]
+    for kwargs in bad:
+        with pytest.raises(ValueError):
+            LimitsConfig(**kwargs)
+    with pytest.raises(ValueError, match="controls"):
+        LimitsConfig(u_min=(-1, -1, -1), u_max=1).base_limits(2)
+
+
+def test_bad_states_are_rejected() -> None:
+    cfg = LimitsConfig()
+    with pytest.raises(ValueError, match="shape"):
+        control_limits(LAYOUT, cfg, np.zeros(6))
+    s = _state(np.zeros(2), np.zeros(2), np.zeros(6))
+    s[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        control_limits(LAYOUT, cfg, s)
+    with pytest.raises(ValueError, match="n_inv"):
+        control_limits(LAYOUT, cfg, np.zeros(12), n_inv=-1.0)
+    with pytest.raises(TypeError):
+        limits_function(object(), cfg)  # type: ignore[arg-type]

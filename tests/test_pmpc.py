@@ -1,0 +1,305 @@
+"""pMPC (Eq. 10) with the limits of Eqs. 11-14: references, solvers, safety of the output."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from csmbrl.codegen import cache_dir
+from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.solvers import available_solvers
+
+LAYOUT = StateLayout(2)
+D, U = LAYOUT.D, LAYOUT.U
+M = 8  # small feature count: the same graphs as M = 65, fast to solve in tests
+L1, L2 = 0.35, 0.3
+
+
+def _transitions(seed: int, n: int = 150) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A damped double integrator per joint at dt = 0.1 s (velocity-controlled arm)."""
+    rng = np.random.default_rng(seed)
+    th, v = rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.5, 0.5, (n, 2))
+    u = rng.uniform(-0.2, 0.2, (n, 2))
+    v1 = 0.95 * v + 0.1 * u
+    return LAYOUT.from_angles(th, v), u, LAYOUT.from_angles(th + 0.1 * v1, v1)
+
+
+def _planar_loss() -> ca.Function:
+    """||p_ref - p_ee||^2 of a planar two-link arm, joint angles by atan2 (a test-only loss)."""
+    s, ref = ca.SX.sym("s", 2 * D), ca.SX.sym("ref", 2)
+    q = ca.atan2(s[0:2], s[2:4])
+    p = ca.vertcat(L1 * ca.cos(q[0]) + L2 * ca.cos(q[0] + q[1]),
+                   L1 * ca.sin(q[0]) + L2 * ca.sin(q[0] + q[1]))
+    return ca.Function("l", [s, ref], [ca.sumsqr(p - ref)], ["s", "ref"], ["l"])
+
+
+@pytest.fixture(scope="module")
+def model() -> DynamicsModel:
+    return DynamicsModel(LAYOUT, n_features=M, seed=0).fit(*_transitions(0))
+
+
+@pytest.fixture(scope="module")
+def loss() -> ca.Function:
+    return _planar_loss()
+
+
+def _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=1e-3) -> np.ndarray:
+    return np.concatenate([LAYOUT.from_angles(np.array(theta), np.array(v)), np.full(D, var)])
+
+
+REFS = np.array([[0.45, 0.35]] * 3)
+
+
+def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
+    cfg = LimitsConfig(alpha_s=0.0, alpha_t=0.0, mode="model")  # limits constant = base
+    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(tol=1e-10, warm_start=False))
+    res = pm.solve(_s0(), REFS, model.parameters())
+    # reference: the same cost, plain lbx/ubx bounds on every u_k, no nonlinear constraints
+    x = ca.MX.sym("u", 3 * U)
+    s, cost = ca.DM(_s0()), 0
+    for k in range(3):
+        s = model.fd_function()(s, x[k * U:(k + 1) * U], model.parameters())
+        cost += loss(s, REFS[k])
+    ref = ca.nlpsol("ref", "ipopt", {"x": x, "f": cost},
+                    {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}})
+    sol = ref(x0=0, lbx=-0.2, ubx=0.2)
+    assert res.success and ref.stats()["success"]
+    # both at KKT tolerance 1e-10; the late controls are the flattest directions of the cost,
+    # curvature ~1e-3 there, so their error is ~sqrt(1e-10 / 1e-3) ~ 3e-4 at worst
+    assert res.cost == pytest.approx(float(sol["f"]), rel=1e-8, abs=1e-12)
+    np.testing.assert_allclose(res.u.ravel(), np.asarray(sol["x"]).ravel(), atol=3e-4)
+    np.testing.assert_allclose(res.u0, np.asarray(sol["x"]).ravel()[:U], atol=1e-6)
+
+
+def test_limits_hold_at_every_planned_step_and_are_reported(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    pm = PMPC(model.fd_function(), loss, cfg)
+    s0 = _s0(v=(0.4, -0.4), var=2e-3)
+    res = pm.solve(s0, REFS, model.parameters())
+    assert res.success, res.status
+    for k in range(3):
+        lim = control_limits(LAYOUT, cfg, res.states[k])
+        np.testing.assert_allclose(res.u_min[k], lim.u_min, atol=1e-12)
+        np.testing.assert_allclose(res.u_max[k], lim.u_max, atol=1e-12)
+        assert res.Ks[k] == pytest.approx(lim.Ks, abs=1e-12)
+        # Ipopt keeps the constraints within its tolerance 1e-6 (constr_viol_tol)
+        assert np.all(res.u[k] >= lim.u_min - 1e-6) and np.all(res.u[k] <= lim.u_max + 1e-6)
+    # step 1 is exact after the final projection
+    assert control_limits(LAYOUT, cfg, s0).contains(res.u0)
+    # the limits shrank: predicted variance is large and both joints move
+    assert np.all(res.Ks < 1.0) and np.all(res.u_max[:, 0] < 0.2)
+    # the states are the f_d rollout of the plan
+    s = s0
+    for k in range(3):
+        s = pm.predict(s, res.u[k], model.parameters())
+        np.testing.assert_allclose(res.states[k + 1], s, rtol=1e-12, atol=1e-14)
+
+
+def test_translation_makes_the_planner_brake(model, loss) -> None:
+    cfg = LimitsConfig(alpha_s=0.0, alpha_t=math.exp(10))
+    pm = PMPC(model.fd_function(), loss, cfg)
+    # fast motion in a state of high variance: Kt = gamma_t v exceeds u_max for joint 1
+    res = pm.solve(_s0(v=(1.5, -1.5), var=0.05), REFS, model.parameters())
+    assert res.u0[0] <= 0.2 - 0.2 * 1.5 + 1e-12 < 0.0
+    assert res.u0[1] >= -0.2 + 0.2 * 1.5 - 1e-12 > 0.0
+
+
+@pytest.mark.parametrize("solver", [s for s in available_solvers() if s != "ipopt"])
+def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    states = [_s0(), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)]
+    ref = PMPC(model.fd_function(), loss, cfg, PMPCConfig(tol=1e-9, warm_start=False))
+    other = PMPC(model.fd_function(), loss, cfg,
+                 PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=500))
+    for s0 in states:
+        a = ref.solve(s0, REFS, model.parameters())
+        b = other.solve(s0, REFS, model.parameters())
+        assert a.success and b.success, (a.status, b.status)
+        # costs ~5e-2; solvers stopped at KKT tolerance 1e-9 agree to ~1e-9 absolute in cost
+        assert b.cost == pytest.approx(a.cost, abs=1e-8)
+        np.testing.assert_allclose(b.u0, a.u0, atol=1e-4)
+
+
+def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(horizon=1, tol=1e-10))
+    theta = model.parameters()
+    for s0, ref in ((_s0(), np.array([[0.45, 0.35]])), (_s0(v=(0.5, 0.5)), np.array([[0.6, 0.1]]))):
+        res = pm.solve(s0, ref, theta)
+        lim = control_limits(LAYOUT, cfg, s0)
+        g1 = np.linspace(lim.u_min[0], lim.u_max[0], 121)
+        g2 = np.linspace(lim.u_min[1], lim.u_max[1], 121)
+        G1, G2 = np.meshgrid(g1, g2)
+        grid = np.column_stack([G1.ravel(), G2.ravel()])
+        fdm = model.fd_function().map(grid.shape[0])
+        S1 = np.asarray(fdm(np.tile(s0[:, None], grid.shape[0]), grid.T, theta))
+        lm = loss.map(grid.shape[0])
+        costs = np.asarray(lm(S1, np.tile(ref.T, grid.shape[0]))).ravel()
+        assert res.success
+        assert lim.contains(res.u0)
+        # Ipopt's complementarity tolerance 1e-10 bounds the duality gap, so the cost is
+        # optimal to 2 tol (two bounds can be active)
+        assert res.cost <= costs.min() + 2e-10
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    angles=st.lists(st.floats(-math.pi, math.pi), min_size=2, max_size=2),
+    vel=st.lists(st.floats(-2.0, 2.0), min_size=2, max_size=2),
+    log_var=st.floats(-8.0, 0.0),
+    model_seed=st.integers(0, 2),
+    ln_alpha=st.floats(0.0, 10.0),
+    ref=st.lists(st.floats(-0.6, 0.6), min_size=2, max_size=2),
+)
+def test_returned_control_never_violates_the_limits(models, loss, angles, vel, log_var,
+                                                     model_seed, ln_alpha, ref) -> None:
+    cfg = LimitsConfig.from_log(ln_alpha, ln_alpha)
+    pm = _cached_pmpc(models[0].fd_function(), loss, cfg)
+    s0 = _s0(theta=angles, v=vel, var=10.0 ** log_var)
+    res = pm.solve(s0, np.tile(ref, (3, 1)), models[model_seed].parameters())
+    assert control_limits(LAYOUT, cfg, s0).contains(res.u0)  # exact, no tolerance
+    assert res.u.shape == (3, U) and np.all(np.isfinite(res.u0))
+
+
+_PMPC_CACHE: dict[LimitsConfig, PMPC] = {}
+
+
+def _cached_pmpc(fd: ca.Function, loss: ca.Function, cfg: LimitsConfig) -> PMPC:
+    if cfg not in _PMPC_CACHE:
+        _PMPC_CACHE.clear()
+        _PMPC_CACHE[cfg] = PMPC(fd, loss, cfg, PMPCConfig(solver="sqp-qrqp", max_iter=30))
+    return _PMPC_CACHE[cfg]
+
+
+@pytest.fixture(scope="module")
+def models() -> list[DynamicsModel]:
+    return [DynamicsModel(LAYOUT, n_features=M, seed=0).fit(*_transitions(seed, 60 + 40 * seed))
+            for seed in range(3)]
+
+
+def test_retraining_changes_values_not_the_graph(models, loss) -> None:
+    cfg = LimitsConfig()
+    pm = PMPC(models[0].fd_function(), loss, cfg, PMPCConfig(warm_start=False))
+    solver = pm.solver
+    a = pm.solve(_s0(), REFS, models[1].parameters())
+    b = pm.solve(_s0(), REFS, models[2].parameters())
+    assert pm.solver is solver
+    fresh = PMPC(models[0].fd_function(), loss, cfg, PMPCConfig(warm_start=False))
+    c = fresh.solve(_s0(), REFS, models[2].parameters())
+    assert b.cost == pytest.approx(c.cost, rel=1e-12) and abs(a.cost - b.cost) > 1e-6
+    np.testing.assert_allclose(b.u, c.u, atol=1e-12)
+
+
+def test_warm_start_and_plan_ahead(model, loss) -> None:
+    theta = model.parameters()
+    pm = PMPC(model.fd_function(), loss, LimitsConfig(), PMPCConfig(solver="sqp-qrqp"))
+    s_t = _s0(var=0.0)  # a measured state has zero variance
+    first = pm.solve(s_t, REFS, theta)
+    s_next, ahead = pm.plan_ahead(s_t, first.u0, REFS, theta)
+    expected = np.asarray(model.fd_function()(s_t, first.u0, theta)).ravel()
+    np.testing.assert_allclose(s_next, expected, rtol=1e-14)
+    assert ahead.success
+    # the problem is non-convex (several local minima): a warm-started local solver must end
+    # no worse than its start, the previous plan shifted by one step
+    shifted = np.vstack([first.u[1:], first.u[-1:]])
+    s, start_cost = s_next, 0.0
+    for k in range(3):
+        s = pm.predict(s, shifted[k], theta)
+        start_cost += float(loss(s, REFS[k]))
+    assert ahead.cost <= start_cost + 1e-12
+    assert control_limits(LAYOUT, LimitsConfig(), s_next).contains(ahead.u0)
+
+
+def test_nan_state_brakes_within_beta_scaled_limits(model, loss) -> None:
+    cfg = LimitsConfig(beta_s=0.3)
+    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(brake_dt=0.1))
+    s0 = _s0(v=(0.01, -1.0))
+    s0[0] = np.nan
+    res = pm.solve(s0, REFS, model.parameters())
+    assert res.fallback == "brake" and not res.success and "state" in res.status
+    # u = clip(-v / dt, 0.3 * -0.2, 0.3 * 0.2) = clip([-0.1, 10], -0.06, 0.06)
+    np.testing.assert_allclose(res.u0, [-0.06, 0.06], rtol=1e-15)
+    # a NaN model at a finite state: braking inside the limits evaluated at that state
+    s1 = _s0(v=(0.002, 0.0), var=1e-2)
+    theta = model.parameters().copy()
+    theta[5] = np.nan
+    res = pm.solve(s1, REFS, theta)
+    lim = control_limits(LAYOUT, cfg, s1)
+    assert res.fallback == "brake" and "theta" in res.status and lim.contains(res.u0)
+    np.testing.assert_allclose(res.u0, lim.clip(np.array([-0.02, 0.0])), rtol=1e-15)
+    s_next, ahead = pm.plan_ahead(_s0(), np.array([np.nan, 0.0]), REFS, model.parameters())
+    assert np.all(np.isnan(s_next)) and ahead.fallback == "brake"
+
+
+def test_iteration_limit_and_failed_solves_fall_back_safely(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(max_iter=1))
+    s0 = _s0(v=(0.6, 0.6), var=1e-3)
+    lim = control_limits(LAYOUT, cfg, s0)
+    res = pm.solve(s0, REFS, theta)
+    assert not res.success and res.fallback == "clipped_iterate" and lim.contains(res.u0)
+    res2 = pm.solve(s0, REFS, theta)
+    assert res2.fallback == "shifted_plan" and lim.contains(res2.u0)
+    np.testing.assert_allclose(res2.u[1:], np.vstack([res.u[2:], res.u[2:]]))
+    # weights that overflow the features: NaN inside the solver, no previous plan
+    bad = theta * 1e200
+    pm.reset()
+    res3 = pm.solve(s0, REFS, bad)
+    assert not res3.success and res3.fallback in ("zero_plan", "clipped_iterate")
+    assert lim.contains(res3.u0) and np.all(np.isfinite(res3.u0))
+
+
+def test_bad_input_raises(model, loss) -> None:
+    pm = PMPC(model.fd_function(), loss, LimitsConfig())
+    theta = model.parameters()
+    with pytest.raises(ValueError, match="s0"):
+        pm.solve(np.zeros(6), REFS, theta)
+    with pytest.raises(ValueError, match="refs"):
+        pm.solve(_s0(), REFS[:2], theta)
+    with pytest.raises(ValueError, match="theta"):
+        pm.solve(_s0(), REFS, theta[:-1])
+    with pytest.raises(ValueError, match="n_inv"):
+        pm.solve(_s0(), REFS, theta, n_inv=-1.0)
+    with pytest.raises(TypeError):
+        PMPC("f_d", loss)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="loss"):
+        PMPC(model.fd_function(), ca.Function("l", [ca.SX.sym("s", 3), ca.SX.sym("r", 2)],
+                                              [ca.SX(0)]))
+    with pytest.raises(ValueError):
+        PMPCConfig(horizon=0)
+    with pytest.raises(ValueError):
+        PMPCConfig(solver="snopt")
+    with pytest.raises(ValueError):
+        PMPCConfig(variant="GPU")
+    with pytest.raises(ValueError):
+        PMPCConfig(max_cpu_time=-1.0)
+    with pytest.raises(TypeError):
+        PMPC(model.fd_function(), loss, PMPCConfig())  # type: ignore[arg-type]
+
+
+def test_compiled_variant_matches_mx_and_is_cached(model, loss, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    opts = dict(solver="sqp-qrqp", warm_start=False, tol=1e-9, max_iter=300)
+    mx = PMPC(model.fd_function(), loss, cfg, PMPCConfig(**opts))
+    cc = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="compiled", **opts))
+    libs = sorted(cache_dir().glob("*.so"))
+    assert len(libs) == 1
+    stamp = libs[0].stat().st_mtime_ns
+    again = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="compiled", **opts))
+    assert sorted(cache_dir().glob("*.so")) == libs and libs[0].stat().st_mtime_ns == stamp
+    theta = model.parameters()
+    a, b, c = (p.solve(_s0(), REFS, theta) for p in (mx, cc, again))
+    assert a.success and b.success
+    # same arithmetic up to compiler reordering: identical iterates to ~1e-12
+    np.testing.assert_allclose(b.u, a.u, atol=1e-9)
+    np.testing.assert_allclose(c.u, b.u, atol=0)
