@@ -147,6 +147,7 @@ def exact_gp_fit_predict(X: np.ndarray, Y: np.ndarray, Xt: np.ndarray, max_iter:
 def compile_and_time(f: ca.Function, inputs: list[np.ndarray], flags: list[str], reps: int,
                      workdir: Path) -> tuple[float, float]:
     """Generate C for f, compile it with a timing loop, run it: (us per call, gcc seconds)."""
+    workdir = workdir.resolve()
     name = f.name()
     src = workdir / f"{name}.c"
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": True})

@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.lgmff import LGMFF
-from csmbrl.moments import MomentParams, build_moment_function, n_params_per_output
+from csmbrl.moments import MomentParams, moment_expressions, n_params_per_output
 
 __all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function"]
 
@@ -116,40 +116,95 @@ def _n_params(layout: StateLayout, n_features: int) -> int:
     return layout.D * n_params_per_output(n_features, layout.D + layout.U) + layout.D
 
 
+def _output_step_function(layout: StateLayout, n_features: int, targets: Targets,
+                          include_noise: bool, kind: str) -> ca.Function:
+    """Output i of f_d: (z = [mu; u], var (D,), theta_i (P_1,), sel = e_i (D,), noise_i) ->
+    (mu_next_i, var_next_i); mapped over the D outputs with theta reshaped to (P_1, D)."""
+    sym = ca.MX if kind == "MX" else ca.SX
+    D, U = layout.D, layout.U
+    z = sym.sym("z", D + U)
+    var = sym.sym("var", D)
+    p = sym.sym("theta", n_params_per_output(n_features, D + U))
+    sel = sym.sym("sel", D)
+    noise = sym.sym("noise")
+    mean, out_var, cov = moment_expressions(z, var, p, n_features)
+    if targets == "delta":
+        mu_next = ca.dot(sel, z[:D]) + mean
+        var_next = ca.dot(sel, var) + out_var + 2 * ca.dot(sel, cov)
+    else:
+        mu_next = mean
+        var_next = out_var
+    if include_noise:
+        var_next = var_next + noise
+    # var(x_i + f_i) = E_x[var_w f_i] + var_x(x_i + E_w f_i) >= 0 exactly; only round-off of the
+    # sum of signed terms can go below 0.
+    var_next = ca.fmax(var_next, 0)
+    return ca.Function("f_d_output", [z, var, p, sel, noise], [mu_next, var_next],
+                       ["z", "var", "theta", "sel", "noise"], ["mu_next", "var_next"])
+
+
+def _output_step_jacobian(step: ca.Function) -> ca.Function:
+    """Gradients of (mu_next_i, var_next_i) with respect to (z, var, theta_i, noise_i): one
+    reverse sweep each, so f_d's Jacobian costs a few evaluations, not one per input."""
+    z, var, p, sel, noise = step.mx_in()
+    mu_next, var_next = step(z, var, p, sel, noise)
+    outs = []
+    for y in (mu_next, var_next):
+        g = ca.jacobian(y, ca.vertcat(z, var, p, noise))
+        outs.append(g)
+    return ca.Function("f_d_output_jac", [z, var, p, sel, noise], outs,
+                       ["z", "var", "theta", "sel", "noise"], ["jac_mu", "jac_var"])
+
+
 @functools.lru_cache(maxsize=32)
 def build_fd_function(
     n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX"
 ) -> ca.Function:
     """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 9), cached per settings.
 
-    theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)].
+    theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)]. The MX version carries a
+    custom Jacobian (with respect to s, u and theta) assembled from one reverse sweep per
+    output and map instance; CasADi uses it for every derivative of f_d.
     """
-    layout = StateLayout(n_joints)
-    D, U = layout.D, layout.U
-    sym = ca.MX if kind == "MX" else ca.SX
     if kind not in ("MX", "SX"):
         raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
-    n_moment = D * n_params_per_output(n_features, D + U)
-    mm = build_moment_function(D, n_features, D + U, n_uncertain=D, kind=kind,  # type: ignore[arg-type]
-                               name="f_d_moments")
+    layout = StateLayout(n_joints)
+    D, U = layout.D, layout.U
+    P1 = n_params_per_output(n_features, D + U)
+    sym = ca.MX if kind == "MX" else ca.SX
+    step = _output_step_function(layout, n_features, targets, include_noise, kind)
+    mapped = step.map(D, "serial")
     s = sym.sym("s", 2 * D)
     u = sym.sym("u", U)
-    theta = sym.sym("theta", n_moment + D)
-    mu, var = s[:D], s[D:]
-    mean, out_var, cov = mm(ca.vertcat(mu, u), var, theta[:n_moment])
-    if targets == "delta":
-        mu_next = mu + mean
-        var_next = var + out_var + 2 * ca.diag(cov)
-    else:
-        mu_next = mean
-        var_next = out_var
-    if include_noise:
-        var_next = var_next + theta[n_moment:]
-    # var(x_i + f_i) = E_x[var_w f_i] + var_x(x_i + E_w f_i) >= 0 exactly; only round-off of the
-    # sum of signed terms can go below 0.
-    var_next = ca.fmax(var_next, 0)
-    return ca.Function("f_d", [s, u, theta], [ca.vertcat(mu_next, var_next)],
-                       ["s", "u", "theta"], ["s_next"])
+    theta = sym.sym("theta", D * P1 + D)
+    args = (ca.vertcat(s[:D], u), s[D:], ca.reshape(theta[: D * P1], P1, D), ca.DM.eye(D),
+            theta[D * P1 :].T)
+    mu_next, var_next = mapped(*args)
+    s_next = ca.vertcat(mu_next.T, var_next.T)
+    names = (["s", "u", "theta"], ["s_next"])
+    if kind == "SX":
+        return ca.Function("f_d", [s, u, theta], [s_next], *names)
+    jac_mapped = _output_step_jacobian(step).map(D, "serial")
+    g_mu, g_var = jac_mapped(*args)  # (1, D L) each, L = D + U + D + P1 + 1 per output
+    L = 2 * D + U + P1 + 1
+    rows = []
+    for g in (g_mu, g_var):
+        G = ca.reshape(g, L, D).T  # (D, L): row i = output i's gradient
+        theta_block = ca.diagcat(*[G[i, 2 * D + U : 2 * D + U + P1] for i in range(D)])
+        noise_block = ca.diag(G[:, L - 1])
+        rows.append((G[:, :D], G[:, D + U : 2 * D + U], G[:, D : D + U],
+                     ca.horzcat(theta_block, noise_block)))
+    out = sym.sym("out_s_next", 2 * D)
+    jac = ca.Function(
+        "jac_f_d", [s, u, theta, out],
+        [ca.vertcat(ca.horzcat(rows[0][0], rows[0][1]), ca.horzcat(rows[1][0], rows[1][1])),
+         ca.vertcat(rows[0][2], rows[1][2]), ca.vertcat(rows[0][3], rows[1][3])],
+        ["s", "u", "theta", "out_s_next"],
+        ["jac_s_next_s", "jac_s_next_u", "jac_s_next_theta"],
+    )
+    return ca.Function("f_d", [s, u, theta], [s_next], *names,
+                       {"custom_jacobian": jac, "jac_penalty": 0, "enable_forward": False,
+                        "enable_reverse": False})
 
 
 class DynamicsModel:

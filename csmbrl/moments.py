@@ -33,6 +33,7 @@ __all__ = [
     "MomentParams",
     "build_moment_function",
     "feature_moments_numpy",
+    "moment_expressions",
     "moment_match_numpy",
     "n_params_per_output",
 ]
@@ -185,27 +186,24 @@ def _sym(kind: SymKind) -> type[ca.SX] | type[ca.MX]:
     raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
 
 
-def _single_output_function(
-    M: int, D: int, n_uncertain: int, full_cov: bool, kind: SymKind
-) -> ca.Function:
-    """One output: (mu (D,), var (Dv,) | Sigma (Dv, Dv), theta_1 (P_1,)) -> (mean, var, cov (Dv,)).
+def moment_expressions(
+    mu: ca.SX | ca.MX, spread: ca.SX | ca.MX, theta1: ca.SX | ca.MX, M: int, full_cov: bool = False
+) -> tuple[ca.SX | ca.MX, ca.SX | ca.MX, ca.SX | ca.MX]:
+    """Symbolic (mean, var, cov (Dv,)) of ONE output (module docstring), SX or MX alike.
 
-    Only the first Dv = n_uncertain inputs carry variance (the control of f_d is deterministic),
-    which keeps S = W_v Sigma W_v' at M^2 Dv work.
+    mu (D,), spread = var (Dv,) or Sigma (Dv, Dv) of the first Dv inputs (the rest are
+    deterministic, e.g. the control of f_d), theta1 (P_1,) one output's ``pack`` block.
     """
-    sym = _sym(kind)
-    Dv = n_uncertain
-    mu = sym.sym("mu", D)
-    spread = sym.sym("Sigma", Dv, Dv) if full_cov else sym.sym("var", Dv)
-    p = sym.sym("theta", n_params_per_output(M, D))
+    D = mu.shape[0]
+    Dv = spread.shape[0]
     o = _offsets(M, D)
     I, J = (list(map(int, idx)) for idx in _pairs(M))
     n_pair = len(I)
-    W = ca.reshape(p[: o["b"]], M, D)
-    b = p[o["b"] : o["w"]]
-    w = p[o["w"] : o["y_mean"]]
-    y_mean = p[o["y_mean"]]
-    gp, ka, gm, ks = (p[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
+    W = ca.reshape(theta1[: o["b"]], M, D)
+    b = theta1[o["b"] : o["w"]]
+    w = theta1[o["w"] : o["y_mean"]]
+    y_mean = theta1[o["y_mean"]]
+    gp, ka, gm, ks = (theta1[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
                       for k in range(4))
 
     Wv = W[:, :Dv]
@@ -218,7 +216,7 @@ def _single_output_function(
     # Exponents +-S_ij - (s_i + s_j)/2 as one product each, [+-WS, -s/2, 1] [Wv, 1, -s/2]';
     # only the upper triangle of the symmetric E+- is kept (half the exponentials).
     pairs = list(map(int, _pair_linear_index(M)))
-    ones = sym.ones(M, 1)
+    ones = ca.DM.ones(M, 1)
     right = ca.horzcat(Wv, ones, -s / 2).T
     E_plus = ca.exp(ca.mtimes(ca.horzcat(WS, -s / 2, ones), right)[pairs])
     E_minus = ca.exp(ca.mtimes(ca.horzcat(-WS, -s / 2, ones), right)[pairs])
@@ -235,10 +233,26 @@ def _single_output_function(
     var_out = ca.fmax(quad - f_bar**2, 0)
     grad_w = ca.mtimes(Wv.T, e * (ws * c - wc * sn)) / np.sqrt(M)
     cov = ca.mtimes(spread, grad_w) if full_cov else spread * grad_w
+    return y_mean + f_bar, var_out, cov
+
+
+def _single_output_function(
+    M: int, D: int, n_uncertain: int, full_cov: bool, kind: SymKind
+) -> ca.Function:
+    """One output: (mu (D,), var (Dv,) | Sigma (Dv, Dv), theta_1 (P_1,)) -> (mean, var, cov (Dv,)).
+
+    Only the first Dv = n_uncertain inputs carry variance (the control of f_d is deterministic),
+    which keeps S = W_v Sigma W_v' at M^2 Dv work.
+    """
+    sym = _sym(kind)
+    mu = sym.sym("mu", D)
+    spread = sym.sym("Sigma", n_uncertain, n_uncertain) if full_cov else sym.sym("var", n_uncertain)
+    p = sym.sym("theta", n_params_per_output(M, D))
+    mean, var_out, cov = moment_expressions(mu, spread, p, M, full_cov)
     return ca.Function(
         "moment_match_1",
         [mu, spread, p],
-        [y_mean + f_bar, var_out, cov],
+        [mean, var_out, cov],
         ["mu", "Sigma" if full_cov else "var", "theta"],
         ["mean", "var", "cov"],
         _IO_OPTS,

@@ -166,6 +166,29 @@ def test_sx_and_mx_fd_agree_and_jacobian_matches_central_differences() -> None:
     np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-7 * max(1.0, np.abs(J).max()))
 
 
+def test_jacobian_with_respect_to_theta_matches_central_differences() -> None:
+    # f_d carries a custom Jacobian for all inputs: check the theta block along random
+    # directions against central differences
+    S, U, S_next = arm_transitions(np.random.default_rng(3), 200)
+    model = DynamicsModel(LAYOUT, n_features=8, seed=0, include_noise=True,
+                          max_iter=20).fit(S, U, S_next)
+    theta = model.parameters()
+    f = model.fd_function()
+    s = np.concatenate([S[5], np.array([0.01, 0.02, 0.01, 0.005, 0.03, 0.01])])
+    th_sym = ca.MX.sym("theta", theta.size)
+    jt = ca.Function("jac_theta", [th_sym], [ca.jacobian(f(s, U[5], th_sym), th_sym)])
+    J = np.array(jt(theta).full())
+    assert J.shape == (12, theta.size)
+    rng = np.random.default_rng(4)
+    h = 1e-6
+    for _ in range(4):
+        d = rng.standard_normal(theta.size) * np.maximum(np.abs(theta), 1e-3)
+        fd = (np.array(f(s, U[5], theta + h * d)).ravel()
+              - np.array(f(s, U[5], theta - h * d)).ravel()) / (2 * h)
+        # truncation h^2 |f'''| |d|^3 / 6 and round-off eps |f| / h, both < 1e-8 here
+        np.testing.assert_allclose(J @ d, fd, rtol=1e-6, atol=1e-8)
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     th=st.lists(st.floats(-np.pi, np.pi), min_size=2, max_size=2),
