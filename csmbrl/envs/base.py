@@ -1,0 +1,326 @@
+"""Velocity-controlled arm in a MuJoCo scene, behind the gymnasium API (paper Sec. V-A).
+
+Control (paper Sec. V-A, u = delta(theta_dot) / dt): the action u (k,) is a joint acceleration
+(rad/s^2). Over one env step of length dt the commanded velocity ramps linearly,
+v_cmd(t + s) = v_cmd(t) + u s for s in (0, dt], so v_cmd += u dt per step; MuJoCo velocity
+servos with a force limit track v_cmd, so a contact that needs more than the limit slows the
+arm. v_cmd saturates at +-``max_velocity`` (the actuator's speed limit); the action itself is
+never clipped: an action outside the Box, of the wrong shape, or non-finite raises ValueError.
+
+Observation: [theta (k); theta_dot (k)] float64 (raw joint angles, not wrapped).
+Info: ``contact_force`` (N): magnitude of the net contact force on the tool (stick / spoon),
+averaged over the physics steps of the env step (a force sensor with a dt averaging window;
+instantaneous granular contact forces are spiky); ``contact_force_peak`` (N) its maximum over
+the step; ``sensor_force`` (3,) the force sensor at the tool mount, site frame, averaged the
+same way; ``ee_position`` (3,), ``ee_rotation`` (3, 3) of the tool frame at the end of the step;
+``ref_position`` (3,), ``ref_rotation`` (3, 3) the reference at that time; ``tracking_error``
+(m) = ||ref_position - ee_position||; ``time`` (s) since reset; ``commanded_velocity`` (k,).
+
+Reset: the arm at the reference's start pose, the particles in a settled pile. Settling
+(``settle_time`` of simulated time with the arm held) runs once per (scene config, seed) and
+its state is cached in memory; a reset without a seed reuses the last settled pile. MuJoCo is
+deterministic on one thread, so the same seed gives bit-identical trajectories.
+
+Instability (non-finite qpos/qvel, or MuJoCo's mjWARN_BADQACC, after which MuJoCo would
+silently reset the state) raises ``SimulationUnstableError``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+__all__ = ["ArmSceneEnv", "SimulationUnstableError", "Reference", "robot_urdf_path"]
+
+logger = logging.getLogger(__name__)
+
+# settled particle states: (scene key, seed) -> (qpos, qvel)
+_SETTLED: dict[tuple[Any, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+class SimulationUnstableError(RuntimeError):
+    """The MuJoCo simulation diverged (NaN/inf state or a bad-acceleration warning)."""
+
+
+class Reference(Protocol):
+    """A task reference: pose of the tool frame and joint angles at time t (s)."""
+
+    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), rotation (3, 3)) at time t."""
+        ...
+
+    def joint_positions(self, t: float) -> np.ndarray:
+        """(k,) joint angles that reach the reference at time t."""
+        ...
+
+
+def robot_urdf_path(name: str) -> Path:
+    """Path of ``robots/<name>.urdf`` in the csmbrl source tree."""
+    path = Path(__file__).resolve().parents[2] / "robots" / f"{name}.urdf"
+    if not path.is_file():
+        raise ValueError(f"robot URDF {path} not found")
+    return path
+
+
+class ArmSceneEnv(gym.Env):
+    """Base of the task envs: a compiled scene, a joint set, a tool frame and a reference.
+
+    Subclasses build the ``mujoco.MjModel`` and call :meth:`_setup`.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def _setup(self, model: mujoco.MjModel, *, joints: list[str], frame_name: str,
+               tool_body: str, reference: Reference, dt: float, max_acceleration: float,
+               max_velocity: float, max_episode_steps: int, settle_time: float,
+               scene_key: Any, urdf_path: Path, particle_bodies: list[str],
+               particle_start: Callable[[int], np.ndarray], settle_iterations: int,
+               render_mode: str | None, render_size: tuple[int, int] = (480, 640)) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        n_sub = dt / model.opt.timestep
+        if abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
+            raise ValueError(f"dt = {dt} s is not a multiple of the timestep "
+                             f"{model.opt.timestep} s")
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.dt = float(dt)
+        self.n_substeps = int(round(n_sub))
+        self.n_joints = len(joints)
+        self.joint_names = list(joints)
+        self.frame_name = frame_name
+        self.urdf_path = Path(urdf_path)
+        self.max_episode_steps = int(max_episode_steps)
+        self.max_acceleration = float(max_acceleration)
+        self.max_velocity = float(max_velocity)
+        self.render_mode = render_mode
+        self._reference = reference
+        self._settle_time = float(settle_time)
+        self._settle_iterations = int(settle_iterations)
+        self._scene_key = scene_key
+        self._particle_start = particle_start
+        self._render_size = render_size
+        self._renderer: mujoco.Renderer | None = None
+
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
+        if min(jids) < 0:
+            raise ValueError(f"scene lacks one of the joints {joints}")
+        self._qadr = np.array([model.jnt_qposadr[j] for j in jids])
+        self._vadr = np.array([model.jnt_dofadr[j] for j in jids])
+        self._frame_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame_name)
+        if self._frame_body < 0:
+            raise ValueError(f"scene has no frame {frame_name!r}")
+        self._tool_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool_body)
+        self._act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                                                f"{j}_velocity") for j in joints])
+        if self._act.min() < 0:
+            raise ValueError("scene lacks the velocity actuators")
+        self._contact_adr = model.sensor_adr[model.sensor("tool_contact").id]
+        self._ft_adr = model.sensor_adr[model.sensor("tool_ft").id]
+        self._particle_bodies = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in particle_bodies],
+            dtype=int)
+        # settling guards (see scene.add_bowl): collidable only while settling
+        self._guards = np.array([i for i in range(model.ngeom)
+                                 if "_guard" in (model.geom(i).name or "")], dtype=int)
+        self._guard_contype = model.geom_contype[self._guards].copy()
+        self._guard_conaffinity = model.geom_conaffinity[self._guards].copy()
+        self._set_guards(False)
+
+        k = self.n_joints
+        high = np.full(k, self.max_acceleration)
+        self.action_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        obs_high = np.concatenate([np.full(k, np.inf), np.full(k, np.inf)])
+        self.observation_space = gym.spaces.Box(-obs_high, obs_high, dtype=np.float64)
+
+        self._v_cmd = np.zeros(k)
+        self._t0 = 0.0
+        self._steps = 0
+        self._pile_seed: int | None = None
+
+    # ------------------------------------------------------------------ public API
+    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference tool pose at time t (s) since reset: (position (3,), rotation (3, 3))."""
+        if not math.isfinite(t):
+            raise ValueError(f"reference time must be finite, got {t!r}")
+        return self._reference.pose(float(t))
+
+    def reference_joints(self, t: float) -> np.ndarray:
+        """(k,) joint angles (rad) that put the tool exactly on the reference at time t (s)."""
+        if not math.isfinite(t):
+            raise ValueError(f"reference time must be finite, got {t!r}")
+        return self._reference.joint_positions(float(t))
+
+    @property
+    def time(self) -> float:
+        """Simulated time since the last reset (s)."""
+        return self.data.time - self._t0
+
+    def particle_positions(self) -> np.ndarray:
+        """(N, 3) particle centres (m), world frame."""
+        return self.data.xpos[self._particle_bodies].copy()
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Arm at the start pose, particles settled; returns (observation, info)."""
+        super().reset(seed=seed)
+        if seed is not None:
+            if not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+            self._pile_seed = int(seed)
+        elif self._pile_seed is None:
+            self._pile_seed = int(self.np_random.integers(2**31 - 1))
+        qpos, qvel = self._settled_state(self._pile_seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = qpos
+        self.data.qvel[:] = qvel
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self._t0 = self.data.time
+        self._v_cmd = np.zeros(self.n_joints)
+        self._steps = 0
+        force = np.linalg.norm(self.data.sensordata[self._contact_adr + 1:
+                                                    self._contact_adr + 4])
+        sensor = self.data.sensordata[self._ft_adr:self._ft_adr + 3].copy()
+        return self._observation(), self._info(force, force, sensor)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the joint acceleration ``action`` (k,) rad/s^2 for dt seconds."""
+        u = self._check_action(action)
+        m, d = self.model, self.data
+        v0 = self._v_cmd.copy()
+        force_sum, force_peak = 0.0, 0.0
+        sensor_sum = np.zeros(3)
+        for j in range(1, self.n_substeps + 1):
+            v = np.clip(v0 + u * (self.dt * j / self.n_substeps),
+                        -self.max_velocity, self.max_velocity)
+            d.ctrl[self._act] = v
+            mujoco.mj_step(m, d)
+            f = math.sqrt(float(np.dot(d.sensordata[self._contact_adr + 1:self._contact_adr + 4],
+                                       d.sensordata[self._contact_adr + 1:self._contact_adr + 4])))
+            force_sum += f
+            force_peak = max(force_peak, f)
+            sensor_sum += d.sensordata[self._ft_adr:self._ft_adr + 3]
+        self._v_cmd = v
+        self._check_stable()
+        # mj_step leaves xpos/xmat at the pre-integration state; make poses match qpos
+        mujoco.mj_kinematics(m, d)
+        self._steps += 1
+        info = self._info(force_sum / self.n_substeps, force_peak,
+                          sensor_sum / self.n_substeps)
+        reward = -info["tracking_error"]
+        truncated = self._steps >= self.max_episode_steps
+        return self._observation(), reward, False, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """(H, W, 3) uint8 image from the ``overview`` camera (render_mode="rgb_array")."""
+        if self.render_mode is None:
+            return None
+        if self._renderer is None:
+            h, w = self._render_size
+            try:
+                self._renderer = mujoco.Renderer(self.model, height=h, width=w)
+            except mujoco.FatalError as exc:
+                raise RuntimeError(
+                    "no OpenGL context for offscreen rendering: set MUJOCO_GL=egl (or osmesa, "
+                    "Debian package libosmesa6) before mujoco is imported") from exc
+        self._renderer.update_scene(self.data, camera="overview")
+        return self._renderer.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ helpers
+    def _check_action(self, action: Any) -> np.ndarray:
+        try:
+            u = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"action must be a numeric array, got {type(action).__name__}") \
+                from exc
+        if u.shape != (self.n_joints,):
+            raise ValueError(f"action must have shape ({self.n_joints},), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be finite, got {u}")
+        if np.any(np.abs(u) > self.max_acceleration):
+            raise ValueError(f"action {u} rad/s^2 outside the acceleration bound "
+                             f"+-{self.max_acceleration} rad/s^2")
+        return u
+
+    def _check_stable(self) -> None:
+        d = self.data
+        # MuJoCo resets the state itself after these warnings, which would hide the divergence
+        w = mujoco.mjtWarning
+        bad = {name: d.warning[code].number for name, code in (
+            ("qacc", w.mjWARN_BADQACC), ("qvel", w.mjWARN_BADQVEL), ("qpos", w.mjWARN_BADQPOS))}
+        if any(bad.values()) or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            raise SimulationUnstableError(
+                f"MuJoCo simulation unstable at t = {self.time:.3f} s (bad-state warnings "
+                f"{bad}); reduce the timestep or the particle count")
+
+    def _observation(self) -> np.ndarray:
+        return np.concatenate([self.data.qpos[self._qadr], self.data.qvel[self._vadr]])
+
+    def _info(self, force: float, peak: float, sensor: np.ndarray) -> dict[str, Any]:
+        t = self.time
+        ref_p, ref_r = self._reference.pose(t)
+        ee_p = self.data.xpos[self._frame_body].copy()
+        ee_r = self.data.xmat[self._frame_body].reshape(3, 3).copy()
+        return {
+            "contact_force": float(force),
+            "contact_force_peak": float(peak),
+            "sensor_force": np.asarray(sensor, dtype=float).copy(),
+            "ee_position": ee_p,
+            "ee_rotation": ee_r,
+            "ref_position": ref_p,
+            "ref_rotation": ref_r,
+            "tracking_error": float(np.linalg.norm(ref_p - ee_p)),
+            "time": float(t),
+            "commanded_velocity": self._v_cmd.copy(),
+        }
+
+    def _set_guards(self, on: bool) -> None:
+        self.model.geom_contype[self._guards] = self._guard_contype if on else 0
+        self.model.geom_conaffinity[self._guards] = self._guard_conaffinity if on else 0
+
+    def _hold_arm(self, q: np.ndarray) -> None:
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[self._vadr] = 0.0
+
+    def _settled_state(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        key = (self._scene_key, seed)
+        if key not in _SETTLED:
+            mujoco.mj_resetData(self.model, self.data)
+            if len(self._particle_bodies):
+                adr = self.model.jnt_qposadr[self.model.body_jntadr[self._particle_bodies]]
+                start = np.asarray(self._particle_start(seed), dtype=float)
+                self.data.qpos[adr[:, None] + np.arange(3)] = start
+                self.data.qpos[adr[:, None] + np.arange(3, 7)] = [1.0, 0.0, 0.0, 0.0]
+            q0 = self._reference.joint_positions(0.0)
+            self._hold_arm(q0)
+            mujoco.mj_forward(self.model, self.data)
+            n = int(round(self._settle_time / self.model.opt.timestep))
+            self._set_guards(True)
+            iterations = self.model.opt.iterations
+            self.model.opt.iterations = self._settle_iterations
+            try:
+                for _ in range(n):
+                    mujoco.mj_step(self.model, self.data)
+                    self._hold_arm(q0)  # the arm is held still while the pile settles
+            finally:
+                self._set_guards(False)
+                self.model.opt.iterations = iterations
+            self._check_stable()
+            self.data.time = 0.0
+            _SETTLED[key] = (self.data.qpos.copy(), self.data.qvel.copy())
+            logger.info("settled %d particles (seed %d) in %.2f s simulated",
+                        len(self._particle_bodies), seed, self._settle_time)
+        return _SETTLED[key]

@@ -1,0 +1,209 @@
+"""Bowl mixing with the 2-DoF arm (paper Sec. V-A): ``csmbrl/Mixing-v0``.
+
+Scene (built by :func:`build_mixing_spec` from ``robots/mixing_arm.urdf`` with MjSpec): the
+planar arm (joints ``joint1``, ``joint2`` about z) with its 0.5 m stick, a fixed bowl of
+0.24 m inner diameter centred 0.45 m from the base along x, filled with 900 spheres of 0.03 m
+(9 kg in all), a force sensor at ``ft_sensor`` and the net contact force on the stick.
+
+Resolution of the paper's geometry (decisions, all parameters of :class:`MixingConfig`):
+
+- 900 spheres of 0.03 m occupy N pi d^3 / 6 = 0.0127 m^3; poured at the random loose packing
+  fraction 0.58 into a 0.24 m bowl they form a pile h = 0.0127 / (0.58 pi 0.12^2) = 0.48 m
+  deep, not a shallow layer. The bowl is therefore a deep cylinder: its floor lies
+  ``tip_clearance`` = 0.04 m below the stick tip (more than one particle diameter, so particles
+  pass under the tip and the stick never reaches the bottom), and its wall height is
+  ``fill_ratio`` x pile height, capped ``rim_clearance`` = 0.03 m below the arm's mounting frame.
+  The stick is immersed over most of its length, as in a pot of dense ingredients.
+- The bowl centre is the point 0.45 m from the base along x (reachable; the circle of 0.1 m
+  diameter around it keeps the tip 0.40 - 0.50 m from the base, well inside the arm's annulus
+  0.05 - 0.65 m).
+- The reference is a counter-clockwise circle at the stick-tip height, starting at +x of the
+  centre; the start pose is its inverse kinematics at t = 0 (elbow branch theta_2 > 0).
+- Actuators: velocity servos, kv = 20 Nm s/rad, force limit 20 Nm per joint (HEBI X8-class peak
+  torque), so stirring the pile costs a measurable fraction of the available torque.
+- Particle/stick friction 0.5 (food-like), contact solref (0.02 s, 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from csmbrl.envs.base import ArmSceneEnv, robot_urdf_path
+from csmbrl.envs.references import CircleReference, FrameKinematics
+from csmbrl.envs.scene import (
+    BowlConfig,
+    ParticleConfig,
+    SimulationConfig,
+    add_bowl,
+    add_environment,
+    add_particles,
+    add_tool_sensors,
+    add_velocity_actuators,
+    collide_tool_only,
+    lattice_height,
+    load_urdf_spec,
+    particle_lattice,
+    pile_height,
+)
+
+__all__ = ["MixingConfig", "MixingEnv", "build_mixing_spec"]
+
+JOINTS = ["joint1", "joint2"]
+FRAME = "stick_tip"
+MOUNT = "ft_sensor"  # the arm's sensor frame; the stick hangs from it
+STICK = "stick"  # tool body: its origin coincides with ft_sensor (robots/mixing_arm.urdf)
+
+
+@dataclass(frozen=True)
+class MixingConfig:
+    """Mixing task settings; defaults from the paper, Sec. V-A."""
+
+    n_particles: int = 900  # N, spheres in the bowl
+    particle_diameter: float = 0.03  # m
+    total_mass: float = 9.0  # kg, all particles together
+    particle_friction: float = 0.5  # sliding friction coefficient
+    bowl_diameter: float = 0.24  # m, inner diameter
+    bowl_center_x: float = 0.45  # m, bowl centre along x from the arm base
+    tip_clearance: float = 0.04  # m, stick tip to bowl floor (the stick never touches it)
+    fill_ratio: float = 1.1  # wall height / settled pile height
+    rim_clearance: float = 0.03  # m, minimum gap from wall top to the arm's mounting frame
+    wall_height: float = 0.0  # m above the floor; 0 = fill_ratio x pile height (auto)
+    circle_diameter: float = 0.1  # m, reference circle diameter (Sec. V-A)
+    period: float = 5.0  # s, reference period (Sec. V-A: 5 s in simulation)
+    dt: float = 0.1  # s, env step interval (Sec. V-A)
+    max_episode_steps: int = 100  # steps per trial (Sec. V-A)
+    max_acceleration: float = 5.0  # rad/s^2, action bound |u| (physical acceleration limit)
+    max_velocity: float = 3.0  # rad/s, actuator speed limit on v_cmd
+    kv: float = 100.0  # Nm s/rad, velocity servo gain (10 Nm load -> 0.1 rad/s lag)
+    force_limit: float = 30.0  # Nm, servo torque limit per joint
+    settle_time: float = 1.5  # s of simulated time to settle the pile at reset
+    sim: SimulationConfig = field(default_factory=SimulationConfig)
+    urdf_path: str = ""  # URDF of the arm; "" = robots/mixing_arm.urdf of this repo
+
+    def __post_init__(self) -> None:
+        ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+                       self.particle_friction)  # validates the particle fields
+        for name in ("bowl_diameter", "tip_clearance", "fill_ratio", "rim_clearance",
+                     "period", "dt", "max_acceleration", "max_velocity", "kv",
+                     "force_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        for name in ("circle_diameter", "settle_time", "wall_height"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not math.isfinite(self.bowl_center_x):
+            raise ValueError(f"bowl_center_x must be finite, got {self.bowl_center_x!r}")
+        if self.tip_clearance <= self.particle_diameter:
+            raise ValueError("tip_clearance must exceed the particle diameter so particles "
+                             "pass under the stick tip")
+        if self.circle_diameter + 2 * 0.01 >= self.bowl_diameter:
+            raise ValueError("the reference circle (plus the stick) must fit inside the bowl")
+        if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be an int >= 1, got "
+                             f"{self.max_episode_steps!r}")
+        if not isinstance(self.sim, SimulationConfig):
+            raise TypeError("sim must be a SimulationConfig")
+
+    @property
+    def urdf(self) -> Path:
+        """Resolved URDF path."""
+        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path("mixing_arm")
+
+    @property
+    def particles(self) -> ParticleConfig:
+        return ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+                              self.particle_friction)
+
+
+def _bowl(config: MixingConfig, kin: FrameKinematics) -> BowlConfig:
+    tip_z = kin(np.zeros(2))[0][2]
+    mount_z = mujoco.MjData(kin.model)
+    mujoco.mj_kinematics(kin.model, mount_z)
+    mount = kin.model.body(MOUNT).id
+    z_mount = float(mount_z.xpos[mount][2])
+    floor_z = tip_z - config.tip_clearance
+    if floor_z <= 0.011:
+        raise ValueError(f"the stick tip at z = {tip_z:.3f} m leaves no room for the bowl floor")
+    if config.wall_height > 0:
+        wall = config.wall_height
+    else:
+        wall = max(config.fill_ratio * pile_height(config.particles, config.bowl_diameter),
+                   config.tip_clearance + 2 * config.particle_diameter)
+        wall = min(wall, z_mount - config.rim_clearance - floor_z)
+    if floor_z + wall > z_mount - config.rim_clearance + 1e-12:
+        raise ValueError(f"bowl rim at z = {floor_z + wall:.3f} m would hit the arm "
+                         f"(mount at z = {z_mount:.3f} m)")
+    if wall < config.tip_clearance + config.particle_diameter:
+        raise ValueError("the bowl wall would not reach above the stick tip")
+    return BowlConfig(center_x=config.bowl_center_x, center_y=0.0,
+                      diameter=config.bowl_diameter, floor_z=floor_z, wall_height=wall,
+                      friction=config.particle_friction)
+
+
+def build_mixing_spec(config: MixingConfig, seed: int = 0
+                      ) -> tuple[mujoco.MjSpec, BowlConfig, CircleReference]:
+    """MjSpec of the mixing scene, the bowl geometry and the reference (particles for seed)."""
+    kin = FrameKinematics(config.urdf, JOINTS, FRAME)
+    bowl = _bowl(config, kin)
+    tip_z = kin(np.zeros(2))[0][2]
+    reference = CircleReference(kin, np.array([bowl.center_x, bowl.center_y, tip_z]),
+                                config.circle_diameter, config.period)
+    spec = load_urdf_spec(config.urdf)
+    config.sim.apply(spec)
+    spec.option.o_solref = [config.sim.contact_timeconst, config.sim.contact_dampratio]
+    add_environment(spec, camera_target=bowl.center + [0, 0, 0.15])
+    guard = lattice_height(config.n_particles, bowl, config.particle_diameter) \
+        + config.particle_diameter - bowl.wall_height
+    add_bowl(spec, "bowl", bowl, guard_height=max(guard, 0.0))
+    start_tip = reference.pose(0.0)[0]
+    lattice = particle_lattice(config.n_particles, bowl, config.particle_diameter,
+                               np.random.default_rng(seed), exclude_xy=start_tip[:2],
+                               exclude_radius=0.01 + 0.6 * config.particle_diameter)
+    add_particles(spec, lattice, config.particles)
+    add_velocity_actuators(spec, JOINTS, config.kv, config.force_limit)
+    add_tool_sensors(spec, STICK, STICK)
+    collide_tool_only(spec, MOUNT, spec.worldbody.first_body().name)
+    return spec, bowl, reference
+
+
+class MixingEnv(ArmSceneEnv):
+    """The 2-DoF mixing task; see the module docstring for the scene and the conventions."""
+
+    def __init__(self, config: MixingConfig | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        config = config or MixingConfig()
+        names = {f.name for f in fields(MixingConfig)}
+        unknown = set(overrides) - names
+        if unknown:
+            raise TypeError(f"unknown MixingEnv options {sorted(unknown)}")
+        config = replace(config, **overrides)
+        self.config = config
+        spec, self.bowl, reference = build_mixing_spec(config)
+        model = spec.compile()
+        names_p = [f"particle{i}" for i in range(config.n_particles)]
+        start_tip = reference.pose(0.0)[0]
+
+        def start(seed: int) -> np.ndarray:
+            return particle_lattice(config.n_particles, self.bowl, config.particle_diameter,
+                                    np.random.default_rng(seed), exclude_xy=start_tip[:2],
+                                    exclude_radius=0.01 + 0.6 * config.particle_diameter)
+
+        self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=STICK,
+                    reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
+                    max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
+                    settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
+                    particle_bodies=names_p, particle_start=start,
+                    settle_iterations=config.sim.settle_iterations, render_mode=render_mode)
+
+    def particles_in_bowl(self) -> int:
+        """Number of particles inside the bowl (centre within the bowl's cylinder)."""
+        return int(self.bowl.contains(self.particle_positions(),
+                                      margin=self.config.particle_diameter / 2).sum())

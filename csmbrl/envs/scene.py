@@ -1,0 +1,419 @@
+"""MuJoCo scene building blocks: robot from its URDF, bowls, particles, actuators, sensors.
+
+Every scene starts from the robot's URDF (the single source of truth for its geometry, masses
+and joints), loaded with ``mujoco.MjSpec`` and then extended with the MjSpec API; no second,
+hand-written copy of the robot exists. Design decisions (all parameters of the dataclasses below):
+
+- **URDF import**: the URDF text gets a ``<mujoco><compiler fusestatic="false"/></mujoco>``
+  extension in memory, so fixed-joint frames (``ft_sensor``, ``stick_tip``, ``spoon_bowl``) stay
+  bodies of their own; a frame's pose in MuJoCo is then its body's pose, which is what
+  Pinocchio's ``updateFramePlacements`` gives for the same URDF.
+- **Bowl**: built from primitives (a cylinder floor and a ring of ``n_wall_segments`` boxes)
+  because MuJoCo collides meshes by their convex hull, which would fill the bowl. The boxes
+  overlap tangentially so no particle fits between two of them.
+- **Particles**: free spheres, condim 3 (sliding friction only; rolling friction would make
+  the pile unrealistically stiff), mass = total mass / count.
+- **Velocity control**: one MuJoCo velocity actuator per joint, torque = kv (v_cmd - v), with a
+  force limit (Nm) so that contacts visibly slow the arm instead of being overpowered.
+- **Tool force**: a MuJoCo contact sensor with ``reduce="netforce"`` over the subtree of the
+  tool body (stick / spoon) gives the net contact force vector on the tool (N, world frame);
+  a force sensor at the tool's mounting site gives the wrench's force part as an F/T sensor
+  would measure it (contact + tool weight + inertia, in the sensor frame).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+__all__ = [
+    "BowlConfig",
+    "ParticleConfig",
+    "SimulationConfig",
+    "load_urdf_spec",
+    "add_environment",
+    "add_bowl",
+    "add_particles",
+    "add_velocity_actuators",
+    "add_tool_sensors",
+    "collide_tool_only",
+    "particle_lattice",
+    "lattice_height",
+    "pile_height",
+]
+
+_SOLVERS = {"pgs": mujoco.mjtSolver.mjSOL_PGS, "cg": mujoco.mjtSolver.mjSOL_CG,
+            "newton": mujoco.mjtSolver.mjSOL_NEWTON}
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+_INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+                "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT}
+
+# Random loose packing fraction of equal spheres (Scott & Kilgour 1969: 0.60 - 0.64 for dense
+# random packing, ~0.56 - 0.60 for loose); a poured pile sits at the loose end.
+RANDOM_LOOSE_PACKING = 0.58
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """MuJoCo solver settings (``mjOption``); defaults tuned for ~1000 resting spheres.
+
+    The contact time constant solref[0] = 0.02 s needs timestep <= solref/2 (MuJoCo's rule for
+    a critically damped contact spring to be resolved), so timestep <= 0.01 s.
+    """
+
+    timestep: float = 0.005  # h (s), physics step; the env step dt is an integer multiple
+    solver: str = "cg"  # constraint solver: "cg" (fastest stable for big piles), "newton", "pgs"
+    iterations: int = 20  # maximum solver iterations per physics step
+    settle_iterations: int = 50  # iterations while a poured pile settles (impacts need more)
+    ls_iterations: int = 10  # maximum line-search iterations (Newton / CG)
+    tolerance: float = 1e-6  # solver early-termination tolerance (relative cost improvement)
+    cone: str = "pyramidal"  # friction cone approximation
+    integrator: str = "implicitfast"  # implicit in the actuator damping kv, so stiff kv is stable
+    noslip_iterations: int = 0  # extra no-slip iterations (0: off; costly for 900 spheres)
+    contact_timeconst: float = 0.02  # solref[0] (s), contact spring time constant
+    contact_dampratio: float = 1.0  # solref[1], contact damping ratio (1 = critical)
+
+    def __post_init__(self) -> None:
+        _check_positive("timestep", self.timestep)
+        _check_positive("tolerance", self.tolerance)
+        _check_positive("contact_timeconst", self.contact_timeconst)
+        _check_positive("contact_dampratio", self.contact_dampratio)
+        if self.solver not in _SOLVERS:
+            raise ValueError(f"solver must be one of {sorted(_SOLVERS)}, got {self.solver!r}")
+        if self.cone not in _CONES:
+            raise ValueError(f"cone must be one of {sorted(_CONES)}, got {self.cone!r}")
+        if self.integrator not in _INTEGRATORS:
+            raise ValueError(
+                f"integrator must be one of {sorted(_INTEGRATORS)}, got {self.integrator!r}")
+        for name in ("iterations", "settle_iterations", "ls_iterations"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
+        if not isinstance(self.noslip_iterations, int) or self.noslip_iterations < 0:
+            raise ValueError(
+                f"noslip_iterations must be an int >= 0, got {self.noslip_iterations!r}")
+        if self.timestep > self.contact_timeconst / 2:
+            raise ValueError(
+                f"timestep {self.timestep} s exceeds contact_timeconst/2 = "
+                f"{self.contact_timeconst / 2} s: contacts would not be resolved")
+
+    def apply(self, spec: mujoco.MjSpec) -> None:
+        """Write these settings into ``spec.option``."""
+        opt = spec.option
+        opt.timestep = self.timestep
+        opt.solver = _SOLVERS[self.solver]
+        opt.iterations = self.iterations
+        opt.ls_iterations = self.ls_iterations
+        opt.tolerance = self.tolerance
+        opt.cone = _CONES[self.cone]
+        opt.integrator = _INTEGRATORS[self.integrator]
+        opt.noslip_iterations = self.noslip_iterations
+
+
+@dataclass(frozen=True)
+class BowlConfig:
+    """A fixed, flat-bottomed cylindrical bowl made of primitives.
+
+    The bowl's floor top is at ``floor_z``; the walls rise ``wall_height`` above it.
+    """
+
+    center_x: float = 0.45  # bowl centre x (m), world frame
+    center_y: float = 0.0  # bowl centre y (m)
+    diameter: float = 0.24  # inner diameter (m), paper Sec. V-A
+    floor_z: float = 0.06  # height of the floor's top surface (m)
+    wall_height: float = 0.12  # wall height above the floor (m)
+    wall_thickness: float = 0.03  # radial wall thickness (m); >= d so no sphere is pushed through
+    n_wall_segments: int = 32  # boxes in the wall ring
+    friction: float = 0.5  # sliding friction coefficient of bowl surfaces
+    pedestal: bool = True  # a cylinder from the ground to the floor, for looks and support
+
+    def __post_init__(self) -> None:
+        for name in ("diameter", "floor_z", "wall_height", "wall_thickness", "friction"):
+            _check_positive(name, getattr(self, name))
+        for name in ("center_x", "center_y"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+        if not isinstance(self.n_wall_segments, int) or self.n_wall_segments < 8:
+            raise ValueError(f"n_wall_segments must be an int >= 8, got {self.n_wall_segments!r}")
+
+    @property
+    def radius(self) -> float:
+        """Inner radius (m)."""
+        return self.diameter / 2
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) centre of the floor's top surface (m)."""
+        return np.array([self.center_x, self.center_y, self.floor_z])
+
+    @property
+    def rim_z(self) -> float:
+        """Height of the wall tops (m)."""
+        return self.floor_z + self.wall_height
+
+    def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(N,) bool: points (N, 3) inside the bowl's cylinder, radius/height grown by margin."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        r = np.hypot(points[:, 0] - self.center_x, points[:, 1] - self.center_y)
+        return ((r <= self.radius + margin) & (points[:, 2] >= self.floor_z - margin)
+                & (points[:, 2] <= self.rim_z + margin))
+
+
+@dataclass(frozen=True)
+class ParticleConfig:
+    """Equal spheres; paper Sec. V-A defaults: 900 spheres of 0.03 m, 9 kg in all."""
+
+    n_particles: int = 900  # N, number of spheres
+    diameter: float = 0.03  # particle diameter (m)
+    total_mass: float = 9.0  # total mass of all particles (kg)
+    friction: float = 0.5  # sliding friction coefficient (dimensionless)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_particles, (int, np.integer)) or isinstance(
+                self.n_particles, bool) or self.n_particles < 0:
+            raise ValueError(f"n_particles must be an int >= 0, got {self.n_particles!r}")
+        for name in ("diameter", "total_mass", "friction"):
+            _check_positive(name, getattr(self, name))
+
+    @property
+    def mass(self) -> float:
+        """Mass of one particle (kg)."""
+        return self.total_mass / max(self.n_particles, 1)
+
+
+def pile_height(particles: ParticleConfig, bowl_diameter: float,
+                packing: float = RANDOM_LOOSE_PACKING) -> float:
+    """h = N (pi d^3 / 6) / (packing * pi D^2 / 4) (m): height of the settled pile."""
+    volume = particles.n_particles * math.pi * particles.diameter ** 3 / 6
+    return volume / (packing * math.pi * bowl_diameter ** 2 / 4)
+
+
+def load_urdf_spec(urdf_path: str | Path) -> mujoco.MjSpec:
+    """MjSpec of a URDF with fixed-joint frames kept as bodies (fusestatic off)."""
+    path = Path(urdf_path)
+    if not path.is_file():
+        raise ValueError(f"URDF not found: {path}")
+    text = path.read_text()
+    match = re.search(r"<robot\b[^>]*>", text)
+    if match is None:
+        raise ValueError(f"{path} is not a URDF: no <robot> element")
+    # our import settings replace any <mujoco> extension the URDF carries (MuJoCo allows one)
+    ext = (f'<mujoco><compiler fusestatic="false" discardvisual="true" strippath="false" '
+           f'balanceinertia="false" meshdir="{path.parent.resolve()}"/></mujoco>')
+    body = re.sub(r"<mujoco\b.*?</mujoco>", "", text[match.end():], flags=re.DOTALL)
+    text = text[: match.end()] + ext + body
+    try:
+        spec = mujoco.MjSpec.from_string(text)
+    except ValueError as exc:
+        raise ValueError(f"MuJoCo cannot parse URDF {path}: {exc}") from exc
+    spec.modelname = path.stem
+    return spec
+
+
+def add_environment(spec: mujoco.MjSpec, camera_target: np.ndarray) -> None:
+    """Ground plane, lights, a fixed camera ``overview`` looking at camera_target (3,)."""
+    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offheight = 480
+    tex = spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                           builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
+                           rgb1=[0.85, 0.85, 0.85], rgb2=[0.7, 0.7, 0.7])
+    mat = spec.add_material(name="grid", texrepeat=[8, 8])
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+    spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05],
+                            material="grid")
+    spec.worldbody.add_light(name="key", pos=[0.5, -1.0, 2.0], dir=[-0.2, 0.5, -1.0],
+                             castshadow=False)
+    spec.worldbody.add_light(name="fill", pos=[-1.0, 1.0, 2.0], dir=[0.5, -0.5, -1.0],
+                             castshadow=False)
+    target = np.asarray(camera_target, dtype=float)
+    eye = target + np.array([0.9, -0.9, 0.8])
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    quat = np.zeros(4)
+    # camera looks along -z of its frame: columns x = right, y = up, z = -forward
+    mujoco.mju_mat2Quat(quat, np.column_stack([right, up, -forward]).ravel())
+    spec.worldbody.add_camera(name="overview", pos=eye, quat=quat, fovy=45)
+
+
+def add_bowl(spec: mujoco.MjSpec, name: str, bowl: BowlConfig,
+             rgba: tuple[float, float, float, float] = (0.75, 0.75, 0.8, 0.5),
+             guard_height: float = 0.0) -> mujoco.MjsBody:
+    """Static bowl body ``name`` (floor disk + wall ring) at ``bowl.center``.
+
+    ``guard_height`` > 0 adds geoms ``{name}_guard{i}`` continuing the wall that far above the
+    rim, for settling only.
+    """
+    body = spec.worldbody.add_body(name=name, pos=bowl.center)
+    t = bowl.wall_thickness
+    outer = bowl.radius + t
+    body.add_geom(name=f"{name}_floor", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                  size=[outer, t / 2, 0], pos=[0, 0, -t / 2], rgba=rgba,
+                  friction=[bowl.friction, 0.005, 0.0001])
+    n = bowl.n_wall_segments
+    r_mid = bowl.radius + t / 2
+    # tangential half-length covers the arc at the outer face plus 5 % overlap: no gaps
+    half_len = 1.05 * outer * math.tan(math.pi / n)
+    for i in range(n):
+        phi = 2 * math.pi * i / n
+        quat = [math.cos(phi / 2), 0, 0, math.sin(phi / 2)]
+        body.add_geom(name=f"{name}_wall{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                      size=[t / 2, half_len, bowl.wall_height / 2],
+                      pos=[r_mid * math.cos(phi), r_mid * math.sin(phi), bowl.wall_height / 2],
+                      quat=quat, rgba=rgba, friction=[bowl.friction, 0.005, 0.0001])
+    if guard_height > 0:
+        # invisible ring above the rim, collidable only while the pile settles (the env
+        # switches it off), so particles poured from above the rim cannot splash out
+        for i in range(n):
+            phi = 2 * math.pi * i / n
+            body.add_geom(name=f"{name}_guard{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                          size=[t / 2, half_len, guard_height / 2],
+                          pos=[r_mid * math.cos(phi), r_mid * math.sin(phi),
+                               bowl.wall_height + guard_height / 2],
+                          quat=[math.cos(phi / 2), 0, 0, math.sin(phi / 2)],
+                          rgba=(0, 0, 0, 0), group=3)
+    if bowl.pedestal and bowl.floor_z - t > 1e-3:
+        h = bowl.floor_z - t
+        body.add_geom(name=f"{name}_pedestal", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                      size=[0.6 * outer, h / 2, 0], pos=[0, 0, -t - h / 2],
+                      rgba=(0.4, 0.4, 0.45, 1.0), contype=0, conaffinity=0)
+    return body
+
+
+def lattice_height(n: int, bowl: BowlConfig, diameter: float) -> float:
+    """Height above the floor (m) of the top sphere centre of :func:`particle_lattice`."""
+    pts = particle_lattice(n, bowl, diameter, np.random.default_rng(0))
+    return float(pts[:, 2].max() - bowl.floor_z) if n else 0.0
+
+
+def particle_lattice(n: int, bowl: BowlConfig, diameter: float, rng: np.random.Generator,
+                     exclude_xy: np.ndarray | None = None, exclude_radius: float = 0.0,
+                     ) -> np.ndarray:
+    """(n, 3) initial sphere centres: close-packed (ABC-stacked hexagonal) layers, lowest first.
+
+    Neighbour spacing is s = 1.02 d, layers s sqrt(2/3) apart, so no two spheres start in
+    contact and the column is as short as a lattice allows; a uniform jitter of up to 0.005 d
+    per axis (from ``rng``) breaks the symmetry so the pile settles into a random packing.
+    Centres closer than ``exclude_radius`` (m) to ``exclude_xy`` (2,) are skipped (the stick).
+    """
+    if n == 0:
+        return np.zeros((0, 3))
+    s = 1.02 * diameter
+    r_max = bowl.radius - diameter / 2 - 0.01 * diameter
+    if r_max <= 0:
+        raise ValueError(f"particle diameter {diameter} m does not fit the bowl")
+    n_side = int(r_max / s) + 2
+    pts: list[tuple[float, float, float]] = []
+    k = 0
+    while len(pts) < n:
+        # ABC stacking: each layer shifted by one third of the hexagonal cell diagonal
+        ox, oy = (k % 3) * s / 2, (k % 3) * s / (2 * math.sqrt(3))
+        z = bowl.floor_z + diameter / 2 + 0.01 * diameter + k * s * math.sqrt(2 / 3)
+        before = len(pts)
+        for j in range(-2 * n_side, 2 * n_side + 1):
+            for i in range(-2 * n_side, 2 * n_side + 1):
+                x = (i + 0.5 * (j % 2)) * s + ox
+                y = j * s * math.sqrt(3) / 2 + oy
+                if math.hypot(x, y) > r_max:
+                    continue
+                if exclude_xy is not None and math.hypot(
+                        bowl.center_x + x - exclude_xy[0], bowl.center_y + y - exclude_xy[1]
+                ) < exclude_radius:
+                    continue
+                pts.append((bowl.center_x + x, bowl.center_y + y, z))
+        if len(pts) == before:
+            raise ValueError("no particle fits in one layer of the bowl")
+        k += 1
+    pos = np.array(pts[:n])
+    pos += rng.uniform(-0.005 * diameter, 0.005 * diameter, size=pos.shape)
+    return pos
+
+
+def add_particles(spec: mujoco.MjSpec, positions: np.ndarray, particles: ParticleConfig,
+                  rgba: tuple[float, float, float, float] = (0.9, 0.6, 0.2, 1.0)) -> list[str]:
+    """Free spheres ``particle{i}`` at positions (N, 3); returns their body names."""
+    names = []
+    for i, p in enumerate(np.asarray(positions, dtype=float)):
+        body = spec.worldbody.add_body(name=f"particle{i}", pos=p)
+        body.add_freejoint(name=f"particle{i}_free")
+        body.add_geom(name=f"particle{i}_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                      size=[particles.diameter / 2, 0, 0], mass=particles.mass, condim=3,
+                      friction=[particles.friction, 0.005, 0.0001], rgba=rgba)
+        names.append(body.name)
+    return names
+
+
+def add_velocity_actuators(spec: mujoco.MjSpec, joints: list[str], kv: float,
+                           force_limit: float) -> None:
+    """Velocity servo per joint: tau = clip(kv (ctrl - qdot), -force_limit, force_limit)."""
+    _check_positive("kv", kv)
+    _check_positive("force_limit", force_limit)
+    for joint in joints:
+        act = spec.add_actuator(name=f"{joint}_velocity", target=joint,
+                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_velocity(kv=kv)
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-force_limit, force_limit]
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        joint_spec = spec.joint(joint)
+        # the URDF effort limit becomes actuatorfrcrange; keep it from clipping below ours
+        joint_spec.actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+
+def add_tool_sensors(spec: mujoco.MjSpec, mount_body: str, tool_body: str) -> None:
+    """Force sensor ``tool_ft`` at site ``ft_sensor_site`` (origin of mount_body); contact sensor
+    ``tool_contact``.
+
+    ``tool_ft``: force (3,) in the site frame that mount_body's subtree exerts on its parent
+    (sign as MuJoCo's force sensor); ``tool_contact``: [found, net contact force (3,)] on the
+    subtree of tool_body, world frame.
+    """
+    body = spec.body(mount_body)
+    if body is None:
+        raise ValueError(f"URDF has no frame/link {mount_body!r} for the force sensor")
+    if spec.body(tool_body) is None:
+        raise ValueError(f"URDF has no link {tool_body!r} for the tool")
+    body.add_site(name="ft_sensor_site", size=[0.01, 0, 0], rgba=(1, 0, 0, 0.5))
+    spec.add_sensor(name="tool_ft", type=mujoco.mjtSensor.mjSENS_FORCE,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_sensor_site")
+    contact = spec.add_sensor(name="tool_contact", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                              objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=tool_body)
+    # intprm = [data bits (found=1 | force=2), reduce (netforce=3), num (1 slot)]; the
+    # contact sensor's output is then [found, fx, fy, fz].
+    contact.intprm[0] = 3
+    contact.intprm[1] = 3
+    contact.intprm[2] = 1
+
+
+def collide_tool_only(spec: mujoco.MjSpec, tool_body: str, robot_root: str) -> int:
+    """Make the robot's geoms outside tool_body's subtree collision-free; returns their count.
+
+    For an arm whose links move above the scene (the mixing arm at 0.6 m over a pile that
+    ends below the rim), link contacts never happen in the task; removing them lets the
+    particles start in a lattice that overlaps the links' volume and fall into the bowl.
+    """
+    tool = spec.body(tool_body)
+    root = spec.body(robot_root)
+    if tool is None or root is None:
+        raise ValueError(f"no body {tool_body!r} or {robot_root!r} in the spec")
+    keep = {b.name for b in tool.find_all(mujoco.mjtObj.mjOBJ_BODY)} | {tool.name}
+    count = 0
+    for body in [root, *root.find_all(mujoco.mjtObj.mjOBJ_BODY)]:
+        if body.name in keep:
+            continue
+        for geom in body.geoms:
+            geom.contype = 0
+            geom.conaffinity = 0
+            count += 1
+    return count

@@ -1,0 +1,247 @@
+"""Tests of the MuJoCo task environments (issue 4, item 6), with small particle counts."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+import csmbrl  # noqa: F401  (registers the envs)
+from csmbrl.envs.base import SimulationUnstableError
+from csmbrl.envs.mixing import MixingEnv
+from csmbrl.envs.registration import ENV_IDS, register_envs
+from csmbrl.envs.scene import RANDOM_LOOSE_PACKING
+
+G = 9.81
+# one wall height for the filled and the empty bowl, so the two scenes differ only by particles
+WALL = 0.2
+
+
+def _make(n: int, **kw: object) -> MixingEnv:
+    return MixingEnv(n_particles=n, wall_height=WALL, **kw)
+
+
+def test_registered_without_importing_mujoco() -> None:
+    code = ("import sys, gymnasium, csmbrl; "
+            "assert 'mujoco' not in sys.modules, 'registration imported mujoco'; "
+            "ids = [i for i in gymnasium.registry if i.startswith('csmbrl/')]; print(sorted(ids))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == str(sorted(ENV_IDS))
+    before = dict(gym.registry)
+    register_envs()  # idempotent
+    assert dict(gym.registry) == before
+
+
+def test_make_with_n_particles_and_spaces() -> None:
+    env = gym.make("csmbrl/Mixing-v0", n_particles=10, settle_time=0.2)
+    obs, info = env.reset(seed=0)
+    u = env.unwrapped
+    assert u.n_joints == 2 and u.dt == 0.1 and u.frame_name == "stick_tip"
+    assert u.urdf_path.name == "mixing_arm.urdf" and u.max_episode_steps == 100
+    assert len(u.particle_positions()) == 10
+    assert obs.shape == (4,) and obs.dtype == np.float64
+    assert env.action_space.shape == (2,)
+    for key in ("contact_force", "ee_position", "ee_rotation", "ref_position", "ref_rotation",
+                "tracking_error", "time", "sensor_force"):
+        assert key in info
+    # the start pose is the reference's inverse kinematics at t = 0
+    assert info["tracking_error"] < 1e-9
+    env.close()
+
+
+@pytest.mark.parametrize("bad", [np.zeros(3), np.zeros((2, 1)), np.array([np.nan, 0.0]),
+                                 np.array([np.inf, 0.0]), np.array([5.1, 0.0])])
+def test_bad_actions_raise(bad: np.ndarray) -> None:
+    env = _make(0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_non_numeric_action_raises() -> None:
+    env = _make(0)
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="action"):
+        env.step(["a", "b"])
+
+
+@pytest.mark.parametrize("kw", [{"n_particles": -1}, {"particle_diameter": float("nan")},
+                                {"dt": 0.0}, {"circle_diameter": 0.3}, {"tip_clearance": 0.02},
+                                {"wall_height": 0.6}])
+def test_bad_config_raises(kw: dict) -> None:
+    with pytest.raises(ValueError):
+        MixingEnv(**kw)
+
+
+def test_unknown_option_raises() -> None:
+    with pytest.raises(TypeError, match="unknown"):
+        MixingEnv(n_particle=3)
+
+
+def test_seed_reproduces_run_exactly() -> None:
+    rng = np.random.default_rng(3)
+    actions = rng.uniform(-0.5, 0.5, size=(8, 2))
+
+    def run(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        env = _make(40, settle_time=0.5)
+        obs, _ = env.reset(seed=seed)
+        start = env.particle_positions()
+        out, forces = [obs], []
+        for a in actions:
+            obs, _, _, _, info = env.step(a)
+            out.append(obs)
+            forces.append(info["contact_force"])
+        return np.array(out), np.array(forces), np.concatenate([start, env.particle_positions()])
+
+    a, b, c = run(5), run(5), run(6)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x, y)  # bit for bit
+    assert not np.array_equal(a[2], c[2])  # another seed settles another pile
+
+
+def _sweep(env: MixingEnv) -> np.ndarray:
+    """Scripted sweep: joint1 follows q0 + 0.1 sin(pi t) rad (the tip moves +-5 cm sideways,
+    staying > 4 cm inside the wall), joint2 holds; returns the contact force per step."""
+    obs, info = env.reset(seed=1)
+    q0 = obs[:2].copy()
+    forces = []
+    for k in range(40):
+        t1 = (k + 1) * env.dt
+        q_target = q0 + np.array([0.1 * math.sin(math.pi * t1), 0.0])
+        v_target = (q_target - obs[:2]) / env.dt
+        u = (v_target - info["commanded_velocity"]) / env.dt
+        obs, _, _, _, info = env.step(np.clip(u, -env.max_acceleration, env.max_acceleration))
+        forces.append(info["contact_force"])
+    return np.array(forces)
+
+
+def test_sweep_through_particles_feels_larger_force_than_empty_bowl() -> None:
+    n = 150
+    full, empty = _make(n), _make(0)
+    f_full, f_empty = _sweep(full), _sweep(empty)
+    assert np.all(f_empty == 0.0)  # nothing to touch: the stick never reaches the floor or wall
+    # lower bound: hydrostatic pressure rho_b g z on the stick's projected area d x h over the
+    # immersed depth h gives rho_b g d h^2 / 2 (granular drag is a multiple >= 1 of it)
+    cfg = full.config
+    rho_b = RANDOM_LOOSE_PACKING * cfg.total_mass / (cfg.n_particles * math.pi
+                                                     * cfg.particle_diameter ** 3 / 6)
+    top = full.particle_positions()[:, 2].max()
+    h = top - full.reference(0.0)[0][2]  # immersed length of the stick
+    f_hydro = rho_b * G * 0.02 * h ** 2 / 2
+    assert h > 0
+    assert np.mean(f_full) > f_hydro, (np.mean(f_full), f_hydro)
+
+
+def test_contact_force_matches_mj_contact_force() -> None:
+    env = _make(60, settle_time=0.5)
+    obs, _ = env.reset(seed=2)
+    m, d = env.model, env.data
+    stick = m.body("stick").id
+    for _ in range(5):
+        env.step(np.array([1.0, -1.0]))
+        total = np.zeros(3)
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if stick not in (b1, b2):
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            world = c.frame.reshape(3, 3).T @ f6[:3]  # contact frame rows -> world
+            total += world if b1 == stick else -world
+        adr = m.sensor_adr[m.sensor("tool_contact").id]
+        sensed = d.sensordata[adr + 1:adr + 4]
+        # same sum of the same solver forces: agreement to rounding (1e-9 N at ~1-100 N)
+        assert np.linalg.norm(np.abs(sensed) - np.abs(total)) < 1e-9
+        assert abs(np.linalg.norm(sensed) - np.linalg.norm(total)) < 1e-9
+
+
+def test_force_sensor_reads_stick_weight_at_rest() -> None:
+    env = _make(0)
+    obs, info = env.reset(seed=0)
+    for _ in range(3):
+        obs, _, _, _, info = env.step(np.zeros(2))
+    m = env.model
+    mass = sum(m.body_mass[m.body(b).id] for b in ("stick", "stick_tip"))
+    # at rest the sensor carries only the stick's weight; residual velocities are ~1e-8 rad/s
+    np.testing.assert_allclose(np.linalg.norm(info["sensor_force"]), mass * G, rtol=1e-6)
+    assert info["contact_force"] == 0.0
+
+
+def test_particles_stay_in_bowl_at_rest_for_60_s() -> None:
+    env = _make(60, settle_time=1.0)
+    env.reset(seed=4)
+    for _ in range(600):  # 60 s with the arm still
+        obs, _, _, _, _ = env.step(np.zeros(2))
+    assert env.particles_in_bowl() == 60
+    assert np.all(np.isfinite(env.data.qpos)) and np.all(np.isfinite(env.data.qvel))
+    assert np.max(np.abs(obs[2:])) < 1e-3  # the arm stays still (rad/s)
+
+
+def test_instability_is_reported() -> None:
+    env = _make(10, settle_time=0.2)
+    env.reset(seed=0)
+    env.data.qvel[0] = np.nan
+    with pytest.raises(SimulationUnstableError):
+        env.step(np.zeros(2))
+
+
+def test_reference_circle_and_reachability() -> None:
+    env = _make(0)
+    cfg = env.config
+    centre = env.bowl.center
+    ts = np.linspace(0, cfg.period, 17)
+    for t in ts:
+        p, R = env.reference(t)
+        assert abs(np.hypot(p[0] - centre[0], p[1] - centre[1]) - cfg.circle_diameter / 2) < 1e-12
+        assert np.allclose(R.T @ R, np.eye(3), atol=1e-12)
+        p2, R2 = env.reference(t + cfg.period)
+        np.testing.assert_allclose(p2, p, atol=1e-12)
+        np.testing.assert_allclose(R2, R, atol=1e-12)
+    with pytest.raises(ValueError):
+        env.reference(float("nan"))
+
+
+def test_tracking_a_scripted_reference_is_close_in_empty_bowl() -> None:
+    env = _make(0)
+    obs, info = env.reset(seed=0)
+    errors = []
+    for k in range(30):
+        t1 = (k + 1) * env.dt
+        q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + env.dt)
+        v_next = (q2 - q1) / env.dt
+        u = (v_next - info["commanded_velocity"]) / env.dt + (q1 - obs[:2]) / env.dt ** 2 * 0.2
+        obs, _, _, _, info = env.step(np.clip(u, -5, 5))
+        errors.append(info["tracking_error"])
+    # circle speed pi d / T = 6.3 cm/s: a one-step lag would give 6 mm; require < 1 cm
+    assert max(errors[5:]) < 0.01
+
+
+def test_render_rgb_array_offscreen(tmp_path: Path) -> None:
+    # a fresh process: the OpenGL backend is chosen when mujoco is first imported, and this
+    # checks csmbrl's headless default (MUJOCO_GL=egl when there is no display)
+    code = f"""
+import numpy as np, csmbrl, gymnasium as gym
+from csmbrl.envs.rendering import record_run, save_frames
+env = gym.make("csmbrl/Mixing-v0", n_particles=20, settle_time=0.2, render_mode="rgb_array")
+frames, infos = record_run(env, lambda obs, t: np.zeros(2), n_steps=2, seed=0)
+assert len(frames) == 3 and frames[0].shape == (480, 640, 3) and frames[0].dtype == np.uint8
+assert frames[0].std() > 5, "blank image"
+print(save_frames(frames, {str(tmp_path / "run.gif")!r})[0])
+print(len(save_frames(frames, {str(tmp_path / "f.png")!r})))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "DISPLAY"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env)
+    assert out.returncode == 0, out.stderr
+    gif, n_png = out.stdout.split()
+    assert Path(gif).stat().st_size > 1000 and n_png == "3"
+    assert len(list(tmp_path.glob("f_*.png"))) == 3
