@@ -18,6 +18,7 @@ indices of its angle and velocity entries (see ``examples/pendulum_mbrl.py``).
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -211,25 +212,29 @@ class _ArmEnvFactory:
     """Picklable factory of a csmbrl arm env that runs ``n_steps`` steps per trial."""
 
     env_id: str
+    #: "module:ConfigClass" of the env's config dataclass
+    config_class: str
     n_particles: int | None
 
     def __call__(self, n_steps: int) -> gym.Env:
-        kwargs: dict[str, Any] = {"max_episode_steps": n_steps}
+        overrides: dict[str, Any] = {"max_episode_steps": n_steps}
         if self.n_particles is not None:
-            kwargs["n_particles"] = self.n_particles
-        # the env's own step limit and gymnasium's TimeLimit wrapper both get n_steps
-        env = gym.make(self.env_id, **kwargs)
-        return env
+            overrides["n_particles"] = self.n_particles
+        # gym.make keeps max_episode_steps for its TimeLimit wrapper; the env's own episode
+        # length is a field of its config, passed as the env's ``config`` keyword
+        module, name = self.config_class.split(":")
+        config = getattr(importlib.import_module(module), name)(**overrides)
+        return gym.make(self.env_id, max_episode_steps=n_steps, config=config)
 
 
-def _arm_task(name: str, env_id: str, robot: str, frame: str, n_particles: int | None,
-              metadata: Mapping[str, Any]) -> Task:
+def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
+              n_particles: int | None, metadata: Mapping[str, Any]) -> Task:
     from csmbrl.kinematics import load_robot
     from csmbrl.losses import pose_loss
 
     rob = load_robot(robot)
     k = rob.nv
-    factory = _ArmEnvFactory(env_id, n_particles)
+    factory = _ArmEnvFactory(env_id, config_class, n_particles)
     probe = factory(1)
     try:
         dt = float(probe.unwrapped.dt)  # type: ignore[attr-defined]
@@ -249,14 +254,15 @@ def mixing_task(n_particles: int | None = None) -> Task:
 
     cfg = MixingConfig() if n_particles is None else MixingConfig(n_particles=n_particles)
     meta = {"bowl_center": [cfg.bowl_center_x, 0.0], "bowl_radius": cfg.bowl_diameter / 2}
-    return _arm_task("mixing", "csmbrl/Mixing-v0", "mixing_arm", "stick_tip", n_particles, meta)
+    return _arm_task("mixing", "csmbrl/Mixing-v0", "csmbrl.envs.mixing:MixingConfig",
+                     "mixing_arm", "stick_tip", n_particles, meta)
 
 
 def scooping_task(n_particles: int | None = None) -> Task:
     """The scooping task (paper Sec. V-C) on ``csmbrl/Scooping-v0``: 4-DoF arm, spoon pose
     tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-0.2 rad/s^2."""
-    return _arm_task("scooping", "csmbrl/Scooping-v0", "scooping_arm", "spoon_bowl",
-                     n_particles, {})
+    return _arm_task("scooping", "csmbrl/Scooping-v0", "csmbrl.envs.scooping:ScoopingConfig",
+                     "scooping_arm", "spoon_bowl", n_particles, {})
 
 
 TASKS: dict[str, Callable[..., Task]] = {"mixing": mixing_task, "scooping": scooping_task}
