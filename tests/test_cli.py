@@ -1,0 +1,108 @@
+"""The ``csmbrl`` command on a tiny mixing configuration: run, plot, sweep, and a run killed
+with SIGKILL and resumed giving the same files as an uninterrupted one."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from csmbrl.cli import SETTINGS, build_parser, main
+from csmbrl.results import STEP_FIELDS, load_trials
+
+# tiny but complete: 2 trials (an untrained and a trained one), few particles, few features
+TINY = ["--trials", "2", "--steps", "8", "--n-particles", "20", "--features", "10"]
+RUN = ["run", "mixing", "--setting", "contact-safe", "--ln-alpha-s", "6", "--ln-alpha-t", "6",
+       "--seed", "1", *TINY]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "run"
+    assert main([*RUN, "--out", str(out)]) == 0
+    return out
+
+
+def test_run_writes_trials_and_summary(tiny_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    summary = json.loads((tiny_run / "summary.json").read_text())
+    assert summary["n_trials_done"] == 2
+    assert summary["config"]["setting_name"] == "contact-safe(ln_as=6,ln_at=6)"
+    logs = load_trials(tiny_run)
+    for rec, log in zip(summary["trials"], logs, strict=True):
+        assert log.n_steps == 8
+        assert rec["tracking_error_cm"] == pytest.approx(100 * log["tracking_error"].mean(),
+                                                         rel=1e-12)
+        assert rec["max_force_n"] == float(np.max(log["contact_force"]))
+
+
+def test_plot_writes_figures(tiny_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["plot", str(tiny_run)]) == 0
+    out = capsys.readouterr().out
+    for stem in ("learning_curves", "ks_over_trials", "force_velocity_map", "control_limits"):
+        for ext in ("png", "pdf"):
+            path = tiny_run / "figures" / f"{stem}.{ext}"
+            assert path.stat().st_size > 0 and str(path) in out
+
+
+def test_killed_run_resumes_to_the_same_files(tiny_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "csmbrl.cli", *RUN, "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while not (out / "trial_000.npz").exists():
+        if proc.poll() is not None:
+            pytest.fail(f"run ended before its first trial: {proc.stderr.read().decode()[-2000:]}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("no trial file within 240 s")
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc.stderr.close()
+    done = sorted(p.name for p in out.glob("trial_*.npz"))
+    assert done in (["trial_000.npz"], ["trial_000.npz", "trial_001.npz"])
+    assert main([*RUN, "--out", str(out), "--resume"]) == 0
+    for a, b in zip(load_trials(tiny_run), load_trials(out), strict=True):
+        for name in STEP_FIELDS:
+            if name != "solve_time":  # wall-clock time
+                np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+
+
+def test_sweep_runs_settings_by_seeds_in_processes(tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["sweep", "mixing", "--settings", "baseline-1", "contact-safe:6:off", "--seeds", "0",
+            "--trials", "1", "--steps", "4", "--n-particles", "20", "--features", "10",
+            "--workers", "2", "--out", str(tmp_path)]
+    assert main(args) == 0
+    agg = json.loads((tmp_path / "sweep_summary.json").read_text())
+    assert sorted(agg) == ["baseline-1", "contact-safe(ln_as=6,ln_at=off)"]
+    assert (tmp_path / "contact-safe_as6_atoff" / "seed_000" / "trial_000.npz").exists()
+    assert "error@trial8" in capsys.readouterr().out
+
+
+def test_parser_reads_settings_and_rejects_bad_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    from csmbrl import mbrl
+
+    assert SETTINGS == mbrl.SETTINGS
+    p = build_parser()
+    args = p.parse_args(["run", "scooping", "--ln-alpha-s", "off", "--ln-alpha-t", "9",
+                         "--out", "x"])
+    assert args.ln_alpha_s is None and args.ln_alpha_t == 9.0 and args.trials is None
+    for bad in (["run", "mixing", "--out", "x", "--ln-alpha-s", "inf"],
+                ["run", "mixing", "--out", "x", "--trials", "0"],
+                ["run", "mixing", "--out", "x", "--setting", "careful"],
+                ["run", "stirring", "--out", "x"]):
+        with pytest.raises(SystemExit) as err:
+            p.parse_args(bad)
+        assert err.value.code == 2
+    assert main(["sweep", "mixing", "--settings", "contact-safe:6", "--out", "x"]) == 2
+    assert "contact-safe:LN_ALPHA_S:LN_ALPHA_T" in capsys.readouterr().err
+    assert main(["plot", "does/not/exist"]) == 2
