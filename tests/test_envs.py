@@ -18,6 +18,7 @@ from csmbrl.envs.base import SimulationUnstableError
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.registration import ENV_IDS, register_envs
 from csmbrl.envs.scene import RANDOM_LOOSE_PACKING
+from csmbrl.envs.scooping import ScoopingEnv
 
 G = 9.81
 # one wall height for the filled and the empty bowl, so the two scenes differ only by particles
@@ -245,3 +246,60 @@ print(len(save_frames(frames, {str(tmp_path / "f.png")!r})))
     gif, n_png = out.stdout.split()
     assert Path(gif).stat().st_size > 1000 and n_png == "3"
     assert len(list(tmp_path.glob("f_*.png"))) == 3
+
+
+# ----------------------------------------------------------------------------- scooping
+def test_scooping_make_spaces_and_counts_in_info() -> None:
+    env = gym.make("csmbrl/Scooping-v0", n_particles=20, settle_time=0.3)
+    obs, info = env.reset(seed=0)
+    u = env.unwrapped
+    assert obs.shape == (8,) and env.action_space.shape == (4,)
+    assert u.dt == 0.2 and u.frame_name == "spoon_bowl" and u.max_episode_steps == 65
+    assert info["particles_transferred"] == 0 and info["particles_spilled"] == 0
+    assert info["tracking_error"] < 1e-9
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.zeros(2))
+
+
+def test_scooping_particle_counts_by_placement() -> None:
+    env = ScoopingEnv(n_particles=4, settle_time=0.0)
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    tb, sb = env.target_bowl, env.source_bowl
+    r = env.config.particle_diameter / 2
+    places = [tb.center + [0, 0, r], tb.center + [0.02, 0, r],  # two in the target bowl
+              sb.center + [0, 0, r],  # one still in the source bowl
+              np.array([0.0, 0.45, r])]  # one on the table, outside both bowls
+    for i, p in enumerate(places):
+        adr = m.jnt_qposadr[m.body(f"particle{i}").jntadr[0]]
+        d.qpos[adr:adr + 3] = p
+    mujoco.mj_kinematics(m, d)
+    assert env.particle_counts() == (2, 1)
+
+
+def test_scooping_gravity_compensation_holds_the_arm() -> None:
+    env = ScoopingEnv(n_particles=0)
+    obs, _ = env.reset(seed=0)
+    q0 = obs[:4].copy()
+    for _ in range(10):  # 2 s, zero acceleration command
+        obs, _, _, _, _ = env.step(np.zeros(4))
+    # without compensation the servo would sag at tau_g / kv ~ 5 Nm / 50 = 0.1 rad/s
+    assert np.max(np.abs(obs[4:])) < 1e-4
+    assert np.max(np.abs(obs[:4] - q0)) < 1e-4
+
+
+def test_scooping_scripted_path_transfers_particles() -> None:
+    env = ScoopingEnv(n_particles=120, settle_time=0.8)
+    obs, info = env.reset(seed=0)
+    forces = []
+    for k in range(env.max_episode_steps):
+        t1 = (k + 1) * env.dt
+        q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + env.dt)
+        u = ((q2 - q1) / env.dt - info["commanded_velocity"]) / env.dt \
+            + 0.2 * (q1 - obs[:4]) / env.dt ** 2
+        obs, _, _, _, info = env.step(np.clip(u, -5, 5))
+        forces.append(info["contact_force"])
+    assert info["particles_transferred"] >= 1
+    assert max(forces) > 0.0  # the spoon touched the pile
+    p, _ = env.reference(13.0)
+    assert env.target_bowl.contains(p[None], margin=0.1)[0]  # the path ends over the target

@@ -10,6 +10,7 @@ import pytest
 from csmbrl.envs.base import robot_urdf_path
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.scene import load_urdf_spec
+from csmbrl.envs.scooping import ScoopingEnv
 from csmbrl.kinematics import load_robot
 
 # Both libraries chain the same few double-precision rigid transforms: differences are rounding,
@@ -73,3 +74,24 @@ def test_mixing_info_pose_matches_pinocchio_along_a_run() -> None:
         np.testing.assert_allclose(info["ref_position"], p_ref, atol=TOL)
         np.testing.assert_allclose(info["ref_rotation"], R_ref, atol=TOL)
         obs, _, _, _, info = env.step(rng.uniform(-1, 1, size=2))
+
+
+def test_scooping_info_pose_matches_pinocchio_along_a_run() -> None:
+    env = ScoopingEnv(n_particles=10, settle_time=0.2)
+    robot = load_robot("scooping_arm")
+    joints = ARMS["scooping_arm"][0]
+    idx = [robot.model.joints[robot.model.getJointId(j)].idx_q for j in joints]
+    obs, info = env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q_pin = pin.neutral(robot.model)
+        q_pin[idx] = obs[:4]
+        p, R = _pinocchio_pose(robot.model, "spoon_bowl", q_pin)
+        np.testing.assert_allclose(info["ee_position"], p, atol=TOL)
+        np.testing.assert_allclose(info["ee_rotation"], R, atol=TOL)
+        q_ref = pin.neutral(robot.model)
+        q_ref[idx] = env.reference_joints(info["time"])
+        p_ref, R_ref = _pinocchio_pose(robot.model, "spoon_bowl", q_ref)
+        np.testing.assert_allclose(info["ref_position"], p_ref, atol=TOL)
+        np.testing.assert_allclose(info["ref_rotation"], R_ref, atol=TOL)
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, size=4))

@@ -1,0 +1,237 @@
+"""Scooping with the 4-DoF arm (paper Sec. V-B): ``csmbrl/Scooping-v0``.
+
+Scene (built by :func:`build_scooping_spec` from ``robots/scooping_arm.urdf`` with MjSpec): the
+arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its pedestal with a
+spoon, a source bowl filled with particles and an empty target bowl on the table (z = 0), both
+at ``bowl_distance`` from the base, at yaw -``bowl_yaw`` (source) and +``bowl_yaw`` (target).
+
+Decisions (all parameters of :class:`ScoopingConfig`):
+
+- The paper's real task scoops pieces of straw; here 300 spheres of 0.015 m, 0.3 kg in all
+  (1 g each), in bowls of 0.18 m inner diameter with 0.06 m walls: the poured pile is
+  N pi d^3 / 6 / (0.58 pi D^2 / 4) = 0.04 m deep, and the spoon's bowl (0.07 x 0.05 m,
+  0.015 m walls) holds about a dozen.
+- Gravity compensation: every robot body has ``gravcomp = 1``, so MuJoCo cancels the arm's
+  weight as a passive joint force (qfrc_gravcomp, outside the servo torque limits), as the
+  paper's gravity-compensated velocity control does.
+- Velocity servos kv = 50 Nm s/rad, force limit 20 Nm per joint.
+- Reference: a scripted joint path through task-space knots (yaw, radial distance and height of
+  the spoon-bowl frame, spoon pitch phi below horizontal), solved by the closed-form planar
+  3-link IK (elbow up), joined by C^2 quintic smoothsteps in joint space (see references.py), so
+  positions and orientations are exactly reachable: hover over the source bowl, dip the tilted
+  spoon into the pile, drag and level it, lift, turn to the target bowl, tilt to pour, level.
+  The path lasts 13 s = 65 steps x 0.2 s (paper: 65 steps of 0.2 s).
+- Counts: ``particles_transferred`` = particles whose centre lies inside the target bowl's
+  cylinder; ``particles_spilled`` = particles below the rim height outside both bowls' cylinders
+  (on the table).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from csmbrl.envs.base import ArmSceneEnv, robot_urdf_path
+from csmbrl.envs.references import FrameKinematics, JointPathReference
+from csmbrl.envs.scene import (
+    BowlConfig,
+    ParticleConfig,
+    SimulationConfig,
+    add_bowl,
+    add_environment,
+    add_particles,
+    add_tool_sensors,
+    add_velocity_actuators,
+    lattice_height,
+    load_urdf_spec,
+    particle_lattice,
+)
+
+__all__ = ["ScoopingConfig", "ScoopingEnv", "build_scooping_spec", "scoop_knots"]
+
+JOINTS = ["base_yaw", "shoulder", "elbow", "wrist"]
+FRAME = "spoon_bowl"
+SPOON = "spoon"  # tool body; its origin is the wrist flange, where the F/T sensor sits
+
+# task-space knots: time (s), yaw sign (-1 source, +1 target), radial offset from the bowl
+# centre (m), height of the spoon-bowl frame above the table (m), spoon pitch phi (rad)
+_KNOTS = (
+    (0.0, -1, -0.03, 0.15, 0.0),  # hover over the source bowl, spoon level
+    (2.0, -1, -0.01, 0.035, 0.7),  # dip the tilted spoon into the pile
+    (4.0, -1, 0.02, 0.03, 0.3),  # drag forward through the pile
+    (5.5, -1, 0.0, 0.06, -0.15),  # level and tilt back: the load stays in the spoon
+    (7.0, -1, 0.0, 0.16, -0.15),  # lift clear of the rim
+    (9.5, 1, 0.0, 0.16, -0.15),  # turn to the target bowl
+    (11.5, 1, 0.0, 0.13, 1.4),  # tilt to pour
+    (13.0, 1, 0.0, 0.15, 0.0),  # level
+)
+
+
+@dataclass(frozen=True)
+class ScoopingConfig:
+    """Scooping task settings (paper Sec. V-B; scene sizes chosen, see the module docstring)."""
+
+    n_particles: int = 300  # N, particles in the source bowl
+    particle_diameter: float = 0.015  # m
+    total_mass: float = 0.3  # kg, all particles together
+    particle_friction: float = 0.5  # sliding friction coefficient
+    bowl_diameter: float = 0.18  # m, inner diameter of both bowls
+    bowl_wall_height: float = 0.06  # m
+    bowl_distance: float = 0.45  # m, bowl centres from the base axis
+    bowl_yaw: float = 0.5  # rad, source bowl at -yaw, target bowl at +yaw
+    dt: float = 0.2  # s, env step interval (Sec. V-B)
+    max_episode_steps: int = 65  # steps per trial (Sec. V-B)
+    max_acceleration: float = 5.0  # rad/s^2, action bound |u|
+    max_velocity: float = 2.0  # rad/s, actuator speed limit on v_cmd (shoulder's URDF limit)
+    kv: float = 50.0  # Nm s/rad, velocity servo gain
+    force_limit: float = 20.0  # Nm, servo torque limit per joint
+    settle_time: float = 1.0  # s of simulated time to settle the pile at reset
+    sim: SimulationConfig = field(default_factory=SimulationConfig)
+    urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
+
+    def __post_init__(self) -> None:
+        ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+                       self.particle_friction)
+        for name in ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw", "dt",
+                     "max_acceleration", "max_velocity", "kv", "force_limit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
+            raise ValueError(f"settle_time must be >= 0, got {self.settle_time!r}")
+        if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be an int >= 1, got "
+                             f"{self.max_episode_steps!r}")
+        gap = 2 * self.bowl_distance * math.sin(self.bowl_yaw) - self.bowl_diameter
+        if gap <= 0.02:
+            raise ValueError(f"the bowls overlap or touch (gap {gap:.3f} m): increase "
+                             "bowl_yaw or bowl_distance")
+        if not isinstance(self.sim, SimulationConfig):
+            raise TypeError("sim must be a SimulationConfig")
+
+    @property
+    def urdf(self) -> Path:
+        """Resolved URDF path."""
+        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path("scooping_arm")
+
+    @property
+    def particles(self) -> ParticleConfig:
+        return ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+                              self.particle_friction)
+
+    def bowl(self, side: int) -> BowlConfig:
+        """Source (side = -1) or target (side = +1) bowl, floor 0.01 m thick on the table."""
+        yaw = side * self.bowl_yaw
+        return BowlConfig(center_x=self.bowl_distance * math.cos(yaw),
+                          center_y=self.bowl_distance * math.sin(yaw),
+                          diameter=self.bowl_diameter, floor_z=0.01,
+                          wall_height=self.bowl_wall_height, wall_thickness=0.01,
+                          friction=self.particle_friction, pedestal=False)
+
+
+def _planar_ik(kin: FrameKinematics, yaw: float, r: float, z: float, phi: float) -> np.ndarray:
+    """(4,) joints putting the spoon-bowl frame at radial r, height z, pitch phi (elbow up).
+
+    In the arm's vertical plane, with angles measured downwards from horizontal: wrist point
+    w = (r, z) - L3 (cos phi, -sin phi); cos q_e = (|w - s|^2 - l1^2 - l2^2) / (2 l1 l2).
+    """
+    anchors = [kin.joint_anchor(i) for i in range(4)]
+    tip = kin(np.zeros(4))[0]
+    chain = [anchors[1], anchors[2], anchors[3], tip]
+    for a, b in zip(chain[:-1], chain[1:], strict=True):
+        if abs(a[1] - b[1]) > 1e-9 or abs(a[2] - b[2]) > 1e-9 or b[0] <= a[0]:
+            raise ValueError("scooping IK needs a chain stretched along +x at q = 0")
+    l1, l2, l3 = (b[0] - a[0] for a, b in zip(chain[:-1], chain[1:], strict=True))
+    sx, sz = anchors[1][0], anchors[1][2]
+    wx = r - l3 * math.cos(phi) - sx
+    wy = -(z + l3 * math.sin(phi) - sz)  # positive downwards
+    c = (wx * wx + wy * wy - l1 * l1 - l2 * l2) / (2 * l1 * l2)
+    if not -1 < c < 1:
+        raise ValueError(f"scooping knot (r={r:.3f}, z={z:.3f}, phi={phi:.2f}) is out of reach")
+    qe = math.acos(c)  # > 0: forearm turned down relative to the upper arm, elbow up
+    qs = math.atan2(wy, wx) - math.atan2(l2 * math.sin(qe), l1 + l2 * math.cos(qe))
+    return np.array([yaw, qs, qe, phi - qs - qe])
+
+
+def scoop_knots(config: ScoopingConfig, kin: FrameKinematics) -> tuple[np.ndarray, np.ndarray]:
+    """(times (K,), joint knots (K, 4)) of the scripted scoop-and-pour path."""
+    times, knots = [], []
+    for t, side, dr, z, phi in _KNOTS:
+        times.append(t)
+        knots.append(_planar_ik(kin, side * config.bowl_yaw, config.bowl_distance + dr, z, phi))
+    return np.array(times), np.array(knots)
+
+
+def build_scooping_spec(config: ScoopingConfig, seed: int = 0
+                        ) -> tuple[mujoco.MjSpec, BowlConfig, BowlConfig, JointPathReference]:
+    """MjSpec of the scooping scene, (source, target) bowls and the reference."""
+    kin = FrameKinematics(config.urdf, JOINTS, FRAME)
+    reference = JointPathReference(kin, *scoop_knots(config, kin))
+    source, target = config.bowl(-1), config.bowl(1)
+    spec = load_urdf_spec(config.urdf)
+    config.sim.apply(spec)
+    spec.option.o_solref = [config.sim.contact_timeconst, config.sim.contact_dampratio]
+    for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
+        body.gravcomp = 1.0  # gravity-compensated arm (only robot bodies exist so far)
+    add_environment(spec, camera_target=np.array([0.35, 0.0, 0.1]))
+    guard = lattice_height(config.n_particles, source, config.particle_diameter) \
+        + config.particle_diameter - source.wall_height
+    add_bowl(spec, "source_bowl", source, guard_height=max(guard, 0.0))
+    add_bowl(spec, "target_bowl", target, rgba=(0.6, 0.8, 0.6, 0.5))
+    lattice = particle_lattice(config.n_particles, source, config.particle_diameter,
+                               np.random.default_rng(seed))
+    add_particles(spec, lattice, config.particles)
+    add_velocity_actuators(spec, JOINTS, config.kv, config.force_limit)
+    add_tool_sensors(spec, SPOON, SPOON)
+    return spec, source, target, reference
+
+
+class ScoopingEnv(ArmSceneEnv):
+    """The 4-DoF scooping task; info adds ``particles_transferred`` and ``particles_spilled``."""
+
+    def __init__(self, config: ScoopingConfig | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        config = config or ScoopingConfig()
+        unknown = set(overrides) - {f.name for f in fields(ScoopingConfig)}
+        if unknown:
+            raise TypeError(f"unknown ScoopingEnv options {sorted(unknown)}")
+        config = replace(config, **overrides)
+        self.config = config
+        spec, self.source_bowl, self.target_bowl, reference = build_scooping_spec(config)
+        model = spec.compile()
+
+        def start(seed: int) -> np.ndarray:
+            return particle_lattice(config.n_particles, self.source_bowl,
+                                    config.particle_diameter, np.random.default_rng(seed))
+
+        self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=SPOON,
+                    reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
+                    max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
+                    settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
+                    particle_bodies=[f"particle{i}" for i in range(config.n_particles)],
+                    particle_start=start, settle_iterations=config.sim.settle_iterations,
+                    render_mode=render_mode)
+
+    def particle_counts(self) -> tuple[int, int]:
+        """(transferred, spilled) particle counts, see the module docstring."""
+        p = self.particle_positions()
+        margin = self.config.particle_diameter / 2
+        in_target = self.target_bowl.contains(p, margin)
+        in_source = self.source_bowl.contains(p, margin)
+
+        def footprint(b: BowlConfig) -> np.ndarray:
+            return np.hypot(p[:, 0] - b.center_x, p[:, 1] - b.center_y) <= b.radius + margin
+
+        outside = ~footprint(self.source_bowl) & ~footprint(self.target_bowl)
+        spilled = outside & (p[:, 2] < self.source_bowl.rim_z) & ~in_target & ~in_source
+        return int(in_target.sum()), int(spilled.sum())
+
+    def _info(self, force: float, peak: float, sensor: np.ndarray) -> dict[str, Any]:
+        info = super()._info(force, peak, sensor)
+        info["particles_transferred"], info["particles_spilled"] = self.particle_counts()
+        return info
