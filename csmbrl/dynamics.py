@@ -144,16 +144,28 @@ def _output_step_function(layout: StateLayout, n_features: int, targets: Targets
 
 
 def _output_step_jacobian(step: ca.Function) -> ca.Function:
-    """Gradients of (mu_next_i, var_next_i) with respect to (z, var, theta_i, noise_i): one
-    reverse sweep each, so f_d's Jacobian costs a few evaluations, not one per input."""
+    """Jacobian (2, L) of (mu_next_i, var_next_i) with respect to (z, var, theta_i, noise_i),
+    L = 2D + U + P_1 + 1: two reverse sweeps, so f_d's Jacobian costs a few evaluations, not
+    one per input. Dense, so that its column-major data is already interleaved row by row."""
     z, var, p, sel, noise = step.mx_in()
     mu_next, var_next = step(z, var, p, sel, noise)
-    outs = []
-    for y in (mu_next, var_next):
-        g = ca.jacobian(y, ca.vertcat(z, var, p, noise))
-        outs.append(g)
-    return ca.Function("f_d_output_jac", [z, var, p, sel, noise], outs,
-                       ["z", "var", "theta", "sel", "noise"], ["jac_mu", "jac_var"])
+    jac = ca.densify(ca.jacobian(ca.vertcat(mu_next, var_next), ca.vertcat(z, var, p, noise)))
+    return ca.Function("f_d_output_jac", [z, var, p, sel, noise], [jac],
+                       ["z", "var", "theta", "sel", "noise"], ["jac"])
+
+
+def _theta_jacobian_sparsity(D: int, P1: int) -> ca.Sparsity:
+    """Pattern of d s_next / d theta (2D, D P_1 + D): theta block i feeds only rows i (mean) and
+    D + i (variance); noise entry i only row D + i."""
+    rows, colind = [], [0]
+    for i in range(D):
+        for _ in range(P1):
+            rows += [i, D + i]
+            colind.append(colind[-1] + 2)
+    for i in range(D):
+        rows.append(D + i)
+        colind.append(colind[-1] + 1)
+    return ca.Sparsity(2 * D, D * P1 + D, colind, rows)
 
 
 @functools.lru_cache(maxsize=32)
@@ -184,24 +196,23 @@ def build_fd_function(
     names = (["s", "u", "theta"], ["s_next"])
     if kind == "SX":
         return ca.Function("f_d", [s, u, theta], [s_next], *names)
-    jac_mapped = _output_step_jacobian(step).map(D, "serial")
-    g_mu, g_var = jac_mapped(*args)  # (1, D L) each, L = D + U + D + P1 + 1 per output
+    G = _output_step_jacobian(step).map(D, "serial")(*args)  # (2, D L), L per output
     L = 2 * D + U + P1 + 1
-    rows = []
-    for g in (g_mu, g_var):
-        G = ca.reshape(g, L, D).T  # (D, L): row i = output i's gradient
-        theta_block = ca.diagcat(*[G[i, 2 * D + U : 2 * D + U + P1] for i in range(D)])
-        noise_block = ca.diag(G[:, L - 1])
-        rows.append((G[:, :D], G[:, D + U : 2 * D + U], G[:, D : D + U],
-                     ca.horzcat(theta_block, noise_block)))
+    blocks = [G[:, i * L : (i + 1) * L] for i in range(D)]
+    A_mu = ca.vertcat(*[g[0, : 2 * D + U] for g in blocks])  # (D, 2D + U): [mu, u, var]
+    A_var = ca.vertcat(*[g[1, : 2 * D + U] for g in blocks])
+    jac_s = ca.vertcat(ca.horzcat(A_mu[:, :D], A_mu[:, D + U :]),
+                       ca.horzcat(A_var[:, :D], A_var[:, D + U :]))
+    jac_u = ca.vertcat(A_mu[:, D : D + U], A_var[:, D : D + U])
+    # the theta blocks' column-major data is already in the order of the sparse Jacobian's
+    # nonzeros (column j of block i: rows i, D + i), so a sparsity cast assembles it for free
+    data = ca.vertcat(*[ca.vec(g[:, 2 * D + U : 2 * D + U + P1]) for g in blocks],
+                      *[g[1, L - 1] for g in blocks])
+    jac_theta = ca.sparsity_cast(data, _theta_jacobian_sparsity(D, P1))
     out = sym.sym("out_s_next", 2 * D)
-    jac = ca.Function(
-        "jac_f_d", [s, u, theta, out],
-        [ca.vertcat(ca.horzcat(rows[0][0], rows[0][1]), ca.horzcat(rows[1][0], rows[1][1])),
-         ca.vertcat(rows[0][2], rows[1][2]), ca.vertcat(rows[0][3], rows[1][3])],
-        ["s", "u", "theta", "out_s_next"],
-        ["jac_s_next_s", "jac_s_next_u", "jac_s_next_theta"],
-    )
+    jac = ca.Function("jac_f_d", [s, u, theta, out], [jac_s, jac_u, jac_theta],
+                      ["s", "u", "theta", "out_s_next"],
+                      ["jac_s_next_s", "jac_s_next_u", "jac_s_next_theta"])
     return ca.Function("f_d", [s, u, theta], [s_next], *names,
                        {"custom_jacobian": jac, "jac_penalty": 0, "enable_forward": False,
                         "enable_reverse": False})
