@@ -202,10 +202,54 @@ def vm_time_us(f: ca.Function, args: list, reps: int) -> float:
     return (time.perf_counter() - t0) / reps * 1e6
 
 
+def mixing_transitions(episodes: int, n_particles: int, seed: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, U, S_next) from csmbrl/Mixing-v0 under seeded uniform random accelerations within
+    the paper's limits (+-0.2 rad/s^2), as in the first trial of Algorithm 1."""
+    import gymnasium as gym
+
+    import csmbrl  # noqa: F401  (registers the environments)
+
+    rng = np.random.default_rng(seed)
+    env = gym.make("csmbrl/Mixing-v0", n_particles=n_particles)
+    S, U, S_next = [], [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done = False
+        while not done:
+            u = rng.uniform(-0.2, 0.2, 2)
+            nxt, _, term, trunc, _ = env.step(u)
+            S.append(LAYOUT.from_angles(obs[:2], obs[2:]))
+            U.append(u)
+            S_next.append(LAYOUT.from_angles(nxt[:2], nxt[2:]))
+            obs, done = nxt, term or trunc
+    env.close()
+    return np.array(S), np.array(U), np.array(S_next)
+
+
+def compare_targets_on_mixing(episodes: int, n_particles: int) -> dict:
+    """Held-out one-step error of delta vs absolute targets on mixing-task transitions (the
+    last quarter of the episodes is held out)."""
+    S, U, S_next = mixing_transitions(episodes, n_particles, seed=100)
+    n_train = len(S) * 3 // 4
+    out: dict = {"episodes": episodes, "n_particles": n_particles, "n_train": n_train}
+    for targets in ("delta", "absolute"):
+        dm = DynamicsModel(LAYOUT, n_features=65, seed=0, targets=targets)
+        dm.fit(S[:n_train], U[:n_train], S_next[:n_train])
+        pred = dm.predict(np.hstack([S[n_train:], np.zeros_like(S[n_train:])]), U[n_train:])
+        err = pred[:, :6] - S_next[n_train:]
+        out[targets] = {"rmse_pos": float(np.sqrt(np.mean(err[:, :4] ** 2))),
+                        "rmse_vel": float(np.sqrt(np.mean(err[:, 4:] ** 2)))}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smaller sweeps (under 2 minutes)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/model.json"))
+    parser.add_argument("--mixing-episodes", type=int, default=None,
+                        help="episodes of csmbrl/Mixing-v0 for delta vs absolute (default 8, "
+                             "0 with --quick)")
     args = parser.parse_args()
     if shutil.which("gcc") is None:
         raise SystemExit("gcc is needed to time the compiled moment-matched step")
@@ -283,6 +327,9 @@ def main() -> None:
             errs.append(float(np.sqrt(np.mean((pred[:, :6] - x) ** 2))))
         targets_cmp[targets] = {"rmse_step1": errs[0], "rmse_step3": errs[2]}
     result["targets"] = targets_cmp
+    episodes = args.mixing_episodes if args.mixing_episodes is not None else (0 if quick else 8)
+    if episodes > 0:
+        result["targets_mixing"] = compare_targets_on_mixing(episodes, n_particles=100)
 
     # table
     print(f"LGM-FF fit, 6 outputs, N=1200, D=8, M=65 (hyperparameters learned): {fit_s:.3f} s "
@@ -301,6 +348,13 @@ def main() -> None:
     print("\ntargets  | rmse 1 step | rmse 3 steps (mean and velocity entries)")
     for k, v in targets_cmp.items():
         print(f"{k:8s} | {v['rmse_step1']:11.5f} | {v['rmse_step3']:12.5f}")
+    if "targets_mixing" in result:
+        mix = result["targets_mixing"]
+        print(f"\nmixing task ({mix['episodes']} random-control episodes, {mix['n_particles']} "
+              f"particles, {mix['n_train']} training transitions), held-out one step:")
+        for k in ("delta", "absolute"):
+            print(f"{k:8s} | rmse sin/cos {mix[k]['rmse_pos']:.5f} | rmse vel "
+                  f"{mix[k]['rmse_vel']:.5f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"\nwrote {args.out}")
