@@ -1,4 +1,4 @@
-"""Deterministic reformulated dynamics f_d (paper Eq. 9) on the sin/cos/velocity state (Eq. 10).
+"""Deterministic reformulated dynamics f_d (paper Eq. 7) on the sin/cos/velocity state (Eq. 8).
 
 State of a k-joint arm: mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)], D = 3k, and
 s = [mu; diag(Sigma)] (2D,); control u = delta(theta_dot)/dt (U = k, deterministic). One LGM-FF
@@ -21,6 +21,9 @@ M = 65): held-out one-step RMSE 0.0012 (sin/cos) and 0.026 rad/s (velocity) for 
 
 The model's numbers enter f_d only through the input ``theta`` (P,), so one ``casadi.Function``
 serves every retrained model.
+
+Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex; SPEC and
+docs/design.md call f_d "Eq. 9": the same equation, counted differently.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ Targets = Literal["delta", "absolute"]
 
 
 class StateLayout:
-    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 10), D = 3k."""
+    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 8), D = 3k."""
 
     def __init__(self, n_joints: int) -> None:
         if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)):
@@ -89,14 +92,14 @@ class StateLayout:
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Settings of the reformulated dynamics f_d (Eq. 9)."""
+    """Settings of the reformulated dynamics f_d (Eq. 7)."""
 
     n_features: int = 65
     """M: Fastfood frequencies per state output (paper Sec. V: M = 65)."""
     targets: Targets = "delta"
     """Regression targets: "delta" (x_{t+1} - x_t, default) or "absolute" (x_{t+1}, paper)."""
     include_noise: bool = False
-    """Add the learned observation noise sigma_n^2 to the predicted variances (Eq. 3)."""
+    """Add the learned observation noise sigma_n^2 to the predicted variances (Eq. 1)."""
     prior_signal_var: float = 1.0
     """sigma_f^2 of the untrained model (output units): its predicted variance per step."""
 
@@ -175,7 +178,7 @@ def _theta_jacobian_sparsity(D: int, P1: int) -> ca.Sparsity:
 def build_fd_function(
     n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX"
 ) -> ca.Function:
-    """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 9), cached per settings.
+    """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 7), cached per settings.
 
     theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)]. The MX version carries a
     custom Jacobian (with respect to s, u and theta) assembled from one reverse sweep per
@@ -222,7 +225,7 @@ def build_fd_function(
 
 
 class DynamicsModel:
-    """LGM-FF dynamics of a k-joint arm and its reformulated f_d (Eq. 9).
+    """LGM-FF dynamics of a k-joint arm and its reformulated f_d (Eq. 7).
 
     Args:
         layout: the state layout (``StateLayout(k)``).

@@ -1,10 +1,10 @@
-"""LGM-FF: one Bayesian linear regression on Fastfood features per output (paper Eqs. 4-6).
+"""LGM-FF: one Bayesian linear regression on Fastfood features per output (paper Eqs. 2-4).
 
 For output i with features Phi (N, F), F = 2M, prior w ~ N(0, sigma_f^2 I), noise sigma_n^2:
 
     Abar = Phi' Phi + (sigma_n^2 / sigma_f^2) I              (F, F), Cholesky L L' = Abar
-    A    = Abar / sigma_n^2,   w_bar = A^-1 Phi' y / sigma_n^2 = Abar^-1 Phi' y     (Eq. 5-6)
-    f(z) ~ N(w_bar' phi(z), phi(z)' A^-1 phi(z))                                     (Eq. 4)
+    A    = Abar / sigma_n^2,   w_bar = A^-1 Phi' y / sigma_n^2 = Abar^-1 Phi' y     (Eqs. 3-4)
+    f(z) ~ N(w_bar' phi(z), phi(z)' A^-1 phi(z))                                     (Eq. 2)
 
 Everything is computed on standardised inputs z = (x - x_mean) / x_std and targets
 (y - y_mean) / y_std; the reported noise variance and predictions are in output units.
@@ -17,12 +17,14 @@ marginal likelihood, by Woodbury and the determinant lemma in O(N F^2 + F^3):
 
 with its analytic gradient in the log hyperparameters (see ``log_marginal_likelihood``),
 using L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor).
+
+Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -44,7 +46,7 @@ class LGMFFConfig:
     """Settings of an LGM-FF model (paper Sec. II-A, defaults of Sec. V)."""
 
     n_features: int = 65
-    """M: Fastfood frequencies per output (paper: M = 65); F = 2M features (Eq. 4)."""
+    """M: Fastfood frequencies per output (paper: M = 65); F = 2M features (Eq. 2)."""
     n_restarts: int = 0
     """Extra L-BFGS-B runs from random length-scales (log-uniform in [init/3, 3 init])."""
     max_iter: int = 60
@@ -61,7 +63,7 @@ class LGMFFConfig:
     lengthscale_bounds: tuple[float, float] = (1e-2, 1e3)
     """Bounds of l in standardised input units."""
     signal_var_bounds: tuple[float, float] = (1e-4, 1e2)
-    """Bounds of sigma_f^2 in standardised target units (prior weight variance, Eq. 6)."""
+    """Bounds of sigma_f^2 in standardised target units (prior weight variance, Eq. 4)."""
     noise_var_max: float = 10.0
     """Upper bound of sigma_n^2 in standardised target units."""
     standardize: bool = True
@@ -189,7 +191,6 @@ class _OutputFit:
     w_bar: np.ndarray
     lml: float
     n_iter: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class LGMFF:
@@ -220,6 +221,7 @@ class LGMFF:
                             f"{type(seed).__name__}")
         self._features: list[FastfoodFeatures] = []
         self._fits: list[_OutputFit] = []
+        self._moment_params: MomentParams | None = None
 
     # ----------------------------------------------------------------- features
     def features(self, input_dim: int, output_dim: int) -> list[FastfoodFeatures]:
@@ -265,14 +267,15 @@ class LGMFF:
         cfg = self.config
         N, D = X.shape
         E = Y.shape[1]
+        # computed into locals and stored at the end: a failed fit leaves the old model intact
         if cfg.standardize:
-            self.x_mean_, self.x_std_ = _standardize(X)
-            self.y_mean_, self.y_std_ = _standardize(Y)
+            x_mean, x_std = _standardize(X)
+            y_mean, y_std = _standardize(Y)
         else:
-            self.x_mean_, self.x_std_ = np.zeros(D), np.ones(D)
-            self.y_mean_, self.y_std_ = np.zeros(E), np.ones(E)
-        Z = (X - self.x_mean_) / self.x_std_
-        T = (Y - self.y_mean_) / self.y_std_
+            x_mean, x_std = np.zeros(D), np.ones(D)
+            y_mean, y_std = np.zeros(E), np.ones(E)
+        Z = (X - x_mean) / x_std
+        T = (Y - y_mean) / y_std
         feats = self.features(D, E)
         restart_rng = (np.random.default_rng([self._seed, 1]) if self._seed is not None
                        else self._rng)
@@ -296,7 +299,9 @@ class LGMFF:
                 if best is None or res.fun < best.fun:
                     best = res
             fits.append(self._final_fit(feats[i].omega, Z, T[:, i], best.x, int(best.nit)))
+        self.x_mean_, self.x_std_, self.y_mean_, self.y_std_ = x_mean, x_std, y_mean, y_std
         self._fits = fits
+        self._moment_params = None
         self.n_samples_ = N
         return self
 
@@ -372,7 +377,7 @@ class LGMFF:
 
     def predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Latent mean (N, E) = y_mean + y_std w_bar' phi and variance (N, E) =
-        y_std^2 sigma_n^2 phi' Abar^-1 phi (Eq. 4, no observation noise)."""
+        y_std^2 sigma_n^2 phi' Abar^-1 phi (Eq. 2, no observation noise)."""
         self._require_fitted()
         X = self._check_X(X)
         Z = (X - self.x_mean_) / self.x_std_
@@ -391,6 +396,8 @@ class LGMFF:
     def moment_params(self) -> MomentParams:
         """The trained model in raw input/output units as ``MomentParams`` (design.md)."""
         self._require_fitted()
+        if self._moment_params is not None:
+            return self._moment_params
         D = len(self.x_mean_)
         Ws, bs, ws, Gs = [], [], [], []
         for i, (feat, fit) in enumerate(zip(self._features, self._fits, strict=True)):
@@ -403,8 +410,9 @@ class LGMFF:
             bs.append(-W @ self.x_mean_)
             ws.append(self.y_std_[i] * fit.w_bar)
             Gs.append((G + G.T) / 2)
-        return MomentParams(W=np.stack(Ws), b=np.stack(bs), w=np.stack(ws), Gamma=np.stack(Gs),
-                            y_mean=np.array(self.y_mean_))
+        self._moment_params = MomentParams(W=np.stack(Ws), b=np.stack(bs), w=np.stack(ws),
+                                           Gamma=np.stack(Gs), y_mean=np.array(self.y_mean_))
+        return self._moment_params
 
     def prior_params(self, input_dim: int, output_dim: int,
                      signal_var: float = 1.0) -> MomentParams:
@@ -427,7 +435,7 @@ class LGMFF:
         return self.moment_params().pack()
 
     def moment_match(self, mu: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Latent (mean (E,), var (E,)) for x ~ N(mu, diag(var)), mu and var (D,) (Eqs. 7-8)."""
+        """Latent (mean (E,), var (E,)) for x ~ N(mu, diag(var)), mu and var (D,) (Eqs. 5-6)."""
         mean, out_var, _ = moment_match_numpy(self.moment_params(), mu, var)
         return mean, out_var
 

@@ -1,4 +1,4 @@
-"""Analytic moment matching of LGM-FF outputs under a Gaussian input (paper Eqs. 7-8).
+"""Analytic moment matching of LGM-FF outputs under a Gaussian input (paper Eqs. 5-6).
 
 For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z ~ N(mu, Sigma):
 
@@ -7,8 +7,8 @@ For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z 
     Q = E[phi phi'] = (1/M) [C+ * v v' + C- * u u'],  v = [c; sn],  u = [sn; -c]   (2M, 2M)
         with Cp = (E+ + E-)/2, Cm = (E+ - E-)/2, C+- = [[Cp, Cp], [Cp, Cp]] / [[Cm..]],
         E+-_ij = exp(+-S_ij - (s_i + s_j)/2)  (<= 1 by Cauchy-Schwarz, so never overflows)
-    mean = y_mean + w'q                                                          (Eq. 7)
-    var  = <Q, Gamma> - (w'q)^2,  Gamma = y_std^2 (w_bar w_bar' + A^-1)           (Eq. 8)
+    mean = y_mean + w'q                                                          (Eq. 5)
+    var  = <Q, Gamma> - (w'q)^2,  Gamma = y_std^2 (w_bar w_bar' + A^-1)           (Eq. 6)
     cov  = Cov(z, f) = Sigma E[grad f] = Sigma W' (e * (w_s*c - w_c*sn)) / sqrt(M)  (Stein)
 
 The product-to-sum identities give Q because var(w_i'z -+ w_j'z) = s_i + s_j -+ 2 S_ij. The
@@ -19,6 +19,8 @@ from the full Gamma, so the two are independent checks.
 
 Parameters of E outputs travel as one flat vector theta (``MomentParams.pack``), so a retrained
 model changes numbers, never the CasADi graph.
+
+Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex.
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ class MomentParams:
         W: (E, M, D) effective frequencies, including 1/lengthscale and 1/input-std.
         b: (E, M) phase offsets (= -W_i x_mean).
         w: (E, 2M) posterior mean weights in output units (y_std * w_bar).
-        Gamma: (E, 2M, 2M) = y_std^2 (w_bar w_bar' + A^-1), symmetric PSD (Eq. 8).
+        Gamma: (E, 2M, 2M) = y_std^2 (w_bar w_bar' + A^-1), symmetric PSD (Eq. 6).
         y_mean: (E,) output offsets.
     """
 
@@ -274,7 +276,7 @@ def build_moment_function(
     n_uncertain: int | None = None,
     kind: SymKind = "MX",
 ) -> ca.Function:
-    """Moment matching of E outputs as one ``casadi.Function`` (Eqs. 7-8 and Stein's lemma).
+    """Moment matching of E outputs as one ``casadi.Function`` (Eqs. 5-6 and Stein's lemma).
 
     Inputs: ``mu`` (D,), ``var`` (Dv,) (or ``Sigma`` (Dv, Dv) when ``full_cov``), ``theta`` (P,);
     outputs: ``mean`` (E,), ``var`` (E,), ``cov`` (Dv, E) = Cov(z_{:Dv}, f). Dv = n_uncertain
