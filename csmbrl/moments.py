@@ -215,13 +215,11 @@ def moment_expressions(
     e = ca.exp(-s / 2)
     c = ca.cos(m)
     sn = ca.sin(m)
-    # Exponents +-S_ij - (s_i + s_j)/2 as one product each, [+-WS, -s/2, 1] [Wv, 1, -s/2]';
-    # only the upper triangle of the symmetric E+- is kept (half the exponentials).
-    pairs = list(map(int, _pair_linear_index(M)))
-    ones = ca.DM.ones(M, 1)
-    right = ca.horzcat(Wv, ones, -s / 2).T
-    E_plus = ca.exp(ca.mtimes(ca.horzcat(WS, -s / 2, ones), right)[pairs])
-    E_minus = ca.exp(ca.mtimes(ca.horzcat(-WS, -s / 2, ones), right)[pairs])
+    # Only the upper triangle of the symmetric E+- is kept (half the exponentials).
+    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
+    h = (s[I] + s[J]) / 2
+    E_plus = ca.exp(S - h)
+    E_minus = ca.exp(-S - h)
     cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
     cc, ss, cs, sc = cI * cJ, sI * sJ, cI * sJ, sI * cJ
     # <Q, Gamma> = sum_p E+_p [cos(m_i - m_j) gp - sin(m_i - m_j) ka]
