@@ -68,6 +68,9 @@ class LGMFFConfig:
     """Upper bound of sigma_n^2 in standardised target units."""
     standardize: bool = True
     """Standardise inputs and targets (mean 0, std 1 per column) before fitting."""
+    warm_start: bool = True
+    """A refit with the same shapes starts L-BFGS-B from the previous hyperparameters (the
+    MBRL loop refits after every trial on a superset of the data); False: always from init."""
 
     def __post_init__(self) -> None:
         for name in ("n_features", "n_restarts", "max_iter"):
@@ -287,9 +290,12 @@ class LGMFF:
         ell0 = np.sqrt(D) if cfg.init_lengthscale is None else cfg.init_lengthscale
         x0 = np.concatenate([np.full(D, np.log(ell0)), [0.0],
                              [np.log(cfg.init_noise_var)]])
+        warm = (cfg.warm_start and len(self._fits) == E
+                and self._fits[0].log_hyp.shape == (D + 2,))
         fits = []
         for i in range(E):
-            starts = [x0] + [
+            first = self._fits[i].log_hyp if warm else x0
+            starts = [first] + [
                 np.concatenate([x0[:D] + restart_rng.uniform(-np.log(3), np.log(3), D), x0[D:]])
                 for _ in range(cfg.n_restarts)
             ]

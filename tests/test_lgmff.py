@@ -146,6 +146,21 @@ def test_same_seed_same_model_and_fixed_frequencies_across_refits() -> None:
     np.testing.assert_array_equal(a.packed_parameters(), a.moment_params().pack())
 
 
+def test_warm_started_refit_starts_from_the_previous_optimum() -> None:
+    rng = np.random.default_rng(8)
+    X = arm_inputs(rng, 500)
+    Y = arm_delta(X) + 0.01 * rng.standard_normal((500, 6))
+    model = LGMFF(n_features=20, seed=1).fit(X, Y)
+    first_lml, first_iter = model.log_marginal_likelihood_, model.n_iter_
+    model.fit(X, Y)
+    # same data: the search resumes at its own stopping point, and L-BFGS-B's line search
+    # only accepts decreases of -log p, so the evidence cannot drop (and little work is left)
+    assert model.n_iter_.sum() < first_iter.sum()
+    assert np.all(model.log_marginal_likelihood_ >= first_lml - 1e-9 * np.abs(first_lml))
+    cold = LGMFF(n_features=20, seed=1, warm_start=False).fit(X, Y).fit(X, Y)
+    np.testing.assert_array_equal(cold.n_iter_, first_iter)  # cold refits repeat the search
+
+
 # an irrelevant input drives its length-scale to the upper bound, which sklearn warns about
 @pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
 def test_paper_size_held_out_error_within_1_5x_of_exact_gp() -> None:
