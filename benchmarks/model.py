@@ -355,6 +355,9 @@ def main() -> None:
         for k in ("delta", "absolute"):
             print(f"{k:8s} | rmse sin/cos {mix[k]['rmse_pos']:.5f} | rmse vel "
                   f"{mix[k]['rmse_vel']:.5f}")
+    result["load_average_at_end"] = os.getloadavg()[0]
+    print(f"\nload average (1 min) at start {result['load_average_at_start']:.2f}, at end "
+          f"{result['load_average_at_end']:.2f} on {os.cpu_count()} CPUs: timings scale with it")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"\nwrote {args.out}")
