@@ -69,6 +69,11 @@ class PMPCConfig:
     tol: float = 1e-6
     #: start from the shifted previous plan (and multipliers where the solver uses them)
     warm_start: bool = True
+    #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
+    prune_last_step: bool = True
+    #: C compiler flags of the "compiled" variant (measured: -O3 -march=native gains < 5 % on
+    #: f_d; -ffast-math is avoided, it drops the NaN checks the fallbacks rely on)
+    compile_flags: tuple[str, ...] = ("-O2",)
     #: dt, control interval (s) used by the braking fallback u = -v / dt
     brake_dt: float = 0.1
 
@@ -87,6 +92,10 @@ class PMPCConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a finite number > 0 (s), got {v!r}")
+        if (not isinstance(self.compile_flags, tuple) or
+                not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
+            raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
+                             f"{self.compile_flags!r}")
         if not isinstance(self.tol, (int, float)) or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
 
@@ -112,6 +121,29 @@ class PMPCResult:
     u_max: np.ndarray
     sigma_p_norm: np.ndarray
     solver: str
+
+
+def _as_sx(f: ca.Function) -> ca.Function:
+    """``f`` evaluated on SX symbols: one flat scalar graph (casadi's ``expand`` of a graph with
+    ``map`` nodes gives a function whose derivatives fail to build in casadi 3.8.2)."""
+    args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return ca.Function(f.name(), args, f.call(args), f.name_in(), f.name_out())
+
+
+def _mean_only(f_d: ca.Function, D: int) -> ca.Function | None:
+    """mu_next (D,) = the first D outputs of f_d as a pruned SX graph; None if f_d cannot be
+    evaluated symbolically (e.g. an external library)."""
+    args = [ca.SX.sym(f_d.name_in(i), f_d.sparsity_in(i)) for i in range(3)]
+    try:
+        out = f_d.call(args)[0]
+    except RuntimeError:
+        return None
+    return ca.Function("f_d_mean", args, [out[:D]], ["s", "u", "theta"], ["mu_next"])
+
+
+def _reads_variance(loss: ca.Function, D: int) -> bool:
+    """True when the loss depends structurally on the variance entries s[D:]."""
+    return any(c >= D for c in loss.sparsity_jac(0, 0).get_col())
 
 
 def _check_function(f: Any, what: str, n_in: int, n_out: int | None) -> ca.Function:
@@ -187,26 +219,32 @@ class PMPC:
     def _build(self) -> None:
         H, U, D, P, R = self.H, self.U, self.D, self.P, self.R
         cfg = self.config
-        f = self.f_d.expand() if cfg.variant == "SX" else self.f_d
+        f = _as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
+        # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step
+        # needs the predicted mean only, a far smaller graph (no M^2 pair terms)
+        # (not in the compiled variant: that flat SX graph becomes straight-line C that gcc needs
+        # minutes for, and runs slower than the virtual machine)
+        prune = cfg.prune_last_step and cfg.variant != "compiled"
+        f_last = _mean_only(self.f_d, D) if prune else None
+        if f_last is not None and _reads_variance(self.loss, D):
+            f_last = None
+        self.pruned_last_step = f_last is not None
         x = ca.MX.sym("u", H * U)
         theta = ca.MX.sym("theta", P)
         s0 = ca.MX.sym("s0", 2 * D)
         refs = ca.MX.sym("refs", H * R)
         n_inv = ca.MX.sym("n_inv", 1)
+        cost, g = self._graph(f, f_last, x, theta, s0, refs, n_inv)
+        # the same plan rolled out with the full f_d, for the results and logs
         s = s0
-        cost = 0
-        g = []
         states = [s0]
         lims = []
+        log_cost = 0
         for k in range(H):
-            uk = x[k * U:(k + 1) * U]
-            lim = self.limits(s=s, n_inv=n_inv)
-            lims.append(lim)
-            if k > 0:  # step 1 limits are simple bounds, see the module docstring
-                g += [uk - lim["u_min"], lim["u_max"] - uk]
-            s = f(s, uk, theta)
+            lims.append(self.limits(s=s, n_inv=n_inv))
+            s = self.f_d(s, x[k * U:(k + 1) * U], theta)
             states.append(s)
-            cost = cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
+            log_cost = log_cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
         p = ca.vertcat(theta, s0, refs, n_inv)
         self._n_g = 2 * U * (H - 1)
         nlp = {"x": x, "p": p, "f": cost, "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
@@ -225,17 +263,37 @@ class PMPC:
         name = f"pmpc_{cfg.solver.replace('-', '_')}"
         solver = ca.nlpsol(name, spec.plugin, nlp, opts)
         if cfg.variant == "compiled":
-            solver = compile_nlpsol(solver, spec.plugin, opts)
+            solver = compile_nlpsol(solver, spec.plugin, opts,
+                                    flags=(*cfg.compile_flags, "-fPIC", "-shared"))
         self.solver = solver
         self._trajectory = ca.Function(
             "trajectory", [x, p],
-            [ca.horzcat(*states).T, cost,
+            [ca.horzcat(*states).T, log_cost,
              ca.horzcat(*[lm["Ks"] for lm in lims]).T,
              ca.horzcat(*[lm["Kt"] for lm in lims]).T,
              ca.horzcat(*[lm["u_min"] for lm in lims]).T,
              ca.horzcat(*[lm["u_max"] for lm in lims]).T,
              ca.horzcat(*[lm["sigma_p_norm"] for lm in lims]).T],
             ["u", "p"], ["states", "cost", "Ks", "Kt", "u_min", "u_max", "sigma_p_norm"])
+
+    def _graph(self, f: ca.Function, f_last: ca.Function | None, x: ca.MX, theta: ca.MX,
+               s0: ca.MX, refs: ca.MX, n_inv: ca.MX) -> tuple[ca.MX, list[ca.MX]]:
+        """Cost sum_{k=2}^{H+1} l(s_hat_k) and constraints g of steps 2..H (single shooting)."""
+        H, U, D, R = self.H, self.U, self.D, self.R
+        s = s0
+        cost = 0
+        g: list[ca.MX] = []
+        for k in range(H):
+            uk = x[k * U:(k + 1) * U]
+            if k > 0:  # step 1 limits are simple bounds, see the module docstring
+                lim = self.limits(s=s, n_inv=n_inv)
+                g += [uk - lim["u_min"], lim["u_max"] - uk]
+            if k == H - 1 and f_last is not None:
+                s = ca.vertcat(f_last(s, uk, theta), ca.MX.zeros(D))
+            else:
+                s = f(s, uk, theta)
+            cost = cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
+        return cost, g
 
     # ------------------------------------------------------------------ helpers
     def reset(self) -> None:
@@ -271,11 +329,14 @@ class PMPC:
 
     # ------------------------------------------------------------------ solving
     def solve(
-        self, s0: np.ndarray, refs: np.ndarray, theta: np.ndarray, n_inv: float = 0.0
+        self, s0: np.ndarray, refs: np.ndarray, theta: np.ndarray, n_inv: float = 0.0,
+        u_init: np.ndarray | None = None,
     ) -> PMPCResult:
         """Plan u_1..u_H from state ``s0`` (2D,) for references ``refs`` (H, R) (row k-2 is the
         reference of s_hat_k) with model weights ``theta`` (P,) and ``n_inv`` = 1/N (mode
-        "global"). Wrong shapes raise ValueError; non-finite values give the braking fallback."""
+        "global"). ``u_init`` (H, U) replaces the warm start as the initial guess (its first row
+        is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
+        ValueError; non-finite values give the braking fallback."""
         H, U, D = self.H, self.U, self.D
         s0 = self._vector(s0, (2 * D,), "s0")
         refs = self._vector(refs, (H, self.R), "refs")
@@ -290,7 +351,15 @@ class PMPC:
         if not finite:
             return self._brake(s0, theta, refs, n_inv)
         lim0 = self.limits_at(s0, n_inv)
-        x0, lam_x0, lam_g0 = self._initial_guess(lim0)
+        if u_init is not None:
+            u_init = self._vector(u_init, (H, U), "u_init")
+            if not np.all(np.isfinite(u_init)):
+                raise ValueError("u_init contains NaN or inf")
+            x0 = u_init.copy()
+            x0[0] = lim0.clip(x0[0])
+            x0, lam_x0, lam_g0 = x0.ravel(), None, None
+        else:
+            x0, lam_x0, lam_g0 = self._initial_guess(lim0)
         lbx = np.full(H * U, -np.inf)
         ubx = np.full(H * U, np.inf)
         lbx[:U], ubx[:U] = lim0.u_min, lim0.u_max

@@ -303,3 +303,26 @@ def test_compiled_variant_matches_mx_and_is_cached(model, loss, tmp_path, monkey
     # same arithmetic up to compiler reordering: identical iterates to ~1e-12
     np.testing.assert_allclose(b.u, a.u, atol=1e-9)
     np.testing.assert_allclose(c.u, b.u, atol=0)
+
+
+def test_build_variants_solve_the_same_problem(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    base = dict(solver="sqp-qrqp", warm_start=False, tol=1e-9, max_iter=300)
+    full = PMPC(model.fd_function(), loss, cfg, PMPCConfig(prune_last_step=False, **base))
+    pruned = PMPC(model.fd_function(), loss, cfg, PMPCConfig(**base))
+    sx = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="SX", **base))
+    assert pruned.pruned_last_step and not full.pruned_last_step
+    a, b, c = (p.solve(_s0(), REFS, theta) for p in (full, pruned, sx))
+    assert a.success and b.success and c.success
+    # identical maths, different operation order: iterates agree to round-off growth ~1e-9
+    np.testing.assert_allclose(b.u, a.u, atol=1e-8)
+    np.testing.assert_allclose(c.u, a.u, atol=1e-8)
+    assert b.cost == pytest.approx(a.cost, abs=1e-14)  # both evaluated by the full rollout
+
+
+def test_a_loss_that_reads_variances_keeps_the_full_last_step(model) -> None:
+    s, ref = ca.SX.sym("s", 2 * D), ca.SX.sym("ref", 2)
+    risky = ca.Function("l", [s, ref], [ca.sumsqr(s[:2] - ref) + ca.sum1(s[D:D + 2])])
+    pm = PMPC(model.fd_function(), risky, LimitsConfig())
+    assert not pm.pruned_last_step
