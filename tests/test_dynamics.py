@@ -189,6 +189,28 @@ def test_jacobian_with_respect_to_theta_matches_central_differences() -> None:
         np.testing.assert_allclose(J @ d, fd, rtol=1e-6, atol=1e-8)
 
 
+def test_second_derivatives_through_the_custom_jacobian_match_central_differences() -> None:
+    # exact-Hessian solvers differentiate f_d's custom Jacobian once more
+    model = trained("delta")
+    theta = model.parameters()
+    f = model.fd_function()
+    s = np.concatenate([LAYOUT.from_angles(np.array([0.2, -0.9]), np.array([0.3, 0.1])),
+                        np.full(6, 0.01)])
+    u = ca.MX.sym("u", 2)
+    y = ca.sumsqr(f(f(s, u, theta), u, theta))  # two steps, as in a horizon
+    hess = ca.Function("hess_fd", [u], [ca.hessian(y, u)[0]])
+    grad = ca.Function("grad_fd", [u], [ca.gradient(y, u)])
+    u0 = np.array([0.05, -0.1])
+    H = np.array(hess(u0))
+    h = 1e-5
+    H_fd = np.column_stack([
+        (np.array(grad(u0 + h * e)).ravel() - np.array(grad(u0 - h * e)).ravel()) / (2 * h)
+        for e in np.eye(2)
+    ])
+    # truncation h^2 |f''''| / 6 and round-off eps |g| / h: both < 1e-9 here
+    np.testing.assert_allclose(H, H_fd, rtol=1e-6, atol=1e-9)
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     th=st.lists(st.floats(-np.pi, np.pi), min_size=2, max_size=2),
