@@ -4,7 +4,8 @@ Full protocol: 12 trials x 100 steps x 0.1 s, 900 particles, 20 seeds, the setti
 alpha_s, alpha_t in {0, e^6, e^9} (alpha_s = alpha_t = 0 is baseline-1) and baseline-2
 (ln alpha_s = ln alpha_t = 6 with ||Sigma_p|| replaced by 1/N). ``--quick`` is a laptop size:
 baseline-1, contact-safe ln alpha = 6 and baseline-2, 2 seeds, 8 trials x 50 steps, 100
-particles, M = 40.
+particles, M = 30. ``--u-max`` sets the base limits |u| <= u_max in rad/s^2 (default 0.2, the
+paper's number read as an acceleration as docs/design.md fixes it).
 
 Prints the table (tracking error at trial 8, mean top-5% stick force per setting) and writes
 ``--out`` (default ``benchmarks/results/paper_mixing.json``): setting name -> at least
@@ -40,7 +41,7 @@ FULL: dict[str, Any] = {
 }
 QUICK: dict[str, Any] = {
     "settings": ["baseline-1", "contact-safe:6:6", "baseline-2:6:6"],
-    "seeds": 2, "trials": 8, "steps": 50, "particles": 100, "features": 40,
+    "seeds": 2, "trials": 8, "steps": 50, "particles": 100, "features": 30,
 }
 DT_S = 0.1  # mixing step interval (paper Sec. V-A)
 
@@ -53,6 +54,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, help="override the number of seeds")
     parser.add_argument("--workers", type=int, help="local processes (default: all cores)")
     parser.add_argument("--address", help="Ray (ray://) or Dask (tcp://) cluster address")
+    parser.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s^2)")
     args = parser.parse_args()
     proto = dict(QUICK if args.quick else FULL)
     if args.seeds is not None:
@@ -60,15 +62,19 @@ def main() -> None:
             parser.error("--seeds must be >= 1")
         proto["seeds"] = args.seeds
     out = Path(args.out)
+    if not args.u_max > 0:
+        parser.error("--u-max must be > 0")
+    proto["u_max"] = args.u_max
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
-        out.parent / f"paper_mixing_runs_{'quick' if args.quick else 'full'}"
+        out.parent / f"paper_mixing_runs_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"])
     specs = sweep_specs("mixing", proto["settings"], list(range(proto["seeds"])), base, runs_dir,
-                        n_particles=proto["particles"], resume=True)
+                        n_particles=proto["particles"], resume=True, u_max=args.u_max)
     print(f"paper_mixing{' --quick' if args.quick else ''}: {len(proto['settings'])} settings x "
           f"{proto['seeds']} seeds, {proto['trials']} trials x {proto['steps']} steps x {DT_S} s, "
-          f"{proto['particles']} particles, M = {proto['features']} -> {runs_dir}")
+          f"{proto['particles']} particles, M = {proto['features']}, |u| <= {args.u_max} rad/s^2 "
+          f"-> {runs_dir}")
     t0 = time.perf_counter()
     results = run_sweep(specs, address=args.address, workers=args.workers)
     wall = time.perf_counter() - t0

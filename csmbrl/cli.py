@@ -98,7 +98,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = replace(_config(args, args.setting), ln_alpha_s=args.ln_alpha_s,
                   ln_alpha_t=args.ln_alpha_t)
-    task = make_task(args.task, n_particles=args.n_particles)
+    task = make_task(args.task, n_particles=args.n_particles, u_max=args.u_max)
     print(f"csmbrl run {args.task} {cfg.setting_name}: {cfg.n_trials} trials x {cfg.n_steps} "
           f"steps x {task.dt} s, seed {cfg.seed} -> {args.out}")
     result = run_mbrl(task, cfg, out_dir=args.out, resume=args.resume, progress=True)
@@ -112,7 +112,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     seeds = args.seeds if args.seeds else list(range(args.n_seeds))
     specs = sweep_specs(args.task, args.settings, seeds, _config(args), args.out,
-                        n_particles=args.n_particles, resume=args.resume)
+                        n_particles=args.n_particles, resume=args.resume, u_max=args.u_max)
     print(f"csmbrl sweep {args.task}: {len(args.settings)} settings x {len(seeds)} seeds "
           f"= {len(specs)} runs -> {args.out}")
     run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--horizon", type=_positive_int, default=3, help="H (default 3)")
         q.add_argument("--features", type=_positive_int, default=65, help="M (default 65)")
         q.add_argument("--n-particles", type=_positive_int, help="particles in the bowl")
+        q.add_argument("--u-max", type=float, default=0.2,
+                       help="base limits |u| <= U_MAX rad/s^2 (default: the paper's 0.2)")
         q.add_argument("--out", required=True, help="results folder")
         q.add_argument("--resume", action="store_true", help="continue an interrupted run")
 

@@ -45,6 +45,8 @@ class RunSpec:
     #: particles in the bowl (None: the environment's default)
     n_particles: int | None = None
     resume: bool = False
+    #: base control limit |u| <= u_max (rad/s^2), Eqs. 12-13
+    u_max: float = 0.2
 
 
 def parse_setting(text: str) -> tuple[str, float | None, float | None]:
@@ -99,6 +101,7 @@ def sweep_specs(
     out_dir: str | os.PathLike[str],
     n_particles: int | None = None,
     resume: bool = False,
+    u_max: float = 0.2,
 ) -> list[RunSpec]:
     """The settings x seeds grid as RunSpecs in ``out_dir/<setting>/seed_XXX``."""
     if not settings:
@@ -113,7 +116,7 @@ def sweep_specs(
         for seed in seeds:
             cfg = replace(base, setting=name, ln_alpha_s=ls, ln_alpha_t=lt, seed=int(seed))
             run_dir = Path(out_dir) / setting_slug(cfg) / f"seed_{int(seed):03d}"
-            specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume))
+            specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume, u_max))
     return specs
 
 
@@ -122,7 +125,7 @@ def run_job(spec: RunSpec) -> dict[str, Any]:
     from csmbrl.mbrl import run_mbrl
     from csmbrl.tasks import make_task
 
-    task = make_task(spec.task, n_particles=spec.n_particles)
+    task = make_task(spec.task, n_particles=spec.n_particles, u_max=spec.u_max)
     result = run_mbrl(task, spec.config, out_dir=spec.out_dir, resume=spec.resume)
     return {"out_dir": spec.out_dir, "setting_name": spec.config.setting_name,
             "seed": spec.config.seed, "trials": result.trials, "wall_time_s": result.wall_time_s}

@@ -19,6 +19,7 @@ indices of its angle and velocity entries (see ``examples/pendulum_mbrl.py``).
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -227,8 +228,12 @@ class _ArmEnvFactory:
         return gym.make(self.env_id, max_episode_steps=n_steps, config=config)
 
 
+#: the paper's base limits |u| <= 0.2 (Sec. V), in rad/s^2 (docs/design.md)
+PAPER_U_MAX = 0.2
+
+
 def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
-              n_particles: int | None, metadata: Mapping[str, Any]) -> Task:
+              n_particles: int | None, metadata: Mapping[str, Any], u_max: float) -> Task:
     from csmbrl.kinematics import load_robot
     from csmbrl.losses import pose_loss
 
@@ -243,35 +248,37 @@ def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
     loss = pose_loss(rob.fk_from_sincos(frame), k)
     return Task(name=name, make_env=factory, n_joints=k, loss=loss,
                 reference=_arm_reference, observe=index_observer(range(k), range(k, 2 * k)),
-                metrics=_arm_metrics, dt=dt, u_min=-0.2, u_max=0.2,
+                metrics=_arm_metrics, dt=dt, u_min=-u_max, u_max=u_max,
                 metadata={"n_particles": n_particles, **metadata})
 
 
-def mixing_task(n_particles: int | None = None) -> Task:
+def mixing_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
     """The simulated bowl-mixing task (paper Sec. V-A) on ``csmbrl/Mixing-v0``: 2-DoF arm, stick
-    tip tracking a 0.1 m circle, loss Eq. 15 on the ``stick_tip`` frame, limits +-0.2 rad/s^2."""
+    tip tracking a 0.1 m circle, loss Eq. 15 on the ``stick_tip`` frame, limits +-u_max rad/s^2."""
     from csmbrl.envs.mixing import MixingConfig
 
     cfg = MixingConfig() if n_particles is None else MixingConfig(n_particles=n_particles)
     meta = {"bowl_center": [cfg.bowl_center_x, 0.0], "bowl_radius": cfg.bowl_diameter / 2}
     return _arm_task("mixing", "csmbrl/Mixing-v0", "csmbrl.envs.mixing:MixingConfig",
-                     "mixing_arm", "stick_tip", n_particles, meta)
+                     "mixing_arm", "stick_tip", n_particles, meta, u_max)
 
 
-def scooping_task(n_particles: int | None = None) -> Task:
+def scooping_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
     """The scooping task (paper Sec. V-C) on ``csmbrl/Scooping-v0``: 4-DoF arm, spoon pose
-    tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-0.2 rad/s^2."""
+    tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-u_max rad/s^2."""
     return _arm_task("scooping", "csmbrl/Scooping-v0", "csmbrl.envs.scooping:ScoopingConfig",
-                     "scooping_arm", "spoon_bowl", n_particles, {})
+                     "scooping_arm", "spoon_bowl", n_particles, {}, u_max)
 
 
 TASKS: dict[str, Callable[..., Task]] = {"mixing": mixing_task, "scooping": scooping_task}
 
 
-def make_task(name: str, n_particles: int | None = None) -> Task:
-    """Task by name: ``"mixing"`` or ``"scooping"``."""
+def make_task(name: str, n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
+    """Task by name: ``"mixing"`` or ``"scooping"``; base limits +-``u_max`` (rad/s^2)."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}")
     if n_particles is not None and (not isinstance(n_particles, int) or n_particles < 1):
         raise ValueError(f"n_particles must be a positive int, got {n_particles!r}")
-    return TASKS[name](n_particles=n_particles)
+    if not (isinstance(u_max, (int, float)) and math.isfinite(u_max) and u_max > 0):
+        raise ValueError(f"u_max must be a positive number of rad/s^2, got {u_max!r}")
+    return TASKS[name](n_particles=n_particles, u_max=float(u_max))
