@@ -15,8 +15,10 @@ import pytest
 
 import csmbrl  # noqa: F401  (registers the envs)
 from csmbrl.envs.base import SimulationUnstableError
+from csmbrl.envs.export import export_scene
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.registration import ENV_IDS, register_envs
+from csmbrl.envs.rendering import save_frames
 from csmbrl.envs.scene import RANDOM_LOOSE_PACKING
 from csmbrl.envs.scooping import ScoopingEnv
 
@@ -303,3 +305,22 @@ def test_scooping_scripted_path_transfers_particles() -> None:
     assert max(forces) > 0.0  # the spoon touched the pile
     p, _ = env.reference(13.0)
     assert env.target_bowl.contains(p[None], margin=0.1)[0]  # the path ends over the target
+
+
+def test_export_scene_round_trips(tmp_path: Path) -> None:
+    path = export_scene("mixing", tmp_path / "mixing.xml", n_particles=5)
+    exported = mujoco.MjModel.from_xml_path(str(path))
+    env = MixingEnv(n_particles=5)
+    assert (exported.nbody, exported.ngeom, exported.nu, exported.nsensor) == (
+        env.model.nbody, env.model.ngeom, env.model.nu, env.model.nsensor)
+    with pytest.raises(ValueError, match="unknown task"):
+        export_scene("stirring", tmp_path / "x.xml")
+
+
+def test_save_frames_rejects_bad_input(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="no frames"):
+        save_frames([], tmp_path / "a.gif")
+    with pytest.raises(ValueError, match="uint8"):
+        save_frames([np.zeros((4, 4, 3))], tmp_path / "a.png")
+    with pytest.raises(ValueError, match="file type"):
+        save_frames([np.zeros((4, 4, 3), np.uint8)], tmp_path / "a.mp4")

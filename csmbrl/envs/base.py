@@ -41,8 +41,8 @@ __all__ = ["ArmSceneEnv", "SimulationUnstableError", "Reference", "robot_urdf_pa
 
 logger = logging.getLogger(__name__)
 
-# settled particle states: (scene key, seed) -> (qpos, qvel)
-_SETTLED: dict[tuple[Any, int], tuple[np.ndarray, np.ndarray]] = {}
+# settled particle states: (scene key, seed) -> (qpos, qvel, qacc_warmstart)
+_SETTLED: dict[tuple[Any, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 class SimulationUnstableError(RuntimeError):
@@ -117,7 +117,9 @@ class ArmSceneEnv(gym.Env):
         self._frame_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame_name)
         if self._frame_body < 0:
             raise ValueError(f"scene has no frame {frame_name!r}")
-        self._tool_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool_body)
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool_body) < 0:
+            raise ValueError(f"scene has no tool body {tool_body!r}")
+        self.tool_body = tool_body
         self._act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
                                                 f"{j}_velocity") for j in joints])
         if self._act.min() < 0:
@@ -177,10 +179,13 @@ class ArmSceneEnv(gym.Env):
             self._pile_seed = int(seed)
         elif self._pile_seed is None:
             self._pile_seed = int(self.np_random.integers(2**31 - 1))
-        qpos, qvel = self._settled_state(self._pile_seed)
+        qpos, qvel, warmstart = self._settled_state(self._pile_seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = qpos
         self.data.qvel[:] = qvel
+        # the solver's warm start of the settled pile: the first step then converges like
+        # any other (a cold start needs more iterations for a deep pile)
+        self.data.qacc_warmstart[:] = warmstart
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         self._t0 = self.data.time
@@ -295,7 +300,7 @@ class ArmSceneEnv(gym.Env):
         self.data.qpos[self._qadr] = q
         self.data.qvel[self._vadr] = 0.0
 
-    def _settled_state(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    def _settled_state(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         key = (self._scene_key, seed)
         if key not in _SETTLED:
             mujoco.mj_resetData(self.model, self.data)
@@ -319,8 +324,8 @@ class ArmSceneEnv(gym.Env):
                 self._set_guards(False)
                 self.model.opt.iterations = iterations
             self._check_stable()
-            self.data.time = 0.0
-            _SETTLED[key] = (self.data.qpos.copy(), self.data.qvel.copy())
+            _SETTLED[key] = (self.data.qpos.copy(), self.data.qvel.copy(),
+                             self.data.qacc_warmstart.copy())
             logger.info("settled %d particles (seed %d) in %.2f s simulated",
                         len(self._particle_bodies), seed, self._settle_time)
         return _SETTLED[key]

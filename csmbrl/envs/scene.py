@@ -217,6 +217,8 @@ def load_urdf_spec(urdf_path: str | Path) -> mujoco.MjSpec:
     except ValueError as exc:
         raise ValueError(f"MuJoCo cannot parse URDF {path}: {exc}") from exc
     spec.modelname = path.stem
+    # the URDF's visuals are gone now; keep the scene's own visual-only geoms and materials
+    spec.compiler.discardvisual = False
     return spec
 
 

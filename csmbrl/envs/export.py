@@ -1,0 +1,54 @@
+"""Write a task scene as a standalone MJCF file, e.g. to open it in MuJoCo's viewer.
+
+The scenes are built in code from the robots' URDFs (see scene.py); an exported file is a
+snapshot of that build, regenerated on demand rather than kept in the repository, so it can
+never drift from the URDF. Usage::
+
+    python -m csmbrl.envs.export mixing models/mixing_scene.xml --n-particles 900
+    python -m mujoco.viewer --mjcf=models/mixing_scene.xml
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from csmbrl.envs.mixing import MixingConfig, build_mixing_spec
+from csmbrl.envs.scooping import ScoopingConfig, build_scooping_spec
+
+__all__ = ["export_scene", "main"]
+
+logger = logging.getLogger(__name__)
+
+
+def export_scene(task: str, path: str | Path, n_particles: int | None = None,
+                 seed: int = 0) -> Path:
+    """Write the MJCF of task ``"mixing"`` or ``"scooping"`` (unsettled particles of seed)."""
+    kwargs = {} if n_particles is None else {"n_particles": n_particles}
+    if task == "mixing":
+        spec = build_mixing_spec(MixingConfig(**kwargs), seed)[0]
+    elif task == "scooping":
+        spec = build_scooping_spec(ScoopingConfig(**kwargs), seed)[0]
+    else:
+        raise ValueError(f"unknown task {task!r}: use 'mixing' or 'scooping'")
+    spec.compile()  # to_xml needs a compiled spec; also validates the scene
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(spec.to_xml())
+    logger.info("wrote %s", path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="export a csmbrl scene as MJCF")
+    parser.add_argument("task", choices=["mixing", "scooping"])
+    parser.add_argument("path", type=Path)
+    parser.add_argument("--n-particles", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    export_scene(args.task, args.path, args.n_particles, args.seed)
+
+
+if __name__ == "__main__":
+    main()
