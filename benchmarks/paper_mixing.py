@@ -11,7 +11,8 @@ Prints the table (tracking error at trial 8, mean top-5% stick force per setting
 ``--out`` (default ``benchmarks/results/paper_mixing.json``): setting name -> at least
 ``error_trial8_cm`` and ``top5_force_n``, plus the per-trial curves, the protocol and the wall
 time per run over the simulated time. Every run writes its trials under ``--runs-dir`` as they
-finish; rerunning the same command resumes where it stopped. Figures go to ``--runs-dir``/figures.
+finish (default ``runs/paper_mixing_<size>_u<u_max>``); rerunning the same command resumes where
+it stopped. Figures go to ``--runs-dir``/figures.
 
     python benchmarks/paper_mixing.py --quick
     python benchmarks/paper_mixing.py --workers 16 --address ray://head:10001
@@ -50,7 +51,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="laptop size (see module doc)")
     parser.add_argument("--out", default="benchmarks/results/paper_mixing.json")
-    parser.add_argument("--runs-dir", help="per-run folders (default: next to --out)")
+    parser.add_argument("--runs-dir", help="per-run folders (default: runs/paper_mixing_...)")
     parser.add_argument("--seeds", type=int, help="override the number of seeds")
     parser.add_argument("--workers", type=int, help="local processes (default: all cores)")
     parser.add_argument("--address", help="Ray (ray://) or Dask (tcp://) cluster address")
@@ -66,7 +67,7 @@ def main() -> None:
         parser.error("--u-max must be > 0")
     proto["u_max"] = args.u_max
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
-        out.parent / f"paper_mixing_runs_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
+        Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"])
     specs = sweep_specs("mixing", proto["settings"], list(range(proto["seeds"])), base, runs_dir,

@@ -88,6 +88,20 @@ def test_sweep_runs_settings_by_seeds_in_processes(tmp_path: Path,
     assert "error@trial8" in capsys.readouterr().out
 
 
+def test_scooping_run_smoke(tmp_path: Path) -> None:
+    # 4-DoF arm, pose loss with orientation; one untrained and one trained trial
+    args = ["run", "scooping", "--setting", "baseline-2", "--trials", "2", "--steps", "3",
+            "--n-particles", "20", "--features", "10", "--out", str(tmp_path)]
+    assert main(args) == 0
+    logs = load_trials(tmp_path)
+    assert [lg.n_steps for lg in logs] == [3, 3]
+    assert logs[0]["control"].shape == (3, 4) and logs[0]["state"].shape == (3, 24)
+    assert set(logs[0]["solver_status"].tolist()) == {"random"}
+    assert "random" not in set(logs[1]["solver_status"].tolist())
+    for log in logs:  # every applied control inside the limits in force for it
+        assert np.all(log["u_min"] <= log["control"]) and np.all(log["control"] <= log["u_max"])
+
+
 def test_parser_reads_settings_and_rejects_bad_ones(capsys: pytest.CaptureFixture[str]) -> None:
     from csmbrl import mbrl
 
