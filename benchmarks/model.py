@@ -20,6 +20,7 @@ import subprocess
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import casadi as ca
@@ -122,7 +123,8 @@ def exact_gp_fit_predict(X: np.ndarray, Y: np.ndarray, Xt: np.ndarray, max_iter:
     """Exact GP per output (ARD SE + white noise, evidence maximised with at most max_iter
     L-BFGS-B iterations, same start and standardisation as LGMFF); returns (fit s, mean)."""
 
-    def optimizer(obj, x0, bounds):  # sklearn's optimizer protocol
+    def optimizer(obj: Callable, x0: np.ndarray, bounds: np.ndarray
+                  ) -> tuple[np.ndarray, float]:  # sklearn's optimizer protocol
         res = minimize(obj, x0, jac=True, method="L-BFGS-B", bounds=bounds,
                        options={"maxiter": max_iter})
         return res.x, res.fun
