@@ -48,6 +48,18 @@ class RunSpec:
     #: base control limit |u| <= u_max (rad/s^2), Eqs. 12-13
     u_max: float = 0.2
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.config, MBRLConfig):
+            raise TypeError(f"config must be an MBRLConfig, got {type(self.config).__name__}")
+        if not self.task or not self.out_dir:
+            raise ValueError("a RunSpec needs a task name and an out_dir")
+        if self.n_particles is not None and (not isinstance(self.n_particles, int)
+                                             or self.n_particles < 1):
+            raise ValueError(f"n_particles must be an int >= 1 or None, got {self.n_particles!r}")
+        if not (isinstance(self.u_max, (int, float)) and math.isfinite(self.u_max)
+                and self.u_max > 0):
+            raise ValueError(f"u_max must be a positive number of rad/s^2, got {self.u_max!r}")
+
 
 def parse_setting(text: str) -> tuple[str, float | None, float | None]:
     """``"baseline-1"``, ``"baseline-2[:LS:LT]"`` or ``"contact-safe:LS:LT"`` -> (setting,
