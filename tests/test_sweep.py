@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from csmbrl.mbrl import MBRLConfig
-from csmbrl.sweep import parse_setting, run_sweep, setting_slug, sweep_specs
+from csmbrl.sweep import RunSpec, parse_setting, run_sweep, setting_slug, sweep_specs
 
 
 def test_parse_setting_forms() -> None:
@@ -55,3 +55,9 @@ def test_engine_selection_errors(tmp_path: Path) -> None:
         run_sweep(specs, workers=0)
     with pytest.raises(ValueError, match="no runs"):
         run_sweep([])
+    with pytest.raises(ValueError, match="u_max"):
+        RunSpec("mixing", MBRLConfig(), str(tmp_path), u_max=0.0)
+    with pytest.raises(ValueError, match="n_particles"):
+        RunSpec("mixing", MBRLConfig(), str(tmp_path), n_particles=0)
+    with pytest.raises(TypeError, match="MBRLConfig"):
+        RunSpec("mixing", {"seed": 0}, str(tmp_path))  # type: ignore[arg-type]
