@@ -10,9 +10,11 @@ that warm starts act as in the closed loop. Every row solves the same problems.
 Reference row: the straightforward build, MX graph + Ipopt with the exact Hessian, no warm start,
 full last step. The problem is non-convex (several local minima; warm starts from the shifted
 plan and different solvers reach different ones), so a solution is checked as Ipopt sees it:
-Ipopt (exact Hessian, tol 1e-8, warm-start options: no push off the bounds) is started from it,
-and the solution is "confirmed" when Ipopt converges without lowering the cost by more than
-COST_TOL (1 + |cost|), i.e. it is a local optimum of the same NLP to that accuracy. A row
+Ipopt (exact Hessian, tol 1e-8) is started from it with a barrier parameter of 1e-9 and no push
+off the bounds, so that it acts as a local Newton method on the KKT conditions (with its default
+mu_init = 0.1 it leaves bang-bang solutions for the opposite corner, another local minimum), and
+the solution is "confirmed" when Ipopt converges without lowering the cost by more than
+COST_TOL (1 + |cost|), i.e. it is a KKT point of the same NLP to that accuracy. A row
 "matches" when it has no failure and every solution is confirmed. ``best_median_ms`` /
 ``best_p99_ms`` are those of the fastest matching row. Each row also reports its cost against
 the reference on the same problems.
@@ -123,19 +125,25 @@ def run_row(model: DynamicsModel, task: Task, probs: list, solver: str, variant:
 def confirm(model: DynamicsModel, task: Task, probs: list, limits: LimitsConfig,
             rows: list[dict[str, Any]]) -> None:
     """Start Ipopt (exact Hessian, tol 1e-8) from each row's solutions (module docstring)."""
+    local = {"mu_init": 1e-9, "bound_push": 1e-12, "bound_frac": 1e-12,
+             "warm_start_bound_push": 1e-12, "warm_start_mult_bound_push": 1e-12,
+             "warm_start_slack_bound_push": 1e-12}
     checker = PMPC(model.fd_function(), task.loss, limits,
-                   PMPCConfig(tol=1e-8, warm_start=True, max_cpu_time=60.0))
+                   PMPCConfig(tol=1e-8, warm_start=True, max_cpu_time=60.0,
+                              solver_options={"ipopt": local}))
     theta = model.parameters()
     for r in rows:
-        gains = []
+        gains, moves = [], []
         for (s_plan, refs), u, c in zip(probs, r["_plans"], r["_costs"], strict=True):
             checker.reset()
             res = checker.solve(s_plan, refs, theta, u_init=u)
             ok = res.success and np.isfinite(c)
             gains.append((c - res.cost) / (1 + abs(c)) if ok else np.inf)
+            moves.append(float(np.max(np.abs(res.u - u))) if ok else np.inf)
         gains_arr = np.array(gains)
         r["confirmed"] = int(np.sum(gains_arr <= COST_TOL))
         r["max_relative_gain_by_ipopt"] = float(np.max(gains_arr))
+        r["max_move_by_ipopt"] = float(np.max(moves))
 
 
 def compare(rows: list[dict[str, Any]], ref: dict[str, Any]) -> None:
@@ -214,14 +222,15 @@ def main() -> None:
         grid4: Grid = [("sqp-qrqp", "MX", fast)]
         n_train, n_prob, n_prob4 = 50, 6, 2
     else:
-        # the SX build of Ipopt's exact Hessian is left out: a flat scalar graph of f_d and its
-        # second derivatives takes seconds per evaluation
+        # left out: the SX build of Ipopt's exact Hessian (a flat scalar graph of f_d's second
+        # derivatives takes seconds per evaluation) and its compiled build (C of the exact
+        # Hessian of the whole NLP: gcc time out of proportion to a benchmark)
         grid = [(s, v, {}) for v in ("MX", "SX", "compiled") for s in solvers
-                if not (v == "SX" and s == "ipopt")]
+                if not (v != "MX" and s == "ipopt")]
         grid += [(s, v, fast) for s in solvers if s.startswith("sqp") for v in ("MX", "compiled")]
-        grid4 = [(s, "MX", {}) for s in solvers if s != "ipopt"] + [("sqp-qrqp", "MX", fast),
-                                                                     ("sqp-qrqp", "compiled", fast)]
-        n_train, n_prob, n_prob4 = 200, 40, 10
+        grid4 = [("ipopt-lbfgs", "MX", {}), ("sqp-qrqp", "MX", {}), ("sqp-qrqp", "MX", fast),
+                 ("sqp-qrqp", "compiled", fast)]
+        n_train, n_prob, n_prob4 = 200, 20, 6
     t0 = time.perf_counter()
     two = bench(mixing_task(args.n_particles), n_train, n_prob, grid, args.seed)
     table(f"2-DoF mixing, M=65, H=3, {two['n_problems']} problems", two["rows"])

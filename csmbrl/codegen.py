@@ -2,10 +2,10 @@
 
 ``casadi.CodeGenerator`` (or ``nlpsol.generate_dependencies``) writes C; ``gcc -O2 -shared`` turns
 it into a shared library; ``casadi.external`` / ``casadi.nlpsol(name, plugin, library)`` load it.
-The library is stored as ``<cache>/<name>_<sha256[:16]>.so`` with the hash taken over the C source,
-the compiler command and the casadi version, so an unchanged problem is never recompiled (also
-across processes) and a changed one never reuses a stale binary. The cache folder is
-``$CSMBRL_CACHE`` if set, else ``~/.cache/csmbrl``.
+The library is stored as ``<cache>/<name>_<sha256[:16]>.so`` with the hash taken over the C
+source, the compiler command, the casadi version and the machine type, so an unchanged problem is
+never recompiled (also across processes) and a changed one never reuses a stale binary. The cache
+folder is ``$CSMBRL_CACHE`` if set, else ``~/.cache/csmbrl``.
 
 Generated code does not depend on numeric parameter values (the model weights are NLP parameters),
 so retraining the model reuses the same library.
@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
 import re
 import shutil
 import subprocess
@@ -59,7 +60,8 @@ def compile_source(source: str, name: str, flags: Sequence[str] = DEFAULT_FLAGS)
         raise ValueError(f"name must be a C identifier, got {name!r}")
     cc = _compiler()
     key = hashlib.sha256()
-    for part in (source, cc, " ".join(flags), ca.__version__):
+    # the machine type too: a cache folder shared by hosts must not mix -march builds
+    for part in (source, cc, " ".join(flags), ca.__version__, platform.machine()):
         key.update(part.encode())
         key.update(b"\0")
     lib = cache_dir() / f"{name}_{key.hexdigest()[:16]}.so"

@@ -326,3 +326,22 @@ def test_a_loss_that_reads_variances_keeps_the_full_last_step(model) -> None:
     risky = ca.Function("l", [s, ref], [ca.sumsqr(s[:2] - ref) + ca.sum1(s[D:D + 2])])
     pm = PMPC(model.fd_function(), risky, LimitsConfig())
     assert not pm.pruned_last_step
+
+
+def test_codegen_compiles_caches_and_reports_errors(tmp_path, monkeypatch) -> None:
+    from csmbrl.codegen import compile_function, compile_source
+
+    monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("tiny", [x], [ca.sin(x) * ca.sumsqr(x)], ["x"], ["y"])
+    g = compile_function(f)
+    xv = np.array([0.3, -1.2, 2.0])
+    np.testing.assert_allclose(np.asarray(g(xv)).ravel(), np.asarray(f(xv)).ravel(), rtol=1e-15)
+    lib = sorted(tmp_path.glob("tiny_*.so"))
+    assert len(lib) == 1
+    compile_function(f)  # cache hit: no second library
+    assert sorted(tmp_path.glob("tiny_*.so")) == lib
+    with pytest.raises(RuntimeError, match="compilation"):
+        compile_source("this is not C", "broken")
+    with pytest.raises(ValueError, match="identifier"):
+        compile_source("int x;", "bad name")
