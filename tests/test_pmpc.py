@@ -345,3 +345,22 @@ def test_codegen_compiles_caches_and_reports_errors(tmp_path, monkeypatch) -> No
         compile_source("this is not C", "broken")
     with pytest.raises(ValueError, match="identifier"):
         compile_source("int x;", "bad name")
+
+
+def test_four_joint_arm() -> None:
+    lay = StateLayout(4)
+    rng = np.random.default_rng(4)
+    th, v = rng.uniform(-1, 1, (80, 4)), rng.uniform(-0.3, 0.3, (80, 4))
+    u = rng.uniform(-0.2, 0.2, (80, 4))
+    v1 = 0.95 * v + 0.1 * u
+    m4 = DynamicsModel(lay, n_features=4, seed=1).fit(lay.from_angles(th, v), u,
+                                                      lay.from_angles(th + 0.1 * v1, v1))
+    s, ref = ca.SX.sym("s", 2 * lay.D), ca.SX.sym("ref", 4)
+    l4 = ca.Function("l4", [s, ref], [ca.sumsqr(s[:4] - ref)])
+    cfg = LimitsConfig.from_log(6.0, 6.0, u_min=(-0.2, -0.2, -0.1, -0.1), u_max=0.2)
+    pm = PMPC(m4.fd_function(), l4, cfg, PMPCConfig(solver="sqp-qrqp"))
+    s0 = np.concatenate([lay.from_angles(np.full(4, 0.3), np.full(4, 0.2)), np.full(12, 1e-3)])
+    res = pm.solve(s0, np.tile([0.5, 0.1, 0.8, 0.9], (3, 1)), m4.parameters())
+    assert res.success and res.u.shape == (3, 4) and res.states.shape == (4, 24)
+    lim = control_limits(lay, cfg, s0)
+    assert lim.contains(res.u0) and lim.u_min[2] > -0.1  # per-joint base limits, scaled
