@@ -158,7 +158,7 @@ def main() -> None:
                     "load_avg_1min": os.getloadavg()[0]},
         "sim": {"timestep_s": sim.timestep, "solver": sim.solver, "iterations": sim.iterations,
                 "settle_iterations": sim.settle_iterations, "cone": sim.cone,
-                "integrator": sim.integrator},
+                "integrator": sim.integrator, "islands": sim.islands},
         "mixing": mixing, "scooping": scooping,
         "target": {"paper_experiment_simulated_s": PAPER_SIMULATED_S, "max_wall_s": 240.0,
                    "rtf_min": 0.5},

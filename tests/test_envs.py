@@ -19,7 +19,7 @@ from csmbrl.envs.export import export_scene
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.registration import ENV_IDS, register_envs
 from csmbrl.envs.rendering import save_frames
-from csmbrl.envs.scene import RANDOM_LOOSE_PACKING
+from csmbrl.envs.scene import RANDOM_LOOSE_PACKING, SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
 
 G = 9.81
@@ -324,3 +324,12 @@ def test_save_frames_rejects_bad_input(tmp_path: Path) -> None:
         save_frames([np.zeros((4, 4, 3))], tmp_path / "a.png")
     with pytest.raises(ValueError, match="file type"):
         save_frames([np.zeros((4, 4, 3), np.uint8)], tmp_path / "a.mp4")
+
+
+@pytest.mark.parametrize("kw", [{"solver": "sor"}, {"timestep": 0.02}, {"iterations": 0},
+                                {"cone": "round"}, {"tolerance": float("nan")}])
+def test_bad_simulation_config_raises(kw: dict) -> None:
+    with pytest.raises(ValueError):
+        SimulationConfig(**kw)
+    with pytest.raises(TypeError, match="islands"):
+        SimulationConfig(islands=1)  # type: ignore[arg-type]

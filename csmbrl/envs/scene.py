@@ -81,6 +81,7 @@ class SimulationConfig:
     cone: str = "pyramidal"  # friction cone approximation
     integrator: str = "implicitfast"  # implicit in the actuator damping kv, so stiff kv is stable
     noslip_iterations: int = 0  # extra no-slip iterations (0: off; costly for 900 spheres)
+    islands: bool = False  # constraint-island discovery; a pile is one island: pure overhead
     contact_timeconst: float = 0.02  # solref[0] (s), contact spring time constant
     contact_dampratio: float = 1.0  # solref[1], contact damping ratio (1 = critical)
 
@@ -99,6 +100,8 @@ class SimulationConfig:
         for name in ("iterations", "settle_iterations", "ls_iterations"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
+        if not isinstance(self.islands, bool):
+            raise TypeError(f"islands must be a bool, got {self.islands!r}")
         if not isinstance(self.noslip_iterations, int) or self.noslip_iterations < 0:
             raise ValueError(
                 f"noslip_iterations must be an int >= 0, got {self.noslip_iterations!r}")
@@ -118,6 +121,9 @@ class SimulationConfig:
         opt.cone = _CONES[self.cone]
         opt.integrator = _INTEGRATORS[self.integrator]
         opt.noslip_iterations = self.noslip_iterations
+        island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+        opt.disableflags = (opt.disableflags & ~island) if self.islands \
+            else (opt.disableflags | island)
 
 
 @dataclass(frozen=True)
