@@ -12,6 +12,9 @@ and one scripted scooping episode (transferred / spilled particles, RTF).
 
 Prints a table and writes JSON (default benchmarks/results/scenes.json).
 Usage: python benchmarks/scenes.py [--quick] [--out PATH] [--particles N] [--iterations K]
+                                   [--render PREFIX]
+``--render PREFIX`` also writes PREFIX_mixing.gif / PREFIX_scooping.gif (offscreen, 320 x 240)
+and a PNG of each scene's first frame.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import numpy as np
 
 from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.mixing import MixingEnv
+from csmbrl.envs.rendering import record_run, save_frames
 from csmbrl.envs.scene import SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
 
@@ -132,6 +136,25 @@ def bench_scooping(n: int, sim: SimulationConfig) -> dict[str, Any]:
     }
 
 
+def render(prefix: Path, n_mixing: int, n_scooping: int) -> list[Path]:
+    """GIFs of 5 s of mixing and of one scooping episode, tracked by ``tracking_action``."""
+    written = []
+    for name, env in (("mixing", MixingEnv(n_particles=n_mixing, render_mode="rgb_array")),
+                      ("scooping", ScoopingEnv(n_particles=n_scooping,
+                                               render_mode="rgb_array"))):
+        def policy(obs: np.ndarray, info: dict[str, Any], env: ArmSceneEnv = env
+                   ) -> np.ndarray:
+            return tracking_action(env, obs, info)
+
+        n_steps = 50 if name == "mixing" else env.max_episode_steps
+        frames, _ = record_run(env, policy, n_steps=n_steps, seed=0, every=2)
+        small = [f[::2, ::2] for f in frames]  # 320 x 240 keeps the GIF small
+        written += save_frames(small, prefix.with_name(f"{prefix.name}_{name}.gif"), fps=5)
+        written += save_frames(frames[:1], prefix.with_name(f"{prefix.name}_{name}.png"))
+        env.close()
+    return written
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true",
@@ -143,6 +166,8 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=SimulationConfig.iterations)
     parser.add_argument("--timestep", type=float, default=SimulationConfig.timestep)
     parser.add_argument("--solver", default=SimulationConfig.solver)
+    parser.add_argument("--render", type=Path, default=None,
+                        help="also write GIFs/PNGs of both scenes with this path prefix")
     args = parser.parse_args()
     n = args.particles if args.particles is not None else (100 if args.quick else 900)
     stir = args.stir_seconds if args.stir_seconds is not None else (5.0 if args.quick else 20.0)
@@ -199,6 +224,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")
+    if args.render is not None:
+        for path in render(args.render, n, 60 if args.quick else 300):
+            print(f"wrote {path}")
 
 
 if __name__ == "__main__":

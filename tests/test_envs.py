@@ -235,7 +235,7 @@ def test_render_rgb_array_offscreen(tmp_path: Path) -> None:
 import numpy as np, csmbrl, gymnasium as gym
 from csmbrl.envs.rendering import record_run, save_frames
 env = gym.make("csmbrl/Mixing-v0", n_particles=20, settle_time=0.2, render_mode="rgb_array")
-frames, infos = record_run(env, lambda obs, t: np.zeros(2), n_steps=2, seed=0)
+frames, infos = record_run(env, lambda obs, info: np.zeros(2), n_steps=2, seed=0)
 assert len(frames) == 3 and frames[0].shape == (480, 640, 3) and frames[0].dtype == np.uint8
 assert frames[0].std() > 5, "blank image"
 print(save_frames(frames, {str(tmp_path / "run.gif")!r})[0])

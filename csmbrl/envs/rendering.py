@@ -53,9 +53,9 @@ def save_frames(frames: Sequence[np.ndarray], path: str | Path, fps: float = 10.
     raise ValueError(f"unsupported image file type {path.suffix!r}: use .gif or .png")
 
 
-def record_run(env: gym.Env, policy: Callable[[np.ndarray, float], np.ndarray], n_steps: int,
+def record_run(env: gym.Env, policy: Callable[[np.ndarray, dict], np.ndarray], n_steps: int,
                seed: int = 0, every: int = 1) -> tuple[list[np.ndarray], list[dict]]:
-    """Reset with ``seed``, step ``policy(obs, t)`` n_steps times, render every ``every``-th
+    """Reset with ``seed``, step ``policy(obs, info)`` n_steps times, render every ``every``-th
     state; returns (frames, infos). The env must have ``render_mode="rgb_array"``."""
     if env.render_mode != "rgb_array":
         raise ValueError("record_run needs an env made with render_mode='rgb_array'")
@@ -64,7 +64,7 @@ def record_run(env: gym.Env, policy: Callable[[np.ndarray, float], np.ndarray], 
     obs, info = env.reset(seed=seed)
     frames, infos = [env.render()], [info]
     for k in range(n_steps):
-        obs, _, terminated, truncated, info = env.step(policy(obs, info["time"]))
+        obs, _, terminated, truncated, info = env.step(policy(obs, info))
         infos.append(info)
         if (k + 1) % every == 0:
             frames.append(env.render())

@@ -312,7 +312,8 @@ def particle_lattice(n: int, bowl: BowlConfig, diameter: float, rng: np.random.G
 
     Neighbour spacing is s = 1.02 d, layers s sqrt(2/3) apart, so no two spheres start in
     contact and the column is as short as a lattice allows; a uniform jitter of up to 0.005 d
-    per axis (from ``rng``) breaks the symmetry so the pile settles into a random packing.
+    per axis (from ``rng``) breaks the symmetry so the pile settles into a random packing; the
+    partial top layer uses sites drawn at random from ``rng``.
     Centres closer than ``exclude_radius`` (m) to ``exclude_xy`` (2,) are skipped (the stick).
     """
     if n == 0:
@@ -343,7 +344,10 @@ def particle_lattice(n: int, bowl: BowlConfig, diameter: float, rng: np.random.G
         if len(pts) == before:
             raise ValueError("no particle fits in one layer of the bowl")
         k += 1
-    pos = np.array(pts[:n])
+    # the top layer is partial: spread its spheres over random sites (not one side of the bowl)
+    top = np.arange(before, len(pts))
+    keep = np.concatenate([np.arange(before), np.sort(rng.choice(top, n - before, replace=False))])
+    pos = np.array(pts)[keep]
     pos += rng.uniform(-0.005 * diameter, 0.005 * diameter, size=pos.shape)
     return pos
 
