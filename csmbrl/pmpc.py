@@ -63,8 +63,10 @@ class PMPCConfig:
     variant: str = "MX"
     #: iteration limit of one solve
     max_iter: int = 100
-    #: CPU-time limit of one solve (s), enforced by the plugins that support it (Ipopt)
-    max_cpu_time: float = 1.0
+    #: CPU-time limit of one solve (s), enforced by the plugins that support it (Ipopt). The
+    #: default only catches runaways: a limit near the solve time makes results depend on the
+    #: machine's load; a real-time driver sets it to its control period
+    max_cpu_time: float = 30.0
     #: optimality / feasibility tolerance of the solver
     tol: float = 1e-6
     #: start from the shifted previous plan (and multipliers where the solver uses them)
