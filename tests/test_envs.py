@@ -134,8 +134,7 @@ def test_sweep_through_particles_feels_larger_force_than_empty_bowl() -> None:
     # lower bound: hydrostatic pressure rho_b g z on the stick's projected area d x h over the
     # immersed depth h gives rho_b g d h^2 / 2 (granular drag is a multiple >= 1 of it)
     cfg = full.config
-    rho_b = RANDOM_LOOSE_PACKING * cfg.total_mass / (cfg.n_particles * math.pi
-                                                     * cfg.particle_diameter ** 3 / 6)
+    rho_b = RANDOM_LOOSE_PACKING * cfg.particles.mass / (math.pi * cfg.particle_diameter ** 3 / 6)
     top = full.particle_positions()[:, 2].max()
     h = top - full.reference(0.0)[0][2]  # immersed length of the stick
     f_hydro = rho_b * G * 0.02 * h ** 2 / 2

@@ -22,6 +22,8 @@ Resolution of the paper's geometry (decisions, all parameters of :class:`MixingC
 - Actuators: velocity servos, kv = 20 Nm s/rad, force limit 20 Nm per joint (HEBI X8-class peak
   torque), so stirring the pile costs a measurable fraction of the available torque.
 - Particle/stick friction 0.5 (food-like), contact solref (0.02 s, 1).
+- Particle mass 10 g (9 kg / 900) for any ``n_particles`` unless ``total_mass`` is given, so a
+  small test count is the same material, not 9 kg of heavier spheres.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ class MixingConfig:
 
     n_particles: int = 900  # N, spheres in the bowl
     particle_diameter: float = 0.03  # m
-    total_mass: float = 9.0  # kg, all particles together
+    total_mass: float | None = None  # kg, all particles; None = 0.01 kg each (9 kg / 900)
     particle_friction: float = 0.5  # sliding friction coefficient
     bowl_diameter: float = 0.24  # m, inner diameter
     bowl_center_x: float = 0.45  # m, bowl centre along x from the arm base
@@ -87,8 +89,11 @@ class MixingConfig:
     urdf_path: str = ""  # URDF of the arm; "" = robots/mixing_arm.urdf of this repo
 
     def __post_init__(self) -> None:
-        ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
-                       self.particle_friction)  # validates the particle fields
+        if self.total_mass is not None and not (
+                isinstance(self.total_mass, (int, float)) and math.isfinite(self.total_mass)
+                and self.total_mass > 0):
+            raise ValueError(f"total_mass must be None or positive, got {self.total_mass!r}")
+        self.particles  # noqa: B018  (validates the particle fields)
         for name in ("bowl_diameter", "tip_clearance", "fill_ratio", "rim_clearance",
                      "period", "dt", "max_acceleration", "max_velocity", "kv",
                      "force_limit"):
@@ -119,7 +124,9 @@ class MixingConfig:
 
     @property
     def particles(self) -> ParticleConfig:
-        return ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+        """The particle set; total mass 0.01 kg x N unless ``total_mass`` is given."""
+        total = self.total_mass if self.total_mass is not None else 0.01 * max(self.n_particles, 1)
+        return ParticleConfig(self.n_particles, self.particle_diameter, total,
                               self.particle_friction)
 
 

@@ -78,7 +78,7 @@ class ScoopingConfig:
 
     n_particles: int = 300  # N, particles in the source bowl
     particle_diameter: float = 0.015  # m
-    total_mass: float = 0.3  # kg, all particles together
+    total_mass: float | None = None  # kg, all particles; None = 0.001 kg each (0.3 kg / 300)
     particle_friction: float = 0.5  # sliding friction coefficient
     bowl_diameter: float = 0.18  # m, inner diameter of both bowls
     bowl_wall_height: float = 0.06  # m
@@ -95,8 +95,11 @@ class ScoopingConfig:
     urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
 
     def __post_init__(self) -> None:
-        ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
-                       self.particle_friction)
+        if self.total_mass is not None and not (
+                isinstance(self.total_mass, (int, float)) and math.isfinite(self.total_mass)
+                and self.total_mass > 0):
+            raise ValueError(f"total_mass must be None or positive, got {self.total_mass!r}")
+        self.particles  # noqa: B018  (validates the particle fields)
         for name in ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw", "dt",
                      "max_acceleration", "max_velocity", "kv", "force_limit"):
             v = getattr(self, name)
@@ -121,7 +124,9 @@ class ScoopingConfig:
 
     @property
     def particles(self) -> ParticleConfig:
-        return ParticleConfig(self.n_particles, self.particle_diameter, self.total_mass,
+        """The particle set; total mass 0.001 kg x N unless ``total_mass`` is given."""
+        total = self.total_mass if self.total_mass is not None else 0.001 * max(self.n_particles, 1)
+        return ParticleConfig(self.n_particles, self.particle_diameter, total,
                               self.particle_friction)
 
     def bowl(self, side: int) -> BowlConfig:
