@@ -150,13 +150,16 @@ def _output_step_function(layout: StateLayout, n_features: int, targets: Targets
                        ["z", "var", "theta", "sel", "noise"], ["mu_next", "var_next"])
 
 
-def _output_step_jacobian(step: ca.Function) -> ca.Function:
-    """Jacobian (2, L) of (mu_next_i, var_next_i) with respect to (z, var, theta_i, noise_i),
-    L = 2D + U + P_1 + 1: two reverse sweeps, so f_d's Jacobian costs a few evaluations, not
-    one per input. Dense, so that its column-major data is already interleaved row by row."""
+def _output_step_jacobian(step: ca.Function, theta_derivatives: bool = True) -> ca.Function:
+    """Jacobian (2, L) of (mu_next_i, var_next_i) with respect to (z, var[, theta_i, noise_i]),
+    L = 2D + U [+ P_1 + 1]: two reverse sweeps, so f_d's Jacobian costs a few evaluations, not
+    one per input. Without theta derivatives the sweeps stop at z and var (theta_i and noise_i
+    are constants to them, so CasADi drops the adjoints of the parameter-only nodes). Dense, so
+    that its column-major data is already interleaved row by row."""
     z, var, p, sel, noise = step.mx_in()
     mu_next, var_next = step(z, var, p, sel, noise)
-    jac = ca.densify(ca.jacobian(ca.vertcat(mu_next, var_next), ca.vertcat(z, var, p, noise)))
+    wrt = ca.vertcat(z, var, p, noise) if theta_derivatives else ca.vertcat(z, var)
+    jac = ca.densify(ca.jacobian(ca.vertcat(mu_next, var_next), wrt))
     return ca.Function("f_d_output_jac", [z, var, p, sel, noise], [jac],
                        ["z", "var", "theta", "sel", "noise"], ["jac"])
 
@@ -175,18 +178,41 @@ def _theta_jacobian_sparsity(D: int, P1: int) -> ca.Sparsity:
     return ca.Sparsity(2 * D, D * P1 + D, colind, rows)
 
 
-@functools.lru_cache(maxsize=32)
 def build_fd_function(
-    n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX"
+    n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX",
+    theta_derivatives: bool = True,
 ) -> ca.Function:
     """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 7), cached per settings.
 
     theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)]. The MX version carries a
-    custom Jacobian (with respect to s, u and theta) assembled from one reverse sweep per
+    custom Jacobian (blocks (2D, 2D), (2D, U), (2D, P)) assembled from one reverse sweep per
     output and map instance; CasADi uses it for every derivative of f_d.
+
+    ``theta_derivatives=True`` (default): the Jacobian is exact in s, u and theta.
+    ``theta_derivatives=False``: the blocks in s and u are the same exact numbers, but the theta
+    block is STRUCTURALLY ZERO (the custom Jacobian returns an empty (2D, P) pattern; CasADi
+    turns it into a constant-zero block), so every derivative of f_d with respect to theta is
+    silently 0, which is WRONG for any use that differentiates in theta. Only for NLPs in which
+    theta is a parameter (nlpsol with ``calc_lam_p=False``, no parametric sensitivities): there
+    the solver needs d s_next / d(s, u) only, and the Jacobian skips the P = D P_1 + D theta
+    columns (P = 55,782 at k = 2, M = 65). Second derivatives in (s, u) (exact Hessians) stay
+    exact. For ``kind="SX"`` the flag has no effect (no custom Jacobian; CasADi's own
+    derivatives, always exact).
     """
     if kind not in ("MX", "SX"):
         raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
+    if not isinstance(theta_derivatives, bool):
+        raise TypeError(f"theta_derivatives must be a bool, got "
+                        f"{type(theta_derivatives).__name__}")
+    # validated before the cache: lru_cache would take 0 for False; SX: one object either way
+    return _cached_fd_function(n_joints, n_features, targets, include_noise, kind,
+                               theta_derivatives or kind == "SX")
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_fd_function(n_joints: int, n_features: int, targets: Targets, include_noise: bool,
+                        kind: str, theta_derivatives: bool) -> ca.Function:
+    """``build_fd_function`` after validation of kind and theta_derivatives."""
     layout = StateLayout(n_joints)
     D, U = layout.D, layout.U
     P1 = n_params_per_output(n_features, D + U)
@@ -203,19 +229,23 @@ def build_fd_function(
     names = (["s", "u", "theta"], ["s_next"])
     if kind == "SX":
         return ca.Function("f_d", [s, u, theta], [s_next], *names)
-    G = _output_step_jacobian(step).map(D, "serial")(*args)  # (2, D L), L per output
-    L = 2 * D + U + P1 + 1
+    # (2, D L), L per output: [d/dz (D + U), d/dvar (D), (d/dtheta_i (P_1), d/dnoise_i (1))]
+    G = _output_step_jacobian(step, theta_derivatives).map(D, "serial")(*args)
+    L = 2 * D + U + (P1 + 1 if theta_derivatives else 0)
     blocks = [G[:, i * L : (i + 1) * L] for i in range(D)]
     A_mu = ca.vertcat(*[g[0, : 2 * D + U] for g in blocks])  # (D, 2D + U): [mu, u, var]
     A_var = ca.vertcat(*[g[1, : 2 * D + U] for g in blocks])
     jac_s = ca.vertcat(ca.horzcat(A_mu[:, :D], A_mu[:, D + U :]),
                        ca.horzcat(A_var[:, :D], A_var[:, D + U :]))
     jac_u = ca.vertcat(A_mu[:, D : D + U], A_var[:, D : D + U])
-    # the theta blocks' column-major data is already in the order of the sparse Jacobian's
-    # nonzeros (column j of block i: rows i, D + i), so a sparsity cast assembles it for free
-    data = ca.vertcat(*[ca.vec(g[:, 2 * D + U : 2 * D + U + P1]) for g in blocks],
-                      *[g[1, L - 1] for g in blocks])
-    jac_theta = ca.sparsity_cast(data, _theta_jacobian_sparsity(D, P1))
+    if theta_derivatives:
+        # the theta blocks' column-major data is already in the order of the sparse Jacobian's
+        # nonzeros (column j of block i: rows i, D + i), so a sparsity cast assembles it for free
+        data = ca.vertcat(*[ca.vec(g[:, 2 * D + U : 2 * D + U + P1]) for g in blocks],
+                          *[g[1, L - 1] for g in blocks])
+        jac_theta = ca.sparsity_cast(data, _theta_jacobian_sparsity(D, P1))
+    else:
+        jac_theta = ca.MX(2 * D, D * P1 + D)  # structural zeros: theta is an NLP parameter
     out = sym.sym("out_s_next", 2 * D)
     jac = ca.Function("jac_f_d", [s, u, theta, out], [jac_s, jac_u, jac_theta],
                       ["s", "u", "theta", "out_s_next"],
@@ -299,10 +329,15 @@ class DynamicsModel:
         noise = self.model.noise_var_ if self.is_trained else np.zeros(self.layout.D)
         return np.concatenate([self.moment_params().pack(), noise])
 
-    def fd_function(self, kind: str = "MX") -> ca.Function:
-        """``f_d``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,); the same object after refits."""
+    def fd_function(self, kind: str = "MX", theta_derivatives: bool = True) -> ca.Function:
+        """``f_d``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,); the same object after refits.
+
+        ``theta_derivatives=False``: derivatives in s and u only, d s_next / d theta is
+        structurally zero; for NLPs with theta as a parameter (``build_fd_function``).
+        """
         return build_fd_function(self.layout.n_joints, self.config.n_features,
-                                 self.config.targets, self.config.include_noise, kind)
+                                 self.config.targets, self.config.include_noise, kind,
+                                 theta_derivatives)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_next (2D,) = f_d(s, u, parameters()) for s (2D,), u (U,); or (N, 2D) for (N, .)."""

@@ -211,6 +211,77 @@ def test_second_derivatives_through_the_custom_jacobian_match_central_difference
     np.testing.assert_allclose(H, H_fd, rtol=1e-6, atol=1e-9)
 
 
+def _central_jacobian(f: ca.Function, s: np.ndarray, u: np.ndarray, theta: np.ndarray,
+                      h: float = 1e-6) -> np.ndarray:
+    """(12, 14) central differences of f_d with respect to x = [s; u]."""
+    x0 = np.concatenate([s, u])
+    cols = []
+    for d in h * np.eye(14):
+        up = np.array(f((x0 + d)[:12], (x0 + d)[12:], theta)).ravel()
+        dn = np.array(f((x0 - d)[:12], (x0 - d)[12:], theta)).ravel()
+        cols.append((up - dn) / (2 * h))
+    return np.column_stack(cols)
+
+
+def test_fd_without_theta_derivatives_matches_default_in_s_and_u() -> None:
+    model = trained("delta")
+    theta = model.parameters()
+    exact = model.fd_function()
+    fast = model.fd_function(theta_derivatives=False)
+    assert fast is not exact and fast.name_in() == exact.name_in()
+    assert model.fd_function(theta_derivatives=False) is fast  # cached like the default
+    s = np.concatenate([LAYOUT.from_angles(np.array([-0.4, 2.1]), np.array([0.3, -0.6])),
+                        np.array([0.02, 0.01, 0.005, 0.03, 0.01, 0.02])])
+    u = np.array([-0.1, 0.15])
+    # the same forward graph: bit-identical values
+    np.testing.assert_array_equal(np.array(fast(s, u, theta)), np.array(exact(s, u, theta)))
+    s_sym, u_sym, th_sym = ca.MX.sym("s", 12), ca.MX.sym("u", 2), ca.MX.sym("theta", theta.size)
+    jacs = [ca.Function("jac_su", [s_sym, u_sym, th_sym],
+                        [ca.jacobian(f(s_sym, u_sym, th_sym), ca.vertcat(s_sym, u_sym))])
+            for f in (exact, fast)]
+    J_exact, J_fast = (np.array(j(s, u, theta)) for j in jacs)
+    # the same reverse sweeps restricted to (z, var): equal up to summation-order round-off
+    scale = max(1.0, np.abs(J_exact).max())
+    np.testing.assert_allclose(J_fast, J_exact, rtol=0, atol=1e3 * EPS * scale)
+    # truncation h^2 |f'''| / 6 ~ 1e-12, round-off eps |f| / h ~ 1e-10 for |f| ~ 1
+    np.testing.assert_allclose(J_fast, _central_jacobian(fast, s, u, theta), rtol=0,
+                               atol=1e-7 * scale)
+    # the theta block is a constant zero (no work), and only in this variant
+    jt = ca.jacobian(fast(s_sym, u_sym, th_sym), th_sym)
+    assert jt.shape == (12, theta.size) and jt.is_zero()
+    assert not ca.jacobian(exact(s_sym, u_sym, th_sym), th_sym).is_constant()
+    with pytest.raises(TypeError, match="theta_derivatives"):
+        model.fd_function(theta_derivatives=0)  # type: ignore[arg-type]
+
+
+def test_fd_without_theta_derivatives_hessian_in_u_matches_central_differences() -> None:
+    # Ipopt's exact Hessian differentiates the (s, u) Jacobian once more, through a horizon
+    model = trained("delta")
+    theta = model.parameters()
+    f = model.fd_function(theta_derivatives=False)
+    s = np.concatenate([LAYOUT.from_angles(np.array([1.3, -0.2]), np.array([-0.2, 0.4])),
+                        np.full(6, 0.02)])
+    u1, u2 = ca.MX.sym("u1", 2), ca.MX.sym("u2", 2)
+    u = ca.vertcat(u1, u2)
+    y = ca.sumsqr(f(f(s, u1, theta), u2, theta))  # a 2-step rollout, two controls
+    hess = ca.Function("hess_fd", [u], [ca.hessian(y, u)[0]])
+    grad = ca.Function("grad_fd", [u], [ca.gradient(y, u)])
+    u0 = np.array([0.05, -0.1, 0.12, 0.03])
+    H = np.array(hess(u0))
+    h = 1e-5
+    H_fd = np.column_stack([
+        (np.array(grad(u0 + h * e)).ravel() - np.array(grad(u0 - h * e)).ravel()) / (2 * h)
+        for e in np.eye(4)
+    ])
+    # truncation h^2 |g'''| / 6 and round-off eps |g| / h: both < 1e-9 here
+    np.testing.assert_allclose(H, H_fd, rtol=1e-6, atol=1e-9)
+    # and the same Hessian as through the exact f_d (round-off of different sweep orders)
+    g = model.fd_function()
+    y_exact = ca.sumsqr(g(g(s, u1, theta), u2, theta))
+    H_exact = np.array(ca.Function("hess_exact", [u], [ca.hessian(y_exact, u)[0]])(u0))
+    np.testing.assert_allclose(H, H_exact, rtol=0, atol=1e3 * EPS * max(1.0, np.abs(H).max()))
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     th=st.lists(st.floats(-np.pi, np.pi), min_size=2, max_size=2),
