@@ -185,7 +185,9 @@ def test_particles_stay_in_bowl_at_rest_for_60_s() -> None:
         obs, _, _, _, _ = env.step(np.zeros(2))
     assert env.particles_in_bowl() == 60
     assert np.all(np.isfinite(env.data.qpos)) and np.all(np.isfinite(env.data.qvel))
-    assert np.max(np.abs(obs[2:])) < 1e-3  # the arm stays still (rad/s)
+    # the servo holds v = 0 against the pile; residual contact jitter of the settled spheres
+    # (< 1e-3 m/s measured) moves the 0.5 m arm by far less than 1e-3 rad/s
+    assert np.max(np.abs(obs[2:])) < 1e-3
 
 
 def test_instability_is_reported() -> None:
