@@ -364,3 +364,15 @@ def test_four_joint_arm() -> None:
     assert res.success and res.u.shape == (3, 4) and res.states.shape == (4, 24)
     lim = control_limits(lay, cfg, s0)
     assert lim.contains(res.u0) and lim.u_min[2] > -0.1  # per-joint base limits, scaled
+
+
+def test_global_mode_uses_one_over_n_and_untrained_model_is_solvable(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0, mode="global")
+    pm = PMPC(model.fd_function(), loss, cfg)
+    res = pm.solve(_s0(var=0.5), REFS, model.parameters(), n_inv=1 / 300)
+    # Ks of every step depends on 1/N only, not on the (large) predicted variances
+    np.testing.assert_allclose(res.Ks, 0.7 * math.exp(-math.exp(6) / 300) + 0.3, rtol=1e-12)
+    assert res.success
+    prior = DynamicsModel(LAYOUT, n_features=M, seed=0)  # untrained: f_d predicts no change
+    res = PMPC(prior.fd_function(), loss, LimitsConfig()).solve(_s0(), REFS, prior.parameters())
+    assert res.success and control_limits(LAYOUT, LimitsConfig(), _s0()).contains(res.u0)
