@@ -43,7 +43,7 @@ def tracking_action(env: ArmSceneEnv, obs: np.ndarray, info: dict[str, Any]) -> 
     k, dt = env.n_joints, env.dt
     t1 = info["time"] + dt
     q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + dt)
-    u = ((q2 - q1) / dt - info["commanded_velocity"]) / dt + 0.2 * (q1 - obs[:k]) / dt ** 2
+    u = ((q2 - q1) / dt - obs[k:]) / dt + 0.2 * (q1 - obs[:k]) / dt ** 2
     return np.clip(u, -env.max_acceleration, env.max_acceleration)
 
 

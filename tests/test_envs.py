@@ -120,7 +120,7 @@ def _sweep(env: MixingEnv) -> np.ndarray:
         t1 = (k + 1) * env.dt
         q_target = q0 + np.array([0.1 * math.sin(math.pi * t1), 0.0])
         v_target = (q_target - obs[:2]) / env.dt
-        u = (v_target - info["commanded_velocity"]) / env.dt
+        u = (v_target - obs[2:]) / env.dt
         obs, _, _, _, info = env.step(np.clip(u, -env.max_acceleration, env.max_acceleration))
         forces.append(info["contact_force"])
     return np.array(forces)
@@ -222,7 +222,7 @@ def test_tracking_a_scripted_reference_is_close_in_empty_bowl() -> None:
         t1 = (k + 1) * env.dt
         q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + env.dt)
         v_next = (q2 - q1) / env.dt
-        u = (v_next - info["commanded_velocity"]) / env.dt + (q1 - obs[:2]) / env.dt ** 2 * 0.2
+        u = (v_next - obs[2:]) / env.dt + (q1 - obs[:2]) / env.dt ** 2 * 0.2
         obs, _, _, _, info = env.step(np.clip(u, -5, 5))
         errors.append(info["tracking_error"])
     # circle speed pi d / T = 6.3 cm/s: a one-step lag would give 6 mm; require < 1 cm
@@ -298,7 +298,7 @@ def test_scooping_scripted_path_transfers_particles() -> None:
     for k in range(env.max_episode_steps):
         t1 = (k + 1) * env.dt
         q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + env.dt)
-        u = ((q2 - q1) / env.dt - info["commanded_velocity"]) / env.dt \
+        u = ((q2 - q1) / env.dt - obs[4:]) / env.dt \
             + 0.2 * (q1 - obs[:4]) / env.dt ** 2
         obs, _, _, _, info = env.step(np.clip(u, -5, 5))
         forces.append(info["contact_force"])
@@ -334,3 +334,21 @@ def test_bad_simulation_config_raises(kw: dict) -> None:
         SimulationConfig(**kw)
     with pytest.raises(TypeError, match="islands"):
         SimulationConfig(islands=1)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("mode", ["measured", "integrated"])
+def test_velocity_command_ramp_starts_where_documented(mode: str) -> None:
+    """measured: v_cmd(end of step) = v_measured(start) + u dt; integrated: = v_cmd(prev) + u dt."""
+    env = MixingEnv(n_particles=0, velocity_command=mode)
+    obs, info = env.reset(seed=0)
+    u = np.array([1.0, -0.5])
+    for _ in range(3):
+        start = obs[2:].copy() if mode == "measured" else info["commanded_velocity"].copy()
+        obs, _, _, _, info = env.step(u)
+        np.testing.assert_allclose(info["commanded_velocity"], start + u * env.dt, rtol=0,
+                                   atol=1e-12)
+
+
+def test_bad_velocity_command_raises() -> None:
+    with pytest.raises(ValueError, match="velocity_command"):
+        MixingEnv(n_particles=0, velocity_command="hidden")

@@ -2,10 +2,15 @@
 
 Control (paper Sec. V-A, u = delta(theta_dot) / dt): the action u (k,) is a joint acceleration
 (rad/s^2). Over one env step of length dt the commanded velocity ramps linearly,
-v_cmd(t + s) = v_cmd(t) + u s for s in (0, dt], so v_cmd += u dt per step; MuJoCo velocity
-servos with a force limit track v_cmd, so a contact that needs more than the limit slows the
-arm. v_cmd saturates at +-``max_velocity`` (the actuator's speed limit); the action itself is
-never clipped: an action outside the Box, of the wrong shape, or non-finite raises ValueError.
+v_cmd(t + s) = v_0 + u s for s in (0, dt]; MuJoCo velocity servos with a force limit track
+v_cmd, so a contact that needs more than the limit slows the arm. The ramp starts from
+v_0 = the measured joint velocity at the start of the step (``velocity_command="measured"``,
+default): the next state then depends on the observed (theta, theta_dot) and u only, which is
+what a model of s_{t+1} = f(s_t, u_t) can learn, and a blocked arm does not wind up a hidden
+command that it releases later. ``velocity_command="integrated"`` starts from the previous
+command instead (v_cmd += u dt per step, an integrator hidden from the observation).
+v_cmd saturates at +-``max_velocity`` (the actuator's speed limit); the action itself is never
+clipped: an action outside the Box, of the wrong shape, or non-finite raises ValueError.
 
 Observation: [theta (k); theta_dot (k)] float64 (raw joint angles, not wrapped).
 Info: ``contact_force`` (N): magnitude of the net contact force on the tool (stick / spoon),
@@ -82,9 +87,14 @@ class ArmSceneEnv(gym.Env):
                max_velocity: float, max_episode_steps: int, settle_time: float,
                scene_key: Any, urdf_path: Path, particle_bodies: list[str],
                particle_start: Callable[[int], np.ndarray], settle_iterations: int,
-               render_mode: str | None, render_size: tuple[int, int] = (480, 640)) -> None:
+               render_mode: str | None, render_size: tuple[int, int] = (480, 640),
+               velocity_command: str = "measured") -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if velocity_command not in ("measured", "integrated"):
+            raise ValueError("velocity_command must be 'measured' or 'integrated', got "
+                             f"{velocity_command!r}")
+        self.velocity_command = velocity_command
         n_sub = dt / model.opt.timestep
         if abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
             raise ValueError(f"dt = {dt} s is not a multiple of the timestep "
@@ -200,7 +210,10 @@ class ArmSceneEnv(gym.Env):
         """Apply the joint acceleration ``action`` (k,) rad/s^2 for dt seconds."""
         u = self._check_action(action)
         m, d = self.model, self.data
-        v0 = self._v_cmd.copy()
+        if self.velocity_command == "measured":
+            v0 = np.clip(d.qvel[self._vadr], -self.max_velocity, self.max_velocity)
+        else:
+            v0 = self._v_cmd.copy()
         force_sum, force_peak = 0.0, 0.0
         sensor_sum = np.zeros(3)
         for j in range(1, self.n_substeps + 1):

@@ -82,6 +82,7 @@ class MixingConfig:
     max_episode_steps: int = 100  # steps per trial (Sec. V-A)
     max_acceleration: float = 5.0  # rad/s^2, action bound |u| (physical acceleration limit)
     max_velocity: float = 3.0  # rad/s, actuator speed limit on v_cmd
+    velocity_command: str = "measured"  # v_0 of each step's ramp: "measured" | "integrated"
     kv: float = 100.0  # Nm s/rad, velocity servo gain (10 Nm load -> 0.1 rad/s lag)
     force_limit: float = 30.0  # Nm, servo torque limit per joint
     settle_time: float = 1.5  # s of simulated time to settle the pile at reset
@@ -89,6 +90,9 @@ class MixingConfig:
     urdf_path: str = ""  # URDF of the arm; "" = robots/mixing_arm.urdf of this repo
 
     def __post_init__(self) -> None:
+        if self.velocity_command not in ("measured", "integrated"):
+            raise ValueError("velocity_command must be 'measured' or 'integrated', got "
+                             f"{self.velocity_command!r}")
         if self.total_mass is not None and not (
                 isinstance(self.total_mass, (int, float)) and math.isfinite(self.total_mass)
                 and self.total_mass > 0):
@@ -205,6 +209,7 @@ class MixingEnv(ArmSceneEnv):
 
         self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=STICK,
                     reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
+                    velocity_command=config.velocity_command,
                     max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
                     settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
                     particle_bodies=names_p, particle_start=start,

@@ -88,6 +88,7 @@ class ScoopingConfig:
     max_episode_steps: int = 65  # steps per trial (Sec. V-B)
     max_acceleration: float = 5.0  # rad/s^2, action bound |u|
     max_velocity: float = 2.0  # rad/s, actuator speed limit on v_cmd (shoulder's URDF limit)
+    velocity_command: str = "measured"  # v_0 of each step's ramp: "measured" | "integrated"
     kv: float = 50.0  # Nm s/rad, velocity servo gain
     force_limit: float = 20.0  # Nm, servo torque limit per joint
     settle_time: float = 1.0  # s of simulated time to settle the pile at reset
@@ -95,6 +96,9 @@ class ScoopingConfig:
     urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
 
     def __post_init__(self) -> None:
+        if self.velocity_command not in ("measured", "integrated"):
+            raise ValueError("velocity_command must be 'measured' or 'integrated', got "
+                             f"{self.velocity_command!r}")
         if self.total_mass is not None and not (
                 isinstance(self.total_mass, (int, float)) and math.isfinite(self.total_mass)
                 and self.total_mass > 0):
@@ -216,6 +220,7 @@ class ScoopingEnv(ArmSceneEnv):
 
         self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=SPOON,
                     reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
+                    velocity_command=config.velocity_command,
                     max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
                     settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
                     particle_bodies=[f"particle{i}" for i in range(config.n_particles)],
