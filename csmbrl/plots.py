@@ -102,6 +102,7 @@ def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path) -
             (line,) = ax.plot(trials, mean, marker="o", ms=3, label=f"{name} (n={len(runs)})")
             ax.fill_between(trials, lo, hi, color=line.get_color(), alpha=0.2)
         ax.set_ylabel(label)
+        ax.set_ylim(bottom=0.0)  # errors and forces are >= 0; few seeds give wide t-intervals
         ax.grid(alpha=0.3)
     axes[0].axhline(2.0, color="r", ls="--", lw=1)  # the paper's 2 cm acquisition line
     for ax in axes:
