@@ -8,9 +8,13 @@ one-step-ahead planning states of a second exploration rollout, s_hat_{j+1} = f_
 that warm starts act as in the closed loop. Every row solves the same problems.
 
 Reference row: the straightforward build, MX graph + Ipopt with the exact Hessian, no warm start,
-full last step. The problem is non-convex (several local minima; warm starts from the shifted
-plan and different solvers reach different ones), so a solution is checked as Ipopt sees it:
-Ipopt (exact Hessian, tol 1e-8) is started from it with a barrier parameter of 1e-9 and no push
+full last step, on the DEFAULT f_d (``model.fd_function()``, whose Jacobian includes d s_next /
+d theta). Every other row is built by ``PMPC.from_model``: the theta-free f_d
+(``fd_function(theta_derivatives=False)``, Jacobian in (s, u) only), so the ratio to the
+reference shows the whole gain. The confirmation below also runs on the default f_d, independent
+of the theta-free one. The problem is non-convex (several local minima; warm starts from the
+shifted plan and different solvers reach different ones), so a solution is checked as Ipopt sees
+it: Ipopt (exact Hessian, tol 1e-8) is started from it with a barrier parameter of 1e-9 and no push
 off the bounds, so that it acts as a local Newton method on the KKT conditions (with its default
 mu_init = 0.1 it leaves bang-bang solutions for the opposite corner, another local minimum), and
 the solution is "confirmed" when Ipopt converges without lowering the cost by more than
@@ -100,7 +104,10 @@ def run_row(model: DynamicsModel, task: Task, probs: list, solver: str, variant:
                      warm_start=not straightforward, prune_last_step=not straightforward,
                      **options)
     t0 = time.perf_counter()
-    pm = PMPC(model.fd_function(), task.loss, limits, cfg)
+    if straightforward:
+        pm = PMPC(model.fd_function(), task.loss, limits, cfg)
+    else:
+        pm = PMPC.from_model(model, task.loss, limits, cfg)
     build_s = time.perf_counter() - t0
     theta = model.parameters()
     times, iters, costs, u0s, plans, fails = [], [], [], [], [], 0
@@ -115,9 +122,11 @@ def run_row(model: DynamicsModel, task: Task, probs: list, solver: str, variant:
     t = np.array(times)
     return {"solver": solver, "variant": variant, "options": options,
             "straightforward": straightforward,
+            "f_d": "exact" if straightforward else "theta_derivatives=False",
             "build_s": build_s, "median_ms": float(np.median(t)),
             "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max()),
-            "iterations_median": float(np.median(iters)), "failures": fails,
+            "iterations_median": float(np.median(iters)), "iterations_max": int(max(iters)),
+            "first_solve_ms": float(t[0]), "failures": fails,
             "n_problems": len(probs), "mean_cost": float(np.mean(costs)),
             "_costs": np.array(costs), "_u0": np.array(u0s), "_plans": plans}
 
@@ -160,21 +169,25 @@ def compare(rows: list[dict[str, Any]], ref: dict[str, Any]) -> None:
 
 def table(title: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n{title}")
-    print(f"{'solver':12s} {'variant':9s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
-          f"{'iters':>6s} {'fails':>5s} {'mean cost':>10s} {'ratio':>6s} {'<=ref':>5s} "
-          f"{'confirmed':>9s} match")
+    print(f"{'solver':12s} {'variant':19s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
+          f"{'first':>7s} {'iters':>6s} {'max':>4s} {'fails':>5s} {'mean cost':>10s} "
+          f"{'ratio':>6s} {'<=ref':>5s} {'confirmed':>9s} match")
     for r in rows:
         name = r["variant"] + ("*" if r["straightforward"] else "")
         if "tol" in r["options"]:
             name += f" tol={r['options']['tol']:g}"
+        if r["options"].get("warm_start") is False:
+            name += " cold"
         n = r["n_problems"]
-        print(f"{r['solver']:12s} {name:9s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
-              f"{r['p99_ms']:8.1f} {r['iterations_median']:6.1f} {r['failures']:5d} "
+        print(f"{r['solver']:12s} {name:19s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
+              f"{r['p99_ms']:8.1f} {r['first_solve_ms']:7.1f} {r['iterations_median']:6.1f} "
+              f"{r['iterations_max']:4d} {r['failures']:5d} "
               f"{r['mean_cost']:10.5f} {r['ratio_to_reference']:6.3f} "
               f"{r['not_worse_than_reference']:2d}/{n:<2d} {r['confirmed']:5d}/{n:<3d} "
               f"{'yes' if r['matches_reference'] else 'no'}")
-    print("(* = reference: straightforward MX + Ipopt exact Hessian, no warm start; <=ref: cost "
-          "not above the reference's; confirmed: Ipopt started there finds no lower cost)")
+    print("(* = reference: straightforward MX + Ipopt exact Hessian, no warm start, default f_d; "
+          "other rows: PMPC.from_model, theta-free f_d; first: the first (cold) solve; <=ref: "
+          "cost not above the reference's; confirmed: Ipopt started there finds no lower cost)")
 
 
 Grid = list[tuple[str, str, dict[str, Any]]]

@@ -217,6 +217,27 @@ class PMPC:
         self._theta_dm: ca.DM | None = None
         self.reset()
 
+    @classmethod
+    def from_model(
+        cls,
+        model: Any,
+        loss: ca.Function,
+        limits: LimitsConfig | None = None,
+        config: PMPCConfig | None = None,
+    ) -> PMPC:
+        """The pMPC of ``model`` (a ``csmbrl.dynamics.DynamicsModel``) built for solving: f_d =
+        ``model.fd_function(theta_derivatives=False)``, the same values as the default f_d with a
+        Jacobian in (s, u) only (d s_next / d theta is structurally zero). theta is an NLP
+        parameter and every registry solver runs with ``calc_lam_p=False``, so no derivative in
+        theta is ever asked for; the Jacobian skips the P model-weight columns (P = 55,782 at
+        k = 2, M = 65), which made up most of a solve's time. Layout: ``model.layout``."""
+        fd_function = getattr(model, "fd_function", None)
+        if not callable(fd_function) or not hasattr(model, "layout"):
+            raise TypeError(f"model must be a DynamicsModel (fd_function, layout), got "
+                            f"{type(model).__name__}")
+        return cls(fd_function(theta_derivatives=False), loss, limits, config,
+                   layout=model.layout)
+
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
         H, U, D, P, R = self.H, self.U, self.D, self.P, self.R

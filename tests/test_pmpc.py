@@ -14,7 +14,7 @@ from csmbrl.codegen import cache_dir
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.solvers import available_solvers
+from csmbrl.solvers import available_solvers, solver_options
 
 LAYOUT = StateLayout(2)
 D, U = LAYOUT.D, LAYOUT.U
@@ -59,7 +59,7 @@ REFS = np.array([[0.45, 0.35]] * 3)
 
 def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
     cfg = LimitsConfig(alpha_s=0.0, alpha_t=0.0, mode="model")  # limits constant = base
-    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(tol=1e-10, warm_start=False))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(tol=1e-10, warm_start=False))
     res = pm.solve(_s0(), REFS, model.parameters())
     # reference: the same cost, plain lbx/ubx bounds on every u_k, no nonlinear constraints
     x = ca.MX.sym("u", 3 * U)
@@ -80,7 +80,7 @@ def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
 
 def test_limits_hold_at_every_planned_step_and_are_reported(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    pm = PMPC(model.fd_function(), loss, cfg)
+    pm = PMPC.from_model(model, loss, cfg)
     s0 = _s0(v=(0.4, -0.4), var=2e-3)
     res = pm.solve(s0, REFS, model.parameters())
     assert res.success, res.status
@@ -104,7 +104,7 @@ def test_limits_hold_at_every_planned_step_and_are_reported(model, loss) -> None
 
 def test_translation_makes_the_planner_brake(model, loss) -> None:
     cfg = LimitsConfig(alpha_s=0.0, alpha_t=math.exp(10))
-    pm = PMPC(model.fd_function(), loss, cfg)
+    pm = PMPC.from_model(model, loss, cfg)
     # fast motion in a state of high variance: Kt = gamma_t v exceeds u_max for joint 1
     res = pm.solve(_s0(v=(1.5, -1.5), var=0.05), REFS, model.parameters())
     assert res.u0[0] <= 0.2 - 0.2 * 1.5 + 1e-12 < 0.0
@@ -115,8 +115,8 @@ def test_translation_makes_the_planner_brake(model, loss) -> None:
 def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     states = [_s0(), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)]
-    ref = PMPC(model.fd_function(), loss, cfg, PMPCConfig(tol=1e-9, warm_start=False))
-    other = PMPC(model.fd_function(), loss, cfg,
+    ref = PMPC.from_model(model, loss, cfg, PMPCConfig(tol=1e-9, warm_start=False))
+    other = PMPC.from_model(model, loss, cfg,
                  PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=500))
     for s0 in states:
         a = ref.solve(s0, REFS, model.parameters())
@@ -127,9 +127,38 @@ def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
         np.testing.assert_allclose(b.u0, a.u0, atol=1e-4)
 
 
+@pytest.mark.parametrize("solver", ["ipopt", "sqp-qrqp"])
+def test_theta_free_fd_gives_the_solution_of_the_exact_fd(model, loss, solver: str) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    opts = PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=300)
+    exact = PMPC(model.fd_function(), loss, cfg, opts)
+    free = PMPC.from_model(model, loss, cfg, opts)
+    # from_model builds on the theta-free f_d: no structural derivative in theta at all
+    assert free.f_d.jacobian().sparsity_out("jac_s_next_theta").nnz() == 0
+    assert exact.f_d.jacobian().sparsity_out("jac_s_next_theta").nnz() > 0
+    theta = model.parameters()
+    for s0 in (_s0(v=(0.4, -0.4), var=2e-3), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)):
+        a, b = exact.solve(s0, REFS, theta), free.solve(s0, REFS, theta)
+        assert a.success and b.success, (a.status, b.status)
+        # the (s, u) derivatives are the same numbers (first and, for Ipopt, second order),
+        # so the iterates differ by round-off growth only, as between the build variants
+        assert b.iterations == a.iterations
+        np.testing.assert_allclose(b.u, a.u, atol=1e-8)
+        assert b.cost == pytest.approx(a.cost, abs=1e-12)
+    with pytest.raises(TypeError, match="DynamicsModel"):
+        PMPC.from_model(model.fd_function(), loss, cfg)  # type: ignore[arg-type]
+
+
+def test_no_registry_solver_asks_for_parameter_sensitivities() -> None:
+    # the theta-free f_d has a structurally zero theta Jacobian: lam_p would be silently 0
+    for name in available_solvers():
+        _, opts = solver_options(name, max_iter=10, max_cpu_time=1.0, tol=1e-6)
+        assert opts["calc_lam_p"] is False, name
+
+
 def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(horizon=1, tol=1e-10))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(horizon=1, tol=1e-10))
     theta = model.parameters()
     for s0, ref in ((_s0(), np.array([[0.45, 0.35]])), (_s0(v=(0.5, 0.5)), np.array([[0.6, 0.1]]))):
         res = pm.solve(s0, ref, theta)
@@ -162,7 +191,7 @@ def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
 def test_returned_control_never_violates_the_limits(models, loss, angles, vel, log_var,
                                                      model_seed, ln_alpha, ref) -> None:
     cfg = LimitsConfig.from_log(ln_alpha, ln_alpha)
-    pm = _cached_pmpc(models[0].fd_function(), loss, cfg)
+    pm = _cached_pmpc(models[0], loss, cfg)
     s0 = _s0(theta=angles, v=vel, var=10.0 ** log_var)
     res = pm.solve(s0, np.tile(ref, (3, 1)), models[model_seed].parameters())
     assert control_limits(LAYOUT, cfg, s0).contains(res.u0)  # exact, no tolerance
@@ -172,10 +201,11 @@ def test_returned_control_never_violates_the_limits(models, loss, angles, vel, l
 _PMPC_CACHE: dict[LimitsConfig, PMPC] = {}
 
 
-def _cached_pmpc(fd: ca.Function, loss: ca.Function, cfg: LimitsConfig) -> PMPC:
+def _cached_pmpc(model: DynamicsModel, loss: ca.Function, cfg: LimitsConfig) -> PMPC:
     if cfg not in _PMPC_CACHE:
         _PMPC_CACHE.clear()
-        _PMPC_CACHE[cfg] = PMPC(fd, loss, cfg, PMPCConfig(solver="sqp-qrqp", max_iter=30))
+        _PMPC_CACHE[cfg] = PMPC.from_model(model, loss, cfg,
+                                           PMPCConfig(solver="sqp-qrqp", max_iter=30))
     return _PMPC_CACHE[cfg]
 
 
@@ -187,12 +217,12 @@ def models() -> list[DynamicsModel]:
 
 def test_retraining_changes_values_not_the_graph(models, loss) -> None:
     cfg = LimitsConfig()
-    pm = PMPC(models[0].fd_function(), loss, cfg, PMPCConfig(warm_start=False))
+    pm = PMPC.from_model(models[0], loss, cfg, PMPCConfig(warm_start=False))
     solver = pm.solver
     a = pm.solve(_s0(), REFS, models[1].parameters())
     b = pm.solve(_s0(), REFS, models[2].parameters())
     assert pm.solver is solver
-    fresh = PMPC(models[0].fd_function(), loss, cfg, PMPCConfig(warm_start=False))
+    fresh = PMPC.from_model(models[0], loss, cfg, PMPCConfig(warm_start=False))
     c = fresh.solve(_s0(), REFS, models[2].parameters())
     assert b.cost == pytest.approx(c.cost, rel=1e-12) and abs(a.cost - b.cost) > 1e-6
     np.testing.assert_allclose(b.u, c.u, atol=1e-12)
@@ -200,7 +230,7 @@ def test_retraining_changes_values_not_the_graph(models, loss) -> None:
 
 def test_warm_start_and_plan_ahead(model, loss) -> None:
     theta = model.parameters()
-    pm = PMPC(model.fd_function(), loss, LimitsConfig(), PMPCConfig(solver="sqp-qrqp"))
+    pm = PMPC.from_model(model, loss, LimitsConfig(), PMPCConfig(solver="sqp-qrqp"))
     s_t = _s0(var=0.0)  # a measured state has zero variance
     first = pm.solve(s_t, REFS, theta)
     s_next, ahead = pm.plan_ahead(s_t, first.u0, REFS, theta)
@@ -220,7 +250,7 @@ def test_warm_start_and_plan_ahead(model, loss) -> None:
 
 def test_nan_state_brakes_within_beta_scaled_limits(model, loss) -> None:
     cfg = LimitsConfig(beta_s=0.3)
-    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(brake_dt=0.1))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(brake_dt=0.1))
     s0 = _s0(v=(0.01, -1.0))
     s0[0] = np.nan
     res = pm.solve(s0, REFS, model.parameters())
@@ -242,7 +272,7 @@ def test_nan_state_brakes_within_beta_scaled_limits(model, loss) -> None:
 def test_iteration_limit_and_failed_solves_fall_back_safely(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
-    pm = PMPC(model.fd_function(), loss, cfg, PMPCConfig(max_iter=1))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_iter=1))
     s0 = _s0(v=(0.6, 0.6), var=1e-3)
     lim = control_limits(LAYOUT, cfg, s0)
     res = pm.solve(s0, REFS, theta)
@@ -290,12 +320,12 @@ def test_compiled_variant_matches_mx_and_is_cached(model, loss, tmp_path, monkey
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     cfg = LimitsConfig.from_log(6.0, 6.0)
     opts = dict(solver="sqp-qrqp", warm_start=False, tol=1e-9, max_iter=300)
-    mx = PMPC(model.fd_function(), loss, cfg, PMPCConfig(**opts))
-    cc = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="compiled", **opts))
+    mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
+    cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
     libs = sorted(cache_dir().glob("*.so"))
     assert len(libs) == 1
     stamp = libs[0].stat().st_mtime_ns
-    again = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="compiled", **opts))
+    again = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
     assert sorted(cache_dir().glob("*.so")) == libs and libs[0].stat().st_mtime_ns == stamp
     theta = model.parameters()
     a, b, c = (p.solve(_s0(), REFS, theta) for p in (mx, cc, again))
@@ -309,9 +339,9 @@ def test_build_variants_solve_the_same_problem(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
     base = dict(solver="sqp-qrqp", warm_start=False, tol=1e-9, max_iter=300)
-    full = PMPC(model.fd_function(), loss, cfg, PMPCConfig(prune_last_step=False, **base))
-    pruned = PMPC(model.fd_function(), loss, cfg, PMPCConfig(**base))
-    sx = PMPC(model.fd_function(), loss, cfg, PMPCConfig(variant="SX", **base))
+    full = PMPC.from_model(model, loss, cfg, PMPCConfig(prune_last_step=False, **base))
+    pruned = PMPC.from_model(model, loss, cfg, PMPCConfig(**base))
+    sx = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="SX", **base))
     assert pruned.pruned_last_step and not full.pruned_last_step
     a, b, c = (p.solve(_s0(), REFS, theta) for p in (full, pruned, sx))
     assert a.success and b.success and c.success
@@ -324,7 +354,7 @@ def test_build_variants_solve_the_same_problem(model, loss) -> None:
 def test_a_loss_that_reads_variances_keeps_the_full_last_step(model) -> None:
     s, ref = ca.SX.sym("s", 2 * D), ca.SX.sym("ref", 2)
     risky = ca.Function("l", [s, ref], [ca.sumsqr(s[:2] - ref) + ca.sum1(s[D:D + 2])])
-    pm = PMPC(model.fd_function(), risky, LimitsConfig())
+    pm = PMPC.from_model(model, risky, LimitsConfig())
     assert not pm.pruned_last_step
 
 
@@ -358,7 +388,7 @@ def test_four_joint_arm() -> None:
     s, ref = ca.SX.sym("s", 2 * lay.D), ca.SX.sym("ref", 4)
     l4 = ca.Function("l4", [s, ref], [ca.sumsqr(s[:4] - ref)])
     cfg = LimitsConfig.from_log(6.0, 6.0, u_min=(-0.2, -0.2, -0.1, -0.1), u_max=0.2)
-    pm = PMPC(m4.fd_function(), l4, cfg, PMPCConfig(solver="sqp-qrqp"))
+    pm = PMPC.from_model(m4, l4, cfg, PMPCConfig(solver="sqp-qrqp"))
     s0 = np.concatenate([lay.from_angles(np.full(4, 0.3), np.full(4, 0.2)), np.full(12, 1e-3)])
     res = pm.solve(s0, np.tile([0.5, 0.1, 0.8, 0.9], (3, 1)), m4.parameters())
     assert res.success and res.u.shape == (3, 4) and res.states.shape == (4, 24)
@@ -368,11 +398,11 @@ def test_four_joint_arm() -> None:
 
 def test_global_mode_uses_one_over_n_and_untrained_model_is_solvable(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0, mode="global")
-    pm = PMPC(model.fd_function(), loss, cfg)
+    pm = PMPC.from_model(model, loss, cfg)
     res = pm.solve(_s0(var=0.5), REFS, model.parameters(), n_inv=1 / 300)
     # Ks of every step depends on 1/N only, not on the (large) predicted variances
     np.testing.assert_allclose(res.Ks, 0.7 * math.exp(-math.exp(6) / 300) + 0.3, rtol=1e-12)
     assert res.success
     prior = DynamicsModel(LAYOUT, n_features=M, seed=0)  # untrained: f_d predicts no change
-    res = PMPC(prior.fd_function(), loss, LimitsConfig()).solve(_s0(), REFS, prior.parameters())
+    res = PMPC.from_model(prior, loss, LimitsConfig()).solve(_s0(), REFS, prior.parameters())
     assert res.success and control_limits(LAYOUT, LimitsConfig(), _s0()).contains(res.u0)
