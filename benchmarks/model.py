@@ -6,7 +6,9 @@ side by side with an exact GP (scikit-learn), and delta vs absolute targets.
 Needs gcc on PATH (the compiled step) and scikit-learn (the exact GP; the package's test extra).
 Prints a table and writes JSON with at least ``fit_s`` (6 outputs, N = 1200, hyperparameter
 learning) and ``step_us`` (one compiled f_d step, D = 6 state + U = 2 control inputs, 6 outputs,
-M = 65).
+M = 65); per M also ``jac_us`` / ``jac_su_us``, the compiled Jacobian d s_next / d(s, u) through
+the exact f_d and through ``fd_function(theta_derivatives=False)``, and at M = 65
+``rollout3_jac_us`` / ``rollout3_jac_su_us`` (3 steps and their Jacobian in the 6 controls).
 """
 
 from __future__ import annotations
@@ -181,13 +183,31 @@ def trained_dynamics(M: int, n: int, seed: int = 0) -> DynamicsModel:
     return DynamicsModel(LAYOUT, n_features=M, seed=seed).fit(X[:, :6], X[:, 6:], arm_next(X))
 
 
-def step_functions(model: DynamicsModel) -> tuple[ca.Function, ca.Function]:
+def step_functions(model: DynamicsModel) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """f_d and d s_next / d(s, u) (12 x 14) through the exact f_d (custom Jacobian in s, u and
+    theta) and through ``fd_function(theta_derivatives=False)`` (s and u only)."""
     f = model.fd_function()
     s, u, theta = ca.MX.sym("s", 12), ca.MX.sym("u", 2), ca.MX.sym("theta", model.n_params)
-    jac = ca.Function("jac_f_d", [s, u, theta],
-                      [ca.jacobian(f(s, u, theta), ca.vertcat(s, u))], ["s", "u", "theta"],
-                      ["jac"])
-    return f, jac
+    jacs = []
+    for name, g in (("jac_f_d", f), ("jac_su_f_d", model.fd_function(theta_derivatives=False))):
+        jacs.append(ca.Function(name, [s, u, theta],
+                                [ca.jacobian(g(s, u, theta), ca.vertcat(s, u))],
+                                ["s", "u", "theta"], ["jac"]))
+    return f, jacs[0], jacs[1]
+
+
+def rollout_function(model: DynamicsModel, horizon: int, theta_derivatives: bool
+                     ) -> ca.Function:
+    """(s0, U (2H,), theta) -> (s_H, d s_H / d U): what a pMPC iteration needs from f_d."""
+    f = model.fd_function(theta_derivatives=theta_derivatives)
+    s0, U = ca.MX.sym("s0", 12), ca.MX.sym("U", 2 * horizon)
+    theta = ca.MX.sym("theta", model.n_params)
+    s = s0
+    for k in range(horizon):
+        s = f(s, U[2 * k : 2 * k + 2], theta)
+    name = "rollout" if theta_derivatives else "rollout_su"
+    return ca.Function(name, [s0, U, theta], [s, ca.jacobian(s, U)], ["s0", "U", "theta"],
+                       ["s_H", "jac_U"])
 
 
 def probe_state() -> tuple[np.ndarray, np.ndarray]:
@@ -294,7 +314,7 @@ def main() -> None:
         for M in Ms:
             dyn = trained_dynamics(M, 1200)
             theta = dyn.parameters()
-            f, jac = step_functions(dyn)
+            f, jac, jac_su = step_functions(dyn)
             row = {"M": M, "n_params": int(dyn.n_params)}
             t0 = time.perf_counter()
             dyn.fit(X[:, :6], X[:, 6:], arm_next(X))
@@ -305,8 +325,20 @@ def main() -> None:
                                                     work)
             row["jac_us"], row["jac_compile_s"] = compile_and_time(jac, [s0, u0, theta],
                                                                    CFLAGS_FAST, reps // 10, work)
+            row["jac_su_us"], _ = compile_and_time(jac_su, [s0, u0, theta], CFLAGS_FAST,
+                                                   reps // 10, work)
             row["vm_step_us"] = vm_time_us(f, [s0, u0, theta], 50 if quick else 200)
+            row["vm_jac_us"] = vm_time_us(jac, [s0, u0, theta], 10 if quick else 40)
+            row["vm_jac_su_us"] = vm_time_us(jac_su, [s0, u0, theta], 10 if quick else 40)
             by_m.append(row)
+            if M == 65:  # 3-step rollout and its Jacobian in the 6 controls (one pMPC iteration)
+                U0 = np.tile(u0, 3)
+                for key, exact in (("rollout3_jac", True), ("rollout3_jac_su", False)):
+                    roll = rollout_function(dyn, 3, exact)
+                    result[key + "_us"], _ = compile_and_time(roll, [s0, U0, theta],
+                                                              CFLAGS_FAST, reps // 20, work)
+                    result["vm_" + key + "_us"] = vm_time_us(roll, [s0, U0, theta],
+                                                             5 if quick else 20)
     result["by_M"] = by_m
     paper = next(r for r in by_m if r["M"] == 65)
     result["step_us"] = paper["step_us"]
@@ -342,11 +374,19 @@ def main() -> None:
     for r in by_n:
         print(f"{r['N']:4d} | {r['lgmff_fit_s']:12.3f} | {r['gp_fit_s']:14.3f} | "
               f"{r['lgmff_rmse']:11.5f} | {r['gp_rmse']:13.5f}")
-    print("\n   M |   P (theta) | fit s N=1200 | step us | step us -O2 | jac us | VM us | gcc s")
+    print("\njac: d s_next / d(s, u) through the exact f_d; jac_su: through "
+          "fd_function(theta_derivatives=False)")
+    print("   M |   P (theta) | fit s N=1200 | step us | step us -O2 | jac us | jac_su us | "
+          "VM step | VM jac | VM jac_su | gcc s")
     for r in by_m:
         print(f"{r['M']:4d} | {r['n_params']:11d} | {r['fit_s_N1200']:12.3f} | "
               f"{r['step_us']:7.1f} | {r['step_us_O2']:11.1f} | {r['jac_us']:6.0f} | "
-              f"{r['vm_step_us']:5.0f} | {r['compile_s']:5.1f}")
+              f"{r['jac_su_us']:9.0f} | {r['vm_step_us']:7.0f} | {r['vm_jac_us']:6.0f} | "
+              f"{r['vm_jac_su_us']:9.0f} | {r['compile_s']:5.1f}")
+    print(f"3-step rollout + Jacobian in the 6 controls, M=65: compiled "
+          f"{result['rollout3_jac_us']:.0f} us (exact f_d) vs {result['rollout3_jac_su_us']:.0f} "
+          f"us (theta_derivatives=False); VM {result['vm_rollout3_jac_us']:.0f} vs "
+          f"{result['vm_rollout3_jac_su_us']:.0f} us")
     print("\ntargets  | rmse 1 step | rmse 3 steps (mean and velocity entries)")
     for k, v in targets_cmp.items():
         print(f"{k:8s} | {v['rmse_step1']:11.5f} | {v['rmse_step3']:12.5f}")

@@ -15,9 +15,10 @@ sin(theta) has |.| < 1 under uncertainty, and kinematics reads the angle with at
 Default targets = "delta": a velocity-controlled arm moves little per step, so x_{t+1} - x_t is
 small and smooth in (x, u). Measured on csmbrl/Mixing-v0 (8 episodes of seeded random
 accelerations within +-0.2 rad/s^2, 100 particles, 600 training / 200 held-out transitions,
-M = 65), held-out one-step RMSE of the sin/cos entries: 0.0011 (delta) vs 0.0023 (absolute);
-velocity: 0.021 vs 0.020 rad/s (an earlier version of the scene gave 0.0012 vs 0.0019 and
-0.026 vs 0.033). On a contact-free synthetic arm the two were within 5% of each other.
+M = 65), held-out one-step RMSE of the sin/cos entries: 0.00048 (delta) vs 0.0102 (absolute);
+velocity: 0.025 vs 0.091 rad/s (earlier versions of the scene gave 0.0011 vs 0.0023 and
+0.021 vs 0.020, 0.0012 vs 0.0019 and 0.026 vs 0.033). On a contact-free synthetic arm the two
+were within 5% of each other.
 ``benchmarks/model.py`` reruns both comparisons.
 
 The model's numbers enter f_d only through the input ``theta`` (P,), so one ``casadi.Function``
