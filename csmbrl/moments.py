@@ -36,6 +36,7 @@ __all__ = [
     "build_moment_function",
     "feature_moments_numpy",
     "moment_expressions",
+    "moment_jacobian_expressions",
     "moment_match_numpy",
     "n_params_per_output",
 ]
@@ -373,3 +374,89 @@ def moment_match_numpy(
         wc, ws = params.w[i, :M], params.w[i, M:]
         cov[:, i] = Sigma @ W.T @ (e * (ws * np.cos(m) - wc * np.sin(m))) / np.sqrt(M)
     return mean, var, cov
+
+
+def _ramp_slope(x: ca.MX) -> ca.MX:
+    """d fmax(x, 0) / dx with CasADi's convention (1/2 at x = 0), so hand-written and AD
+    derivatives agree everywhere."""
+    return (x > 0) + 0.5 * (x == 0)
+
+
+def moment_jacobian_expressions(
+    mu: ca.MX, var: ca.MX, theta1: ca.MX, M: int
+) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+    """(mean, var, cov (Dv,)) of ONE output (``moment_expressions``, diagonal input variance)
+    and their hand-written Jacobians with respect to x = [mu (D,); var (Dv,)]: (1, D + Dv),
+    (1, D + Dv), (Dv, D + Dv); theta1 enters as a constant (no theta derivatives).
+
+    With A_p, B_p the E+ and E- weights of pair p = (i <= j), tau = E+ A + E- B and
+    sigma = E+ A - E- B, the chain rule gives for quad = sum(tau) / M
+        d quad / d m_i  += (E+ A'_p + E- B'_p) / M,  d quad / d m_j += (E- B'_p - E+ A'_p) / M
+        d quad / d s_i, s_j += -tau_p / (2M),        d quad / d S_p = sigma_p / M
+    (A'_p = dA_p / dm_i = -dA_p / dm_j, B'_p = dB_p / dm_i = dB_p / dm_j), then m = W mu + b,
+    s = (Wv o Wv) var, S_p = sum_k var_k W_ik W_jk. The pair sums are products with the
+    lower-triangular pattern that holds the pairs in ``_pairs`` order, so there is no gather:
+    about 20 passes over the M (M + 1) / 2 pairs against about 37 for reverse-mode AD.
+    """
+    D = mu.shape[0]
+    Dv = var.shape[0]
+    o = _offsets(M, D)
+    I, J = (list(map(int, idx)) for idx in _pairs(M))
+    n_pair = len(I)
+    W = ca.reshape(theta1[: o["b"]], M, D)
+    b = theta1[o["b"] : o["w"]]
+    w = theta1[o["w"] : o["y_mean"]]
+    gp, ka, gm, ks = (theta1[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
+                      for k in range(4))
+    Wv = W[:, :Dv]
+    W2 = Wv * Wv
+    m = ca.mtimes(W, mu) + b
+    WS = Wv * ca.repmat(var.T, M, 1)
+    s = ca.sum2(WS * Wv)
+    e = ca.exp(-s / 2)
+    c = ca.cos(m)
+    sn = ca.sin(m)
+    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
+    h = (s[I] + s[J]) / 2
+    E_plus = ca.exp(S - h)
+    E_minus = ca.exp(-S - h)
+    cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
+    cc, ss, cs, sc = cI * cJ, sI * sJ, cI * sJ, sI * cJ
+    cos_d, sin_d, cos_s, sin_s = cc + ss, cs - sc, cc - ss, cs + sc  # of m_j - m_i, m_i + m_j
+    EA = E_plus * (cos_d * gp + sin_d * ka)
+    EB = E_minus * (cos_s * gm + sin_s * ks)
+    u_plus = E_plus * (sin_d * gp - cos_d * ka)  # E+ dA/dm_i
+    u_minus = E_minus * (cos_s * ks - sin_s * gm)  # E- dB/dm_i
+    lower = ca.Sparsity.lower(M)  # nonzero order (column i, rows j >= i) = pair order
+
+    def row_sums(v: ca.MX) -> ca.MX:  # sum over pairs with first index i -> (M,)
+        return ca.sum1(ca.sparsity_cast(v, lower)).T
+
+    def col_sums(v: ca.MX) -> ca.MX:  # sum over pairs with second index j -> (M,)
+        return ca.sum2(ca.sparsity_cast(v, lower))
+
+    tau = EA + EB
+    quad = ca.sum1(tau) / M
+    dq_dm = (row_sums(u_plus + u_minus) + col_sums(u_minus - u_plus)) / M
+    dq_ds = -(row_sums(tau) + col_sums(tau)) / (2 * M)
+    T = ca.mtimes(ca.sparsity_cast(EA - EB, lower), Wv)  # (M, Dv): sum_j sigma_(i,j) W_jk
+    dq_dvar_S = ca.sum1(Wv * T).T / M
+    wc, ws = w[:M], w[M:]
+    rM = np.sqrt(M)
+    f_bar = (ca.dot(wc, e * c) + ca.dot(ws, e * sn)) / rM
+    var_out = ca.fmax(quad - f_bar**2, 0)
+    g = e * (ws * c - wc * sn) / rM  # d f_bar / d m = Stein's E[grad f] per frequency
+    f_s = -e * (wc * c + ws * sn) / (2 * rM)  # d f_bar / d s
+    r = _ramp_slope(quad - f_bar**2)
+    d_mean = ca.horzcat(ca.mtimes(W.T, g).T, ca.mtimes(W2.T, f_s).T)
+    dvo_m = r * (dq_dm - 2 * f_bar * g)
+    dvo_s = r * (dq_ds - 2 * f_bar * f_s)
+    d_var = ca.horzcat(ca.mtimes(W.T, dvo_m).T, (ca.mtimes(W2.T, dvo_s) + r * dq_dvar_S).T)
+    grad_w = ca.mtimes(Wv.T, g)
+    # d grad_w / d m_m = Wv[m, :]' (2 f_s_m), d grad_w / d s_m = Wv[m, :]' (-g_m / 2)
+    d_gw_z = ca.mtimes(Wv.T, W * ca.repmat(2 * f_s, 1, D))
+    d_gw_var = ca.mtimes(Wv.T, W2 * ca.repmat(-g / 2, 1, Dv))
+    d_cov = (ca.repmat(var, 1, D + Dv) * ca.horzcat(d_gw_z, d_gw_var)
+             + ca.horzcat(ca.MX(Dv, D), ca.diag(grad_w)))
+    y_mean = theta1[o["y_mean"]]
+    return y_mean + f_bar, var_out, var * grad_w, d_mean, d_var, d_cov

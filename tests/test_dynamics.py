@@ -223,8 +223,16 @@ def _central_jacobian(f: ca.Function, s: np.ndarray, u: np.ndarray, theta: np.nd
     return np.column_stack(cols)
 
 
-def test_fd_without_theta_derivatives_matches_default_in_s_and_u() -> None:
-    model = trained("delta")
+@functools.lru_cache(maxsize=1)
+def trained_noisy() -> DynamicsModel:
+    S, U, S_next = arm_transitions(np.random.default_rng(0), 300)
+    return DynamicsModel(LAYOUT, n_features=20, seed=0, include_noise=True,
+                         max_iter=40).fit(S, U, S_next)
+
+
+@pytest.mark.parametrize("variant", ["delta", "absolute", "noise"])
+def test_fd_without_theta_derivatives_matches_default_in_s_and_u(variant: str) -> None:
+    model = trained_noisy() if variant == "noise" else trained(variant)
     theta = model.parameters()
     exact = model.fd_function()
     fast = model.fd_function(theta_derivatives=False)
@@ -298,9 +306,8 @@ def test_fd_variance_never_negative(th: list, vel: list, var: list, u: list) -> 
 
 
 def test_include_noise_adds_learned_noise() -> None:
-    S, U, S_next = arm_transitions(np.random.default_rng(0), 300)
-    noisy = DynamicsModel(LAYOUT, n_features=20, seed=0, include_noise=True,
-                          max_iter=40).fit(S, U, S_next)
+    S, U, _ = arm_transitions(np.random.default_rng(0), 300)
+    noisy = trained_noisy()
     s = np.concatenate([S[3], np.full(6, 1e-3)])
     diff = noisy.predict(s, U[3])[6:] - trained("delta").predict(s, U[3])[6:]
     np.testing.assert_allclose(diff, noisy.model.noise_var_, rtol=1e-9, atol=1e-15)

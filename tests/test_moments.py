@@ -12,6 +12,8 @@ from csmbrl.moments import (
     MomentParams,
     build_moment_function,
     feature_moments_numpy,
+    moment_expressions,
+    moment_jacobian_expressions,
     moment_match_numpy,
     n_params_per_output,
 )
@@ -210,6 +212,44 @@ def test_derivatives_match_central_differences() -> None:
     # central differences: truncation h^2 |f'''| / 6 ~ 1e-10 |f|, round-off eps |f| / h ~ 1e-11
     scale = max(1.0, np.abs(J).max())
     np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-7 * scale)
+
+
+@pytest.mark.parametrize("n_uncertain", [3, 2])
+def test_hand_written_jacobians_match_ad_and_central_differences(n_uncertain: int) -> None:
+    rng = np.random.default_rng(29)
+    M, D = 7, 3
+    params = random_params(rng, 1, M, D)
+    theta = params.pack()
+    mu = rng.standard_normal(D)
+    var = rng.uniform(0.2, 0.6, n_uncertain)
+    mu_s, var_s = ca.MX.sym("mu", D), ca.MX.sym("var", n_uncertain)
+    x = ca.vertcat(mu_s, var_s)
+    values = moment_expressions(mu_s, var_s, ca.DM(theta), M)
+    hand = moment_jacobian_expressions(mu_s, var_s, ca.DM(theta), M)
+    ad = [ca.jacobian(v, x) for v in values]
+    f = ca.Function("moments_and_jacobians", [mu_s, var_s], [*values, *hand, *ad])
+    out = [np.array(o) for o in f(mu, var)]
+    # the same values and Jacobians (mean, var, cov) as moment_expressions and reverse-mode AD,
+    # up to summation-order round-off (1e3 eps relative to the largest entry)
+    for k in range(3):
+        np.testing.assert_allclose(out[3 + k], out[k], rtol=0,
+                                   atol=1e3 * EPS * max(1.0, np.abs(out[k]).max()))
+        scale = max(1.0, np.abs(out[9 + k]).max())
+        np.testing.assert_allclose(out[6 + k], out[9 + k], rtol=0, atol=1e3 * EPS * scale)
+    # and central differences of the numpy twin (mean, var rows)
+    h = 1e-5
+    x0 = np.concatenate([mu, var])
+    pad = D - n_uncertain
+    cols = []
+    for d in h * np.eye(D + n_uncertain):
+        up, dn = ((x0 + d), (x0 - d))
+        fu = moment_match_numpy(params, up[:D], np.concatenate([up[D:], np.zeros(pad)]))[:2]
+        fd = moment_match_numpy(params, dn[:D], np.concatenate([dn[D:], np.zeros(pad)]))[:2]
+        cols.append((np.concatenate(fu) - np.concatenate(fd)) / (2 * h))
+    J_fd = np.column_stack(cols)
+    J = np.vstack([out[6], out[7]])
+    # truncation h^2 |f'''| / 6 ~ 1e-10 |f|, round-off eps |f| / h ~ 1e-11
+    np.testing.assert_allclose(J, J_fd, rtol=0, atol=1e-7 * max(1.0, np.abs(J).max()))
 
 
 @settings(max_examples=40, deadline=None)
