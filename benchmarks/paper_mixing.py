@@ -4,8 +4,8 @@ Full protocol: 12 trials x 100 steps x 0.1 s, 900 particles, 20 seeds, the setti
 alpha_s, alpha_t in {0, e^6, e^9} (alpha_s = alpha_t = 0 is baseline-1) and baseline-2
 (ln alpha_s = ln alpha_t = 6 with ||Sigma_p|| replaced by 1/N). ``--quick`` is a laptop size:
 baseline-1, contact-safe ln alpha = 6 and baseline-2, 2 seeds, 8 trials x 50 steps, 100
-particles, M = 30. ``--u-max`` sets the base limits |u| <= u_max in rad/s^2 (default 0.2, the
-paper's number read as an acceleration as docs/design.md fixes it).
+particles, M = 30. ``--u-max`` sets the base limits |u| <= u_max in rad/s per 0.1 s step
+(default 0.2, the paper's number; docs/design.md).
 
 Prints the table (tracking error at trial 8, mean top-5% stick force per setting) and writes
 ``--out`` (default ``benchmarks/results/paper_mixing.json``): setting name -> at least
@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, help="override the number of seeds")
     parser.add_argument("--workers", type=int, help="local processes (default: all cores)")
     parser.add_argument("--address", help="Ray (ray://) or Dask (tcp://) cluster address")
-    parser.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s^2)")
+    parser.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
     args = parser.parse_args()
     proto = dict(QUICK if args.quick else FULL)
     if args.seeds is not None:
@@ -74,8 +74,8 @@ def main() -> None:
                         n_particles=proto["particles"], resume=True, u_max=args.u_max)
     print(f"paper_mixing{' --quick' if args.quick else ''}: {len(proto['settings'])} settings x "
           f"{proto['seeds']} seeds, {proto['trials']} trials x {proto['steps']} steps x {DT_S} s, "
-          f"{proto['particles']} particles, M = {proto['features']}, |u| <= {args.u_max} rad/s^2 "
-          f"-> {runs_dir}")
+          f"{proto['particles']} particles, M = {proto['features']}, "
+          f"|u| <= {args.u_max} rad/s/step -> {runs_dir}")
     t0 = time.perf_counter()
     results = run_sweep(specs, address=args.address, workers=args.workers)
     wall = time.perf_counter() - t0

@@ -32,8 +32,11 @@ SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
-#: the README's demo: contact-safe ln alpha = 6 on a small bowl (embedded default)
-DEMO = {"trials": 4, "steps": 50, "n_particles": 100, "n_features": 40, "seed": 0}
+#: the README's demo (embedded default): contact-safe on a small bowl, the paper's base limits
+#: |u| <= 0.2 rad/s per 0.1 s step (= 2 rad/s^2 of env acceleration, docs/design.md);
+#: ln alpha = 10 because the model's one-step ||Sigma_p|| is ~1e-5
+DEMO: dict[str, Any] = {"trials": 5, "steps": 50, "n_particles": 100, "n_features": 30,
+                        "seed": 0, "u_max": 0.2, "ln_alpha": 10.0}
 
 
 def _ln_alpha(text: str) -> float | None:
@@ -137,10 +140,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     cfg = MBRLConfig(n_trials=DEMO["trials"], n_steps=DEMO["steps"],
                      n_features=DEMO["n_features"], seed=DEMO["seed"], setting="contact-safe",
-                     ln_alpha_s=6.0, ln_alpha_t=6.0)
-    task = make_task("mixing", n_particles=DEMO["n_particles"])
+                     ln_alpha_s=DEMO["ln_alpha"], ln_alpha_t=DEMO["ln_alpha"])
+    task = make_task("mixing", n_particles=DEMO["n_particles"], u_max=DEMO["u_max"])
     print(f"csmbrl demo: simulated bowl mixing, {DEMO['n_particles']} particles, "
-          f"{cfg.setting_name}, {cfg.n_trials} trials x {cfg.n_steps} steps x {task.dt} s")
+          f"{cfg.setting_name}, |u| <= {DEMO['u_max']} rad/s per step, "
+          f"{cfg.n_trials} trials x {cfg.n_steps} steps x {task.dt} s")
     # finished trials of an earlier demo in the same folder are reused (same config, same result)
     result = run_mbrl(task, cfg, out_dir=args.out, resume=True, progress=True)
     print(format_table(result.trials))
@@ -163,7 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--features", type=_positive_int, default=65, help="M (default 65)")
         q.add_argument("--n-particles", type=_positive_int, help="particles in the bowl")
         q.add_argument("--u-max", type=float, default=0.2,
-                       help="base limits |u| <= U_MAX rad/s^2 (default: the paper's 0.2)")
+                       help="base limits |u| <= U_MAX, the velocity change per step in rad/s "
+                            "(default: the paper's 0.2)")
         q.add_argument("--out", required=True, help="results folder")
         q.add_argument("--resume", action="store_true", help="continue an interrupted run")
 

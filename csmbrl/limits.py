@@ -69,9 +69,11 @@ class LimitsConfig:
     (ln alpha_s = ln alpha_t = 6); :meth:`unsafe` gives baseline-1 and ``mode="global"`` baseline-2.
     """
 
-    #: u_min, base lower control limit per joint (rad/s^2), Eq. 12; scalar or (U,)
+    #: u_min, base lower control limit per joint (control units; rad/s per step for the arms),
+    #: Eq. 12; scalar or (U,)
     u_min: float | tuple[float, ...] = -0.2
-    #: u_max, base upper control limit per joint (rad/s^2), Eq. 11; scalar or (U,)
+    #: u_max, base upper control limit per joint (control units; rad/s per step for the arms),
+    #: Eq. 11; scalar or (U,)
     u_max: float | tuple[float, ...] = 0.2
     #: alpha_s >= 0, uncertainty awareness of the scaling Ks (1/variance), Eq. 13
     alpha_s: float = math.exp(6.0)

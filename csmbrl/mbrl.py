@@ -75,7 +75,8 @@ class MBRLConfig:
     ln_alpha_t: float | None = 6.0
     #: beta_s, minimum scaling (dimensionless), Eq. 14
     beta_s: float = 0.3
-    #: gamma_t, velocity sensitivity (1/s), Eq. 14
+    #: gamma_t, velocity sensitivity (control units per rad/s; dimensionless for the arms, whose
+    #: control is the velocity change per step), Eq. 14
     gamma_t: float = 0.2
     #: seed of the run: model features, environment resets, random first-trial controls
     seed: int = 0
@@ -234,7 +235,8 @@ class _Loop:
         rows: list[dict[str, Any]] = []
         for j in range(cfg.n_steps):
             u = entry["control"]
-            obs_next, _, terminated, truncated, info = env.step(u.astype(env.action_space.dtype))
+            action = self.task.action(u).astype(env.action_space.dtype)
+            obs_next, _, terminated, truncated, info = env.step(action)
             t_next = (j + 1) * dt
             s_hat = self.predict(s, u)
             # one-step-ahead (Sec. IV-A.4): u_{j+1} from s_hat_{j+1} (none after the last step)

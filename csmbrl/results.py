@@ -39,7 +39,7 @@ TRIAL_PATTERN = re.compile(r"^trial_(\d{3,})\.npz$")
 STEP_FIELDS: dict[str, str] = {
     "time": "(L,) s, time of s_t from the trial start",
     "state": "(L, 2D) s_t = [mu_t; 0] observed state (variance 0)",
-    "control": "(L, U) u_t applied (rad/s^2 for the arms)",
+    "control": "(L, U) control u_t applied (rad/s per step for the arms; env action u/dt)",
     "u_min": "(L, U) lower limit in force for u_t (Eq. 13)",
     "u_max": "(L, U) upper limit in force for u_t (Eq. 12)",
     "Ks": "(L,) scaling factor of those limits (Eq. 14)",

@@ -45,7 +45,7 @@ class RunSpec:
     #: particles in the bowl (None: the environment's default)
     n_particles: int | None = None
     resume: bool = False
-    #: base control limit |u| <= u_max (rad/s^2), Eqs. 12-13
+    #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 12-13
     u_max: float = 0.2
 
     def __post_init__(self) -> None:
@@ -58,7 +58,7 @@ class RunSpec:
             raise ValueError(f"n_particles must be an int >= 1 or None, got {self.n_particles!r}")
         if not (isinstance(self.u_max, (int, float)) and math.isfinite(self.u_max)
                 and self.u_max > 0):
-            raise ValueError(f"u_max must be a positive number of rad/s^2, got {self.u_max!r}")
+            raise ValueError(f"u_max must be a positive number, got {self.u_max!r}")
 
 
 def parse_setting(text: str) -> tuple[str, float | None, float | None]:

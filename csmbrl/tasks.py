@@ -81,9 +81,14 @@ class Task:
     metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics]
     #: Delta t, the step interval (s)
     dt: float
-    #: base control limits u_min, u_max (Eqs. 12-13), in the action's units (rad/s^2 for the arms)
+    #: base control limits u_min, u_max (Eqs. 12-13), in control units (rad/s for the arms: the
+    #: velocity change per step, see ``action_scale``)
     u_min: float | tuple[float, ...] = -0.2
     u_max: float | tuple[float, ...] = 0.2
+    #: the env's action = control * action_scale. The arms' control is the paper's
+    #: u = delta(theta_dot) per step (rad/s) and their env action the acceleration (rad/s^2), so
+    #: action_scale = 1/dt; other envs take the control as their action (1.0)
+    action_scale: float = 1.0
     #: JSON-able facts stored in the run's config.json (e.g. bowl_center, bowl_radius for Fig. 9)
     metadata: Mapping[str, Any] = field(default_factory=dict)
 
@@ -110,6 +115,13 @@ class Task:
         hi = np.broadcast_to(np.asarray(self.u_max, dtype=float), (self.n_joints,))
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
             raise ValueError(f"need finite u_min < u_max, got {self.u_min}, {self.u_max}")
+        if not (isinstance(self.action_scale, (int, float)) and np.isfinite(self.action_scale)
+                and self.action_scale > 0):
+            raise ValueError(f"action_scale must be a positive number, got {self.action_scale!r}")
+
+    def action(self, control: np.ndarray) -> np.ndarray:
+        """The env action (k,) of a control (k,): control * action_scale."""
+        return np.asarray(control, dtype=float) * self.action_scale
 
     @property
     def ref_size(self) -> int:
@@ -125,12 +137,12 @@ class Task:
             raise ValueError(
                 f"task {self.name}: action shape {space.shape} != ({self.n_joints},) joints"
             )
-        lo = np.broadcast_to(np.asarray(self.u_min, dtype=float), space.shape)
-        hi = np.broadcast_to(np.asarray(self.u_max, dtype=float), space.shape)
+        lo = self.action(np.broadcast_to(np.asarray(self.u_min, dtype=float), space.shape))
+        hi = self.action(np.broadcast_to(np.asarray(self.u_max, dtype=float), space.shape))
         if np.any(lo < space.low) or np.any(hi > space.high):
             raise ValueError(
-                f"task {self.name}: limits [{self.u_min}, {self.u_max}] exceed the action space "
-                f"[{space.low}, {space.high}]"
+                f"task {self.name}: limits [{self.u_min}, {self.u_max}] x action_scale "
+                f"{self.action_scale} exceed the action space [{space.low}, {space.high}]"
             )
 
 
@@ -228,7 +240,9 @@ class _ArmEnvFactory:
         return gym.make(self.env_id, max_episode_steps=n_steps, config=config)
 
 
-#: the paper's base limits |u| <= 0.2 (Sec. V), in rad/s^2 (docs/design.md)
+#: the paper's base limits |u| <= 0.2 rad/s (Sec. V): u is the velocity change per control step,
+#: so the limits, and gamma_t = 0.2 as the ratio u_max / v_max, are in consistent units; the
+#: env's acceleration action is u / dt (docs/design.md gives the measured reason)
 PAPER_U_MAX = 0.2
 
 
@@ -248,13 +262,14 @@ def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
     loss = pose_loss(rob.fk_from_sincos(frame), k)
     return Task(name=name, make_env=factory, n_joints=k, loss=loss,
                 reference=_arm_reference, observe=index_observer(range(k), range(k, 2 * k)),
-                metrics=_arm_metrics, dt=dt, u_min=-u_max, u_max=u_max,
+                metrics=_arm_metrics, dt=dt, u_min=-u_max, u_max=u_max, action_scale=1.0 / dt,
                 metadata={"n_particles": n_particles, **metadata})
 
 
 def mixing_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
     """The simulated bowl-mixing task (paper Sec. V-A) on ``csmbrl/Mixing-v0``: 2-DoF arm, stick
-    tip tracking a 0.1 m circle, loss Eq. 15 on the ``stick_tip`` frame, limits +-u_max rad/s^2."""
+    tip tracking a 0.1 m circle, loss Eq. 15 on the ``stick_tip`` frame, limits +-u_max (rad/s per
+    0.1 s step; the env's acceleration action is u / dt)."""
     from csmbrl.envs.mixing import MixingConfig
 
     cfg = MixingConfig() if n_particles is None else MixingConfig(n_particles=n_particles)
@@ -265,7 +280,8 @@ def mixing_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> T
 
 def scooping_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
     """The scooping task (paper Sec. V-C) on ``csmbrl/Scooping-v0``: 4-DoF arm, spoon pose
-    tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-u_max rad/s^2."""
+    tracking (position and orientation, Eq. 15 on ``spoon_bowl``), limits +-u_max (rad/s per
+    0.2 s step; the env's acceleration action is u / dt)."""
     return _arm_task("scooping", "csmbrl/Scooping-v0", "csmbrl.envs.scooping:ScoopingConfig",
                      "scooping_arm", "spoon_bowl", n_particles, {}, u_max)
 
@@ -274,11 +290,11 @@ TASKS: dict[str, Callable[..., Task]] = {"mixing": mixing_task, "scooping": scoo
 
 
 def make_task(name: str, n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
-    """Task by name: ``"mixing"`` or ``"scooping"``; base limits +-``u_max`` (rad/s^2)."""
+    """Task by name: ``"mixing"`` or ``"scooping"``; base limits +-``u_max`` (rad/s per step)."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}")
     if n_particles is not None and (not isinstance(n_particles, int) or n_particles < 1):
         raise ValueError(f"n_particles must be a positive int, got {n_particles!r}")
     if not (isinstance(u_max, (int, float)) and math.isfinite(u_max) and u_max > 0):
-        raise ValueError(f"u_max must be a positive number of rad/s^2, got {u_max!r}")
+        raise ValueError(f"u_max must be a positive number (rad/s per step), got {u_max!r}")
     return TASKS[name](n_particles=n_particles, u_max=float(u_max))
