@@ -266,7 +266,8 @@ class _Loop:
 def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:
     """What ``config.json`` of a run holds: the MBRL config, the task and its metadata."""
     return {**asdict(config), "task": task.name, "dt": task.dt, "n_joints": task.n_joints,
-            "u_min": task.u_min, "u_max": task.u_max, "setting_name": config.setting_name,
+            "u_min": task.u_min, "u_max": task.u_max, "action_scale": task.action_scale,
+            "setting_name": config.setting_name,
             **dict(task.metadata)}
 
 
