@@ -100,9 +100,9 @@ def run_row(model: DynamicsModel, task: Task, probs: list, solver: str, variant:
             limits: LimitsConfig, straightforward: bool = False,
             options: dict[str, Any] | None = None) -> dict[str, Any]:
     options = options or {}
-    cfg = PMPCConfig(solver=solver, variant=variant, max_cpu_time=60.0,
-                     warm_start=not straightforward, prune_last_step=not straightforward,
-                     **options)
+    settings: dict[str, Any] = {"max_cpu_time": 60.0, "warm_start": not straightforward,
+                                "prune_last_step": not straightforward}
+    cfg = PMPCConfig(solver=solver, variant=variant, **{**settings, **options})
     t0 = time.perf_counter()
     if straightforward:
         pm = PMPC(model.fd_function(), task.loss, limits, cfg)
@@ -138,7 +138,7 @@ def confirm(model: DynamicsModel, task: Task, probs: list, limits: LimitsConfig,
              "warm_start_bound_push": 1e-12, "warm_start_mult_bound_push": 1e-12,
              "warm_start_slack_bound_push": 1e-12}
     checker = PMPC(model.fd_function(), task.loss, limits,
-                   PMPCConfig(tol=1e-8, warm_start=True, max_cpu_time=60.0,
+                   PMPCConfig(solver="ipopt", tol=1e-8, warm_start=True, max_cpu_time=60.0,
                               solver_options={"ipopt": local}))
     theta = model.parameters()
     for r in rows:
@@ -169,17 +169,19 @@ def compare(rows: list[dict[str, Any]], ref: dict[str, Any]) -> None:
 
 def table(title: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n{title}")
-    print(f"{'solver':12s} {'variant':19s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
+    print(f"{'solver':12s} {'variant':31s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
           f"{'first':>7s} {'iters':>6s} {'max':>4s} {'fails':>5s} {'mean cost':>10s} "
           f"{'ratio':>6s} {'<=ref':>5s} {'confirmed':>9s} match")
     for r in rows:
         name = r["variant"] + ("*" if r["straightforward"] else "")
         if "tol" in r["options"]:
             name += f" tol={r['options']['tol']:g}"
+        if "cost_scale" in r["options"]:
+            name += f" c={r['options']['cost_scale']:g}"
         if r["options"].get("warm_start") is False:
             name += " cold"
         n = r["n_problems"]
-        print(f"{r['solver']:12s} {name:19s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
+        print(f"{r['solver']:12s} {name:31s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
               f"{r['p99_ms']:8.1f} {r['first_solve_ms']:7.1f} {r['iterations_median']:6.1f} "
               f"{r['iterations_max']:4d} {r['failures']:5d} "
               f"{r['mean_cost']:10.5f} {r['ratio_to_reference']:6.3f} "
@@ -229,10 +231,14 @@ def main() -> None:
         print("note: set OMP_NUM_THREADS=1 for one-core timings")
     solvers = available_solvers()
     fast = {"tol": 1e-4}  # KKT tolerance of the fast rows; checked by the confirmation
+    # objective scale c = 100 ~ 1 / curvature of the metre-scale loss in u (PMPCConfig):
+    # the BFGS Hessian starts at the identity, so unscaled SQP crawls to the optimum
+    scaled = {"tol": 1e-4, "cost_scale": 100.0}
     if args.quick:
         grid: Grid = [(s, "MX", {}) for s in solvers if s != "ipopt"]
-        grid += [("sqp-qrqp", "MX", fast), ("sqp-qrqp", "compiled", fast)]
-        grid4: Grid = [("sqp-qrqp", "MX", fast)]
+        grid += [("sqp-qrqp", "MX", fast), ("sqp-qrqp", "compiled", fast),
+                 ("sqp-qpoases", "MX", scaled)]
+        grid4: Grid = [("sqp-qrqp", "MX", fast), ("sqp-qpoases", "MX", scaled)]
         n_train, n_prob, n_prob4 = 50, 6, 2
     else:
         # left out: the SX build of Ipopt's exact Hessian (a flat scalar graph of f_d's second
@@ -241,8 +247,13 @@ def main() -> None:
         grid = [(s, v, {}) for v in ("MX", "SX", "compiled") for s in solvers
                 if not (v != "MX" and s == "ipopt")]
         grid += [(s, v, fast) for s in solvers if s.startswith("sqp") for v in ("MX", "compiled")]
+        grid += [(s, "MX", scaled) for s in solvers if s.startswith("sqp")]
+        grid += [("sqp-qpoases", "MX", {"cost_scale": 100.0}),
+                 ("sqp-qpoases", "compiled", scaled),
+                 ("sqp-qpoases", "MX", dict(scaled, warm_start=False))]
         grid4 = [("ipopt-lbfgs", "MX", {}), ("sqp-qrqp", "MX", {}), ("sqp-qrqp", "MX", fast),
-                 ("sqp-qrqp", "compiled", fast)]
+                 ("sqp-qrqp", "compiled", fast), ("sqp-qpoases", "MX", fast),
+                 ("sqp-qpoases", "MX", scaled)]
         n_train, n_prob, n_prob4 = 200, 20, 6
     t0 = time.perf_counter()
     two = bench(mixing_task(args.n_particles), n_train, n_prob, grid, args.seed)
@@ -258,6 +269,8 @@ def main() -> None:
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "machine": platform.platform(), "processor": platform.processor() or platform.machine(),
         "wall_s": time.perf_counter() - t0,
+        # other jobs share the CPU: 1, 5, 15 min load averages at the end of the run
+        "load_average": list(os.getloadavg()),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=_json))

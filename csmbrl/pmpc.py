@@ -55,8 +55,10 @@ class PMPCConfig:
 
     #: H, planning horizon (steps), Eq. 10
     horizon: int = 3
-    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`
-    solver: str = "ipopt"
+    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`; default: SQP with BFGS and
+    #: qpOASES, the fastest solver whose solutions Ipopt confirmed on every benchmark problem
+    #: (benchmarks/solvers.py; docs/pmpc.md); "ipopt" is the paper's
+    solver: str = "sqp-qpoases"
     #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
     solver_options: Mapping[str, Any] = field(default_factory=dict)
     #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the NLP)
@@ -69,6 +71,11 @@ class PMPCConfig:
     max_cpu_time: float = 30.0
     #: optimality / feasibility tolerance of the solver
     tol: float = 1e-6
+    #: c, objective scale: the NLP minimises c * sum_k l(s_hat_k, ref_k) (Eq. 10; same
+    #: minimisers). The SQP plugins' BFGS Hessian starts at the identity, so c ~ 1 / (curvature
+    #: of the cost in u) lets the first steps reach the optimum instead of crawling; the
+    #: optimality tolerance ``tol`` then applies to c times the cost (stricter for c > 1)
+    cost_scale: float = 1.0
     #: start from the shifted previous plan (and multipliers where the solver uses them)
     warm_start: bool = True
     #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
@@ -90,10 +97,10 @@ class PMPCConfig:
             raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
-        for name in ("max_cpu_time", "brake_dt"):
+        for name in ("max_cpu_time", "brake_dt", "cost_scale"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a finite number > 0 (s), got {v!r}")
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if (not isinstance(self.compile_flags, tuple) or
                 not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
             raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
@@ -270,7 +277,8 @@ class PMPC:
             log_cost = log_cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
         p = ca.vertcat(theta, s0, refs, n_inv)
         self._n_g = 2 * U * (H - 1)
-        nlp = {"x": x, "p": p, "f": cost, "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
+        nlp = {"x": x, "p": p, "f": cfg.cost_scale * cost,
+               "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
         spec, opts = solver_options(cfg.solver, max_iter=cfg.max_iter,
                                     max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
                                     user_options=cfg.solver_options)

@@ -15,6 +15,9 @@ Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``
 ``sqp-osqp``       sqpmethod with a BFGS Hessian and OSQP (ADMM QP, exact-ish via polishing)
 =================  ==========================================================================
 
+Every solver runs with ``calc_lam_p=False``: the pMPC's parameters include the model weights,
+whose derivatives the theta-free f_d (``PMPC.from_model``) does not provide.
+
 Not offered: ``blocksqp`` (needs the HSL MA27 inertia-revealing solver, absent from the wheel)
 and ``fatrop`` (needs an optimal-control stage structure that single shooting does not have).
 """
@@ -167,7 +170,9 @@ def solver_options(
     if not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
     spec = SOLVERS[name]
-    # lam_p would be a reverse sweep over all model weights: never needed here
+    # lam_p would be a reverse sweep over all model weights, never needed here, and with the
+    # theta-free f_d of PMPC.from_model (d s_next / d theta structurally 0) it would be 0: off
+    # for every solver; no plugin here asks for other derivatives in the parameters p
     opts: dict[str, Any] = {"print_time": False, "calc_lam_p": False}
     opts = _merge(opts, spec.options)
     if spec.plugin == "ipopt":

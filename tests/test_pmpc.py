@@ -59,7 +59,8 @@ REFS = np.array([[0.45, 0.35]] * 3)
 
 def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
     cfg = LimitsConfig(alpha_s=0.0, alpha_t=0.0, mode="model")  # limits constant = base
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(tol=1e-10, warm_start=False))
+    pm = PMPC.from_model(model, loss, cfg,
+                         PMPCConfig(solver="ipopt", tol=1e-10, warm_start=False))
     res = pm.solve(_s0(), REFS, model.parameters())
     # reference: the same cost, plain lbx/ubx bounds on every u_k, no nonlinear constraints
     x = ca.MX.sym("u", 3 * U)
@@ -80,7 +81,7 @@ def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
 
 def test_limits_hold_at_every_planned_step_and_are_reported(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    pm = PMPC.from_model(model, loss, cfg)
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt"))
     s0 = _s0(v=(0.4, -0.4), var=2e-3)
     res = pm.solve(s0, REFS, model.parameters())
     assert res.success, res.status
@@ -115,7 +116,8 @@ def test_translation_makes_the_planner_brake(model, loss) -> None:
 def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     states = [_s0(), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)]
-    ref = PMPC.from_model(model, loss, cfg, PMPCConfig(tol=1e-9, warm_start=False))
+    ref = PMPC.from_model(model, loss, cfg,
+                          PMPCConfig(solver="ipopt", tol=1e-9, warm_start=False))
     other = PMPC.from_model(model, loss, cfg,
                  PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=500))
     for s0 in states:
@@ -149,6 +151,24 @@ def test_theta_free_fd_gives_the_solution_of_the_exact_fd(model, loss, solver: s
         PMPC.from_model(model.fd_function(), loss, cfg)  # type: ignore[arg-type]
 
 
+def test_cost_scale_keeps_the_solution(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    base = dict(solver="sqp-qrqp", tol=1e-9, warm_start=False, max_iter=500)
+    plain = PMPC.from_model(model, loss, cfg, PMPCConfig(**base))
+    scaled = PMPC.from_model(model, loss, cfg, PMPCConfig(cost_scale=100.0, **base))
+    theta = model.parameters()
+    for s0 in (_s0(), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)):
+        a, b = plain.solve(s0, REFS, theta), scaled.solve(s0, REFS, theta)
+        assert a.success and b.success, (a.status, b.status)
+        # the reported cost is the unscaled one; both at KKT tolerance 1e-9 (the scaled one
+        # at 1e-11 in the unscaled cost), as in test_solvers_agree_with_ipopt
+        assert b.cost == pytest.approx(a.cost, abs=1e-8)
+        np.testing.assert_allclose(b.u0, a.u0, atol=1e-4)
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="cost_scale"):
+            PMPCConfig(cost_scale=bad)
+
+
 def test_no_registry_solver_asks_for_parameter_sensitivities() -> None:
     # the theta-free f_d has a structurally zero theta Jacobian: lam_p would be silently 0
     for name in available_solvers():
@@ -158,7 +178,7 @@ def test_no_registry_solver_asks_for_parameter_sensitivities() -> None:
 
 def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(horizon=1, tol=1e-10))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", horizon=1, tol=1e-10))
     theta = model.parameters()
     for s0, ref in ((_s0(), np.array([[0.45, 0.35]])), (_s0(v=(0.5, 0.5)), np.array([[0.6, 0.1]]))):
         res = pm.solve(s0, ref, theta)
@@ -272,7 +292,7 @@ def test_nan_state_brakes_within_beta_scaled_limits(model, loss) -> None:
 def test_iteration_limit_and_failed_solves_fall_back_safely(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_iter=1))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1))
     s0 = _s0(v=(0.6, 0.6), var=1e-3)
     lim = control_limits(LAYOUT, cfg, s0)
     res = pm.solve(s0, REFS, theta)
