@@ -176,7 +176,8 @@ class PMPC:
 
     ``layout`` gives the position / velocity index sets (``csmbrl.dynamics.StateLayout``); by
     default the design.md layout for U = f_d's control size joints. ``solve`` plans from a state,
-    ``plan_ahead`` implements the one-step-ahead planning of Algorithm 1.
+    ``plan_ahead`` implements the one-step-ahead planning of Algorithm 1. Build from a
+    ``DynamicsModel`` with :meth:`from_model` (theta-free f_d, several times cheaper Jacobian).
     """
 
     def __init__(
