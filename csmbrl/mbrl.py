@@ -155,9 +155,13 @@ class _Loop:
         self.limits = config.limits_config(task.u_min, task.u_max)
         self.model = self._new_model()
         self.fd = self.model.fd_function()
+        # braking fallback u = -v / brake_dt: the control that stops the joints in one step
+        # (the arms' control is delta(v) per step, so brake_dt = dt * action_scale = 1)
         pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
-                                 variant=config.pmpc_variant, brake_dt=task.dt)
-        self.pmpc = PMPC(self.fd, task.loss, self.limits, pmpc_config, layout=self.layout)
+                                 variant=config.pmpc_variant,
+                                 brake_dt=task.dt * task.action_scale)
+        # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
+        self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)
         self.theta = self.model.parameters()
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
