@@ -86,6 +86,11 @@ class MBRLConfig:
     solver: str = "ipopt"
     #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig
     pmpc_variant: str = "MX"
+    #: solver tolerance of the pMPC (PMPCConfig.tol)
+    solver_tol: float = 1e-6
+    #: c, the pMPC minimises c x cost (PMPCConfig.cost_scale): same minimiser; c ~ 100 suits
+    #: losses in metres with SQP, whose first Hessian guess is the identity (docs/pmpc.md)
+    cost_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("n_trials", "n_steps", "horizon", "n_features"):
@@ -106,6 +111,9 @@ class MBRLConfig:
             raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
         # beta_s, gamma_t are checked by LimitsConfig
         self.limits_config(-0.2, 0.2)
+        # solver, variant, tolerance and cost scale are checked by PMPCConfig
+        PMPCConfig(solver=self.solver, variant=self.pmpc_variant, tol=self.solver_tol,
+                   cost_scale=self.cost_scale)
 
     @property
     def setting_name(self) -> str:
@@ -158,7 +166,8 @@ class _Loop:
         # braking fallback u = -v / brake_dt: the control that stops the joints in one step
         # (the arms' control is delta(v) per step, so brake_dt = dt * action_scale = 1)
         pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
-                                 variant=config.pmpc_variant,
+                                 variant=config.pmpc_variant, tol=config.solver_tol,
+                                 cost_scale=config.cost_scale,
                                  brake_dt=task.dt * task.action_scale)
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)

@@ -55,10 +55,13 @@ class PMPCConfig:
 
     #: H, planning horizon (steps), Eq. 10
     horizon: int = 3
-    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`; default: SQP with BFGS and
-    #: qpOASES, the fastest solver whose solutions Ipopt confirmed on every benchmark problem
-    #: (benchmarks/solvers.py; docs/pmpc.md); "ipopt" is the paper's
-    solver: str = "sqp-qpoases"
+    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`; default Ipopt with the exact
+    #: Hessian (the paper's). "sqp-qpoases" (tol 1e-4, cost_scale 100) is the fastest on the
+    #: benchmark problems, but in closed-loop mixing runs, once tracking is near exact and the
+    #: norm loss of Eq. 15 sits at its (smoothed) kink, the BFGS-based solvers (SQP, Ipopt
+    #: L-BFGS) hit 100 iterations on over half of the steps, while Ipopt converged on every
+    #: one (docs/pmpc.md)
+    solver: str = "ipopt"
     #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
     solver_options: Mapping[str, Any] = field(default_factory=dict)
     #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the NLP)
