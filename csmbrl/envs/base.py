@@ -42,7 +42,25 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-__all__ = ["ArmSceneEnv", "SimulationUnstableError", "Reference", "robot_urdf_path"]
+__all__ = ["ArmSceneEnv", "SimulationUnstableError", "Reference", "check_arm_config",
+           "robot_urdf_path"]
+
+
+def check_arm_config(config: Any, positive: tuple[str, ...]) -> None:
+    """Checks shared by the task configs: ``velocity_command``, ``total_mass`` (None or > 0),
+    the particle fields (``config.particles``) and the fields named in ``positive`` (> 0)."""
+    if config.velocity_command not in ("measured", "integrated"):
+        raise ValueError("velocity_command must be 'measured' or 'integrated', got "
+                         f"{config.velocity_command!r}")
+    mass = config.total_mass
+    if mass is not None and not (isinstance(mass, (int, float)) and math.isfinite(mass)
+                                 and mass > 0):
+        raise ValueError(f"total_mass must be None or positive, got {mass!r}")
+    config.particles  # noqa: B018  (validates the particle fields)
+    for name in positive:
+        v = getattr(config, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a positive finite number, got {v!r}")
 
 logger = logging.getLogger(__name__)
 

@@ -36,7 +36,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from csmbrl.envs.base import ArmSceneEnv, robot_urdf_path
+from csmbrl.envs.base import ArmSceneEnv, check_arm_config, robot_urdf_path
 from csmbrl.envs.references import FrameKinematics, JointPathReference
 from csmbrl.envs.scene import (
     BowlConfig,
@@ -96,19 +96,8 @@ class ScoopingConfig:
     urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
 
     def __post_init__(self) -> None:
-        if self.velocity_command not in ("measured", "integrated"):
-            raise ValueError("velocity_command must be 'measured' or 'integrated', got "
-                             f"{self.velocity_command!r}")
-        if self.total_mass is not None and not (
-                isinstance(self.total_mass, (int, float)) and math.isfinite(self.total_mass)
-                and self.total_mass > 0):
-            raise ValueError(f"total_mass must be None or positive, got {self.total_mass!r}")
-        self.particles  # noqa: B018  (validates the particle fields)
-        for name in ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw", "dt",
-                     "max_acceleration", "max_velocity", "kv", "force_limit"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        check_arm_config(self, ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw",
+                                "dt", "max_acceleration", "max_velocity", "kv", "force_limit"))
         if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be >= 0, got {self.settle_time!r}")
         if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
