@@ -218,7 +218,7 @@ def plot_control_limits(
         ax.fill_between(t, log["u_min"][:, joint], log["u_max"][:, joint], step="post",
                         color="C0", alpha=0.25, label="[u_min, u_max]")
         ax.step(t, log["control"][:, joint], where="post", color="k", lw=1.0, label="u")
-        ax.set_ylabel(f"u{joint + 1} [rad/s$^2$]")
+        ax.set_ylabel(f"u{joint + 1} [rad/s per step]")
         ax.set_title(f"{label}, trial {trial + 1}", fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper right")
