@@ -32,11 +32,11 @@ SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
-#: the README's demo (embedded default): contact-safe on a small bowl, the paper's base limits
-#: |u| <= 0.2 rad/s per 0.1 s step (= 2 rad/s^2 of env acceleration, docs/design.md);
-#: ln alpha = 10 because the model's one-step ||Sigma_p|| is ~1e-5
+#: the README's demo (embedded default): contact-safe with the paper's best setting
+#: ln alpha_s = ln alpha_t = 6 on a small bowl, the paper's base limits |u| <= 0.2 rad/s per
+#: 0.1 s step (= 2 rad/s^2 of env acceleration, docs/design.md)
 DEMO: dict[str, Any] = {"trials": 5, "steps": 50, "n_particles": 100, "n_features": 30,
-                        "seed": 0, "u_max": 0.2, "ln_alpha": 10.0}
+                        "seed": 0, "u_max": 0.2, "ln_alpha": 6.0}
 
 
 def _ln_alpha(text: str) -> float | None:
