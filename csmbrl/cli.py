@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -40,16 +39,12 @@ DEMO: dict[str, Any] = {"trials": 5, "steps": 50, "n_particles": 100, "n_feature
 
 
 def _ln_alpha(text: str) -> float | None:
-    if text.lower() in ("off", "-inf", "none"):
-        return None
+    from csmbrl.sweep import parse_ln_alpha
+
     try:
-        v = float(text)
+        return parse_ln_alpha(text)
     except ValueError as err:
-        msg = f"ln alpha must be a number or 'off', got {text!r}"
-        raise argparse.ArgumentTypeError(msg) from err
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"ln alpha must be finite or 'off', got {text!r}")
-    return v
+        raise argparse.ArgumentTypeError(str(err)) from err
 
 
 def _positive_int(text: str) -> int:

@@ -55,6 +55,11 @@ SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
 
 
+def format_ln_alpha(v: float | None) -> str:
+    """ln alpha as text: ``off`` for None (alpha = 0), else the number (``6``, ``6.5``)."""
+    return "off" if v is None else f"{v:g}"
+
+
 @dataclass(frozen=True)
 class MBRLConfig:
     """Settings of Algorithm 1 (paper Sec. V defaults for the simulated mixing task)."""
@@ -120,11 +125,8 @@ class MBRLConfig:
         """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``."""
         if self.setting == "baseline-1":
             return "baseline-1"
-
-        def fmt(v: float | None) -> str:
-            return "off" if v is None else f"{v:g}"
-
-        return f"{self.setting}(ln_as={fmt(self.ln_alpha_s)},ln_at={fmt(self.ln_alpha_t)})"
+        return (f"{self.setting}(ln_as={format_ln_alpha(self.ln_alpha_s)},"
+                f"ln_at={format_ln_alpha(self.ln_alpha_t)})")
 
     def limits_config(
         self, u_min: float | Sequence[float], u_max: float | Sequence[float]

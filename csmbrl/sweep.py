@@ -27,7 +27,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from csmbrl.mbrl import SETTINGS, MBRLConfig
+from csmbrl.mbrl import SETTINGS, MBRLConfig, format_ln_alpha
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +61,20 @@ class RunSpec:
             raise ValueError(f"u_max must be a positive number, got {self.u_max!r}")
 
 
+def parse_ln_alpha(text: str) -> float | None:
+    """ln alpha from text: a finite number, or ``off`` / ``-inf`` / ``none`` for alpha = 0
+    (returned as None). Raises ValueError otherwise."""
+    if text.lower() in ("off", "-inf", "none"):
+        return None
+    try:
+        x = float(text)
+    except ValueError as err:
+        raise ValueError(f"ln alpha must be a number or 'off', got {text!r}") from err
+    if not math.isfinite(x):
+        raise ValueError(f"ln alpha must be finite or 'off', got {text!r}")
+    return x
+
+
 def parse_setting(text: str) -> tuple[str, float | None, float | None]:
     """``"baseline-1"``, ``"baseline-2[:LS:LT]"`` or ``"contact-safe:LS:LT"`` -> (setting,
     ln alpha_s, ln alpha_t); ``off`` (or ``-inf``) for LS / LT means alpha = 0.
@@ -73,15 +87,10 @@ def parse_setting(text: str) -> tuple[str, float | None, float | None]:
         raise ValueError(f"unknown setting {name!r} in {text!r}; use one of {SETTINGS}")
 
     def ln(v: str) -> float | None:
-        if v.lower() in ("off", "-inf", "none"):
-            return None
         try:
-            x = float(v)
+            return parse_ln_alpha(v)
         except ValueError as err:
-            raise ValueError(f"bad ln alpha {v!r} in setting {text!r}") from err
-        if not math.isfinite(x):
-            raise ValueError(f"ln alpha must be finite or 'off', got {v!r} in {text!r}")
-        return x
+            raise ValueError(f"bad ln alpha {v!r} in setting {text!r}: {err}") from err
 
     if name == "baseline-1":
         if len(parts) != 1:
@@ -98,11 +107,8 @@ def setting_slug(config: MBRLConfig) -> str:
     """Folder name of a setting, e.g. ``contact-safe_as6_at6``, ``baseline-1``."""
     if config.setting == "baseline-1":
         return "baseline-1"
-
-    def fmt(v: float | None) -> str:
-        return "off" if v is None else f"{v:g}"
-
-    return f"{config.setting}_as{fmt(config.ln_alpha_s)}_at{fmt(config.ln_alpha_t)}"
+    return f"{config.setting}_as{format_ln_alpha(config.ln_alpha_s)}_at" \
+           f"{format_ln_alpha(config.ln_alpha_t)}"
 
 
 def sweep_specs(
