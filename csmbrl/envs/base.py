@@ -36,14 +36,45 @@ import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-__all__ = ["ArmSceneEnv", "SimulationUnstableError", "Reference", "check_arm_config",
+from csmbrl.envs.scene import ParticleConfig
+
+__all__ = ["ArmSceneEnv", "ArmTaskConfig", "SimulationUnstableError", "Reference",
+           "check_arm_config",
            "robot_urdf_path"]
+
+
+class ArmTaskConfig:
+    """Mixin of the task configs (frozen dataclasses with the fields annotated here): the URDF
+    and the particle set, from the class constants ``robot_name`` and ``particle_mass``."""
+
+    robot_name: ClassVar[str]
+    particle_mass: ClassVar[float]  # kg per particle when total_mass is None
+    # fields of the dataclasses that use the mixin (annotations only: not fields here)
+    urdf_path: str
+    n_particles: int
+    particle_diameter: float
+    total_mass: float | None
+    particle_friction: float
+
+    @property
+    def urdf(self) -> Path:
+        """Resolved URDF path: ``urdf_path``, or robots/<robot_name>.urdf of this repo."""
+        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path(self.robot_name)
+
+    @property
+    def particles(self) -> ParticleConfig:
+        """The particle set; total mass ``particle_mass`` x N unless ``total_mass`` is given."""
+        total = self.total_mass
+        if total is None:
+            total = self.particle_mass * max(self.n_particles, 1)
+        return ParticleConfig(self.n_particles, self.particle_diameter, total,
+                              self.particle_friction)
 
 
 def check_arm_config(config: Any, positive: tuple[str, ...]) -> None:

@@ -30,17 +30,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
 
-from csmbrl.envs.base import ArmSceneEnv, check_arm_config, robot_urdf_path
+from csmbrl.envs.base import ArmSceneEnv, ArmTaskConfig, check_arm_config
 from csmbrl.envs.references import CircleReference, FrameKinematics
 from csmbrl.envs.scene import (
     BowlConfig,
-    ParticleConfig,
     SimulationConfig,
     add_bowl,
     add_environment,
@@ -63,7 +61,7 @@ STICK = "stick"  # tool body: its origin coincides with ft_sensor (robots/mixing
 
 
 @dataclass(frozen=True)
-class MixingConfig:
+class MixingConfig(ArmTaskConfig):
     """Mixing task settings; defaults from the paper, Sec. V-A."""
 
     n_particles: int = 900  # N, spheres in the bowl
@@ -89,6 +87,9 @@ class MixingConfig:
     sim: SimulationConfig = field(default_factory=SimulationConfig)
     urdf_path: str = ""  # URDF of the arm; "" = robots/mixing_arm.urdf of this repo
 
+    robot_name: ClassVar[str] = "mixing_arm"
+    particle_mass: ClassVar[float] = 0.01  # kg per particle when total_mass is None
+
     def __post_init__(self) -> None:
         check_arm_config(self, ("bowl_diameter", "tip_clearance", "fill_ratio", "rim_clearance",
                                 "period", "dt", "max_acceleration", "max_velocity", "kv",
@@ -110,17 +111,6 @@ class MixingConfig:
         if not isinstance(self.sim, SimulationConfig):
             raise TypeError("sim must be a SimulationConfig")
 
-    @property
-    def urdf(self) -> Path:
-        """Resolved URDF path."""
-        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path("mixing_arm")
-
-    @property
-    def particles(self) -> ParticleConfig:
-        """The particle set; total mass 0.01 kg x N unless ``total_mass`` is given."""
-        total = self.total_mass if self.total_mass is not None else 0.01 * max(self.n_particles, 1)
-        return ParticleConfig(self.n_particles, self.particle_diameter, total,
-                              self.particle_friction)
 
 
 def _bowl(config: MixingConfig, kin: FrameKinematics) -> BowlConfig:

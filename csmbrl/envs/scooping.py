@@ -30,17 +30,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
 
-from csmbrl.envs.base import ArmSceneEnv, check_arm_config, robot_urdf_path
+from csmbrl.envs.base import ArmSceneEnv, ArmTaskConfig, check_arm_config
 from csmbrl.envs.references import FrameKinematics, JointPathReference
 from csmbrl.envs.scene import (
     BowlConfig,
-    ParticleConfig,
     SimulationConfig,
     add_bowl,
     add_environment,
@@ -73,7 +71,7 @@ _KNOTS = (
 
 
 @dataclass(frozen=True)
-class ScoopingConfig:
+class ScoopingConfig(ArmTaskConfig):
     """Scooping task settings (paper Sec. V-B; scene sizes chosen, see the module docstring)."""
 
     n_particles: int = 300  # N, particles in the source bowl
@@ -95,6 +93,9 @@ class ScoopingConfig:
     sim: SimulationConfig = field(default_factory=SimulationConfig)
     urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
 
+    robot_name: ClassVar[str] = "scooping_arm"
+    particle_mass: ClassVar[float] = 0.001  # kg per particle when total_mass is None
+
     def __post_init__(self) -> None:
         check_arm_config(self, ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw",
                                 "dt", "max_acceleration", "max_velocity", "kv", "force_limit"))
@@ -110,17 +111,6 @@ class ScoopingConfig:
         if not isinstance(self.sim, SimulationConfig):
             raise TypeError("sim must be a SimulationConfig")
 
-    @property
-    def urdf(self) -> Path:
-        """Resolved URDF path."""
-        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path("scooping_arm")
-
-    @property
-    def particles(self) -> ParticleConfig:
-        """The particle set; total mass 0.001 kg x N unless ``total_mass`` is given."""
-        total = self.total_mass if self.total_mass is not None else 0.001 * max(self.n_particles, 1)
-        return ParticleConfig(self.n_particles, self.particle_diameter, total,
-                              self.particle_friction)
 
     def bowl(self, side: int) -> BowlConfig:
         """Source (side = -1) or target (side = +1) bowl, floor 0.01 m thick on the table."""
