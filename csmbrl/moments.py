@@ -26,7 +26,7 @@ Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -189,6 +189,56 @@ def _sym(kind: SymKind) -> type[ca.SX] | type[ca.MX]:
     raise ValueError(f"kind must be 'MX' or 'SX', got {kind!r}")
 
 
+class _PairTerms(NamedTuple):
+    """Shared intermediate terms of one output's moments (module docstring): the unpacked
+    parameters and, over the M (M + 1) / 2 pairs i <= j, E+-_p and the cos/sin products."""
+
+    W: Any
+    Wv: Any
+    w: Any
+    y_mean: Any
+    gp: Any
+    ka: Any
+    gm: Any
+    ks: Any
+    e: Any
+    c: Any
+    sn: Any
+    E_plus: Any
+    E_minus: Any
+    cc: Any
+    ss: Any
+    cs: Any
+    sc: Any
+
+
+def _pair_terms(mu: Any, spread: Any, theta1: Any, M: int, full_cov: bool) -> _PairTerms:
+    """m = W mu + b, s = diag(W Sigma W'), e = exp(-s/2), and per pair p = (i, j), i <= j:
+    E+-_p = exp(+-S_ij - (s_i + s_j)/2) and the products of cos m, sin m (SX or MX alike)."""
+    D = mu.shape[0]
+    Dv = spread.shape[0]
+    o = _offsets(M, D)
+    I, J = (list(map(int, idx)) for idx in _pairs(M))
+    n_pair = len(I)
+    W = ca.reshape(theta1[: o["b"]], M, D)
+    b = theta1[o["b"] : o["w"]]
+    gp, ka, gm, ks = (theta1[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
+                      for k in range(4))
+    Wv = W[:, :Dv]
+    m = ca.mtimes(W, mu) + b
+    WS = ca.mtimes(Wv, spread) if full_cov else Wv * ca.repmat(spread.T, M, 1)
+    s = ca.sum2(WS * Wv)
+    c = ca.cos(m)
+    sn = ca.sin(m)
+    # Only the upper triangle of the symmetric E+- is kept (half the exponentials).
+    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
+    h = (s[I] + s[J]) / 2
+    cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
+    return _PairTerms(W, Wv, theta1[o["w"] : o["y_mean"]], theta1[o["y_mean"]],
+                      gp, ka, gm, ks, ca.exp(-s / 2), c, sn, ca.exp(S - h), ca.exp(-S - h),
+                      cI * cJ, sI * sJ, cI * sJ, sI * cJ)
+
+
 def moment_expressions(
     mu: ca.SX | ca.MX, spread: ca.SX | ca.MX, theta1: ca.SX | ca.MX, M: int, full_cov: bool = False
 ) -> tuple[ca.SX | ca.MX, ca.SX | ca.MX, ca.SX | ca.MX]:
@@ -197,32 +247,10 @@ def moment_expressions(
     mu (D,), spread = var (Dv,) or Sigma (Dv, Dv) of the first Dv inputs (the rest are
     deterministic, e.g. the control of f_d), theta1 (P_1,) one output's ``pack`` block.
     """
-    D = mu.shape[0]
-    Dv = spread.shape[0]
-    o = _offsets(M, D)
-    I, J = (list(map(int, idx)) for idx in _pairs(M))
-    n_pair = len(I)
-    W = ca.reshape(theta1[: o["b"]], M, D)
-    b = theta1[o["b"] : o["w"]]
-    w = theta1[o["w"] : o["y_mean"]]
-    y_mean = theta1[o["y_mean"]]
-    gp, ka, gm, ks = (theta1[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
-                      for k in range(4))
-
-    Wv = W[:, :Dv]
-    m = ca.mtimes(W, mu) + b
-    WS = ca.mtimes(Wv, spread) if full_cov else Wv * ca.repmat(spread.T, M, 1)
-    s = ca.sum2(WS * Wv)
-    e = ca.exp(-s / 2)
-    c = ca.cos(m)
-    sn = ca.sin(m)
-    # Only the upper triangle of the symmetric E+- is kept (half the exponentials).
-    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
-    h = (s[I] + s[J]) / 2
-    E_plus = ca.exp(S - h)
-    E_minus = ca.exp(-S - h)
-    cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
-    cc, ss, cs, sc = cI * cJ, sI * sJ, cI * sJ, sI * cJ
+    t = _pair_terms(mu, spread, theta1, M, full_cov)
+    Wv, w, y_mean = t.Wv, t.w, t.y_mean
+    gp, ka, gm, ks, e, c, sn = t.gp, t.ka, t.gm, t.ks, t.e, t.c, t.sn
+    E_plus, E_minus, cc, ss, cs, sc = t.E_plus, t.E_minus, t.cc, t.ss, t.cs, t.sc
     # <Q, Gamma> = sum_p E+_p [cos(m_i - m_j) gp - sin(m_i - m_j) ka]
     #            + E-_p [cos(m_i + m_j) gm + sin(m_i + m_j) ks]   (all over M)
     quad = (ca.dot(E_plus, (cc + ss) * gp + (cs - sc) * ka)
@@ -398,30 +426,13 @@ def moment_jacobian_expressions(
     lower-triangular pattern that holds the pairs in ``_pairs`` order, so there is no gather:
     about 20 passes over the M (M + 1) / 2 pairs against about 37 for reverse-mode AD.
     """
-    D = mu.shape[0]
     Dv = var.shape[0]
-    o = _offsets(M, D)
-    I, J = (list(map(int, idx)) for idx in _pairs(M))
-    n_pair = len(I)
-    W = ca.reshape(theta1[: o["b"]], M, D)
-    b = theta1[o["b"] : o["w"]]
-    w = theta1[o["w"] : o["y_mean"]]
-    gp, ka, gm, ks = (theta1[o["pairs"] + k * n_pair : o["pairs"] + (k + 1) * n_pair]
-                      for k in range(4))
-    Wv = W[:, :Dv]
+    D = mu.shape[0]
+    t = _pair_terms(mu, var, theta1, M, False)
+    W, Wv, w = t.W, t.Wv, t.w
+    gp, ka, gm, ks, e, c, sn = t.gp, t.ka, t.gm, t.ks, t.e, t.c, t.sn
+    E_plus, E_minus, cc, ss, cs, sc = t.E_plus, t.E_minus, t.cc, t.ss, t.cs, t.sc
     W2 = Wv * Wv
-    m = ca.mtimes(W, mu) + b
-    WS = Wv * ca.repmat(var.T, M, 1)
-    s = ca.sum2(WS * Wv)
-    e = ca.exp(-s / 2)
-    c = ca.cos(m)
-    sn = ca.sin(m)
-    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
-    h = (s[I] + s[J]) / 2
-    E_plus = ca.exp(S - h)
-    E_minus = ca.exp(-S - h)
-    cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
-    cc, ss, cs, sc = cI * cJ, sI * sJ, cI * sJ, sI * cJ
     cos_d, sin_d, cos_s, sin_s = cc + ss, cs - sc, cc - ss, cs + sc  # of m_j - m_i, m_i + m_j
     EA = E_plus * (cos_d * gp + sin_d * ka)
     EB = E_minus * (cos_s * gm + sin_s * ks)
@@ -458,5 +469,5 @@ def moment_jacobian_expressions(
     d_gw_var = ca.mtimes(Wv.T, W2 * ca.repmat(-g / 2, 1, Dv))
     d_cov = (ca.repmat(var, 1, D + Dv) * ca.horzcat(d_gw_z, d_gw_var)
              + ca.horzcat(ca.MX(Dv, D), ca.diag(grad_w)))
-    y_mean = theta1[o["y_mean"]]
+    y_mean = t.y_mean
     return y_mean + f_bar, var_out, var * grad_w, d_mean, d_var, d_cov
