@@ -9,8 +9,14 @@ our own:
 - ``engine="ray"``: ``ray.init(address)`` and one ``ray.remote`` task per job;
 - ``engine="dask"``: ``dask.distributed.Client(address)`` and ``client.map``.
 
-Ray and Dask are imported only when asked for (``pip install csmbrl[cluster]``). Every run
-writes its trials to its own folder as they finish, so a sweep can be resumed job by job.
+Ray and Dask are imported only when asked for (``pip install csmbrl[cluster]``). A local run
+writes its trials to its own folder as they finish, so a sweep can be resumed trial by trial. A
+cluster job (:func:`run_cluster_job`) runs in a temporary folder on its worker, seeded with the
+files this machine already has for that run (so ``resume`` continues there), and sends every
+file of the finished run back; :func:`run_sweep` writes them into the run's ``out_dir`` here as
+each job finishes. Results therefore always land on the machine that started the sweep, with or
+without a file system shared with the workers; a cluster sweep resumes run by run (a job killed
+mid-run restarts from the trials that reached this machine).
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ import logging
 import math
 import multiprocessing
 import os
-from collections.abc import Iterator, Sequence
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -149,20 +156,66 @@ def run_job(spec: RunSpec) -> dict[str, Any]:
             "seed": spec.config.seed, "trials": result.trials, "wall_time_s": result.wall_time_s}
 
 
+def read_run_files(run_dir: str | os.PathLike[str]) -> dict[str, bytes]:
+    """The files of a run folder (``config.json``, ``summary.json``, ``trial_XXX.npz``) by name;
+    empty when the folder does not exist. Temporary files (leading dot) are left out."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        return {}
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())
+            if p.is_file() and not p.name.startswith(".")}
+
+
+def write_run_files(run_dir: str | os.PathLike[str], files: Mapping[str, bytes]) -> None:
+    """Write ``files`` (name -> bytes) into ``run_dir``, each to a temporary name first and
+    moved into place with ``os.replace`` (a killed driver leaves only complete files)."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        if Path(name).name != name or name.startswith("."):
+            raise ValueError(f"run file name {name!r} is not a plain file name")
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=d)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, d / name)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+
+def run_cluster_job(spec: RunSpec, files: Mapping[str, bytes]) -> dict[str, Any]:
+    """Cluster worker entry point: run ``spec`` in a temporary folder on the worker that first
+    receives ``files`` (the run's files on the driver, :func:`read_run_files`), and return
+    :func:`run_job`'s record with ``out_dir = spec.out_dir`` and ``files``, every file of the
+    finished run folder (name -> bytes)."""
+    with tempfile.TemporaryDirectory(prefix="csmbrl_run_") as tmp:
+        write_run_files(tmp, files)
+        res = run_job(replace(spec, out_dir=tmp))
+        res["files"] = read_run_files(tmp)
+    res["out_dir"] = spec.out_dir
+    return res
+
+
 def _resolve_engine(engine: str, address: str | None) -> str:
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     if engine != "auto":
         if engine != "local" and not address:
             raise ValueError(f"engine {engine!r} needs a cluster address")
+        if engine == "local" and address:
+            raise ValueError(f"engine 'local' takes no cluster address, got {address!r}")
         return engine
     if not address:
         return "local"
-    if address.startswith("ray://") or address == "ray":
+    if address.startswith("ray://"):
         return "ray"
     if address.startswith(("tcp://", "tls://")):
         return "dask"
-    raise ValueError(f"cannot tell the engine from address {address!r}; pass engine='ray'/'dask'")
+    # a Ray head's GCS address (HOST:PORT, 'auto') reads like any other: the caller says which
+    raise ValueError(f"cannot tell the engine from address {address!r}; pass engine='ray' "
+                     "(Ray head HOST:PORT) or 'dask', or use ray://HOST:PORT / tcp://HOST:PORT")
 
 
 def _local(specs: Sequence[RunSpec], workers: int) -> Iterator[dict[str, Any]]:
@@ -182,12 +235,19 @@ def _ray(specs: Sequence[RunSpec], address: str) -> Iterator[dict[str, Any]]:
         import ray
     except ImportError as err:
         raise ImportError("engine 'ray' needs ray: pip install 'csmbrl[cluster]'") from err
-    ray.init(address=address, ignore_reinit_error=True)
-    remote = ray.remote(run_job)
-    pending = [remote.remote(spec) for spec in specs]
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(done[0])
+    connected_here = not ray.is_initialized()
+    if connected_here:
+        ray.init(address=address, log_to_driver=False)
+    try:
+        # one CPU per job: a run is single-threaded (MuJoCo step, Ipopt with MUMPS)
+        remote = ray.remote(num_cpus=1)(run_cluster_job)
+        pending = [remote.remote(spec, read_run_files(spec.out_dir)) for spec in specs]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if connected_here:
+            ray.shutdown()
 
 
 def _dask(specs: Sequence[RunSpec], address: str) -> Iterator[dict[str, Any]]:
@@ -197,7 +257,8 @@ def _dask(specs: Sequence[RunSpec], address: str) -> Iterator[dict[str, Any]]:
         msg = "engine 'dask' needs dask.distributed: pip install 'csmbrl[cluster]'"
         raise ImportError(msg) from err
     with Client(address) as client:
-        futures = client.map(run_job, list(specs), pure=False)
+        futures = [client.submit(run_cluster_job, spec, read_run_files(spec.out_dir), pure=False)
+                   for spec in specs]
         for fut in as_completed(futures):
             yield fut.result()
 
@@ -212,7 +273,10 @@ def run_sweep(
     """Run every spec and return their results (in completion order).
 
     ``workers`` (local engine) defaults to ``os.cpu_count()``; with ``address`` and
-    ``engine="auto"`` the engine follows the address (``ray://`` Ray, ``tcp://`` Dask).
+    ``engine="auto"`` the engine follows the address (``ray://`` Ray client, ``tcp://`` Dask);
+    a Ray head's own address (``HOST:6379``, for a driver on a node of that cluster) needs
+    ``engine="ray"``. Cluster jobs send their run folders back, written here into each spec's
+    ``out_dir`` as the jobs finish (module doc).
     """
     if not specs:
         raise ValueError("run_sweep got no runs")
@@ -229,6 +293,9 @@ def run_sweep(
     results = []
     with tqdm(total=len(specs), disable=not progress, desc="sweep", unit="run") as bar:
         for res in stream:
+            files = res.pop("files", None)
+            if files is not None:  # a cluster job: its run folder comes back to this machine
+                write_run_files(res["out_dir"], files)
             results.append(res)
             bar.update(1)
             logger.info("finished %s seed %d", res["setting_name"], res["seed"])

@@ -49,6 +49,10 @@ def test_engine_selection_errors(tmp_path: Path) -> None:
         run_sweep(specs, engine="ray")
     with pytest.raises(ValueError, match="cannot tell the engine"):
         run_sweep(specs, address="http://host:1234")
+    with pytest.raises(ValueError, match="cannot tell the engine"):
+        run_sweep(specs, address="127.0.0.1:6379")  # a Ray head's address needs engine="ray"
+    with pytest.raises(ValueError, match="takes no cluster address"):
+        run_sweep(specs, engine="local", address="tcp://127.0.0.1:8786")
     with pytest.raises(ValueError, match="engine must be one of"):
         run_sweep(specs, engine="slurm")
     with pytest.raises(ValueError, match="workers"):
