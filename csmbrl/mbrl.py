@@ -261,6 +261,7 @@ class _Loop:
             rows.append({**entry, "time": j * dt, "state": s, "predicted_next": s_hat,
                          "observed_next": s_next, "tracking_error": float(m.tracking_error),
                          "contact_force": float(m.contact_force),
+                         "joint_torque": _joint_torque(info, len(u)),
                          "ee_position": np.asarray(m.ee_position, float).reshape(3),
                          "ref_position": np.asarray(m.ref_position, float).reshape(3)})
             s, entry = s_next, nxt
@@ -276,6 +277,17 @@ class _Loop:
         D = self.layout.D
         self.add_samples(arrays["state"][:, :D], arrays["control"], arrays["observed_next"][:, :D])
         return TrialLog(trial=trial, arrays=arrays)
+
+
+def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
+    """(k,) N m actuator torque of the step from ``info["joint_torque"]`` (the csmbrl arm envs);
+    NaN for an env that reports none (e.g. a plain gymnasium env), never a made-up value."""
+    if "joint_torque" not in info:
+        return np.full(k, np.nan)
+    tau = np.asarray(info["joint_torque"], dtype=float).reshape(-1)
+    if tau.shape != (k,):
+        raise ValueError(f"info['joint_torque'] has shape {tau.shape}, expected ({k},)")
+    return tau
 
 
 def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:

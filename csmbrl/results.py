@@ -49,6 +49,8 @@ STEP_FIELDS: dict[str, str] = {
     "observed_next": "(L, 2D) s_{t+1} observed (variance 0)",
     "tracking_error": "(L,) m, ||p_ref - p|| after the step",
     "contact_force": "(L,) N, contact force reported by the environment after the step",
+    "joint_torque": "(L, U) N m, actuator torque per joint over the step (env info "
+                    "'joint_torque', net of gravity compensation; NaN where the env has none)",
     "ee_position": "(L, 3) m, end-effector position after the step",
     "ref_position": "(L, 3) m, reference position after the step",
     "solve_time": "(L,) s, pMPC solve time of the plan that gave u_t (0 for random controls)",
@@ -159,6 +161,9 @@ def load_trial(path: str | os.PathLike[str]) -> TrialLog:
     if "trial" not in arrays:
         raise ValueError(f"trial file {p} has no 'trial' entry")
     trial = int(arrays.pop("trial"))
+    if "joint_torque" not in arrays and "control" in arrays:
+        # files written before the field existed: torque unknown (NaN), so they still resume
+        arrays["joint_torque"] = np.full(np.shape(arrays["control"]), np.nan)
     return TrialLog(trial=trial, arrays=arrays)
 
 

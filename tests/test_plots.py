@@ -23,6 +23,7 @@ def _log(trial: int, rng: np.random.Generator, L: int = 30) -> TrialLog:
         "Kt": np.zeros((L, 2)), "sigma_p_norm": rng.uniform(0, 1, L),
         "predicted_next": rng.normal(size=(L, 12)), "observed_next": rng.normal(size=(L, 12)),
         "tracking_error": rng.uniform(0, 0.05, L), "contact_force": rng.exponential(1.0, L),
+        "joint_torque": np.zeros((L, 2)),
         "ee_position": ee + rng.normal(0, 0.005, (L, 3)), "ref_position": ee,
         "solve_time": np.full(L, 1e-3), "solver_status": np.array(["ok"] * L),
         "success": np.ones(L, bool), "fallback": np.zeros(L, bool),

@@ -41,6 +41,7 @@ def synthetic_log(trial: int, rng: np.random.Generator, L: int = 40, k: int = 2)
         "observed_next": rng.normal(size=(L, 2 * D)),
         "tracking_error": rng.uniform(0, 0.1, size=L),
         "contact_force": rng.exponential(2.0, size=L),
+        "joint_torque": np.zeros((L, U)),
         "ee_position": rng.normal(size=(L, 3)),
         "ref_position": rng.normal(size=(L, 3)),
         "solve_time": rng.uniform(0, 0.01, size=L),

@@ -17,7 +17,11 @@ Info: ``contact_force`` (N): magnitude of the net contact force on the tool (sti
 averaged over the physics steps of the env step (a force sensor with a dt averaging window;
 instantaneous granular contact forces are spiky); ``contact_force_peak`` (N) its maximum over
 the step; ``sensor_force`` (3,) the force sensor at the tool mount, site frame, averaged the
-same way; ``ee_position`` (3,), ``ee_rotation`` (3, 3) of the tool frame at the end of the step;
+same way; ``joint_torque`` (k,) (N m) the velocity servos' torque per joint (MuJoCo's
+``actuator_force``), averaged the same way: net of gravity compensation, because a scene that
+compensates gravity (scooping) has MuJoCo apply it as a passive joint force outside the servos,
+as the paper's gravity-compensated arm reports its torques (Fig. 11-12); ``ee_position`` (3,),
+``ee_rotation`` (3, 3) of the tool frame at the end of the step;
 ``ref_position`` (3,), ``ref_rotation`` (3, 3) the reference at that time; ``tracking_error``
 (m) = ||ref_position - ee_position||; ``time`` (s) since reset; ``commanded_velocity`` (k,).
 
@@ -253,7 +257,8 @@ class ArmSceneEnv(gym.Env):
         force = np.linalg.norm(self.data.sensordata[self._contact_adr + 1:
                                                     self._contact_adr + 4])
         sensor = self.data.sensordata[self._ft_adr:self._ft_adr + 3].copy()
-        return self._observation(), self._info(force, force, sensor)
+        return self._observation(), self._info(force, force, sensor,
+                                               self.data.actuator_force[self._act])
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply the joint acceleration ``action`` (k,) rad/s^2 for dt seconds."""
@@ -265,6 +270,7 @@ class ArmSceneEnv(gym.Env):
             v0 = self._v_cmd.copy()
         force_sum, force_peak = 0.0, 0.0
         sensor_sum = np.zeros(3)
+        torque_sum = np.zeros(self.n_joints)
         for j in range(1, self.n_substeps + 1):
             v = np.clip(v0 + u * (self.dt * j / self.n_substeps),
                         -self.max_velocity, self.max_velocity)
@@ -275,13 +281,15 @@ class ArmSceneEnv(gym.Env):
             force_sum += f
             force_peak = max(force_peak, f)
             sensor_sum += d.sensordata[self._ft_adr:self._ft_adr + 3]
+            # the servo torque mj_step applied over this physics step (from its start state)
+            torque_sum += d.actuator_force[self._act]
         self._v_cmd = v
         self._check_stable()
         # mj_step leaves xpos/xmat at the pre-integration state; make poses match qpos
         mujoco.mj_kinematics(m, d)
         self._steps += 1
         info = self._info(force_sum / self.n_substeps, force_peak,
-                          sensor_sum / self.n_substeps)
+                          sensor_sum / self.n_substeps, torque_sum / self.n_substeps)
         reward = -info["tracking_error"]
         truncated = self._steps >= self.max_episode_steps
         return self._observation(), reward, False, truncated, info
@@ -336,7 +344,8 @@ class ArmSceneEnv(gym.Env):
     def _observation(self) -> np.ndarray:
         return np.concatenate([self.data.qpos[self._qadr], self.data.qvel[self._vadr]])
 
-    def _info(self, force: float, peak: float, sensor: np.ndarray) -> dict[str, Any]:
+    def _info(self, force: float, peak: float, sensor: np.ndarray,
+              torque: np.ndarray) -> dict[str, Any]:
         t = self.time
         ref_p, ref_r = self._reference.pose(t)
         ee_p = self.data.xpos[self._frame_body].copy()
@@ -345,6 +354,7 @@ class ArmSceneEnv(gym.Env):
             "contact_force": float(force),
             "contact_force_peak": float(peak),
             "sensor_force": np.asarray(sensor, dtype=float).copy(),
+            "joint_torque": np.asarray(torque, dtype=float).copy(),
             "ee_position": ee_p,
             "ee_rotation": ee_r,
             "ref_position": ref_p,

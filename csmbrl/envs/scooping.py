@@ -220,7 +220,8 @@ class ScoopingEnv(ArmSceneEnv):
         spilled = outside & (p[:, 2] < self.source_bowl.rim_z) & ~in_target & ~in_source
         return int(in_target.sum()), int(spilled.sum())
 
-    def _info(self, force: float, peak: float, sensor: np.ndarray) -> dict[str, Any]:
-        info = super()._info(force, peak, sensor)
+    def _info(self, force: float, peak: float, sensor: np.ndarray,
+              torque: np.ndarray) -> dict[str, Any]:
+        info = super()._info(force, peak, sensor, torque)
         info["particles_transferred"], info["particles_spilled"] = self.particle_counts()
         return info
