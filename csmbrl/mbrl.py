@@ -52,6 +52,8 @@ from csmbrl.tasks import Task
 logger = logging.getLogger(__name__)
 
 SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
+#: what the model's predicted variances hold (MBRLConfig.variance)
+VARIANCES = ("latent", "latent+noise")
 _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
 
 
@@ -87,6 +89,10 @@ class MBRLConfig:
     seed: int = 0
     #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
     targets: str = "delta"
+    #: what the predicted variances (hence ||Sigma_p|| of Eqs. 13-14) hold: "latent" (var f,
+    #: Eqs. 2 and 6, the paper's literal definition) or "latent+noise" (var f + sigma_n^2, the
+    #: predictive variance of an observed next state, Eq. 1); docs/model.md, calibration
+    variance: str = "latent"
     #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS)
     solver: str = "ipopt"
     #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig
@@ -114,6 +120,8 @@ class MBRLConfig:
             raise ValueError(f"pmpc_variant must be MX, SX or compiled, got {self.pmpc_variant!r}")
         if self.targets not in ("delta", "absolute"):
             raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
+        if self.variance not in VARIANCES:
+            raise ValueError(f"variance must be one of {VARIANCES}, got {self.variance!r}")
         # beta_s, gamma_t are checked by LimitsConfig
         self.limits_config(-0.2, 0.2)
         # solver, variant, tolerance and cost scale are checked by PMPCConfig
@@ -179,7 +187,7 @@ class _Loop:
     def _new_model(self) -> DynamicsModel:
         return DynamicsModel(
             self.layout, n_features=self.config.n_features, seed=self.config.seed,
-            targets=self.config.targets,
+            targets=self.config.targets, include_noise=self.config.variance == "latent+noise",
         )
 
     @property

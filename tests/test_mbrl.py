@@ -154,7 +154,7 @@ def test_settings_give_the_paper_limits() -> None:
     assert off.alpha_t == pytest.approx(math.exp(9.0), rel=1e-15)
     assert off.beta_s == 0.3 and off.gamma_t == 0.2  # paper Sec. V
     for bad in ({"setting": "safe"}, {"n_trials": 0}, {"ln_alpha_s": math.inf},
-                {"beta_s": 0.0}, {"targets": "x"}, {"seed": -1}):
+                {"beta_s": 0.0}, {"targets": "x"}, {"seed": -1}, {"variance": "noise"}):
         with pytest.raises(ValueError):
             MBRLConfig(**bad)  # type: ignore[arg-type]
 
@@ -167,6 +167,26 @@ def test_baseline2_scales_with_sample_count(tmp_path: os.PathLike[str]) -> None:
         N = np.maximum(n * cfg.n_steps + np.arange(cfg.n_steps), 1)  # samples before u_j
         ks = (1 - cfg.beta_s) * np.exp(-math.exp(2.0) / N) + cfg.beta_s  # Eq. 14, r = 1/N
         np.testing.assert_allclose(log["Ks"], ks, rtol=1e-12)
+
+
+def test_latent_plus_noise_variance_in_the_loop(tmp_path: os.PathLike[str]) -> None:
+    # variance="latent+noise": the loop's f_d predicts var f + sigma_n^2 (Eq. 1), the model of
+    # trial 2 being the one fitted on trial 1's samples
+    cfg = replace(PEND, n_trials=2, n_steps=15, variance="latent+noise")
+    logs = run_mbrl(pendulum_task(), cfg, out_dir=tmp_path).logs
+    first = logs[0]
+    args = (first["state"][:, :3], first["control"], first["observed_next"][:, :3])
+    noisy = DynamicsModel(StateLayout(1), n_features=cfg.n_features, seed=cfg.seed,
+                          include_noise=True).fit(*args)
+    latent = DynamicsModel(StateLayout(1), n_features=cfg.n_features, seed=cfg.seed).fit(*args)
+    s, u = logs[1]["state"], logs[1]["control"]
+    np.testing.assert_allclose(noisy.predict(s, u), logs[1]["predicted_next"], rtol=1e-9,
+                               atol=1e-12)
+    # from an observed state (variance 0) the two differ by sigma_n^2 in the variance only
+    diff = logs[1]["predicted_next"] - latent.predict(s, u)
+    np.testing.assert_allclose(diff[:, :3], 0.0, atol=1e-12)
+    np.testing.assert_allclose(diff[:, 3:], np.broadcast_to(noisy.model.noise_var_, (15, 3)),
+                               rtol=1e-9, atol=1e-15)
 
 
 def test_bad_run_arguments_raise(tmp_path: os.PathLike[str]) -> None:
