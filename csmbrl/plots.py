@@ -7,6 +7,10 @@
   seen at each place over the bowl, across all trials of a run (Fig. 9);
 - :func:`plot_control_limits`: u_min, u_max and u over one trial for runs with and without
   scaling / translating (Fig. 10);
+- :func:`plot_ks_band`: per trial, the mean Ks over seeds with the band of the seeds' trial
+  means and the 5-95% band of all steps (issue 14);
+- :func:`plot_reliability`: reliability diagram, predicted against observed coverage of the
+  central intervals of Gaussian predictions (csmbrl.calibration);
 - :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
 
 Figures are drawn on ``matplotlib.figure.Figure`` with an Agg canvas, so no global pyplot state
@@ -26,7 +30,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from scipy import stats
 
-from csmbrl.results import find_runs, load_trials, read_json, summarize_run
+from csmbrl.calibration import run_reliability
+from csmbrl.results import TrialLog, find_runs, load_trials, read_json, summarize_run
 
 logger = logging.getLogger(__name__)
 
@@ -128,6 +133,79 @@ def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path) ->
     ax.set_ylim(0.0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
+    return _save(fig, out_stem)
+
+
+def _ks_matrix(runs: Sequence[Path | Sequence[TrialLog]]) -> tuple[np.ndarray, list[list]]:
+    """(n_runs, T) per-trial mean Ks (NaN where a run is shorter) and the per-step Ks arrays
+    [trial][run] of the runs (folders or lists of trial logs)."""
+    per_run = [[np.asarray(lg["Ks"], float) for lg in (load_trials(r) if isinstance(r, (str, Path))
+                                                        else r)] for r in runs]
+    t_max = max((len(r) for r in per_run), default=0)
+    if t_max == 0:
+        raise ValueError("plot_ks_band: no finished trial")
+    means = np.full((len(per_run), t_max), np.nan)
+    steps: list[list] = [[] for _ in range(t_max)]
+    for i, run in enumerate(per_run):
+        for j, ks in enumerate(run):
+            means[i, j] = float(np.mean(ks))
+            steps[j].append(ks)
+    return means, steps
+
+
+def plot_ks_band(groups: Mapping[str, Sequence[Path | Sequence[TrialLog]]],
+                 out_stem: Path) -> list[Path]:
+    """Per-trial Ks (Eq. 13) per setting: the mean over seeds of each trial's mean Ks (line),
+    the range of the seeds' trial means (dark band) and the 5-95% range of Ks over all steps of
+    all seeds (light band). ``groups``: setting name -> run folders or lists of trial logs."""
+    if not groups:
+        raise ValueError("plot_ks_band needs at least one setting")
+    fig = Figure(figsize=(6.5, 3.8))
+    ax = fig.subplots()
+    for name, runs in sorted(groups.items()):
+        means, steps = _ks_matrix(runs)
+        trials = np.arange(1, means.shape[1] + 1)
+        (line,) = ax.plot(trials, np.nanmean(means, axis=0), marker="o", ms=3,
+                          label=f"{name} (n={len(runs)})")
+        ax.fill_between(trials, np.nanmin(means, axis=0), np.nanmax(means, axis=0),
+                        color=line.get_color(), alpha=0.3, lw=0)
+        pooled = [np.concatenate(s) for s in steps]
+        ax.fill_between(trials, [np.percentile(p, 5) for p in pooled],
+                        [np.percentile(p, 95) for p in pooled], color=line.get_color(),
+                        alpha=0.12, lw=0)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("$K_s$ (mean; seeds' range; 5-95% of steps)")
+    ax.set_ylim(0.0, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, out_stem)
+
+
+def plot_reliability(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], out_stem: Path,
+                     title: str = "") -> list[Path]:
+    """Reliability diagram: nominal level p of the central interval (x) against the observed
+    fraction of realised values inside it (y), one line per entry of ``curves`` (name ->
+    (levels (L,), coverage (L,))); calibrated predictions lie on the diagonal, over-confident
+    ones below it."""
+    if not curves:
+        raise ValueError("plot_reliability needs at least one curve")
+    fig = Figure(figsize=(4.8, 4.6))
+    ax = fig.subplots()
+    ax.plot([0, 1], [0, 1], color="0.5", ls="--", lw=1, label="calibrated")
+    for name, (levels, cov) in curves.items():
+        levels, cov = np.asarray(levels, float), np.asarray(cov, float)
+        if levels.shape != cov.shape or levels.ndim != 1:
+            raise ValueError(f"curve {name!r}: levels and coverage need one 1-D shape")
+        ax.plot(levels, cov, marker="o", ms=2.5, label=name)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("nominal coverage of the central interval")
+    ax.set_ylabel("observed coverage")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="upper left")
+    if title:
+        ax.set_title(title, fontsize=8)
     return _save(fig, out_stem)
 
 
@@ -239,6 +317,20 @@ def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] |
         raise ValueError(f"no finished trial below {root}")
     paths = plot_learning_curves(groups, out / "learning_curves")
     paths += plot_ks_over_trials(groups, out / "ks_over_trials")
+    paths += plot_ks_band(groups, out / "ks_band")
+    curves = {}
+    for name, runs in sorted(groups.items()):
+        k = read_json(runs[0] / "config.json").get("n_joints")
+        try:  # the loop's one-step predictions of the position entries (what sets Ks)
+            levels, cov, _ = run_reliability(
+                [lg for r in runs for lg in load_trials(r)],
+                slice(0, 2 * int(k)) if isinstance(k, int) else None)
+        except ValueError:  # no trained-model step with a positive variance
+            continue
+        curves[name] = (levels, cov)
+    if curves:
+        paths += plot_reliability(curves, out / "reliability",
+                                  title="one-step predictions of the runs (trained models)")
     first = {name: runs[0] for name, runs in sorted(groups.items())}
     paths += plot_force_velocity_map(first, out / "force_velocity_map")
     paths += plot_control_limits(first, out / "control_limits", trial=trial)

@@ -9,8 +9,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from csmbrl.plots import make_figures, mean_ci95, plot_control_limits, trial_curves
-from csmbrl.results import TrialLog, save_trial, write_json
+from csmbrl.calibration import reliability
+from csmbrl.plots import (
+    make_figures,
+    mean_ci95,
+    plot_control_limits,
+    plot_ks_band,
+    plot_reliability,
+    trial_curves,
+)
+from csmbrl.results import TrialLog, load_trials, save_trial, write_json
 
 
 def _log(trial: int, rng: np.random.Generator, L: int = 30) -> TrialLog:
@@ -62,12 +70,39 @@ def test_make_figures_writes_png_and_pdf(tmp_path: os.PathLike[str]) -> None:
     _make_sweep(tmp_path)
     paths = make_figures(tmp_path)
     names = sorted(p.name for p in paths)
-    stems = ["control_limits", "force_velocity_map", "ks_over_trials", "learning_curves"]
+    stems = ["control_limits", "force_velocity_map", "ks_band", "ks_over_trials",
+             "learning_curves", "reliability"]
     assert names == sorted(f"{s}.{ext}" for s in stems for ext in ("pdf", "png"))
     for p in paths:
         head = p.read_bytes()[:8]
         assert head.startswith(b"\x89PNG" if p.suffix == ".png" else b"%PDF")
         assert p.stat().st_size > 5000  # a drawn figure, not an empty canvas
+
+
+def _is_drawn(paths: list) -> None:
+    assert sorted(p.suffix for p in paths) == [".pdf", ".png"]
+    for p in paths:
+        assert p.stat().st_size > 5000
+
+
+def test_ks_band_and_reliability_figures(tmp_path: os.PathLike[str]) -> None:
+    _make_sweep(tmp_path)
+    runs = sorted((tmp_path / "contact-safe").iterdir())
+    # run folders or the runs' trial logs
+    _is_drawn(plot_ks_band({"cs": runs}, tmp_path / "f" / "band"))
+    _is_drawn(plot_ks_band({"cs": [load_trials(r) for r in runs]}, tmp_path / "f" / "band2"))
+    rng = np.random.default_rng(4)
+    m, v = rng.normal(size=500), np.exp(rng.normal(size=500))
+    y = m + np.sqrt(v) * rng.normal(size=500)
+    _is_drawn(plot_reliability({"calibrated": reliability(m, v, y),
+                                "over-confident": reliability(m, v / 4, y)},
+                               tmp_path / "f" / "rel", title="synthetic"))
+    with pytest.raises(ValueError, match="one 1-D shape"):
+        plot_reliability({"bad": (np.arange(3.0), np.arange(4.0))}, tmp_path / "f" / "x")
+    with pytest.raises(ValueError, match="at least one"):
+        plot_reliability({}, tmp_path / "f" / "x")
+    with pytest.raises(ValueError, match="at least one"):
+        plot_ks_band({}, tmp_path / "f" / "x")
 
 
 def test_trial_curves_pad_short_runs(tmp_path: os.PathLike[str]) -> None:
