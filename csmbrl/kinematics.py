@@ -31,13 +31,12 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from csmbrl.resources import PROJECT_ROBOTS, robot_urdf
+
 __all__ = ["Robot", "load_robot", "orientation_error"]
 
 log = logging.getLogger(__name__)
 
-# URDFs of this project (robots/ at the repository root).
-_PROJECT_ROBOTS_DIR = Path(__file__).resolve().parent.parent / "robots"
-_PROJECT_ROBOTS = ("mixing_arm", "scooping_arm")
 
 # example-robot-data: every URDF is known by its file stem ("panda", "kinova", "double_pendulum",
 # "ur5_joint_limited_robot", ...); these usual short names override or add to the stems.
@@ -109,15 +108,12 @@ def _resolve_urdf(name_or_urdf_path: str | os.PathLike[str]) -> tuple[Path, str]
         if not path.is_file():
             raise FileNotFoundError(f"URDF file not found: {path}")
         return path.resolve(), path.stem
-    if text in _PROJECT_ROBOTS:
-        path = _PROJECT_ROBOTS_DIR / f"{text}.urdf"
-        if not path.is_file():
-            raise FileNotFoundError(f"project URDF {path} is missing from this installation")
-        return path, text
+    if text in PROJECT_ROBOTS:
+        return robot_urdf(text), text
     urdfs = _example_robot_data_urdfs()
     if text in urdfs:
         return urdfs[text], text
-    known = sorted(set(_PROJECT_ROBOTS) | set(urdfs))
+    known = sorted(set(PROJECT_ROBOTS) | set(urdfs))
     raise ValueError(
         _unknown(f"unknown robot {text!r}: not a file and not a known name", text, known)
     )
@@ -415,9 +411,9 @@ def load_robot(
 ) -> Robot:
     """Load a fixed-base robot from a URDF path or a name; optionally lock joints (reduced model).
 
-    Names: ``"mixing_arm"`` and ``"scooping_arm"`` (this project's ``robots/``), short names of
-    example-robot-data (``"ur5"``, ``"panda"``, ``"double_pendulum"``, ``"talos_arm"``, ...) or the
-    file stem of any of its URDFs, found through the installed package's metadata.
+    Names: ``"mixing_arm"`` and ``"scooping_arm"`` (package data ``csmbrl/robots/``), short names
+    of example-robot-data (``"ur5"``, ``"panda"``, ``"double_pendulum"``, ``"talos_arm"``, ...) or
+    the file stem of any of its URDFs, found through the installed package's metadata.
     ``locked_joints`` maps joint names to the joint coordinate they are fixed at (rad or m; an
     angle also for continuous joints); ``pinocchio.buildReducedModel`` folds them into the
     placements. ``package_dirs`` are searched for ``package://`` URIs (after the URDF's own

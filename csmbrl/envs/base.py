@@ -47,6 +47,7 @@ import mujoco
 import numpy as np
 
 from csmbrl.envs.scene import ParticleConfig
+from csmbrl.resources import robot_urdf
 
 __all__ = ["ArmSceneEnv", "ArmTaskConfig", "SimulationUnstableError", "Reference",
            "check_arm_config",
@@ -68,7 +69,7 @@ class ArmTaskConfig:
 
     @property
     def urdf(self) -> Path:
-        """Resolved URDF path: ``urdf_path``, or robots/<robot_name>.urdf of this repo."""
+        """Resolved URDF path: ``urdf_path``, or the shipped csmbrl/robots/<robot_name>.urdf."""
         return Path(self.urdf_path) if self.urdf_path else robot_urdf_path(self.robot_name)
 
     @property
@@ -120,11 +121,8 @@ class Reference(Protocol):
 
 
 def robot_urdf_path(name: str) -> Path:
-    """Path of ``robots/<name>.urdf`` in the csmbrl source tree."""
-    path = Path(__file__).resolve().parents[2] / "robots" / f"{name}.urdf"
-    if not path.is_file():
-        raise ValueError(f"robot URDF {path} not found")
-    return path
+    """Path of the shipped ``csmbrl/robots/<name>.urdf`` (package data, csmbrl.resources)."""
+    return robot_urdf(name)
 
 
 class ArmSceneEnv(gym.Env):

@@ -4,8 +4,8 @@ The scenes are built in code from the robots' URDFs (see scene.py); an exported 
 snapshot of that build, regenerated on demand rather than kept in the repository, so it can
 never drift from the URDF. Usage::
 
-    python -m csmbrl.envs.export mixing models/mixing_scene.xml --n-particles 900
-    python -m mujoco.viewer --mjcf=models/mixing_scene.xml
+    python -m csmbrl.envs.export mixing /tmp/mixing_scene.xml --n-particles 900
+    python -m mujoco.viewer --mjcf=/tmp/mixing_scene.xml
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Scooping with the 4-DoF arm (paper Sec. V-B): ``csmbrl/Scooping-v0``.
 
-Scene (built by :func:`build_scooping_spec` from ``robots/scooping_arm.urdf`` with MjSpec): the
-arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its pedestal with a
+Scene (built by :func:`build_scooping_spec` from ``csmbrl/robots/scooping_arm.urdf`` with MjSpec):
+the arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its pedestal with a
 spoon, a source bowl filled with particles and an empty target bowl on the table (z = 0), both
 at ``bowl_distance`` from the base, at yaw -``bowl_yaw`` (source) and +``bowl_yaw`` (target).
 
@@ -91,7 +91,7 @@ class ScoopingConfig(ArmTaskConfig):
     force_limit: float = 20.0  # Nm, servo torque limit per joint
     settle_time: float = 1.0  # s of simulated time to settle the pile at reset
     sim: SimulationConfig = field(default_factory=SimulationConfig)
-    urdf_path: str = ""  # URDF of the arm; "" = robots/scooping_arm.urdf of this repo
+    urdf_path: str = ""  # URDF of the arm; "" = the shipped csmbrl/robots/scooping_arm.urdf
 
     robot_name: ClassVar[str] = "scooping_arm"
     particle_mass: ClassVar[float] = 0.001  # kg per particle when total_mass is None
