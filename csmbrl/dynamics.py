@@ -37,6 +37,7 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
+from csmbrl.fingerprint import ModelFingerprint, ModelParameters
 from csmbrl.lgmff import LGMFF
 from csmbrl.moments import (
     MomentParams,
@@ -317,6 +318,10 @@ class DynamicsModel:
                                      include_noise=include_noise, prior_signal_var=prior)
         self.model = LGMFF(n_features=n_features, seed=seed, **lgmff_kwargs)
         self.n_samples = 0
+        seed_id = int(seed) if isinstance(seed, (int, np.integer)) else f"generator {id(seed)}"
+        #: what makes thetas of two models interchangeable (checked by PMPC.solve)
+        self.fingerprint = ModelFingerprint(layout.n_joints, int(n_features), str(targets),
+                                            seed_id, bool(include_noise))
 
     @property
     def is_trained(self) -> bool:
@@ -359,10 +364,12 @@ class DynamicsModel:
         return self.model.prior_params(self.layout.D + self.layout.U, self.layout.D,
                                        self.config.prior_signal_var)
 
-    def parameters(self) -> np.ndarray:
-        """theta (P,) for ``fd_function``; the prior (no change, variance sigma_f^2) untrained."""
+    def parameters(self) -> ModelParameters:
+        """theta (P,) for ``fd_function``; the prior (no change, variance sigma_f^2) untrained.
+        It carries this model's ``fingerprint`` (csmbrl.fingerprint)."""
         noise = self.model.noise_var_ if self.is_trained else np.zeros(self.layout.D)
-        return np.concatenate([self.moment_params().pack(), noise])
+        return ModelParameters(np.concatenate([self.moment_params().pack(), noise]),
+                               self.fingerprint)
 
     def fd_function(self, kind: str = "MX", theta_derivatives: bool = True) -> ca.Function:
         """``f_d``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,); the same object after refits.

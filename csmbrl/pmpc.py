@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.codegen import compile_nlpsol
+from csmbrl.fingerprint import check_parameters
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.solvers import SOLVERS, solver_options, solver_report
 
@@ -246,8 +247,10 @@ class PMPC:
         if not callable(fd_function) or not hasattr(model, "layout"):
             raise TypeError(f"model must be a DynamicsModel (fd_function, layout), got "
                             f"{type(model).__name__}")
-        return cls(fd_function(theta_derivatives=False), loss, limits, config,
+        pmpc = cls(fd_function(theta_derivatives=False), loss, limits, config,
                    layout=model.layout)
+        pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
+        return pmpc
 
     # ------------------------------------------------------------------ construction
     def _build(self) -> None:
@@ -373,6 +376,7 @@ class PMPC:
         is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
         ValueError; non-finite values give the braking fallback."""
         H, U, D = self.H, self.U, self.D
+        check_parameters(theta, getattr(self, "model_fingerprint", None))  # theta of this model?
         s0 = self._vector(s0, (2 * D,), "s0")
         refs = self._vector(refs, (H, self.R), "refs")
         theta = self._vector(theta, (self.P,), "theta")
