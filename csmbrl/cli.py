@@ -99,7 +99,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     task = make_task(args.task, n_particles=args.n_particles, u_max=args.u_max)
     print(f"csmbrl run {args.task} {cfg.setting_name}: {cfg.n_trials} trials x {cfg.n_steps} "
           f"steps x {task.dt} s, seed {cfg.seed} -> {args.out}")
-    result = run_mbrl(task, cfg, out_dir=args.out, resume=args.resume, progress=True)
+    result = run_mbrl(task, cfg, out_dir=args.out, resume=args.resume, progress=True,
+                      overwrite=args.overwrite)
     print(format_table(result.trials))
     print(f"wall time {result.wall_time_s:.1f} s; per-trial files and summary.json in {args.out}")
     return 0
@@ -122,8 +123,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from csmbrl.plots import make_figures
+    from csmbrl.results import skipping_damaged_trials
 
-    for path in make_figures(args.dir, args.out, trial=args.trial - 1):
+    with skipping_damaged_trials():  # a damaged trial file: a warning, the rest is drawn
+        paths = make_figures(args.dir, args.out, trial=args.trial - 1)
+    for path in paths:
         print(f"wrote {path}")
     return 0
 
@@ -165,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="base limits |u| <= U_MAX, the velocity change per step in rad/s "
                             "(default: the paper's 0.2)")
         q.add_argument("--out", required=True, help="results folder")
-        q.add_argument("--resume", action="store_true", help="continue an interrupted run")
+        q.add_argument("--resume", action="store_true",
+                       help="continue an interrupted run (a larger --trials extends it)")
 
     run = sub.add_parser("run", help="one run of Algorithm 1")
     common(run)
@@ -173,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ln-alpha-s", type=_ln_alpha, default=6.0, help="ln alpha_s or 'off'")
     run.add_argument("--ln-alpha-t", type=_ln_alpha, default=6.0, help="ln alpha_t or 'off'")
     run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace the trials of another run in --out (default: refuse)")
     run.set_defaults(func=_cmd_run)
 
     sw = sub.add_parser("sweep", help="settings x seeds, in parallel")
@@ -206,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args))
-    except ValueError as err:
+    except (OSError, ValueError, OverflowError) as err:  # expected: bad input, files, folders
         print(f"csmbrl: error: {err}", file=sys.stderr)
         return 2
 

@@ -3,8 +3,9 @@
 For n = 1..N_trial: reset; observe s_1; plan u* from s_1; then for j = 1..L_step:
 apply u_j = u*(1); predict s_hat_{j+1} = f_d(s_j, u_j) (Eq. 9); plan u* from s_hat_{j+1} (Eq. 10
 with the limits of Eqs. 11-14 at the planned states); observe s_{j+1}; store (s_j, u_j, s_{j+1}).
-At the end of each trial the LGM-FF model is retrained on all samples so far (hyperparameters
-included) and the trial's log is written (:mod:`csmbrl.results`).
+At the end of each trial the trial's log is written (:mod:`csmbrl.results`), then the LGM-FF
+model is retrained on all samples so far (hyperparameters included); a run killed during the
+refit keeps the trial, and its resume recomputes the refit from the trial files.
 
 Conventions (docs/design.md):
 
@@ -20,7 +21,9 @@ Conventions (docs/design.md):
   each retraining builds a fresh model from the seed and all samples, and the pMPC's warm start
   is cleared at every trial start, so trial n depends only on (seed, samples of trials < n).
   A resumed run retrains from the saved samples and gives the same results as an uninterrupted
-  one.
+  one;
+- run folder: owned by one run at a time (csmbrl.runlock); a new run refuses a folder holding
+  another run's trials unless ``overwrite``; ``resume`` with a larger ``n_trials`` extends a run.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from csmbrl.results import (
     trial_summary,
     write_summary,
 )
+from csmbrl.runlock import RunLock
 from csmbrl.tasks import Task
 
 logger = logging.getLogger(__name__)
@@ -312,11 +316,14 @@ def run_mbrl(
     out_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = False,
+    overwrite: bool = False,
 ) -> RunResult:
     """Run Algorithm 1 on ``task``; write each finished trial to ``out_dir`` when given.
 
     With ``resume`` the finished trials in ``out_dir`` are loaded, the model is retrained from
-    their samples and the run continues with the next trial (same results as uninterrupted).
+    their samples and the run continues with the next trial (same results as uninterrupted;
+    a larger ``config.n_trials`` extends a run). ``overwrite`` replaces another run's trials in
+    ``out_dir``. ``out_dir`` is locked for the run (``RunLockedError`` if another run owns it).
     Returns the per-trial summaries and logs of all trials (loaded and new).
     """
     if not isinstance(task, Task):
@@ -325,12 +332,20 @@ def run_mbrl(
         raise TypeError(f"config must be an MBRLConfig, got {type(config).__name__}")
     if resume and out_dir is None:
         raise ValueError("resume needs an out_dir to resume from")
+    if out_dir is None:
+        return _run(task, config, None, False, progress, False)
+    with RunLock(out_dir):
+        return _run(task, config, out_dir, resume, progress, overwrite)
+
+
+def _run(task: Task, config: MBRLConfig, out_dir: str | Path | None, resume: bool,
+         progress: bool, overwrite: bool) -> RunResult:
     t0 = time.perf_counter()
     loop = _Loop(task, config)
     logs: list[TrialLog] = []
     start = 0
     if out_dir is not None:
-        start = prepare_run_dir(out_dir, run_config_dict(task, config), resume)
+        start = prepare_run_dir(out_dir, run_config_dict(task, config), resume, overwrite)
         if start:
             logs = load_trials(out_dir, range(start))
             D = loop.layout.D
@@ -348,11 +363,11 @@ def run_mbrl(
             for trial in range(start, config.n_trials):
                 t_trial = time.perf_counter()
                 log = loop.run_trial(env, trial, bar)
-                train_s = loop.retrain()
                 logs.append(log)
-                if out_dir is not None:
+                if out_dir is not None:  # before the refit: a failed or killed refit keeps it
                     save_trial(out_dir, log)
                     write_summary(out_dir)
+                train_s = loop.retrain()
                 rec = trial_summary(log)
                 logger.info("trial %d: error %.2f cm, top-5%% force %.2f N, train %.2f s, %.1f s",
                             trial + 1, rec["tracking_error_cm"], rec["top5_force_n"], train_s,

@@ -2,26 +2,36 @@
 
 A run folder holds
 
-- ``config.json``: the run's configuration (written once, before the first trial); ``--resume``
-  refuses to continue a folder whose configuration differs from the one asked for;
+- ``config.json``: the run's configuration (written before the first trial); ``--resume``
+  refuses to continue a folder whose configuration differs from the one asked for, except for a
+  larger ``n_trials`` (the run is extended); a new run refuses a folder holding another run's
+  trials unless told to overwrite them;
 - ``trial_000.npz``, ``trial_001.npz``, ...: the per-step log of each finished trial (arrays of
-  leading length L = steps, see :data:`STEP_FIELDS`), written when the trial ends;
+  leading length L = steps, see :data:`STEP_FIELDS`), written as soon as its last step ends,
+  before the model refit (which a resume recomputes from the trial files);
+- ``.lock`` while a run owns the folder (csmbrl.runlock: pid and host of the owner);
 - ``summary.json``: one record per finished trial (tracking error, top-q% contact force, Ks, ...),
   recomputed from the trial files after each trial.
 
 Every file is written to a temporary name in the same folder and moved into place with
-``os.replace``, so a run killed at any moment leaves only complete files behind.
+``os.replace``, so a run killed at any moment leaves only complete files behind; files get the
+usual ``0o666 & ~umask`` mode. A damaged trial file (truncated, bit-flipped) raises
+:class:`DamagedTrialError` naming it and what to do; inside :func:`skipping_damaged_trials`
+(``csmbrl plot``) it is skipped with a warning instead.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import logging
 import math
 import os
 import re
 import tempfile
-from collections.abc import Iterable, Mapping
+import zipfile
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -79,11 +89,27 @@ def top_fraction_mean(values: np.ndarray, fraction: float) -> float:
     return float(np.mean(np.sort(v)[-k:]))
 
 
+def current_umask() -> int:
+    """The process umask, read without changing it where /proc tells it (no window in which
+    another thread would create files with umask 0)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write_bytes(path: Path, write: Any) -> None:
     """Call ``write(fileobj)`` on a temporary file next to ``path`` and move it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())  # mkstemp's 0600 -> what open() would give
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -150,21 +176,45 @@ def save_trial(run_dir: str | os.PathLike[str], log: TrialLog) -> Path:
     return path
 
 
+class DamagedTrialError(ValueError):
+    """A trial file that cannot be read (truncated, corrupted, not a trial log)."""
+
+
 def load_trial(path: str | os.PathLike[str]) -> TrialLog:
-    """Read a trial file written by :func:`save_trial`; malformed files raise ``ValueError``."""
+    """Read a trial file written by :func:`save_trial`; a damaged one raises
+    :class:`DamagedTrialError` (a ``ValueError``) naming the file and what to do."""
     p = Path(path)
     try:
         with np.load(p, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError) as err:
-        raise ValueError(f"cannot read trial file {p}: {err}") from err
-    if "trial" not in arrays:
-        raise ValueError(f"trial file {p} has no 'trial' entry")
-    trial = int(arrays.pop("trial"))
-    if "joint_torque" not in arrays and "control" in arrays:
-        # files written before the field existed: torque unknown (NaN), so they still resume
-        arrays["joint_torque"] = np.full(np.shape(arrays["control"]), np.nan)
-    return TrialLog(trial=trial, arrays=arrays)
+        if "trial" not in arrays:
+            raise ValueError("it has no 'trial' entry")
+        trial = int(arrays.pop("trial"))
+        if "joint_torque" not in arrays and "control" in arrays:
+            # files written before the field existed: torque unknown (NaN), so they still resume
+            arrays["joint_torque"] = np.full(np.shape(arrays["control"]), np.nan)
+        return TrialLog(trial=trial, arrays=arrays)
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise DamagedTrialError(
+            f"cannot read trial file {p} ({type(err).__name__}: {err}); remove it to recompute "
+            "that trial (csmbrl run ... --resume reruns it and the trials after it)") from err
+
+
+_SKIP_DAMAGED: contextvars.ContextVar[bool] = contextvars.ContextVar("skip_damaged",
+                                                                     default=False)
+
+
+@contextlib.contextmanager
+def skipping_damaged_trials() -> Iterator[None]:
+    """Within the block, :func:`load_trials` and :func:`summarize_run` skip damaged trial files
+    with a warning instead of raising (for read-only uses: ``csmbrl plot``)."""
+    token = _SKIP_DAMAGED.set(True)
+    try:
+        yield
+    finally:
+        _SKIP_DAMAGED.reset(token)
 
 
 def completed_trials(run_dir: str | os.PathLike[str]) -> list[int]:
@@ -214,7 +264,7 @@ def trial_summary(log: TrialLog) -> dict[str, Any]:
 def summarize_run(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Summary of a run folder from its trial files: config, per-trial records, totals."""
     d = Path(run_dir)
-    trials = [trial_summary(load_trial(trial_path(d, i))) for i in completed_trials(d)]
+    trials = [trial_summary(log) for log in load_trials(d)]
     config = read_json(d / CONFIG_FILE) if (d / CONFIG_FILE).exists() else {}
     return {"config": config, "n_trials_done": len(trials), "trials": trials}
 
@@ -229,27 +279,50 @@ def write_summary(run_dir: str | os.PathLike[str], extra: Mapping[str, Any] | No
     return path
 
 
+def _trial_files(d: Path) -> list[Path]:
+    return sorted(p for p in d.iterdir() if TRIAL_PATTERN.match(p.name)) if d.is_dir() else []
+
+
 def prepare_run_dir(
-    run_dir: str | os.PathLike[str], config: Mapping[str, Any], resume: bool
+    run_dir: str | os.PathLike[str], config: Mapping[str, Any], resume: bool,
+    overwrite: bool = False,
 ) -> int:
     """Create or check a run folder and return the index of the first trial still to run.
 
-    Without ``resume`` a folder that already holds trials raises ``ValueError`` (nothing is
-    silently overwritten). With ``resume`` the stored ``config.json`` must equal ``config``.
+    Without ``resume`` a folder that already holds trial files raises ``ValueError`` (nothing
+    is silently overwritten) unless ``overwrite``, which first deletes its trial files,
+    ``summary.json`` and ``config.json``. With ``resume`` the stored ``config.json`` must equal
+    ``config``, except for a larger ``n_trials``: the run is then extended after its last trial.
+    The caller holds the folder's lock (csmbrl.runlock).
     """
     d = Path(run_dir)
-    done = completed_trials(d)
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other")
     stored = d / CONFIG_FILE
     cfg = json.loads(json.dumps(dict(config)))  # normalise tuples/ints as JSON would
+    if overwrite:
+        for p in [*_trial_files(d), d / SUMMARY_FILE, stored]:
+            if p.exists():
+                logger.warning("overwriting %s: deleting %s", d, p.name)
+                p.unlink()
+    done = completed_trials(d)
     if stored.exists():
         old = read_json(stored)
-        if not resume and done:
-            raise ValueError(f"{d} already holds {len(done)} trial(s); pass resume=True (--resume)")
+        if not resume and _trial_files(d):
+            raise ValueError(f"{d} already holds {len(_trial_files(d))} trial file(s) of a run; "
+                             "continue it with --resume (resume=True) or replace it with "
+                             "--overwrite (overwrite=True)")
         if resume and old != cfg:
             diff = sorted(k for k in set(old) | set(cfg) if old.get(k) != cfg.get(k))
-            raise ValueError(f"cannot resume {d}: its config differs in {diff}")
-    elif done:
-        raise ValueError(f"{d} holds trial files but no {CONFIG_FILE}; cannot tell what run it is")
+            grows = (diff == ["n_trials"] and isinstance(old.get("n_trials"), int)
+                     and cfg.get("n_trials", 0) > old["n_trials"])
+            if not grows:
+                raise ValueError(f"cannot resume {d}: its config differs in {diff} (only a larger "
+                                 "n_trials extends a run)")
+            logger.info("extending %s from %d to %d trials", d, old["n_trials"], cfg["n_trials"])
+    elif _trial_files(d):
+        raise ValueError(f"{d} holds trial files but no {CONFIG_FILE}; cannot tell what run it "
+                         "is (--overwrite replaces them)")
     write_json(stored, cfg)
     if done:
         logger.info("resuming %s after %d finished trial(s)", d, len(done))
@@ -269,7 +342,15 @@ def load_trials(
 ) -> list[TrialLog]:
     """Load the given (default: all finished) trials of a run folder."""
     idx = completed_trials(run_dir) if trials is None else list(trials)
-    return [load_trial(trial_path(run_dir, i)) for i in idx]
+    logs = []
+    for i in idx:
+        try:
+            logs.append(load_trial(trial_path(run_dir, i)))
+        except DamagedTrialError as err:
+            if not _SKIP_DAMAGED.get():
+                raise
+            logger.warning("skipping a damaged trial file: %s", err)
+    return logs
 
 
 def aggregate_settings(root: str | os.PathLike[str], error_trial: int = 8) -> dict[str, Any]:

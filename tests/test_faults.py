@@ -4,14 +4,36 @@ outcome: a clear error naming what to do, a safe fallback, or an untouched resul
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
+from faultkit import CONFIG, pendulum_task
 
+from csmbrl.cli import main
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.fingerprint import ModelParameters
 from csmbrl.limits import LimitsConfig
+from csmbrl.mbrl import run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.results import (
+    STEP_FIELDS,
+    DamagedTrialError,
+    load_trials,
+    skipping_damaged_trials,
+    summarize_run,
+    trial_path,
+)
+from csmbrl.runlock import LOCK_FILE, RunLock, RunLockedError
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D
@@ -51,3 +73,192 @@ def test_theta_of_another_model_configuration_is_refused_by_solve() -> None:
     assert pm.solve(s0, refs, np.asarray(delta.parameters())).success
     theta = delta.parameters()
     assert isinstance(theta, ModelParameters) and theta.copy().fingerprint == delta.fingerprint
+
+
+# ---------------------------------------------------------------- run folders (items 2, 3, 5, 6)
+def _same_trials(a: Path, b: Path, n: int) -> None:
+    la, lb = load_trials(a), load_trials(b)
+    assert len(la) == len(lb) == n
+    for x, y in zip(la, lb, strict=True):
+        for name in STEP_FIELDS:
+            if name != "solve_time":  # wall-clock time, the only non-deterministic field
+                np.testing.assert_array_equal(x[name], y[name], err_msg=name)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """CONFIG run uninterrupted: the numbers every faulted-then-resumed run must give."""
+    out = tmp_path_factory.mktemp("faults") / "reference"
+    run_mbrl(pendulum_task(), CONFIG, out_dir=out)
+    return out
+
+
+def test_refit_error_keeps_the_trial_and_resume_recomputes_the_refit(
+        reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    class RefitFailed(RuntimeError):
+        pass
+
+    def failing_fit(*args: object, **kwargs: object) -> None:
+        raise RefitFailed("injected")
+
+    with monkeypatch.context() as m:
+        m.setattr(DynamicsModel, "fit", failing_fit)
+        with pytest.raises(RefitFailed):
+            run_mbrl(pendulum_task(), CONFIG, out_dir=tmp_path)
+    # the trial ended before the refit: its file and the summary are there
+    assert [lg.trial for lg in load_trials(tmp_path)] == [0]
+    assert summarize_run(tmp_path)["n_trials_done"] == 1
+    assert not (tmp_path / LOCK_FILE).exists()  # released on the exception
+    run_mbrl(pendulum_task(), CONFIG, out_dir=tmp_path, resume=True)
+    _same_trials(reference, tmp_path, CONFIG.n_trials)
+
+
+def test_kill_before_the_refit_keeps_the_trial_and_an_extended_resume_matches(
+        reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    child = subprocess.run([sys.executable, str(Path(__file__).with_name("faultkit.py")),
+                            str(out)], capture_output=True, text=True, timeout=600)
+    assert child.returncode == -signal.SIGKILL, child.stderr[-2000:]
+    assert [lg.trial for lg in load_trials(out)] == [0]
+    # the lock file of the killed run is left behind: the resume takes it over
+    assert json.loads((out / LOCK_FILE).read_text())["pid"] != os.getpid()
+    short = replace(CONFIG, n_trials=2)
+    with pytest.raises(ValueError, match=r"differs in \['n_trials'\].*larger"):
+        run_mbrl(pendulum_task(), short, out_dir=out, resume=True)
+    out2 = tmp_path / "short"
+    run_mbrl(pendulum_task(), short, out_dir=out2)
+    # item 6: a finished 2-trial run extended to 3 gives the uninterrupted 3-trial run
+    run_mbrl(pendulum_task(), CONFIG, out_dir=out2, resume=True)
+    _same_trials(reference, out2, CONFIG.n_trials)
+    assert json.loads((out2 / "config.json").read_text())["n_trials"] == CONFIG.n_trials
+    run_mbrl(pendulum_task(), CONFIG, out_dir=out, resume=True)
+    _same_trials(reference, out, CONFIG.n_trials)
+    with pytest.raises(ValueError, match=r"differs in \['n_trials', 'seed'\]"):
+        run_mbrl(pendulum_task(), replace(CONFIG, seed=4, n_trials=5), out_dir=out2,
+                 resume=True)
+
+
+def test_new_run_refuses_another_runs_results_unless_overwrite(
+        reference: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    other = replace(CONFIG, seed=4, n_trials=1)
+    run_mbrl(pendulum_task(), other, out_dir=out)
+    before = trial_path(out, 0).read_bytes()
+    with pytest.raises(ValueError, match="already holds 1 trial file.*--overwrite"):
+        run_mbrl(pendulum_task(), CONFIG, out_dir=out)
+    assert trial_path(out, 0).read_bytes() == before  # untouched
+    run_mbrl(pendulum_task(), CONFIG, out_dir=out, overwrite=True)
+    _same_trials(reference, out, CONFIG.n_trials)
+    with pytest.raises(ValueError, match="exclude"):
+        run_mbrl(pendulum_task(), CONFIG, out_dir=out, overwrite=True, resume=True)
+
+
+_HOLD = """
+import sys, time
+from csmbrl.runlock import RunLock
+with RunLock(sys.argv[1]):
+    print("locked", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_second_run_fails_at_once_naming_the_owner_and_a_dead_owner_is_taken_over(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    out = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+        owner = f"pid {holder.pid} on host {socket.gethostname()}"
+        with pytest.raises(RunLockedError, match=owner):
+            run_mbrl(pendulum_task(), CONFIG, out_dir=out)
+        assert not (out / "config.json").exists()  # refused before touching anything
+        # the CLI: one error line, non-zero exit, no traceback
+        argv = ["run", "mixing", "--trials", "1", "--steps", "1", "--n-particles", "20"]
+        assert main([*argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("csmbrl: error: run folder") and owner in err[0]
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+        assert holder.stdout is not None
+        holder.stdout.close()
+    # the dead owner's lock file stays; the kernel dropped its flock, so it is taken over
+    assert json.loads((out / LOCK_FILE).read_text())["pid"] == holder.pid
+    with caplog.at_level(logging.WARNING, logger="csmbrl.runlock"):
+        with RunLock(out) as lock:
+            assert lock.held
+            assert json.loads((out / LOCK_FILE).read_text())["pid"] == os.getpid()
+            with pytest.raises(RunLockedError, match=f"pid {os.getpid()}"):
+                RunLock(out).acquire()  # a second holder in the same process too
+    assert f"stale lock of pid {holder.pid}" in caplog.text
+    assert not (out / LOCK_FILE).exists()
+
+
+def _damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "truncate":
+        path.write_bytes(bytes(data[: len(data) // 2]))
+    elif how == "flip":  # one bit in the middle of the compressed-or-stored member data
+        data[len(data) // 3] ^= 0x10
+        path.write_bytes(bytes(data))
+    else:
+        path.write_bytes(b"")
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip", "empty"])
+def test_damaged_trial_file_clear_error_and_plot_skips_it(
+        reference: Path, tmp_path: Path, how: str, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    for p in reference.iterdir():
+        if p.is_file():
+            (run / p.name).write_bytes(p.read_bytes())
+    bad = trial_path(run, 1)
+    _damage(bad, how)
+    with pytest.raises(DamagedTrialError, match=f"cannot read trial file {bad}.*remove it"):
+        load_trials(run)
+    with pytest.raises(DamagedTrialError, match="cannot read trial file"):
+        run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)
+    with caplog.at_level(logging.WARNING, logger="csmbrl.results"), skipping_damaged_trials():
+        assert [lg.trial for lg in load_trials(run)] == [0, 2]
+    assert f"skipping a damaged trial file: cannot read trial file {bad}" in caplog.text
+    assert main(["plot", str(run), "--out", str(tmp_path / "fig")]) == 0
+    assert (tmp_path / "fig" / "learning_curves.png").stat().st_size > 0
+    # removing it, as the message says, recomputes that trial and the ones after it
+    bad.unlink()
+    run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)
+    _same_trials(reference, run, CONFIG.n_trials)
+
+
+def test_run_files_follow_the_umask(reference: Path, tmp_path: Path) -> None:
+    old = os.umask(0o027)
+    try:
+        from csmbrl.results import write_json
+
+        write_json(tmp_path / "a.json", {"x": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+    expected = 0o666 & ~old
+    for p in reference.iterdir():
+        if p.is_file():
+            assert p.stat().st_mode & 0o777 == expected, p
+
+
+def test_cli_maps_expected_errors_to_one_line(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    blocked = tmp_path / "file"
+    blocked.write_text("")
+    cases = [  # OSError (a file where a folder is meant), OverflowError (e^1000), ValueError
+        ["run", "mixing", "--trials", "1", "--steps", "1", "--n-particles", "20", "--out",
+         str(blocked / "run")],
+        ["run", "mixing", "--ln-alpha-s", "1000", "--out", str(tmp_path / "o")],
+        ["plot", str(tmp_path / "missing")],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("csmbrl: error: "), err
