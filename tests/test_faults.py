@@ -262,3 +262,53 @@ def test_cli_maps_expected_errors_to_one_line(tmp_path: Path,
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("csmbrl: error: "), err
+
+
+# ---------------------------------------------------------------- compiled cache (item 4)
+_BUILD_AND_LOAD = """
+import casadi as ca
+import numpy as np
+from csmbrl.codegen import compile_function
+x = ca.SX.sym("x", 3)
+f = ca.Function("tinyfault", [x], [ca.sin(x) * ca.sumsqr(x)], ["x"], ["y"])
+g = compile_function(f)
+xv = np.array([0.3, -1.2, 2.0])
+print(float(np.max(np.abs(np.asarray(g(xv)).ravel() - np.asarray(f(xv)).ravel()))))
+"""
+
+
+def _build_and_load(cache: Path) -> subprocess.Popen[str]:
+    """A fresh process (the test's own never maps the library, so damaging it is safe here)."""
+    env = {**os.environ, "CSMBRL_CACHE": str(cache)}
+    return subprocess.Popen([sys.executable, "-c", _BUILD_AND_LOAD], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _loads_correctly(proc: subprocess.Popen[str]) -> str:
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+    assert float(out.strip()) < 1e-12  # the compiled function gives f's values
+    return err
+
+
+def test_two_processes_build_one_entry_and_a_damaged_library_is_rebuilt(tmp_path: Path) -> None:
+    from csmbrl.codegen import verify_library
+
+    cache = tmp_path / "cache"
+    both = [_build_and_load(cache), _build_and_load(cache)]  # at the same time
+    for proc in both:
+        _loads_correctly(proc)
+    (lib,) = sorted(cache.glob("tinyfault_*.so"))
+    assert verify_library(lib)
+    assert not [p for p in cache.iterdir() if p.is_dir()]  # no temporary build folder left
+    good = lib.read_bytes()
+    for how in ("truncate", "flip", "empty"):
+        _damage(lib, how)
+        assert not verify_library(lib)
+        err = _loads_correctly(_build_and_load(cache))  # would be a bus error / segfault
+        assert f"cached library {lib} fails its checksum" in err
+        assert verify_library(lib) and len(lib.read_bytes()) == len(good)
+    # an entry without its recorded checksum (older cache) is rebuilt too
+    lib.with_name(lib.name + ".sha256").unlink()
+    _loads_correctly(_build_and_load(cache))
+    assert verify_library(lib)
