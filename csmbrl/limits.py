@@ -32,12 +32,16 @@ from typing import Protocol
 import casadi as ca
 import numpy as np
 
+from csmbrl.checks import is_real
+
 __all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "NORM_EPS"]
 
 #: smoothing of ||Sigma_p||_2 at zero (see the module docstring)
 NORM_EPS = 1e-12
 
 _MODES = ("unsafe", "model", "global")
+#: largest ln alpha whose exp is a finite float (ln of the largest double, 709.78)
+_LN_FLOAT_MAX = math.log(np.finfo(float).max)
 
 
 class _Layout(Protocol):
@@ -50,6 +54,10 @@ class _Layout(Protocol):
 
 
 def _as_float_tuple(value: float | Sequence[float], name: str) -> tuple[float, ...]:
+    items = np.atleast_1d(np.asarray(value, dtype=object)).ravel()
+    if any(not is_real(v) for v in items):
+        raise ValueError(f"{name} must be a real number or a sequence of them (no bools), "
+                         f"got {value!r}")
     arr = np.atleast_1d(np.asarray(value, dtype=float))
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(
@@ -98,11 +106,13 @@ class LimitsConfig:
             raise ValueError(f"need u_min < u_max for every joint, got u_min={lo}, u_max={hi}")
         for name in ("alpha_s", "alpha_t", "gamma_t"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if not is_real(v) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, name, float(v))  # numpy scalars -> float
         b = self.beta_s
-        if not isinstance(b, (int, float)) or not (0.0 < b <= 1.0):
-            raise ValueError(f"beta_s must lie in (0, 1], got {b!r}")
+        if not is_real(b) or not (0.0 < b <= 1.0):
+            raise ValueError(f"beta_s must be a number in (0, 1], got {b!r}")
+        object.__setattr__(self, "beta_s", float(b))
         if self.mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
 
@@ -111,6 +121,10 @@ class LimitsConfig:
         cls, ln_alpha_s: float | None, ln_alpha_t: float | None, **kwargs: object
     ) -> LimitsConfig:
         """Config from ln alpha_s, ln alpha_t as the paper quotes them; ``None`` means alpha = 0."""
+        for name, v in (("ln_alpha_s", ln_alpha_s), ("ln_alpha_t", ln_alpha_t)):
+            if v is not None and not (is_real(v) and v <= _LN_FLOAT_MAX):
+                raise ValueError(f"{name} must be None (off) or a number <= {_LN_FLOAT_MAX:.1f} "
+                                 f"(where e^{name} is still a finite float), got {v!r}")
         a_s = 0.0 if ln_alpha_s is None else math.exp(ln_alpha_s)
         a_t = 0.0 if ln_alpha_t is None else math.exp(ln_alpha_t)
         return cls(alpha_s=a_s, alpha_t=a_t, **kwargs)  # type: ignore[arg-type]

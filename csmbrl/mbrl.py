@@ -32,13 +32,14 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from csmbrl.checks import is_int, is_real
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig
@@ -64,6 +65,16 @@ _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model
 def format_ln_alpha(v: float | None) -> str:
     """ln alpha as text: ``off`` for None (alpha = 0), else the number (``6``, ``6.5``)."""
     return "off" if v is None else f"{v:g}"
+
+
+def _normalise_numbers(config: Any) -> None:
+    """numpy scalars -> int / float in place (config.json is JSON; bools were refused before)."""
+    for f in fields(config):
+        v = getattr(config, f.name)
+        if is_int(v):
+            object.__setattr__(config, f.name, int(v))
+        elif is_real(v):
+            object.__setattr__(config, f.name, float(v))
 
 
 @dataclass(frozen=True)
@@ -116,10 +127,11 @@ class MBRLConfig:
             raise ValueError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
         for name in ("ln_alpha_s", "ln_alpha_t"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v)):
+            if v is not None and not (is_real(v) and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number or None (off), got {v!r}")
-        if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+        if not is_int(self.seed) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        _normalise_numbers(self)
         if self.pmpc_variant not in ("MX", "SX", "compiled"):
             raise ValueError(f"pmpc_variant must be MX, SX or compiled, got {self.pmpc_variant!r}")
         if self.targets not in ("delta", "absolute"):

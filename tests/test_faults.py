@@ -4,6 +4,7 @@ outcome: a clear error naming what to do, a safe fallback, or an untouched resul
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -312,3 +313,72 @@ def test_two_processes_build_one_entry_and_a_damaged_library_is_rebuilt(tmp_path
     lib.with_name(lib.name + ".sha256").unlink()
     _loads_correctly(_build_and_load(cache))
     assert verify_library(lib)
+
+
+# ---------------------------------------------------------------- entry points (item 7)
+def test_n_particles_is_capped_by_what_the_bowl_holds() -> None:
+    import math as m
+
+    import gymnasium as gym
+
+    from csmbrl.envs.mixing import MixingConfig, build_mixing_spec
+    from csmbrl.envs.scooping import ScoopingConfig, build_scooping_spec
+
+    with pytest.raises(ValueError, match=r"n_particles = 1000000 exceeds .* at most \d+ spheres"):
+        gym.make("csmbrl/Mixing-v0", n_particles=10**6)  # refused at once, not built
+    # scooping source bowl: 0.18 m x 0.06 m, 0.015 m spheres, random loose packing 0.58
+    cap = int(0.58 * (m.pi * 0.18**2 / 4 * 0.06) / (m.pi * 0.015**3 / 6))
+    base = ScoopingConfig()
+    assert (base.bowl_diameter, base.bowl_wall_height, base.particle_diameter) == \
+        (0.18, 0.06, 0.015)
+    build_scooping_spec(replace(base, n_particles=cap))
+    with pytest.raises(ValueError, match=f"n_particles = {cap + 1} exceeds .* at most {cap} "):
+        build_scooping_spec(replace(base, n_particles=cap + 1))
+    # mixing: the wall height is derived (pile height, capped below the arm); the number in the
+    # message is the boundary: it builds, one more is refused
+    with pytest.raises(ValueError, match=r"at most (\d+) spheres") as info:
+        build_mixing_spec(replace(MixingConfig(), n_particles=5000))
+    cap = int(str(info.value).split("at most ")[1].split()[0])
+    assert cap >= MixingConfig().n_particles  # the paper's 900 fit
+    build_mixing_spec(replace(MixingConfig(), n_particles=cap))
+    with pytest.raises(ValueError, match=f"at most {cap} "):
+        build_mixing_spec(replace(MixingConfig(), n_particles=cap + 1))
+
+
+def test_numbers_accept_numpy_scalars_and_refuse_bools() -> None:
+    from csmbrl.mbrl import MBRLConfig
+
+    cfg = LimitsConfig(beta_s=np.float32(0.3), alpha_s=np.float64(2.0), gamma_t=np.int64(0),
+                       u_min=np.float32(-0.2), u_max=(np.float32(0.1), 0.2))
+    assert type(cfg.beta_s) is float and cfg.beta_s == float(np.float32(0.3))
+    assert type(cfg.gamma_t) is float and cfg.u_max == (float(np.float32(0.1)), 0.2)
+    for bad in ({"alpha_s": True}, {"beta_s": np.bool_(True)}, {"gamma_t": False},
+                {"u_min": (True, -0.2)}, {"u_max": True}, {"beta_s": "0.3"}):
+        with pytest.raises(ValueError, match="number"):
+            LimitsConfig(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="ln_alpha_s must be None .* <= 709.8"):
+        LimitsConfig.from_log(1000.0, 6.0)  # e^1000 overflows a float
+    mcfg = MBRLConfig(n_trials=np.int64(2), seed=np.int64(1), beta_s=np.float32(0.3),
+                      ln_alpha_s=np.float32(6.0), solver_tol=np.float64(1e-6))
+    assert type(mcfg.n_trials) is int and type(mcfg.seed) is int
+    assert type(mcfg.ln_alpha_s) is float and type(mcfg.beta_s) is float
+    json.dumps(dataclasses.asdict(mcfg))  # config.json can hold it
+    for bad in ({"seed": True}, {"ln_alpha_s": True}, {"n_steps": True}):
+        with pytest.raises(ValueError):
+            MBRLConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_settled_pile_cache_is_bounded_lru(monkeypatch: pytest.MonkeyPatch) -> None:
+    import csmbrl.envs.base as base
+    from csmbrl.envs.mixing import MixingEnv
+
+    monkeypatch.setattr(base, "SETTLED_CACHE_SIZE", 2)
+    env = MixingEnv(n_particles=5, settle_time=0.05, wall_height=0.2)
+    env.reset(seed=0)
+    first = env.data.qpos.copy()  # arm and settled particles
+    for seed in range(1, 6):
+        env.reset(seed=seed)
+        assert base.settled_cache_len() <= 2
+    env.reset(seed=0)  # evicted long ago: settled again, to the same state
+    np.testing.assert_array_equal(first, env.data.qpos)
+    env.close()

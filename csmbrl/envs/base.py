@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
@@ -50,8 +51,7 @@ from csmbrl.envs.scene import ParticleConfig
 from csmbrl.resources import robot_urdf
 
 __all__ = ["ArmSceneEnv", "ArmTaskConfig", "SimulationUnstableError", "Reference",
-           "check_arm_config",
-           "robot_urdf_path"]
+           "SETTLED_CACHE_SIZE", "check_arm_config", "robot_urdf_path", "settled_cache_len"]
 
 
 class ArmTaskConfig:
@@ -100,8 +100,17 @@ def check_arm_config(config: Any, positive: tuple[str, ...]) -> None:
 
 logger = logging.getLogger(__name__)
 
-# settled particle states: (scene key, seed) -> (qpos, qvel, qacc_warmstart)
-_SETTLED: dict[tuple[Any, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+#: settled particle states kept per process (least recently used evicted): each holds a
+#: scene's qpos/qvel/qacc_warmstart (~0.1 MB at 900 particles), one per (scene, seed) reset
+SETTLED_CACHE_SIZE = 32
+# (scene key, seed) -> (qpos, qvel, qacc_warmstart), oldest use first
+_SETTLED: OrderedDict[tuple[Any, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
+    OrderedDict()
+
+
+def settled_cache_len() -> int:
+    """Number of settled particle states held (at most :data:`SETTLED_CACHE_SIZE`)."""
+    return len(_SETTLED)
 
 
 class SimulationUnstableError(RuntimeError):
@@ -398,4 +407,7 @@ class ArmSceneEnv(gym.Env):
                              self.data.qacc_warmstart.copy())
             logger.info("settled %d particles (seed %d) in %.2f s simulated",
                         len(self._particle_bodies), seed, self._settle_time)
+            while len(_SETTLED) > SETTLED_CACHE_SIZE:
+                _SETTLED.popitem(last=False)
+        _SETTLED.move_to_end(key)
         return _SETTLED[key]

@@ -45,6 +45,7 @@ from csmbrl.envs.scene import (
     add_particles,
     add_tool_sensors,
     add_velocity_actuators,
+    check_bowl_holds,
     collide_tool_only,
     lattice_height,
     load_urdf_spec,
@@ -133,9 +134,11 @@ def _bowl(config: MixingConfig, kin: FrameKinematics) -> BowlConfig:
                          f"(mount at z = {z_mount:.3f} m)")
     if wall < config.tip_clearance + config.particle_diameter:
         raise ValueError("the bowl wall would not reach above the stick tip")
-    return BowlConfig(center_x=config.bowl_center_x, center_y=0.0,
+    bowl = BowlConfig(center_x=config.bowl_center_x, center_y=0.0,
                       diameter=config.bowl_diameter, floor_z=floor_z, wall_height=wall,
                       friction=config.particle_friction)
+    check_bowl_holds(config.n_particles, bowl, config.particle_diameter, "mixing bowl")
+    return bowl
 
 
 def build_mixing_spec(config: MixingConfig, seed: int = 0

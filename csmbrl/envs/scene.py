@@ -43,6 +43,8 @@ __all__ = [
     "add_tool_sensors",
     "collide_tool_only",
     "particle_lattice",
+    "bowl_capacity",
+    "check_bowl_holds",
     "lattice_height",
     "pile_height",
 ]
@@ -202,6 +204,26 @@ def pile_height(particles: ParticleConfig, bowl_diameter: float,
     """h = N (pi d^3 / 6) / (packing * pi D^2 / 4) (m): height of the settled pile."""
     volume = particles.n_particles * math.pi * particles.diameter ** 3 / 6
     return volume / (packing * math.pi * bowl_diameter ** 2 / 4)
+
+
+def bowl_capacity(bowl: BowlConfig, diameter: float,
+                  packing: float = RANDOM_LOOSE_PACKING) -> int:
+    """N_max = floor(packing (pi D^2 / 4) h_wall / (pi d^3 / 6)): the spheres of diameter d a
+    bowl of inner diameter D holds when their settled pile (:func:`pile_height`) reaches the
+    wall top h_wall."""
+    volume = packing * math.pi * bowl.diameter ** 2 / 4 * bowl.wall_height
+    return int(volume / (math.pi * diameter ** 3 / 6))
+
+
+def check_bowl_holds(n_particles: int, bowl: BowlConfig, diameter: float, what: str) -> None:
+    """ValueError (with the number) when ``n_particles`` exceed :func:`bowl_capacity`: refused
+    before building a particle lattice that would take minutes and gigabytes."""
+    cap = bowl_capacity(bowl, diameter)
+    if n_particles > cap:
+        raise ValueError(
+            f"n_particles = {n_particles} exceeds what the {what} holds: at most {cap} spheres "
+            f"of {diameter} m fit in its {bowl.diameter} m x {bowl.wall_height:.3f} m interior "
+            f"(random loose packing {RANDOM_LOOSE_PACKING})")
 
 
 def load_urdf_spec(urdf_path: str | Path) -> mujoco.MjSpec:

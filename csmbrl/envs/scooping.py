@@ -45,6 +45,7 @@ from csmbrl.envs.scene import (
     add_particles,
     add_tool_sensors,
     add_velocity_actuators,
+    check_bowl_holds,
     lattice_height,
     load_urdf_spec,
     particle_lattice,
@@ -161,6 +162,7 @@ def build_scooping_spec(config: ScoopingConfig, seed: int = 0
     kin = FrameKinematics(config.urdf, JOINTS, FRAME)
     reference = JointPathReference(kin, *scoop_knots(config, kin))
     source, target = config.bowl(-1), config.bowl(1)
+    check_bowl_holds(config.n_particles, source, config.particle_diameter, "source bowl")
     spec = load_urdf_spec(config.urdf)
     config.sim.apply(spec)
     spec.option.o_solref = [config.sim.contact_timeconst, config.sim.contact_dampratio]
