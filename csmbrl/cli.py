@@ -2,7 +2,7 @@
 and a short demo.
 
     csmbrl run mixing --setting contact-safe --ln-alpha-s 6 --ln-alpha-t 6 --trials 12 \\
-        --steps 100 --seed 0 --out runs/cs6 [--resume] [--n-particles 900]
+        --steps 100 --seed 0 --out runs/cs6 [--resume | --overwrite] [--n-particles 900]
     csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --seeds 0 1 2 \\
         --out runs/sweep [--workers 2] [--address ray://host:10001 | tcp://host:8786]
     csmbrl plot runs/sweep
