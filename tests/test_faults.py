@@ -366,6 +366,12 @@ def test_numbers_accept_numpy_scalars_and_refuse_bools() -> None:
     for bad in ({"seed": True}, {"ln_alpha_s": True}, {"n_steps": True}):
         with pytest.raises(ValueError):
             MBRLConfig(**bad)  # type: ignore[arg-type]
+    from csmbrl.envs.mixing import MixingConfig
+
+    assert MixingConfig(kv=np.float32(100.0), particle_diameter=np.float64(0.03)).kv == 100.0
+    for bad in ({"kv": True}, {"particle_diameter": True}, {"settle_time": np.bool_(True)}):
+        with pytest.raises(ValueError):
+            MixingConfig(**bad)  # type: ignore[arg-type]
 
 
 def test_settled_pile_cache_is_bounded_lru(monkeypatch: pytest.MonkeyPatch) -> None:

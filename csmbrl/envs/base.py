@@ -47,6 +47,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from csmbrl.checks import is_real
 from csmbrl.envs.scene import ParticleConfig
 from csmbrl.resources import robot_urdf
 
@@ -89,13 +90,13 @@ def check_arm_config(config: Any, positive: tuple[str, ...]) -> None:
         raise ValueError("velocity_command must be 'measured' or 'integrated', got "
                          f"{config.velocity_command!r}")
     mass = config.total_mass
-    if mass is not None and not (isinstance(mass, (int, float)) and math.isfinite(mass)
+    if mass is not None and not (is_real(mass) and math.isfinite(mass)
                                  and mass > 0):
         raise ValueError(f"total_mass must be None or positive, got {mass!r}")
     config.particles  # noqa: B018  (validates the particle fields)
     for name in positive:
         v = getattr(config, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        if not (is_real(v) and math.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a positive finite number, got {v!r}")
 
 logger = logging.getLogger(__name__)

@@ -35,6 +35,7 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
+from csmbrl.checks import is_real
 from csmbrl.envs.base import ArmSceneEnv, ArmTaskConfig, check_arm_config
 from csmbrl.envs.references import CircleReference, FrameKinematics
 from csmbrl.envs.scene import (
@@ -97,7 +98,7 @@ class MixingConfig(ArmTaskConfig):
                                 "force_limit"))
         for name in ("circle_diameter", "settle_time", "wall_height"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if not (is_real(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if not math.isfinite(self.bowl_center_x):
             raise ValueError(f"bowl_center_x must be finite, got {self.bowl_center_x!r}")

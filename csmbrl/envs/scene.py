@@ -31,6 +31,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from csmbrl.checks import is_real
+
 __all__ = [
     "BowlConfig",
     "ParticleConfig",
@@ -62,7 +64,7 @@ RANDOM_LOOSE_PACKING = 0.58
 
 
 def _check_positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+    if not (is_real(value) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
