@@ -17,6 +17,9 @@ Conventions (docs/design.md):
 - settings: ``baseline-1`` (alpha_s = alpha_t = 0), ``baseline-2`` (||Sigma_p|| replaced by 1/N,
   N = samples collected so far, N = 0 counted as 1), ``contact-safe`` (the paper's method);
   ln alpha = None means alpha = 0 (that mechanism off);
+- ||Sigma_p|| is built from the predicted variances of f_d, by default latent + noise
+  (``MBRLConfig.variance``; "latent" is the paper's literal Eq. 6), the definition whose
+  intervals were calibrated on held-out trials (docs/model.md);
 - determinism and resume: every random draw of trial n comes from ``SeedSequence([seed, n])``,
   each retraining builds a fresh model from the seed and all samples, and the pMPC's warm start
   is cleared at every trial start, so trial n depends only on (seed, samples of trials < n).
@@ -104,10 +107,11 @@ class MBRLConfig:
     seed: int = 0
     #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
     targets: str = "delta"
-    #: what the predicted variances (hence ||Sigma_p|| of Eqs. 13-14) hold: "latent" (var f,
-    #: Eqs. 2 and 6, the paper's literal definition) or "latent+noise" (var f + sigma_n^2, the
-    #: predictive variance of an observed next state, Eq. 1); docs/model.md, calibration
-    variance: str = "latent"
+    #: what the predicted variances (hence ||Sigma_p|| of Eqs. 13-14) hold: "latent+noise"
+    #: (var f + sigma_n^2, the predictive variance of an observed next state, Eq. 1; the one
+    #: whose intervals were calibrated on held-out trials, docs/model.md) or "latent" (var f,
+    #: Eqs. 2 and 6, the paper's literal definition)
+    variance: str = "latent+noise"
     #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS)
     solver: str = "ipopt"
     #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig

@@ -86,7 +86,8 @@ def test_one_step_ahead_plan_and_retraining(pendulum_run: tuple[Any, os.PathLike
     for n, log in enumerate(logs):
         assert set(STEP_FIELDS) <= set(log.arrays)
         # the model of trial n: a fresh fit on all samples of trials < n (prior for n = 0)
-        model = DynamicsModel(layout, n_features=PEND.n_features, seed=PEND.seed)
+        model = DynamicsModel(layout, n_features=PEND.n_features, seed=PEND.seed,
+                              include_noise=PEND.variance == "latent+noise")
         if n:
             prev = logs[:n]
             model.fit(np.vstack([p["state"][:, :3] for p in prev]),
@@ -170,8 +171,10 @@ def test_baseline2_scales_with_sample_count(tmp_path: os.PathLike[str]) -> None:
 
 
 def test_latent_plus_noise_variance_in_the_loop(tmp_path: os.PathLike[str]) -> None:
-    # variance="latent+noise": the loop's f_d predicts var f + sigma_n^2 (Eq. 1), the model of
-    # trial 2 being the one fitted on trial 1's samples
+    # variance="latent+noise" (the default): the loop's f_d predicts var f + sigma_n^2 (Eq. 1),
+    # the model of trial 2 being the one fitted on trial 1's samples; "latent" (the paper's
+    # literal Eq. 6) predicts var f
+    assert MBRLConfig().variance == "latent+noise"
     cfg = replace(PEND, n_trials=2, n_steps=15, variance="latent+noise")
     logs = run_mbrl(pendulum_task(), cfg, out_dir=tmp_path).logs
     first = logs[0]
