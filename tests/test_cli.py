@@ -17,6 +17,8 @@ import pytest
 from csmbrl.cli import SETTINGS, build_parser, main
 from csmbrl.results import STEP_FIELDS, load_trials
 
+pytestmark = pytest.mark.mujoco
+
 # tiny but complete: 2 trials (an untrained and a trained one), few particles, few features
 TINY = ["--trials", "2", "--steps", "8", "--n-particles", "20", "--features", "10"]
 RUN = ["run", "mixing", "--setting", "contact-safe", "--ln-alpha-s", "6", "--ln-alpha-t", "6",

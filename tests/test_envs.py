@@ -22,6 +22,8 @@ from csmbrl.envs.rendering import save_frames
 from csmbrl.envs.scene import RANDOM_LOOSE_PACKING, SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
 
+pytestmark = pytest.mark.mujoco
+
 G = 9.81
 # one wall height for the filled and the empty bowl, so the two scenes differ only by particles
 WALL = 0.2

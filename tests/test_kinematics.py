@@ -187,6 +187,7 @@ def test_scooping_arm_closed_form() -> None:
         assert np.abs(R - R_ref).max() < FK_TOL
 
 
+@pytest.mark.mujoco
 @pytest.mark.parametrize("name", ["mixing_arm", "scooping_arm"])
 def test_mujoco_urdf_import_matches_pinocchio(name: str) -> None:
     """MuJoCo's own import of the same URDF keeps every link as a body at the same pose."""

@@ -13,6 +13,8 @@ from csmbrl.envs.scene import load_urdf_spec
 from csmbrl.envs.scooping import ScoopingEnv
 from csmbrl.kinematics import load_robot
 
+pytestmark = pytest.mark.mujoco
+
 # Both libraries chain the same few double-precision rigid transforms: differences are rounding,
 # ~10 eps = 2e-15 m; 1e-9 leaves six orders of margin and is far below the 1e-6 asked for.
 TOL = 1e-9

@@ -9,6 +9,8 @@ import pytest
 
 from csmbrl.tasks import PAPER_U_MAX, make_task
 
+pytestmark = pytest.mark.mujoco
+
 
 @pytest.mark.parametrize("name", ["mixing", "scooping"])
 def test_arm_control_is_velocity_change_per_step(name: str) -> None:
