@@ -68,8 +68,8 @@ def main() -> None:
     proto["u_max"] = args.u_max
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
         Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
-    base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
-                      n_features=proto["features"])
+    base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"]).override(
+        {"model.lgmff.n_features": proto["features"]})
     specs = sweep_specs("mixing", proto["settings"], list(range(proto["seeds"])), base, runs_dir,
                         n_particles=proto["particles"], resume=True, u_max=args.u_max)
     print(f"paper_mixing{' --quick' if args.quick else ''}: {len(proto['settings'])} settings x "

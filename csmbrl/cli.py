@@ -8,34 +8,46 @@ and a short demo.
     csmbrl plot runs/sweep
     csmbrl demo
 
-``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0).
+``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0). Every field of
+:class:`csmbrl.config.MBRLConfig` is reached by its dotted path with ``--set PATH=VALUE``
+(repeatable, applied after the other options; VALUE is JSON, or a bare string):
+
+    csmbrl run mixing --out runs/x --set pmpc.max_iter=50 --set model.lgmff.n_restarts=2 \
+        --set 'pmpc.solver_options={"ipopt": {"mu_init": 0.001}}'
+
+``csmbrl paths`` lists the paths with their defaults.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from csmbrl.config import SETTINGS, MBRLConfig, TaskSettings
 from csmbrl.results import aggregate_settings, write_json
-
-if TYPE_CHECKING:
-    from csmbrl.mbrl import MBRLConfig
-
-#: the settings of csmbrl.mbrl (kept here so that ``csmbrl plot`` / ``--help`` import no solver)
-SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
-#: the README's demo (embedded default): contact-safe with the paper's best setting
-#: ln alpha_s = ln alpha_t = 6 on a small bowl, the paper's base limits |u| <= 0.2 rad/s per
-#: 0.1 s step (= 2 rad/s^2 of env acceleration, docs/design.md)
-DEMO: dict[str, Any] = {"trials": 5, "steps": 50, "n_particles": 100, "n_features": 30,
-                        "seed": 0, "u_max": 0.2, "ln_alpha": 6.0}
+#: the README's demo (embedded default): contact-safe with the paper's best setting (the
+#: defaults of LimitsSettings: ln alpha_s = ln alpha_t = 6) on a small bowl, the paper's base
+#: limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env
+#: acceleration, docs/design.md); keys are MBRLConfig paths
+DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
+                        "model.lgmff.n_features": 30, "seed": 0, "limits.setting": "contact-safe"}
+
+#: command-line option (argparse dest) -> MBRLConfig path it sets
+_OPTION_PATHS = {"trials": "n_trials", "steps": "n_steps", "horizon": "pmpc.horizon",
+                 "features": "model.lgmff.n_features", "n_particles": "task.n_particles",
+                 "u_max": "task.u_max", "setting": "limits.setting", "seed": "seed"}
+
+
+#: argparse default of the ln alpha options: not given (None means "off")
+_UNSET: Any = object()
 
 
 def _ln_alpha(text: str) -> float | None:
@@ -80,26 +92,48 @@ def format_settings_table(agg: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _config(args: argparse.Namespace, setting: str = "contact-safe") -> MBRLConfig:
-    from csmbrl.mbrl import MBRLConfig
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``PATH=VALUE`` of ``--set``: VALUE as JSON (numbers, true/false, null, lists, objects),
+    ``none`` as null, anything else as a string."""
+    path, sep, raw = text.partition("=")
+    if not sep or not path.strip():
+        raise argparse.ArgumentTypeError(f"expected PATH=VALUE, got {text!r}")
+    raw = raw.strip()
+    if raw.lower() == "none":
+        return path.strip(), None
+    try:
+        return path.strip(), json.loads(raw)
+    except json.JSONDecodeError:
+        return path.strip(), raw
 
+
+def config_from_args(args: argparse.Namespace) -> MBRLConfig:
+    """The run's MBRLConfig: the task's protocol, then the options given, then ``--set``."""
     trials, steps = TASK_DEFAULTS[args.task]
-    return MBRLConfig(
-        n_trials=args.trials or trials, n_steps=args.steps or steps, horizon=args.horizon,
-        n_features=args.features, setting=setting, seed=args.seed,
-    )
+    changes: dict[str, Any] = {"n_trials": trials, "n_steps": steps,
+                               "task": {"name": args.task}}
+    for dest, path in _OPTION_PATHS.items():
+        if getattr(args, dest, None) is not None:
+            changes[path] = getattr(args, dest)
+    for dest, path in (("ln_alpha_s", "limits.ln_alpha_s"), ("ln_alpha_t", "limits.ln_alpha_t")):
+        if getattr(args, dest, _UNSET) is not _UNSET:
+            changes[path] = getattr(args, dest)
+    changes.update(dict(args.set or []))
+    try:
+        return MBRLConfig().override(changes)
+    except TypeError as err:  # a --set value of the wrong type: a usage error like the others
+        raise ValueError(str(err)) from err
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from csmbrl.mbrl import run_mbrl
-    from csmbrl.tasks import make_task
 
-    cfg = replace(_config(args, args.setting), ln_alpha_s=args.ln_alpha_s,
-                  ln_alpha_t=args.ln_alpha_t)
-    task = make_task(args.task, n_particles=args.n_particles, u_max=args.u_max)
-    print(f"csmbrl run {args.task} {cfg.setting_name}: {cfg.n_trials} trials x {cfg.n_steps} "
+    cfg = config_from_args(args)
+    task = cfg.task.make() if cfg.task is not None else None
+    assert task is not None
+    print(f"csmbrl run {task.name} {cfg.setting_name}: {cfg.n_trials} trials x {cfg.n_steps} "
           f"steps x {task.dt} s, seed {cfg.seed} -> {args.out}")
-    result = run_mbrl(task, cfg, out_dir=args.out, resume=args.resume, progress=True,
+    result = run_mbrl(None, cfg, out_dir=args.out, resume=args.resume, progress=True,
                       overwrite=args.overwrite)
     print(format_table(result.trials))
     print(f"wall time {result.wall_time_s:.1f} s; per-trial files and summary.json in {args.out}")
@@ -110,8 +144,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from csmbrl.sweep import run_sweep, sweep_specs
 
     seeds = args.seeds if args.seeds else list(range(args.n_seeds))
-    specs = sweep_specs(args.task, args.settings, seeds, _config(args), args.out,
-                        n_particles=args.n_particles, resume=args.resume, u_max=args.u_max)
+    cfg = config_from_args(args)
+    assert cfg.task is not None
+    # a RunSpec names its task beside the config (csmbrl.sweep)
+    task, base = cfg.task, cfg.override({"task": None})
+    specs = sweep_specs(task.name, args.settings, seeds, base, args.out,
+                        n_particles=task.n_particles, resume=args.resume, u_max=task.u_max)
     print(f"csmbrl sweep {args.task}: {len(args.settings)} settings x {len(seeds)} seeds "
           f"= {len(specs)} runs -> {args.out}")
     run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
@@ -133,22 +171,30 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from csmbrl.mbrl import MBRLConfig, run_mbrl
+    from csmbrl.mbrl import run_mbrl
     from csmbrl.plots import make_figures
-    from csmbrl.tasks import make_task
 
-    cfg = MBRLConfig(n_trials=DEMO["trials"], n_steps=DEMO["steps"],
-                     n_features=DEMO["n_features"], seed=DEMO["seed"], setting="contact-safe",
-                     ln_alpha_s=DEMO["ln_alpha"], ln_alpha_t=DEMO["ln_alpha"])
-    task = make_task("mixing", n_particles=DEMO["n_particles"], u_max=DEMO["u_max"])
-    print(f"csmbrl demo: simulated bowl mixing, {DEMO['n_particles']} particles, "
-          f"{cfg.setting_name}, |u| <= {DEMO['u_max']} rad/s per step, "
+    cfg = MBRLConfig(task=TaskSettings("mixing")).override(DEMO)
+    assert cfg.task is not None
+    task = cfg.task.make()
+    print(f"csmbrl demo: simulated bowl mixing, {cfg.task.n_particles} particles, "
+          f"{cfg.setting_name}, |u| <= {cfg.task.u_max} rad/s per step, "
           f"{cfg.n_trials} trials x {cfg.n_steps} steps x {task.dt} s")
     # finished trials of an earlier demo in the same folder are reused (same config, same result)
-    result = run_mbrl(task, cfg, out_dir=args.out, resume=True, progress=True)
+    result = run_mbrl(None, cfg, out_dir=args.out, resume=True, progress=True)
     print(format_table(result.trials))
     paths = make_figures(args.out)
     print(f"wall time {result.wall_time_s:.1f} s; figures: {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+def _cmd_paths(args: argparse.Namespace) -> int:
+    cfg = MBRLConfig(task=TaskSettings())
+    for path in MBRLConfig.paths():
+        value: Any = cfg
+        for part in path.split("."):
+            value = getattr(value, part)
+        print(f"{path} = {json.dumps(value)}")
     return 0
 
 
@@ -158,26 +204,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="log progress per trial")
     sub = p.add_subparsers(dest="command", required=True)
 
+    defaults = MBRLConfig(task=TaskSettings())
+    assert defaults.task is not None
+
     def common(q: argparse.ArgumentParser) -> None:
         q.add_argument("task", choices=sorted(TASK_DEFAULTS))
         q.add_argument("--trials", type=_positive_int, help="N_trial (default: paper's)")
         q.add_argument("--steps", type=_positive_int, help="L_step (default: paper's)")
-        q.add_argument("--horizon", type=_positive_int, default=3, help="H (default 3)")
-        q.add_argument("--features", type=_positive_int, default=65, help="M (default 65)")
+        q.add_argument("--horizon", type=_positive_int,
+                       help=f"H (pmpc.horizon, default {defaults.pmpc.horizon})")
+        q.add_argument("--features", type=_positive_int,
+                       help=f"M (model.lgmff.n_features, default {defaults.model.n_features})")
         q.add_argument("--n-particles", type=_positive_int, help="particles in the bowl")
-        q.add_argument("--u-max", type=float, default=0.2,
+        q.add_argument("--u-max", type=float,
                        help="base limits |u| <= U_MAX, the velocity change per step in rad/s "
-                            "(default: the paper's 0.2)")
+                            f"(task.u_max, default: the paper's {defaults.task.u_max})")
+        q.add_argument("--set", type=parse_assignment, action="append", metavar="PATH=VALUE",
+                       help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "
+                            "(repeatable; `csmbrl paths` lists them)")
         q.add_argument("--out", required=True, help="results folder")
         q.add_argument("--resume", action="store_true",
                        help="continue an interrupted run (a larger --trials extends it)")
 
     run = sub.add_parser("run", help="one run of Algorithm 1")
     common(run)
-    run.add_argument("--setting", choices=SETTINGS, default="contact-safe")
-    run.add_argument("--ln-alpha-s", type=_ln_alpha, default=6.0, help="ln alpha_s or 'off'")
-    run.add_argument("--ln-alpha-t", type=_ln_alpha, default=6.0, help="ln alpha_t or 'off'")
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--setting", choices=SETTINGS,
+                     help=f"limits.setting (default {defaults.limits.setting})")
+    run.add_argument("--ln-alpha-s", type=_ln_alpha, default=_UNSET,
+                     help=f"ln alpha_s or 'off' (default {defaults.limits.ln_alpha_s:g})")
+    run.add_argument("--ln-alpha-t", type=_ln_alpha, default=_UNSET,
+                     help=f"ln alpha_t or 'off' (default {defaults.limits.ln_alpha_t:g})")
+    run.add_argument("--seed", type=int, help=f"seed (default {defaults.seed})")
     run.add_argument("--overwrite", action="store_true",
                      help="replace the trials of another run in --out (default: refuse)")
     run.set_defaults(func=_cmd_run)
@@ -188,7 +245,6 @@ def build_parser() -> argparse.ArgumentParser:
                     help="baseline-1, baseline-2[:LS:LT], contact-safe:LS:LT (LS/LT number or off)")
     sw.add_argument("--seeds", type=int, nargs="+", help="explicit seeds")
     sw.add_argument("--n-seeds", type=_positive_int, default=2, help="seeds 0..n-1 (default 2)")
-    sw.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     sw.add_argument("--workers", type=_positive_int, help="local processes (default: all cores)")
     sw.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto")
     sw.add_argument("--address", help="existing Ray (ray://...) or Dask (tcp://...) cluster")
@@ -203,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="short simulated mixing run: results table and figures")
     demo.add_argument("--out", default="runs/demo")
     demo.set_defaults(func=_cmd_demo)
+
+    paths = sub.add_parser("paths", help="every MBRLConfig path --set reaches, with its default")
+    paths.set_defaults(func=_cmd_paths)
     return p
 
 

@@ -30,15 +30,16 @@ docs/design.md call f_d "Eq. 9": the same equation, counted differently.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 
 from csmbrl.fingerprint import ModelFingerprint, ModelParameters
-from csmbrl.lgmff import LGMFF
+from csmbrl.lgmff import LGMFF, LGMFFConfig
 from csmbrl.moments import (
     MomentParams,
     moment_expressions,
@@ -100,22 +101,19 @@ class StateLayout:
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Settings of the reformulated dynamics f_d (Eq. 7)."""
+    """Settings of the reformulated dynamics f_d (Eq. 9) and of its LGM-FF fit (Eqs. 2-4)."""
 
-    n_features: int = 65
-    """M: Fastfood frequencies per state output (paper Sec. V: M = 65)."""
     targets: Targets = "delta"
     """Regression targets: "delta" (x_{t+1} - x_t, default) or "absolute" (x_{t+1}, paper)."""
     include_noise: bool = False
     """Add the learned observation noise sigma_n^2 to the predicted variances (Eq. 1)."""
     prior_signal_var: float = 1.0
     """sigma_f^2 of the untrained model (output units): its predicted variance per step."""
+    lgmff: LGMFFConfig = field(default_factory=LGMFFConfig)
+    """The LGM-FF fit: M = ``lgmff.n_features`` frequencies per state output (paper Sec. V:
+    M = 65), hyperparameter search and numerics."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.n_features, bool) or not isinstance(self.n_features, (int, np.integer)):
-            raise TypeError(f"n_features must be an int, got {type(self.n_features).__name__}")
-        if self.n_features < 1:
-            raise ValueError(f"n_features (M) must be >= 1, got {self.n_features}")
         if self.targets not in ("delta", "absolute"):
             raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
         if not isinstance(self.include_noise, bool):
@@ -123,6 +121,21 @@ class DynamicsConfig:
         if not np.isfinite(self.prior_signal_var) or self.prior_signal_var <= 0:
             raise ValueError(f"prior_signal_var must be finite and > 0, got "
                              f"{self.prior_signal_var}")
+        if not isinstance(self.lgmff, LGMFFConfig):
+            raise TypeError(f"lgmff must be an LGMFFConfig, got {type(self.lgmff).__name__}")
+
+    @property
+    def n_features(self) -> int:
+        """M, Fastfood frequencies per state output (``lgmff.n_features``)."""
+        return self.lgmff.n_features
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> DynamicsConfig:
+        """Config from flat keywords: DynamicsConfig fields and ``LGMFFConfig`` fields (among
+        them ``n_features``)."""
+        own = {f.name for f in dataclasses.fields(cls)} - {"lgmff"}
+        fit = {k: kwargs.pop(k) for k in list(kwargs) if k not in own}
+        return cls(lgmff=LGMFFConfig(**fit), **kwargs)
 
 
 def _n_params(layout: StateLayout, n_features: int) -> int:
@@ -292,36 +305,49 @@ def _cached_fd_function(n_joints: int, n_features: int, targets: Targets, includ
 
 
 class DynamicsModel:
-    """LGM-FF dynamics of a k-joint arm and its reformulated f_d (Eq. 7).
+    """LGM-FF dynamics of a k-joint arm and its reformulated f_d (Eq. 9).
+
+    ``DynamicsModel(layout, config=DynamicsConfig(...), seed=0)``, or with the settings as
+    keywords (``n_features``, ``targets``, ``include_noise``, ``prior_signal_var`` and any
+    ``LGMFFConfig`` field), not both.
 
     Args:
         layout: the state layout (``StateLayout(k)``).
-        n_features: M per output; seed: Fastfood seed; targets: "delta" | "absolute";
-        include_noise: add sigma_n^2 to the predicted variances;
-        **lgmff_kwargs: further ``LGMFFConfig`` fields, and ``prior_signal_var``.
+        seed: Fastfood seed (int or ``numpy.random.Generator``).
+        config: the model's settings (default ``DynamicsConfig()``).
     """
 
     def __init__(
         self,
         layout: StateLayout,
-        n_features: int = 65,
+        n_features: int | None = None,
         seed: int | np.random.Generator = 0,
-        targets: Targets = "delta",
-        include_noise: bool = False,
+        targets: Targets | None = None,
+        include_noise: bool | None = None,
+        *,
+        config: DynamicsConfig | None = None,
         **lgmff_kwargs: Any,
     ) -> None:
         if not isinstance(layout, StateLayout):
             raise TypeError(f"layout must be a StateLayout, got {type(layout).__name__}")
-        prior = lgmff_kwargs.pop("prior_signal_var", 1.0)
+        given = {k: v for k, v in (("n_features", n_features), ("targets", targets),
+                                   ("include_noise", include_noise)) if v is not None}
+        given.update(lgmff_kwargs)
+        if config is None:
+            config = DynamicsConfig.from_kwargs(**given)
+        elif not isinstance(config, DynamicsConfig):
+            raise TypeError(f"config must be a DynamicsConfig, got {type(config).__name__}")
+        elif given:
+            raise ValueError(f"pass the settings either as config or as keywords, got both "
+                             f"(keywords {sorted(given)})")
         self.layout = layout
-        self.config = DynamicsConfig(n_features=n_features, targets=targets,
-                                     include_noise=include_noise, prior_signal_var=prior)
-        self.model = LGMFF(n_features=n_features, seed=seed, **lgmff_kwargs)
+        self.config = config
+        self.model = LGMFF(seed=seed, config=config.lgmff)
         self.n_samples = 0
         seed_id = int(seed) if isinstance(seed, (int, np.integer)) else f"generator {id(seed)}"
         #: what makes thetas of two models interchangeable (checked by PMPC.solve)
-        self.fingerprint = ModelFingerprint(layout.n_joints, int(n_features), str(targets),
-                                            seed_id, bool(include_noise))
+        self.fingerprint = ModelFingerprint(layout.n_joints, config.n_features, config.targets,
+                                            seed_id, config.include_noise)
 
     @property
     def is_trained(self) -> bool:

@@ -202,17 +202,30 @@ class LGMFF:
     ``predict`` and ``moment_match`` give the latent function's moments (no observation noise);
     the per-output noise variance is ``noise_var_`` (E,) in output units.
 
+    ``LGMFF(config=LGMFFConfig(...), seed=0)``, or with the settings as keywords, not both.
+
     Args:
-        n_features: M frequencies per output (F = 2M features).
+        n_features: M frequencies per output (F = 2M features; default LGMFFConfig's).
         seed: int seed or ``numpy.random.Generator`` for the Fastfood draws (fixed per output,
             reused by every refit with the same shapes) and the restarts.
+        config: the settings (default ``LGMFFConfig()``).
         **kwargs: further ``LGMFFConfig`` fields.
     """
 
     def __init__(
-        self, n_features: int = 65, seed: int | np.random.Generator = 0, **kwargs: object
+        self, n_features: int | None = None, seed: int | np.random.Generator = 0, *,
+        config: LGMFFConfig | None = None, **kwargs: object
     ) -> None:
-        self.config = LGMFFConfig(n_features=n_features, **kwargs)  # type: ignore[arg-type]
+        if n_features is not None:
+            kwargs["n_features"] = n_features
+        if config is None:
+            config = LGMFFConfig(**kwargs)  # type: ignore[arg-type]
+        elif not isinstance(config, LGMFFConfig):
+            raise TypeError(f"config must be an LGMFFConfig, got {type(config).__name__}")
+        elif kwargs:
+            raise ValueError(f"pass the settings either as config or as keywords, got both "
+                             f"(keywords {sorted(kwargs)})")
+        self.config = config
         if isinstance(seed, np.random.Generator):
             self._rng = seed
             self._seed: int | None = None

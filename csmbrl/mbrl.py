@@ -32,19 +32,17 @@ Conventions (docs/design.md):
 from __future__ import annotations
 
 import logging
-import math
 import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from csmbrl.checks import is_int, is_real
+from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
 from csmbrl.dynamics import DynamicsModel, StateLayout
-from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.limits import control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import (
     TrialLog,
@@ -57,118 +55,10 @@ from csmbrl.results import (
 from csmbrl.runlock import RunLock
 from csmbrl.tasks import Task
 
+__all__ = ["SETTINGS", "MBRLConfig", "RunResult", "format_ln_alpha", "run_config_dict",
+           "run_mbrl", "upgrade_run_config"]
+
 logger = logging.getLogger(__name__)
-
-SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
-#: what the model's predicted variances hold (MBRLConfig.variance)
-VARIANCES = ("latent", "latent+noise")
-_MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
-
-
-def format_ln_alpha(v: float | None) -> str:
-    """ln alpha as text: ``off`` for None (alpha = 0), else the number (``6``, ``6.5``)."""
-    return "off" if v is None else f"{v:g}"
-
-
-def _normalise_numbers(config: Any) -> None:
-    """numpy scalars -> int / float in place (config.json is JSON; bools were refused before)."""
-    for f in fields(config):
-        v = getattr(config, f.name)
-        if is_int(v):
-            object.__setattr__(config, f.name, int(v))
-        elif is_real(v):
-            object.__setattr__(config, f.name, float(v))
-
-
-@dataclass(frozen=True)
-class MBRLConfig:
-    """Settings of Algorithm 1 (paper Sec. V defaults for the simulated mixing task)."""
-
-    #: N_trial, number of trials (Algorithm 1)
-    n_trials: int = 12
-    #: L_step, steps per trial (Algorithm 1); one step lasts the task's dt
-    n_steps: int = 100
-    #: H, pMPC horizon in steps (Eq. 10)
-    horizon: int = 3
-    #: M, Fastfood frequencies per output model (docs/design.md: F = 2M features)
-    n_features: int = 65
-    #: "baseline-1" | "baseline-2" | "contact-safe" (Sec. V-B.2)
-    setting: str = "contact-safe"
-    #: ln alpha_s of Eq. 14 (1/variance, log); None: alpha_s = 0, scaling off
-    ln_alpha_s: float | None = 6.0
-    #: ln alpha_t of Eq. 14 (1/variance, log); None: alpha_t = 0, translating off
-    ln_alpha_t: float | None = 6.0
-    #: beta_s, minimum scaling (dimensionless), Eq. 14
-    beta_s: float = 0.3
-    #: gamma_t, velocity sensitivity (control units per rad/s; dimensionless for the arms, whose
-    #: control is the velocity change per step), Eq. 14
-    gamma_t: float = 0.2
-    #: seed of the run: model features, environment resets, random first-trial controls
-    seed: int = 0
-    #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
-    targets: str = "delta"
-    #: what the predicted variances (hence ||Sigma_p|| of Eqs. 13-14) hold: "latent+noise"
-    #: (var f + sigma_n^2, the predictive variance of an observed next state, Eq. 1; the one
-    #: whose intervals were calibrated on held-out trials, docs/model.md) or "latent" (var f,
-    #: Eqs. 2 and 6, the paper's literal definition)
-    variance: str = "latent+noise"
-    #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS)
-    solver: str = "ipopt"
-    #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig
-    pmpc_variant: str = "MX"
-    #: solver tolerance of the pMPC (PMPCConfig.tol)
-    solver_tol: float = 1e-6
-    #: c, the pMPC minimises c x cost (PMPCConfig.cost_scale): same minimiser; c ~ 100 suits
-    #: losses in metres with SQP, whose first Hessian guess is the identity (docs/pmpc.md)
-    cost_scale: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("n_trials", "n_steps", "horizon", "n_features"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
-        if self.setting not in SETTINGS:
-            raise ValueError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
-        for name in ("ln_alpha_s", "ln_alpha_t"):
-            v = getattr(self, name)
-            if v is not None and not (is_real(v) and math.isfinite(v)):
-                raise ValueError(f"{name} must be a finite number or None (off), got {v!r}")
-        if not is_int(self.seed) or self.seed < 0:
-            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        _normalise_numbers(self)
-        if self.pmpc_variant not in ("MX", "SX", "compiled"):
-            raise ValueError(f"pmpc_variant must be MX, SX or compiled, got {self.pmpc_variant!r}")
-        if self.targets not in ("delta", "absolute"):
-            raise ValueError(f"targets must be 'delta' or 'absolute', got {self.targets!r}")
-        if self.variance not in VARIANCES:
-            raise ValueError(f"variance must be one of {VARIANCES}, got {self.variance!r}")
-        # beta_s, gamma_t are checked by LimitsConfig
-        self.limits_config(-0.2, 0.2)
-        # solver, variant, tolerance and cost scale are checked by PMPCConfig
-        PMPCConfig(solver=self.solver, variant=self.pmpc_variant, tol=self.solver_tol,
-                   cost_scale=self.cost_scale)
-
-    @property
-    def setting_name(self) -> str:
-        """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``."""
-        if self.setting == "baseline-1":
-            return "baseline-1"
-        return (f"{self.setting}(ln_as={format_ln_alpha(self.ln_alpha_s)},"
-                f"ln_at={format_ln_alpha(self.ln_alpha_t)})")
-
-    def limits_config(
-        self, u_min: float | Sequence[float], u_max: float | Sequence[float]
-    ) -> LimitsConfig:
-        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14)."""
-        lo = u_min if np.isscalar(u_min) else tuple(u_min)  # type: ignore[arg-type]
-        hi = u_max if np.isscalar(u_max) else tuple(u_max)  # type: ignore[arg-type]
-        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": self.gamma_t}
-        if self.setting == "baseline-1":
-            return LimitsConfig.unsafe(**common)
-        return LimitsConfig.from_log(
-            self.ln_alpha_s, self.ln_alpha_t, mode=_MODES[self.setting], **common
-        )
-
 
 @dataclass(frozen=True)
 class RunResult:
@@ -195,20 +85,14 @@ class _Loop:
         self.fd = self.model.fd_function()
         # braking fallback u = -v / brake_dt: the control that stops the joints in one step
         # (the arms' control is delta(v) per step, so brake_dt = dt * action_scale = 1)
-        pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
-                                 variant=config.pmpc_variant, tol=config.solver_tol,
-                                 cost_scale=config.cost_scale,
-                                 brake_dt=task.dt * task.action_scale)
+        pmpc_config = _pmpc_config(task, config)
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)
         self.theta = self.model.parameters()
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def _new_model(self) -> DynamicsModel:
-        return DynamicsModel(
-            self.layout, n_features=self.config.n_features, seed=self.config.seed,
-            targets=self.config.targets, include_noise=self.config.variance == "latent+noise",
-        )
+        return DynamicsModel(self.layout, seed=self.config.seed, config=self.config.model)
 
     @property
     def n_samples(self) -> int:
@@ -254,7 +138,7 @@ class _Loop:
             return {"control": u, "u_min": lim.u_min, "u_max": lim.u_max, "Ks": lim.Ks,
                     "Kt": lim.Kt, "sigma_p_norm": lim.sigma_p_norm, "solve_time": 0.0,
                     "solver_status": "random", "success": True, "fallback": False}
-        H, dt = self.config.horizon, self.task.dt
+        H, dt = self.config.pmpc.horizon, self.task.dt
         # the loss of Eq. 10 is on s_hat_2..s_hat_{H+1}: the states after u_step .. u_{step+H-1}
         refs = np.vstack([self.task.reference(env, (step + k + 1) * dt) for k in range(H)])
         res = self.pmpc.solve(s_plan, refs, self.theta, n_inv=n_inv)
@@ -318,23 +202,53 @@ def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
     return tau
 
 
+def _pmpc_config(task: Task, config: MBRLConfig) -> PMPCConfig:
+    """The run's PMPCConfig with the braking fallback u = -v / brake_dt in control units: the
+    control that stops the joints in one step (the arms' control is delta(v) per step, so
+    brake_dt = dt * action_scale = 1)."""
+    return replace(config.pmpc, brake_dt=task.dt * task.action_scale)
+
+
+def _task_facts(task: Task) -> dict[str, Any]:
+    return {"task": task.name, "dt": task.dt, "n_joints": task.n_joints, "u_min": task.u_min,
+            "u_max": task.u_max, "action_scale": task.action_scale, **dict(task.metadata)}
+
+
 def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:
-    """What ``config.json`` of a run holds: the MBRL config, the task and its metadata."""
-    return {**asdict(config), "task": task.name, "dt": task.dt, "n_joints": task.n_joints,
-            "u_min": task.u_min, "u_max": task.u_max, "action_scale": task.action_scale,
-            "setting_name": config.setting_name,
-            **dict(task.metadata)}
+    """What ``config.json`` of a run holds: the nested MBRL config (``MBRLConfig.to_dict``, with
+    the pMPC settings as used), ``setting_name``, and the task's facts at the top level (``task``
+    name, ``dt``, ``n_joints``, base limits ``u_min``/``u_max``, ``action_scale``, metadata)."""
+    cfg = replace(config, pmpc=_pmpc_config(task, config)).to_dict()
+    cfg.pop("task")  # the task settings are in the facts (name, n_particles, u_max)
+    return {**cfg, "setting_name": config.setting_name, **_task_facts(task)}
+
+
+def upgrade_run_config(stored: dict[str, Any]) -> dict[str, Any]:
+    """A stored ``config.json`` in the current form: the flat form of files written before the
+    configs were composed (``horizon``, ``n_features``, ``pmpc_variant`` ... at the top level)
+    and nested files missing fields added since (their defaults) read as today's nested form.
+    The task facts are kept as stored; the pMPC's ``brake_dt`` is the one the loop used."""
+    config = MBRLConfig.from_dict(stored)
+    config_keys = (set(config.to_dict()) - {"task"}) | set(FLAT_KEYS) | {"setting_name"}
+    facts = {k: v for k, v in stored.items() if k not in config_keys}
+    if "dt" in facts:
+        brake_dt = float(facts["dt"]) * float(facts.get("action_scale", 1.0))
+        config = replace(config, pmpc=replace(config.pmpc, brake_dt=brake_dt))
+    cfg = config.to_dict()
+    cfg.pop("task")
+    return {**cfg, "setting_name": config.setting_name, **facts}
 
 
 def run_mbrl(
-    task: Task,
+    task: Task | None,
     config: MBRLConfig,
     out_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = False,
     overwrite: bool = False,
 ) -> RunResult:
-    """Run Algorithm 1 on ``task``; write each finished trial to ``out_dir`` when given.
+    """Run Algorithm 1 on ``task`` (None: the task ``config.task`` names); write each finished
+    trial to ``out_dir`` when given.
 
     With ``resume`` the finished trials in ``out_dir`` are loaded, the model is retrained from
     their samples and the run continues with the next trial (same results as uninterrupted;
@@ -342,10 +256,16 @@ def run_mbrl(
     ``out_dir``. ``out_dir`` is locked for the run (``RunLockedError`` if another run owns it).
     Returns the per-trial summaries and logs of all trials (loaded and new).
     """
-    if not isinstance(task, Task):
-        raise TypeError(f"task must be a csmbrl.tasks.Task, got {type(task).__name__}")
     if not isinstance(config, MBRLConfig):
         raise TypeError(f"config must be an MBRLConfig, got {type(config).__name__}")
+    if task is None:
+        if config.task is None:
+            raise ValueError("run_mbrl needs a Task or config.task (TaskSettings)")
+        task = config.task.make()
+    elif not isinstance(task, Task):
+        raise TypeError(f"task must be a csmbrl.tasks.Task, got {type(task).__name__}")
+    elif config.task is not None:
+        raise ValueError("give the task either as a Task object or as config.task, not both")
     if resume and out_dir is None:
         raise ValueError("resume needs an out_dir to resume from")
     if out_dir is None:
@@ -361,7 +281,8 @@ def _run(task: Task, config: MBRLConfig, out_dir: str | Path | None, resume: boo
     logs: list[TrialLog] = []
     start = 0
     if out_dir is not None:
-        start = prepare_run_dir(out_dir, run_config_dict(task, config), resume, overwrite)
+        start = prepare_run_dir(out_dir, run_config_dict(task, config), resume, overwrite,
+                                upgrade=upgrade_run_config)
         if start:
             logs = load_trials(out_dir, range(start))
             D = loop.layout.D

@@ -31,7 +31,7 @@ import os
 import re
 import tempfile
 import zipfile
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -286,14 +286,17 @@ def _trial_files(d: Path) -> list[Path]:
 def prepare_run_dir(
     run_dir: str | os.PathLike[str], config: Mapping[str, Any], resume: bool,
     overwrite: bool = False,
+    upgrade: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> int:
     """Create or check a run folder and return the index of the first trial still to run.
 
     Without ``resume`` a folder that already holds trial files raises ``ValueError`` (nothing
     is silently overwritten) unless ``overwrite``, which first deletes its trial files,
-    ``summary.json`` and ``config.json``. With ``resume`` the stored ``config.json`` must equal
+    ``summary.json`` and ``config.json``. With ``resume`` the stored ``config.json``, read
+    through ``upgrade`` when given (an older file format into the current one), must equal
     ``config``, except for a larger ``n_trials``: the run is then extended after its last trial.
-    The caller holds the folder's lock (csmbrl.runlock).
+    The file is then rewritten in the current form. The caller holds the folder's lock
+    (csmbrl.runlock).
     """
     d = Path(run_dir)
     if resume and overwrite:
@@ -308,6 +311,8 @@ def prepare_run_dir(
     done = completed_trials(d)
     if stored.exists():
         old = read_json(stored)
+        if upgrade is not None and isinstance(old, dict):
+            old = json.loads(json.dumps(upgrade(old)))
         if not resume and _trial_files(d):
             raise ValueError(f"{d} already holds {len(_trial_files(d))} trial file(s) of a run; "
                              "continue it with --resume (resume=True) or replace it with "

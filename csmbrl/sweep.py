@@ -34,7 +34,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from csmbrl.mbrl import SETTINGS, MBRLConfig, format_ln_alpha
+from csmbrl.config import SETTINGS, LimitsSettings, MBRLConfig, format_ln_alpha
+from csmbrl.tasks import PAPER_U_MAX
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +54,7 @@ class RunSpec:
     n_particles: int | None = None
     resume: bool = False
     #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 12-13
-    u_max: float = 0.2
+    u_max: float = PAPER_U_MAX
 
     def __post_init__(self) -> None:
         if not isinstance(self.config, MBRLConfig):
@@ -104,7 +105,8 @@ def parse_setting(text: str) -> tuple[str, float | None, float | None]:
             raise ValueError(f"baseline-1 takes no ln alpha values, got {text!r}")
         return name, None, None
     if len(parts) == 1 and name == "baseline-2":
-        return name, 6.0, 6.0
+        paper = LimitsSettings()
+        return name, paper.ln_alpha_s, paper.ln_alpha_t
     if len(parts) != 3:
         raise ValueError(f"setting {text!r} needs the form {name}:LN_ALPHA_S:LN_ALPHA_T")
     return name, ln(parts[1]), ln(parts[2])
@@ -112,10 +114,10 @@ def parse_setting(text: str) -> tuple[str, float | None, float | None]:
 
 def setting_slug(config: MBRLConfig) -> str:
     """Folder name of a setting, e.g. ``contact-safe_as6_at6``, ``baseline-1``."""
-    if config.setting == "baseline-1":
+    lim = config.limits
+    if lim.setting == "baseline-1":
         return "baseline-1"
-    return f"{config.setting}_as{format_ln_alpha(config.ln_alpha_s)}_at" \
-           f"{format_ln_alpha(config.ln_alpha_t)}"
+    return f"{lim.setting}_as{format_ln_alpha(lim.ln_alpha_s)}_at{format_ln_alpha(lim.ln_alpha_t)}"
 
 
 def sweep_specs(
@@ -126,7 +128,7 @@ def sweep_specs(
     out_dir: str | os.PathLike[str],
     n_particles: int | None = None,
     resume: bool = False,
-    u_max: float = 0.2,
+    u_max: float = PAPER_U_MAX,
 ) -> list[RunSpec]:
     """The settings x seeds grid as RunSpecs in ``out_dir/<setting>/seed_XXX``."""
     if not settings:
@@ -139,7 +141,8 @@ def sweep_specs(
     for text in settings:
         name, ls, lt = parse_setting(text)
         for seed in seeds:
-            cfg = replace(base, setting=name, ln_alpha_s=ls, ln_alpha_t=lt, seed=int(seed))
+            cfg = base.override({"limits.setting": name, "limits.ln_alpha_s": ls,
+                                 "limits.ln_alpha_t": lt, "seed": int(seed)})
             run_dir = Path(out_dir) / setting_slug(cfg) / f"seed_{int(seed):03d}"
             specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume, u_max))
     return specs

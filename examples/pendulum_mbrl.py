@@ -88,9 +88,9 @@ def main() -> None:
     parser.add_argument("--setting", default="contact-safe")
     parser.add_argument("--out", default="runs/pendulum")
     args = parser.parse_args()
-    config = MBRLConfig(n_trials=args.trials, n_steps=args.steps, n_features=args.features,
-                        setting=args.setting, seed=args.seed,
-                        gamma_t=0.25)  # paper: gamma_t = u_max / max speed = 2 / 8
+    config = MBRLConfig(n_trials=args.trials, n_steps=args.steps, seed=args.seed).override({
+        "model.lgmff.n_features": args.features, "limits.setting": args.setting,
+        "limits.gamma_t": 0.25})  # paper: gamma_t = u_max / max speed = 2 / 8
     result = run_mbrl(pendulum_task(), config, out_dir=args.out, progress=True)
     print(f"{'trial':>5} {'mean |theta - ref| [rad]':>25} {'mean Ks':>8} {'solve [ms]':>10}")
     for rec in result.trials:

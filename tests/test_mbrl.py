@@ -57,7 +57,7 @@ def pendulum_task() -> Task:
                     _pendulum_metrics, name="pendulum", wrapper=HangingStart)
 
 
-PEND = MBRLConfig(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25)
+PEND = MBRLConfig.from_flat(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,7 @@ def pendulum_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, os.Path
     return run_mbrl(pendulum_task(), PEND, out_dir=out), out
 
 
+@pytest.mark.slow
 def test_learns_on_pendulum(pendulum_run: tuple[Any, os.PathLike[str]]) -> None:
     result, _ = pendulum_run
     err = [t["tracking_error_m"] for t in result.trials]
@@ -77,6 +78,7 @@ def test_learns_on_pendulum(pendulum_run: tuple[Any, os.PathLike[str]]) -> None:
     assert pred[-1] < pred[0]
 
 
+@pytest.mark.slow
 def test_one_step_ahead_plan_and_retraining(pendulum_run: tuple[Any, os.PathLike[str]]) -> None:
     result, out = pendulum_run
     logs = load_trials(out)
@@ -109,6 +111,7 @@ def test_one_step_ahead_plan_and_retraining(pendulum_run: tuple[Any, os.PathLike
         assert (status == {"random"}) == (n == 0)  # untrained model: random controls only
 
 
+@pytest.mark.slow
 def test_resume_after_interrupt_equals_uninterrupted(
     pendulum_run: tuple[Any, os.PathLike[str]], tmp_path: os.PathLike[str]
 ) -> None:
@@ -146,30 +149,33 @@ def test_resume_after_interrupt_equals_uninterrupted(
 
 
 def test_settings_give_the_paper_limits() -> None:
-    b1 = MBRLConfig(setting="baseline-1").limits_config(-0.2, 0.2)
+    b1 = MBRLConfig.from_flat(setting="baseline-1").limits_config(-0.2, 0.2)
     assert b1.mode == "unsafe" and b1.alpha_s == b1.alpha_t == 0.0
-    b2 = MBRLConfig(setting="baseline-2").limits_config(-0.2, 0.2)
+    b2 = MBRLConfig.from_flat(setting="baseline-2").limits_config(-0.2, 0.2)
     assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(6.0), rel=1e-15)
-    off = MBRLConfig(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)
+    off = MBRLConfig.from_flat(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)
     assert off.mode == "model" and off.alpha_s == 0.0
     assert off.alpha_t == pytest.approx(math.exp(9.0), rel=1e-15)
     assert off.beta_s == 0.3 and off.gamma_t == 0.2  # paper Sec. V
     for bad in ({"setting": "safe"}, {"n_trials": 0}, {"ln_alpha_s": math.inf},
                 {"beta_s": 0.0}, {"targets": "x"}, {"seed": -1}, {"variance": "noise"}):
         with pytest.raises(ValueError):
-            MBRLConfig(**bad)  # type: ignore[arg-type]
+            MBRLConfig.from_flat(**bad)
 
 
+@pytest.mark.slow
 def test_baseline2_scales_with_sample_count(tmp_path: os.PathLike[str]) -> None:
-    cfg = replace(PEND, n_trials=2, n_steps=15, setting="baseline-2", ln_alpha_s=2.0,
-                  ln_alpha_t=2.0)
+    cfg = PEND.override({"n_trials": 2, "n_steps": 15, "setting": "baseline-2",
+                         "ln_alpha_s": 2.0, "ln_alpha_t": 2.0})
     logs = run_mbrl(pendulum_task(), cfg, out_dir=tmp_path).logs
     for n, log in enumerate(logs):
         N = np.maximum(n * cfg.n_steps + np.arange(cfg.n_steps), 1)  # samples before u_j
-        ks = (1 - cfg.beta_s) * np.exp(-math.exp(2.0) / N) + cfg.beta_s  # Eq. 14, r = 1/N
+        beta = cfg.limits.beta_s
+        ks = (1 - beta) * np.exp(-math.exp(2.0) / N) + beta  # Eq. 14, r = 1/N
         np.testing.assert_allclose(log["Ks"], ks, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_latent_plus_noise_variance_in_the_loop(tmp_path: os.PathLike[str]) -> None:
     # variance="latent+noise" (the default): the loop's f_d predicts var f + sigma_n^2 (Eq. 1),
     # the model of trial 2 being the one fitted on trial 1's samples; "latent" (the paper's
@@ -179,9 +185,10 @@ def test_latent_plus_noise_variance_in_the_loop(tmp_path: os.PathLike[str]) -> N
     logs = run_mbrl(pendulum_task(), cfg, out_dir=tmp_path).logs
     first = logs[0]
     args = (first["state"][:, :3], first["control"], first["observed_next"][:, :3])
-    noisy = DynamicsModel(StateLayout(1), n_features=cfg.n_features, seed=cfg.seed,
+    noisy = DynamicsModel(StateLayout(1), n_features=cfg.model.n_features, seed=cfg.seed,
                           include_noise=True).fit(*args)
-    latent = DynamicsModel(StateLayout(1), n_features=cfg.n_features, seed=cfg.seed).fit(*args)
+    latent = DynamicsModel(StateLayout(1), n_features=cfg.model.n_features,
+                           seed=cfg.seed).fit(*args)
     s, u = logs[1]["state"], logs[1]["control"]
     np.testing.assert_allclose(noisy.predict(s, u), logs[1]["predicted_next"], rtol=1e-9,
                                atol=1e-12)

@@ -28,13 +28,13 @@ def test_sweep_specs_grid_and_folders(tmp_path: Path) -> None:
     specs = sweep_specs("mixing", ["baseline-1", "contact-safe:9:off"], [3, 1], base, tmp_path,
                         n_particles=50)
     assert len(specs) == 4
-    names = [(s.config.setting, s.config.ln_alpha_s, s.config.ln_alpha_t, s.config.seed)
-             for s in specs]
+    names = [(s.config.limits.setting, s.config.limits.ln_alpha_s, s.config.limits.ln_alpha_t,
+              s.config.seed) for s in specs]
     assert names == [("baseline-1", None, None, 3), ("baseline-1", None, None, 1),
                      ("contact-safe", 9.0, None, 3), ("contact-safe", 9.0, None, 1)]
     assert Path(specs[2].out_dir) == tmp_path / "contact-safe_as9_atoff" / "seed_003"
     assert all(s.config.n_trials == 2 and s.n_particles == 50 for s in specs)
-    assert setting_slug(MBRLConfig(setting="baseline-2", ln_alpha_s=6.5)) == \
+    assert setting_slug(MBRLConfig.from_flat(setting="baseline-2", ln_alpha_s=6.5)) == \
         "baseline-2_as6.5_at6"
     with pytest.raises(ValueError, match="distinct"):
         sweep_specs("mixing", ["baseline-1"], [1, 1], base, tmp_path)

@@ -1,0 +1,167 @@
+"""MBRLConfig composes the component configs: dotted paths, the nested config.json form, old
+flat config.json files, ``--set`` on the command line, and the constructors' config objects."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from csmbrl.cli import build_parser, config_from_args, main, parse_assignment
+from csmbrl.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettings
+from csmbrl.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+from csmbrl.lgmff import LGMFF, LGMFFConfig
+from csmbrl.limits import LimitsConfig
+from csmbrl.mbrl import run_config_dict, upgrade_run_config
+from csmbrl.pmpc import PMPCConfig
+from csmbrl.results import prepare_run_dir, read_json
+from csmbrl.tasks import PAPER_U_MAX, StepMetrics, Task
+
+#: config.json of a 2 x 6 pendulum run written by the flat MBRLConfig (commit f803a8c):
+#: MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25) on the test pendulum
+FLAT_FILE = Path(__file__).parent / "data" / "config_flat_pendulum.json"
+
+
+def _value(config: object, path: str) -> object:
+    for part in path.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def _pendulum_like_task() -> Task:
+    """The facts of tests/test_mbrl.py's pendulum task (name, dt, limits), without gymnasium."""
+    s, ref = ca.SX.sym("s", 6), ca.SX.sym("ref", 1)
+    loss = ca.Function("l", [s, ref], [1 - (s[1] * ca.cos(ref) + s[0] * ca.sin(ref))])
+    return Task(name="pendulum", make_env=lambda n: None, n_joints=1, loss=loss,  # type: ignore
+                reference=lambda env, t: np.zeros(1), observe=lambda o: (o[:1], o[1:]),
+                metrics=lambda o, i, r: StepMetrics(0.0, 0.0, np.zeros(3), np.zeros(3)),
+                dt=0.05, u_min=(-2.0,), u_max=(2.0,))
+
+
+def test_groups_hold_the_component_defaults() -> None:
+    cfg = MBRLConfig()
+    assert cfg.pmpc == PMPCConfig() and cfg.model == DynamicsConfig() and cfg.task is None
+    assert cfg.model.lgmff == LGMFFConfig() and cfg.model.n_features == 65  # paper Sec. V
+    lim = cfg.limits_config(-PAPER_U_MAX, PAPER_U_MAX)
+    assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX)  # the paper's best setting
+    assert cfg.limits.ln_alpha_s == 6.0 and cfg.setting_name == "contact-safe(ln_as=6,ln_at=6)"
+
+
+def test_override_reaches_every_path_and_refuses_unknown_ones() -> None:
+    full = MBRLConfig(task=TaskSettings())
+    paths = MBRLConfig.paths()
+    assert {"pmpc.max_iter", "pmpc.warm_start", "pmpc.solver_options", "model.lgmff.n_restarts",
+            "model.include_noise", "limits.gamma_t", "task.n_particles"} <= set(paths)
+    for path in paths:  # each path set to its own value gives the same config
+        assert full.override({path: _value(full, path)}) == full, path
+    cfg = full.override({"pmpc.max_iter": 50, "model.lgmff.n_restarts": 2, "n_features": 20,
+                         "limits": {"setting": "baseline-2", "ln_alpha_t": None}})
+    assert (cfg.pmpc.max_iter, cfg.model.lgmff.n_restarts, cfg.model.n_features) == (50, 2, 20)
+    assert cfg.limits == LimitsSettings(setting="baseline-2", ln_alpha_t=None)
+    assert cfg.pmpc.horizon == full.pmpc.horizon  # untouched fields keep their values
+    with pytest.raises(ValueError, match="unknown config field 'pmpc.maxiter'"):
+        full.override({"pmpc.maxiter": 50})
+    with pytest.raises(ValueError, match="pmpc: max_iter"):
+        full.override({"pmpc.max_iter": 0})
+    with pytest.raises(ValueError, match="setting must be one of"):
+        full.override({"limits.setting": "safe"})
+
+
+def test_flat_names_map_to_their_fields() -> None:
+    flat = {"horizon": 4, "solver": "sqp-qpoases", "pmpc_variant": "SX", "solver_tol": 1e-4,
+            "cost_scale": 100.0, "n_features": 12, "targets": "absolute", "setting": "baseline-2",
+            "ln_alpha_s": 2.0, "ln_alpha_t": None, "beta_s": 0.5, "gamma_t": 0.1}
+    assert set(flat) | {"variance"} == set(FLAT_KEYS)
+    cfg = MBRLConfig.from_flat(**flat)
+    for key, value in flat.items():
+        assert _value(cfg, FLAT_KEYS[key]) == value, key
+    # variance names the model's include_noise (calibration, issue 14)
+    assert MBRLConfig.from_flat(variance="latent+noise").model.include_noise
+    assert not MBRLConfig.from_flat(variance="latent").model.include_noise
+
+
+def test_nested_form_round_trips_through_json() -> None:
+    cfg = MBRLConfig(task=TaskSettings("scooping", 20)).override(
+        {"pmpc.solver_options": {"ipopt": {"mu_init": 1e-3}}, "model.lgmff.n_restarts": 1})
+    assert MBRLConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> None:
+    old = read_json(FLAT_FILE)
+    task = _pendulum_like_task()
+    cfg = MBRLConfig.from_flat(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25)
+    new = json.loads(json.dumps(run_config_dict(task, cfg)))
+    assert "pmpc" in new and "horizon" not in new  # nested form
+    assert json.loads(json.dumps(upgrade_run_config(old))) == new
+    # a folder with the old file and a finished trial resumes (and the file is rewritten)
+    (tmp_path / "config.json").write_text(FLAT_FILE.read_text())
+    (tmp_path / "trial_000.npz").write_bytes(b"")
+    assert prepare_run_dir(tmp_path, new, resume=True, upgrade=upgrade_run_config) == 1
+    assert read_json(tmp_path / "config.json") == new
+    # a nested file without a field added later reads with that field's default
+    del old["solver_tol"]
+    shorter = {k: v for k, v in new.items()}
+    shorter["pmpc"] = {k: v for k, v in new["pmpc"].items() if k != "max_cpu_time"}
+    assert json.loads(json.dumps(upgrade_run_config(shorter))) == new
+    assert json.loads(json.dumps(upgrade_run_config(old))) == new
+    other = dataclasses.replace(cfg, seed=4)
+    with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
+        prepare_run_dir(tmp_path, run_config_dict(task, other), resume=True,
+                        upgrade=upgrade_run_config)
+
+
+def test_cli_set_reaches_nested_fields(tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    p = build_parser()
+    args = p.parse_args(["run", "scooping", "--out", "x", "--features", "10", "--seed", "2",
+                         "--ln-alpha-t", "off", "--set", "pmpc.max_iter=50",
+                         "--set", "model.lgmff.n_restarts=2", "--set", "limits.beta_s=0.5",
+                         "--set", 'pmpc.solver_options={"ipopt": {"mu_init": 0.001}}',
+                         "--set", "pmpc.solver=sqp-qpoases", "--set", "task.n_particles=30"])
+    cfg = config_from_args(args)
+    assert (cfg.n_trials, cfg.n_steps, cfg.seed) == (40, 65, 2)  # scooping protocol (Sec. V-C)
+    assert cfg.pmpc.max_iter == 50 and cfg.pmpc.solver == "sqp-qpoases"
+    assert cfg.pmpc.solver_options == {"ipopt": {"mu_init": 0.001}}
+    assert cfg.model.lgmff.n_restarts == 2 and cfg.model.n_features == 10
+    assert cfg.limits.beta_s == 0.5 and cfg.limits.ln_alpha_t is None
+    assert cfg.limits.ln_alpha_s == 6.0  # not given: the default
+    assert cfg.task == TaskSettings("scooping", 30, PAPER_U_MAX)
+    # --set comes last: it wins over the option
+    args = p.parse_args(["run", "mixing", "--out", "x", "--horizon", "2",
+                         "--set", "pmpc.horizon=5"])
+    assert config_from_args(args).pmpc.horizon == 5
+    assert parse_assignment("limits.ln_alpha_s=none") == ("limits.ln_alpha_s", None)
+    assert parse_assignment("pmpc.tol=1e-4") == ("pmpc.tol", 1e-4)
+    out = str(tmp_path / "never_written")
+    assert main(["run", "mixing", "--out", out, "--set", "pmpc.max_itr=5"]) == 2
+    assert "unknown config field 'pmpc.max_itr'" in capsys.readouterr().err
+    assert main(["run", "mixing", "--out", out, "--set", "pmpc.horizon=1.5"]) == 2
+    assert "pmpc: horizon must be an int" in capsys.readouterr().err
+    assert not (tmp_path / "never_written").exists()
+    with pytest.raises(SystemExit):
+        p.parse_args(["run", "mixing", "--out", "x", "--set", "pmpc.max_iter"])
+    assert main(["paths"]) == 0
+    listed = capsys.readouterr().out
+    assert "pmpc.max_iter = 100" in listed and "model.lgmff.n_features = 65" in listed
+
+
+def test_constructors_take_their_config_object() -> None:
+    layout = StateLayout(2)
+    by_kwargs = DynamicsModel(layout, n_features=4, seed=1, targets="absolute", n_restarts=1)
+    config = DynamicsConfig(targets="absolute", lgmff=LGMFFConfig(n_features=4, n_restarts=1))
+    by_config = DynamicsModel(layout, seed=1, config=config)
+    assert by_kwargs.config == by_config.config and by_config.model.config == config.lgmff
+    np.testing.assert_array_equal(by_kwargs.parameters(), by_config.parameters())
+    assert LGMFF(4, seed=0, max_iter=5).config == LGMFF(seed=0, config=LGMFFConfig(4, 0, 5)).config
+    with pytest.raises(ValueError, match="either as config or as keywords"):
+        DynamicsModel(layout, n_features=4, config=config)
+    with pytest.raises(ValueError, match="either as config or as keywords"):
+        LGMFF(4, config=LGMFFConfig())
+    with pytest.raises(TypeError, match="DynamicsConfig"):
+        DynamicsModel(layout, config=LGMFFConfig())  # type: ignore[arg-type]
+    assert math.isclose(DynamicsModel(layout).config.prior_signal_var, 1.0)
