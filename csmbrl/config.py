@@ -9,7 +9,10 @@
 
 Every default lives in its component's config; this module only composes them. A field is
 reached by its dotted path (``pmpc.max_iter``, ``model.lgmff.n_features``, ``limits.setting``)
-in :meth:`MBRLConfig.override` and in ``csmbrl run ... --set pmpc.max_iter=50``.
+in :meth:`MBRLConfig.override` and in ``csmbrl run ... --set pmpc.max_iter=50``. The flat
+names of the earlier, flat MBRLConfig (:data:`FLAT_KEYS`: ``horizon``, ``n_features``,
+``setting``, ``ln_alpha_s``, ``variance``, ...) still work as constructor keywords, in
+``dataclasses.replace`` and as read-only attributes; they set and read their field.
 :meth:`MBRLConfig.to_dict` is the nested form ``config.json`` stores; :meth:`MBRLConfig.from_dict`
 reads it back, and also the flat form written before the composition (``horizon``,
 ``n_features``, ``pmpc_variant``, ``solver_tol``, ... at the top level, :data:`FLAT_KEYS`).
@@ -18,6 +21,7 @@ reads it back, and also the flat form written before the composition (``horizon`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -189,6 +193,18 @@ class MBRLConfig:
     #: the paper task to run (None: ``run_mbrl`` is given a Task object)
     task: TaskSettings | None = None
 
+    def __getattr__(self, name: str) -> Any:
+        # the flat names of the earlier MBRLConfig (FLAT_KEYS) read their field
+        path = FLAT_KEYS.get(name)
+        if path is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        value: Any = self
+        for part in path.split("."):
+            value = getattr(value, part)
+        if name in _FLAT_VALUES:
+            value = {v: k for k, v in _FLAT_VALUES[name].items()}[value]
+        return value
+
     def __post_init__(self) -> None:
         for name in ("n_trials", "n_steps"):
             v = getattr(self, name)
@@ -232,12 +248,6 @@ class MBRLConfig:
             _insert(nested, FLAT_KEYS.get(key, key), value)
         return _apply(self, nested, "")
 
-    @classmethod
-    def from_flat(cls, **kwargs: Any) -> MBRLConfig:
-        """Config from flat keywords: the fields of MBRLConfig plus :data:`FLAT_KEYS`, e.g.
-        ``MBRLConfig.from_flat(n_trials=3, n_features=20, setting="baseline-2")``."""
-        return cls().override(kwargs)
-
     def to_dict(self) -> dict[str, Any]:
         """The nested form (plain JSON types but tuples), as ``config.json`` stores it."""
         return dataclasses.asdict(self)
@@ -262,6 +272,24 @@ class MBRLConfig:
     def paths() -> list[str]:
         """Every dotted path :meth:`override` accepts (leaves only)."""
         return _leaf_paths(MBRLConfig(task=TaskSettings()), "")
+
+
+_dataclass_init = MBRLConfig.__init__
+
+
+@functools.wraps(_dataclass_init)
+def _init_with_flat_names(self: MBRLConfig, *args: Any, **kwargs: Any) -> None:
+    """The dataclass __init__, also taking the flat names of :data:`FLAT_KEYS` as keywords
+    (``MBRLConfig(n_trials=3, n_features=20, setting="baseline-2")``, ``dataclasses.replace``)."""
+    flat = {k: kwargs.pop(k) for k in list(kwargs) if k in FLAT_KEYS}
+    _dataclass_init(self, *args, **kwargs)
+    if flat:
+        done = self.override(flat)
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, getattr(done, f.name))
+
+
+MBRLConfig.__init__ = _init_with_flat_names  # type: ignore[method-assign]
 
 
 def _insert(tree: dict[str, Any], path: str, value: Any) -> None:

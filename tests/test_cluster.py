@@ -35,6 +35,8 @@ from csmbrl.sweep import (
     write_run_files,
 )
 
+pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
+
 # two settings x one seed; 2 trials so that the second one plans with a trained model (pMPC)
 SETTINGS = ["baseline-1", "contact-safe:6:6"]
 BASE = MBRLConfig(n_trials=2, n_steps=4, n_features=10)

@@ -77,12 +77,12 @@ def test_flat_names_map_to_their_fields() -> None:
             "cost_scale": 100.0, "n_features": 12, "targets": "absolute", "setting": "baseline-2",
             "ln_alpha_s": 2.0, "ln_alpha_t": None, "beta_s": 0.5, "gamma_t": 0.1}
     assert set(flat) | {"variance"} == set(FLAT_KEYS)
-    cfg = MBRLConfig.from_flat(**flat)
+    cfg = MBRLConfig(**flat)
     for key, value in flat.items():
         assert _value(cfg, FLAT_KEYS[key]) == value, key
     # variance names the model's include_noise (calibration, issue 14)
-    assert MBRLConfig.from_flat(variance="latent+noise").model.include_noise
-    assert not MBRLConfig.from_flat(variance="latent").model.include_noise
+    assert MBRLConfig(variance="latent+noise").model.include_noise
+    assert not MBRLConfig(variance="latent").model.include_noise
 
 
 def test_nested_form_round_trips_through_json() -> None:
@@ -94,7 +94,7 @@ def test_nested_form_round_trips_through_json() -> None:
 def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> None:
     old = read_json(FLAT_FILE)
     task = _pendulum_like_task()
-    cfg = MBRLConfig.from_flat(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25)
+    cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25)
     new = json.loads(json.dumps(run_config_dict(task, cfg)))
     assert "pmpc" in new and "horizon" not in new  # nested form
     assert json.loads(json.dumps(upgrade_run_config(old))) == new

@@ -17,6 +17,8 @@ from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.results import load_trial, load_trials
 from csmbrl.tasks import make_task
 
+pytestmark = pytest.mark.mujoco
+
 
 def test_joint_torque_is_the_step_mean_of_mujocos_qfrc_actuator() -> None:
     """Replay one stirring step on a copy of MjData with the documented ramp

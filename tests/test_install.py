@@ -14,6 +14,8 @@ from csmbrl.envs.base import robot_urdf_path
 from csmbrl.kinematics import load_robot
 from csmbrl.resources import PROJECT_ROBOTS, data_path, robot_urdf
 
+pytestmark = pytest.mark.mujoco
+
 PACKAGE = Path(csmbrl.__file__).resolve().parent
 
 

@@ -12,7 +12,6 @@ import math
 from pathlib import Path
 
 import casadi as ca
-import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -191,6 +190,8 @@ def test_scooping_arm_closed_form() -> None:
 @pytest.mark.parametrize("name", ["mixing_arm", "scooping_arm"])
 def test_mujoco_urdf_import_matches_pinocchio(name: str) -> None:
     """MuJoCo's own import of the same URDF keeps every link as a body at the same pose."""
+    import mujoco  # the one test here that needs MuJoCo (marker mujoco)
+
     arm = load_robot(name)
     model = mujoco.MjModel.from_xml_path(str(arm.urdf_path))
     data = mujoco.MjData(model)

@@ -57,7 +57,7 @@ def pendulum_task() -> Task:
                     _pendulum_metrics, name="pendulum", wrapper=HangingStart)
 
 
-PEND = MBRLConfig.from_flat(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25)
+PEND = MBRLConfig(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25)
 
 
 @pytest.fixture(scope="module")
@@ -149,18 +149,18 @@ def test_resume_after_interrupt_equals_uninterrupted(
 
 
 def test_settings_give_the_paper_limits() -> None:
-    b1 = MBRLConfig.from_flat(setting="baseline-1").limits_config(-0.2, 0.2)
+    b1 = MBRLConfig(setting="baseline-1").limits_config(-0.2, 0.2)
     assert b1.mode == "unsafe" and b1.alpha_s == b1.alpha_t == 0.0
-    b2 = MBRLConfig.from_flat(setting="baseline-2").limits_config(-0.2, 0.2)
+    b2 = MBRLConfig(setting="baseline-2").limits_config(-0.2, 0.2)
     assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(6.0), rel=1e-15)
-    off = MBRLConfig.from_flat(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)
+    off = MBRLConfig(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)
     assert off.mode == "model" and off.alpha_s == 0.0
     assert off.alpha_t == pytest.approx(math.exp(9.0), rel=1e-15)
     assert off.beta_s == 0.3 and off.gamma_t == 0.2  # paper Sec. V
     for bad in ({"setting": "safe"}, {"n_trials": 0}, {"ln_alpha_s": math.inf},
                 {"beta_s": 0.0}, {"targets": "x"}, {"seed": -1}, {"variance": "noise"}):
         with pytest.raises(ValueError):
-            MBRLConfig.from_flat(**bad)
+            MBRLConfig(**bad)
 
 
 @pytest.mark.slow

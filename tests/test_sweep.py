@@ -34,7 +34,7 @@ def test_sweep_specs_grid_and_folders(tmp_path: Path) -> None:
                      ("contact-safe", 9.0, None, 3), ("contact-safe", 9.0, None, 1)]
     assert Path(specs[2].out_dir) == tmp_path / "contact-safe_as9_atoff" / "seed_003"
     assert all(s.config.n_trials == 2 and s.n_particles == 50 for s in specs)
-    assert setting_slug(MBRLConfig.from_flat(setting="baseline-2", ln_alpha_s=6.5)) == \
+    assert setting_slug(MBRLConfig(setting="baseline-2", ln_alpha_s=6.5)) == \
         "baseline-2_as6.5_at6"
     with pytest.raises(ValueError, match="distinct"):
         sweep_specs("mixing", ["baseline-1"], [1, 1], base, tmp_path)
