@@ -41,10 +41,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
+from csmbrl.controller import ContactSafeController, ControlStep
 from csmbrl.dynamics import DynamicsModel, StateLayout
-from csmbrl.limits import control_limits
-from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.pmpc import PMPCConfig
 from csmbrl.results import (
+    StepRecord,
     TrialLog,
     load_trials,
     prepare_run_dir,
@@ -75,20 +76,12 @@ def _trial_rng(seed: int, trial: int) -> np.random.Generator:
 
 
 class _Loop:
-    """State shared by the trials of one run (model, pMPC, samples)."""
+    """State shared by the trials of one run (controller, samples)."""
 
     def __init__(self, task: Task, config: MBRLConfig) -> None:
         self.task, self.config = task, config
         self.layout = StateLayout(task.n_joints)
-        self.limits = config.limits_config(task.u_min, task.u_max)
-        self.model = self._new_model()
-        self.fd = self.model.fd_function()
-        # braking fallback u = -v / brake_dt: the control that stops the joints in one step
-        # (the arms' control is delta(v) per step, so brake_dt = dt * action_scale = 1)
-        pmpc_config = _pmpc_config(task, config)
-        # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
-        self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)
-        self.theta = self.model.parameters()
+        self.controller = ContactSafeController.for_task(task, config, self._new_model())
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def _new_model(self) -> DynamicsModel:
@@ -107,88 +100,78 @@ class _Loop:
         S = np.vstack([s[0] for s in self.samples])
         U = np.vstack([s[1] for s in self.samples])
         S1 = np.vstack([s[2] for s in self.samples])
-        self.model = self._new_model()
-        self.model.fit(S, U, S1)
-        self.theta = self.model.parameters()
+        model = self._new_model()
+        model.fit(S, U, S1)
+        self.controller.set_model(model)
         return time.perf_counter() - t0
 
     def state(self, obs: np.ndarray) -> np.ndarray:
         """s = [mu; 0] (2D,) of an observation."""
-        theta, theta_dot = self.task.observe(obs)
-        mu = self.layout.from_angles(np.asarray(theta, float), np.asarray(theta_dot, float))
-        if not np.all(np.isfinite(mu)):
-            raise ValueError(f"observation gives a non-finite state: {mu}")
-        return np.concatenate([mu, np.zeros_like(mu)])
+        joint_angles, joint_velocities = self.task.observe(obs)
+        try:
+            return self.controller.state(joint_angles, joint_velocities)
+        except ValueError as err:
+            raise ValueError(f"observation gives a non-finite state: {err}") from err
 
-    def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """s_hat_{t+1} = f_d(s_t, u_t) (Eq. 9), numpy (2D,)."""
-        return self.pmpc.predict(s, u, self.theta)
+    def refs(self, env: Any, step: int) -> np.ndarray | None:
+        """References (H, R) of a plan for u_step: the loss of Eq. 10 is on s_hat_2..s_hat_{H+1},
+        the states after u_step .. u_{step+H-1}; None while the model is untrained (no plan)."""
+        if not self.controller.trained:
+            return None
+        H, dt = self.controller.horizon, self.task.dt
+        return np.vstack([self.task.reference(env, (step + k + 1) * dt) for k in range(H)])
 
-    def plan(self, s_plan: np.ndarray, step: int, env: Any, rng: np.random.Generator,
-             trained: bool) -> dict[str, Any]:
-        """Control u_step planned from ``s_plan`` (s_1 observed, or s_hat_step) and its log entry.
-
-        Baseline-2's 1/N counts the samples collected before u_step is applied: those of the
-        earlier trials plus ``step`` of this trial (N = 0 counts as 1).
-        """
-        n_inv = 1.0 / max(self.n_samples + step, 1)
-        lim = control_limits(self.layout, self.limits, s_plan, n_inv)
-        if not trained:
-            u = rng.uniform(lim.u_min, lim.u_max)
-            return {"control": u, "u_min": lim.u_min, "u_max": lim.u_max, "Ks": lim.Ks,
-                    "Kt": lim.Kt, "sigma_p_norm": lim.sigma_p_norm, "solve_time": 0.0,
-                    "solver_status": "random", "success": True, "fallback": False}
-        H, dt = self.config.pmpc.horizon, self.task.dt
-        # the loss of Eq. 10 is on s_hat_2..s_hat_{H+1}: the states after u_step .. u_{step+H-1}
-        refs = np.vstack([self.task.reference(env, (step + k + 1) * dt) for k in range(H)])
-        res = self.pmpc.solve(s_plan, refs, self.theta, n_inv=n_inv)
-        u = np.asarray(res.u0, dtype=float).ravel()
-        return {"control": u, "u_min": np.asarray(res.u_min)[0], "u_max": np.asarray(res.u_max)[0],
-                "Ks": float(np.ravel(res.Ks)[0]), "Kt": np.asarray(res.Kt).reshape(H, -1)[0],
-                "sigma_p_norm": lim.sigma_p_norm, "solve_time": float(res.solve_time_s),
-                "solver_status": str(res.status), "success": bool(res.success),
-                "fallback": res.fallback is not None}
+    def plan(self, s_plan: np.ndarray, step: int, env: Any,
+             rng: np.random.Generator) -> ControlStep:
+        """u_step planned from ``s_plan`` (s_1 observed, or s_hat_step). Baseline-2's N counts
+        the samples collected before u_step is applied: those of the earlier trials plus
+        ``step`` of this trial (N = 0 counts as 1)."""
+        return self.controller.act(s_plan, self.refs(env, step),
+                                   n_samples=self.n_samples + step, rng=rng)
 
     def run_trial(self, env: Any, trial: int, progress: tqdm | None) -> TrialLog:
         """One trial of Algorithm 1; returns its log and stores its samples."""
         cfg, dt = self.config, self.task.dt
         rng = _trial_rng(cfg.seed, trial)
         env_seed = int(rng.integers(2**31 - 1))
-        trained = self.model.is_trained
-        self.pmpc.reset()
+        self.controller.reset()
         obs, _ = env.reset(seed=env_seed)
         s = self.state(obs)
-        entry = self.plan(s, 0, env, rng, trained)  # u* from the observed s_1
-        rows: list[dict[str, Any]] = []
+        step = self.plan(s, 0, env, rng)  # u* from the observed s_1
+        rows: list[StepRecord] = []
         for j in range(cfg.n_steps):
-            u = entry["control"]
+            u = step.control
             action = self.task.action(u).astype(env.action_space.dtype)
             obs_next, _, terminated, truncated, info = env.step(action)
             t_next = (j + 1) * dt
-            s_hat = self.predict(s, u)
             # one-step-ahead (Sec. IV-A.4): u_{j+1} from s_hat_{j+1} (none after the last step)
-            nxt = self.plan(s_hat, j + 1, env, rng, trained) if j + 1 < cfg.n_steps else entry
+            if j + 1 < cfg.n_steps:
+                s_hat, nxt = self.controller.plan_ahead(
+                    s, u, self.refs(env, j + 1), n_samples=self.n_samples + j + 1, rng=rng)
+            else:
+                s_hat, nxt = self.controller.predict(s, u), step
             s_next = self.state(obs_next)
             m = self.task.metrics(obs_next, info, self.task.reference(env, t_next))
-            rows.append({**entry, "time": j * dt, "state": s, "predicted_next": s_hat,
-                         "observed_next": s_next, "tracking_error": float(m.tracking_error),
-                         "contact_force": float(m.contact_force),
-                         "joint_torque": _joint_torque(info, len(u)),
-                         "ee_position": np.asarray(m.ee_position, float).reshape(3),
-                         "ref_position": np.asarray(m.ref_position, float).reshape(3)})
-            s, entry = s_next, nxt
+            rows.append(StepRecord(
+                time=j * dt, state=s, control=u, u_min=step.u_min, u_max=step.u_max,
+                Ks=step.Ks, Kt=step.Kt, sigma_p_norm=step.sigma_p_norm, predicted_next=s_hat,
+                observed_next=s_next, tracking_error=float(m.tracking_error),
+                contact_force=float(m.contact_force), joint_torque=_joint_torque(info, len(u)),
+                ee_position=np.asarray(m.ee_position, float).reshape(3),
+                ref_position=np.asarray(m.ref_position, float).reshape(3),
+                solve_time=step.solve_time, solver_status=step.solver_status,
+                success=step.success, fallback=step.fallback))
+            s, step = s_next, nxt
             if progress is not None:
                 progress.update(1)
             if (terminated or truncated) and j + 1 < cfg.n_steps:
                 logger.warning("trial %d ended by the environment after %d of %d steps",
                                trial, j + 1, cfg.n_steps)
                 break
-        arrays = {name: np.asarray([r[name] for r in rows]) for name in rows[0]}
-        arrays["success"] = arrays["success"].astype(bool)
-        arrays["fallback"] = arrays["fallback"].astype(bool)
+        log = TrialLog.from_steps(trial, rows)
         D = self.layout.D
-        self.add_samples(arrays["state"][:, :D], arrays["control"], arrays["observed_next"][:, :D])
-        return TrialLog(trial=trial, arrays=arrays)
+        self.add_samples(log["state"][:, :D], log["control"], log["observed_next"][:, :D])
+        return log
 
 
 def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
@@ -203,9 +186,8 @@ def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
 
 
 def _pmpc_config(task: Task, config: MBRLConfig) -> PMPCConfig:
-    """The run's PMPCConfig with the braking fallback u = -v / brake_dt in control units: the
-    control that stops the joints in one step (the arms' control is delta(v) per step, so
-    brake_dt = dt * action_scale = 1)."""
+    """The run's PMPCConfig (as ContactSafeController.for_task builds it): the braking fallback
+    u = -v / brake_dt in control units, brake_dt = dt * action_scale."""
     return replace(config.pmpc, brake_dt=task.dt * task.action_scale)
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import dataclasses
 import json
 import logging
 import math
@@ -31,7 +32,7 @@ import os
 import re
 import tempfile
 import zipfile
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,36 @@ STEP_FIELDS: dict[str, str] = {
     "success": "(L,) bool, solver reported success",
     "fallback": "(L,) bool, u_t is the pMPC's safe fallback rather than a converged plan",
 }
+
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One step of a trial: a row of the trial file (shapes per step and units in
+    :data:`STEP_FIELDS`, same names and order). The MBRL loop fills one per step;
+    :meth:`TrialLog.from_steps` stacks them into the file's arrays, :meth:`TrialLog.steps` reads
+    them back."""
+
+    time: float
+    state: np.ndarray
+    control: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    Ks: float
+    Kt: np.ndarray
+    sigma_p_norm: float
+    predicted_next: np.ndarray
+    observed_next: np.ndarray
+    tracking_error: float
+    contact_force: float
+    joint_torque: np.ndarray
+    ee_position: np.ndarray
+    ref_position: np.ndarray
+    solve_time: float
+    solver_status: str
+    success: bool
+    fallback: bool
+
 
 #: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
 TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
@@ -165,6 +196,25 @@ class TrialLog:
 
     def __getitem__(self, name: str) -> np.ndarray:
         return np.asarray(self.arrays[name])
+
+    @classmethod
+    def from_steps(cls, trial: int, steps: Sequence[StepRecord]) -> TrialLog:
+        """The log of the steps of one trial (at least one): field f of step j -> arrays[f][j]."""
+        if not steps:
+            raise ValueError(f"trial {trial} has no steps")
+        arrays = {f.name: np.asarray([getattr(r, f.name) for r in steps])
+                  for f in dataclasses.fields(StepRecord)}
+        arrays["success"] = arrays["success"].astype(bool)
+        arrays["fallback"] = arrays["fallback"].astype(bool)
+        return cls(trial=trial, arrays=arrays)
+
+    def steps(self) -> list[StepRecord]:
+        """The per-step records (scalars as Python numbers, vectors as arrays)."""
+        names = [f.name for f in dataclasses.fields(StepRecord)]
+        cols = [self[name] for name in names]
+        return [StepRecord(**{n: (c[j].item() if c.ndim == 1 else c[j])
+                              for n, c in zip(names, cols, strict=True)})
+                for j in range(self.n_steps)]
 
 
 def save_trial(run_dir: str | os.PathLike[str], log: TrialLog) -> Path:

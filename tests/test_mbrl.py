@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from csmbrl.controller import ContactSafeController
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
@@ -109,6 +110,44 @@ def test_one_step_ahead_plan_and_retraining(pendulum_run: tuple[Any, os.PathLike
             assert lim.contains(log["control"][j], tol=1e-9)
         status = set(log["solver_status"].tolist())
         assert (status == {"random"}) == (n == 0)  # untrained model: random controls only
+
+
+@pytest.mark.slow
+def test_controller_gives_the_loops_exact_controls(
+        pendulum_run: tuple[Any, os.PathLike[str]]) -> None:
+    # the loop's controls replayed by a ContactSafeController fed the logged states: the
+    # untrained trial's random controls (trial rng SeedSequence([seed, n]) after the env seed)
+    # and the first trained trial's pMPC controls, one step ahead from s_hat_{j+1}
+    _, out = pendulum_run
+    logs = load_trials(out)
+    task = pendulum_task()
+    H = PEND.pmpc.horizon
+    for n in (0, 1):
+        log = logs[n]
+        model = DynamicsModel(StateLayout(1), seed=PEND.seed, config=PEND.model)
+        if n:
+            model.fit(logs[0]["state"][:, :3], logs[0]["control"], logs[0]["observed_next"][:, :3])
+        ctrl = ContactSafeController.for_task(task, PEND, model)
+        ctrl.reset()
+        rng = np.random.default_rng(np.random.SeedSequence([PEND.seed, n]))
+        rng.integers(2**31 - 1)  # the env's reset seed is the trial's first draw
+
+        def refs(step: int, trained: bool = bool(n)) -> np.ndarray | None:
+            return np.vstack([_pendulum_reference(None, (step + k + 1) * task.dt)  # type: ignore
+                              for k in range(H)]) if trained else None
+
+        n_before = n * PEND.n_steps  # samples of the earlier trials
+        step = ctrl.act(log["state"][0], refs(0), n_samples=n_before, rng=rng)
+        for j in range(log.n_steps):
+            np.testing.assert_array_equal(step.control, log["control"][j], err_msg=f"{n}, {j}")
+            np.testing.assert_array_equal([step.Ks, step.sigma_p_norm],
+                                          [log["Ks"][j], log["sigma_p_norm"][j]])
+            assert step.solver_status == log["solver_status"][j]
+            if j + 1 == log.n_steps:
+                break
+            s_hat, step = ctrl.plan_ahead(log["state"][j], log["control"][j], refs(j + 1),
+                                          n_samples=n_before + j + 1, rng=rng)
+            np.testing.assert_array_equal(s_hat, log["predicted_next"][j])
 
 
 @pytest.mark.slow

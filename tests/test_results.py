@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -10,6 +11,7 @@ import pytest
 
 from csmbrl.results import (
     STEP_FIELDS,
+    StepRecord,
     TrialLog,
     aggregate_settings,
     completed_trials,
@@ -79,6 +81,23 @@ def test_trial_file_round_trip_is_exact(tmp_path: os.PathLike[str]) -> None:
         np.testing.assert_array_equal(back[name], log[name])
         assert back[name].dtype == np.asarray(log[name]).dtype
     assert [p.name for p in tmp_path.iterdir()] == ["trial_003.npz"]  # no temporary left
+
+
+def test_step_records_are_the_rows_of_the_trial_file(tmp_path: os.PathLike[str]) -> None:
+    # StepRecord has the fields of STEP_FIELDS, in that order; rows -> file -> rows is exact
+    assert [f.name for f in dataclasses.fields(StepRecord)] == list(STEP_FIELDS)
+    log = synthetic_log(2, np.random.default_rng(4), L=5)
+    steps = log.steps()
+    assert len(steps) == 5 and isinstance(steps[0], StepRecord)
+    assert isinstance(steps[0].Ks, float) and isinstance(steps[4].solver_status, str)
+    assert steps[4].fallback is True and steps[0].success is True
+    np.testing.assert_array_equal(steps[3].state, log["state"][3])
+    back = load_trial(save_trial(tmp_path, TrialLog.from_steps(2, steps)))
+    for name in STEP_FIELDS:
+        np.testing.assert_array_equal(back[name], log[name], err_msg=name)
+        assert back[name].dtype == log[name].dtype, name
+    with pytest.raises(ValueError, match="no steps"):
+        TrialLog.from_steps(0, [])
 
 
 def test_summary_matches_per_step_files(tmp_path: os.PathLike[str]) -> None:

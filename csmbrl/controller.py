@@ -1,0 +1,180 @@
+"""The contact-safe controller of Algorithm 1, shared by the run loop and a robot driver.
+
+One object holds what a step of Algorithm 1 needs: the pMPC of Eq. 10 (built once with
+:meth:`csmbrl.pmpc.PMPC.from_model`), the current model's weights theta, the limits of
+Eqs. 11-14 and the policy of the untrained model. Per control period:
+
+    s_t       = [mu(joint_angles, joint_velocities); 0]                     (2D,)  measured
+    u_t       = act(s_t, refs)                              first control, planned from s_t
+    s_hat_t+1, u_t+1 = plan_ahead(s_t, u_t, refs')          while u_t runs (Sec. IV-A.4):
+              s_hat_{t+1} = f_d(s_t, u_t, theta) (Eq. 9), then u_{t+1} planned from it
+
+``refs`` (H, R) are the references of s_hat_2 .. s_hat_{H+1} of the plan (Eq. 10), i.e. of the
+states after u, u+1, ..., u+H-1 have run.
+
+Untrained model (no samples yet): a zero-data model predicts no effect of u, so the pMPC has no
+gradient; ``act`` then draws u uniformly inside the limits in force at the planning state
+(Ks, Kt from the prior variance) from the ``rng`` it is given (solver status ``"random"``).
+
+Safety: every control returned lies within the limits at the state it was planned from
+(``PMPCResult.u0``'s contract; the random policy draws inside them). The loop
+(:mod:`csmbrl.mbrl`) and ``examples/robot_driver.py`` both drive this class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from csmbrl.config import MBRLConfig
+from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.limits import ControlLimits, LimitsConfig, control_limits
+from csmbrl.pmpc import PMPC, PMPCConfig, PMPCResult
+from csmbrl.tasks import Task
+
+__all__ = ["ContactSafeController", "ControlStep"]
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """One control and the limits in force for it (Eqs. 11-14 at the planning state).
+
+    ``control``, ``u_min``, ``u_max``, ``Kt`` (U,); ``Ks``, ``sigma_p_norm`` floats;
+    ``solve_time`` s (0 for random controls); ``solver_status`` ("random" for the untrained
+    model's controls); ``success``; ``fallback`` (the pMPC's safe fallback was used);
+    ``result`` the full pMPC solve (None for random controls)."""
+
+    control: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    Ks: float
+    Kt: np.ndarray
+    sigma_p_norm: float
+    solve_time: float
+    solver_status: str
+    success: bool
+    fallback: bool
+    result: PMPCResult | None = None
+
+
+class ContactSafeController:
+    """Contact-safe pMPC controller (Algorithm 1) of a k-joint arm.
+
+    Args:
+        model: the dynamics model (trained or not); :meth:`set_model` swaps in a refit one.
+        loss: stage loss l(s (2D,), ref (R,)) -> (1,) of Eq. 10.
+        limits_config: the limits of Eqs. 11-14 with the base limits in control units.
+        pmpc_config: horizon, solver and fallback settings (default ``PMPCConfig()``).
+    """
+
+    def __init__(self, model: DynamicsModel, loss: ca.Function, limits_config: LimitsConfig,
+                 pmpc_config: PMPCConfig | None = None) -> None:
+        if not isinstance(model, DynamicsModel):
+            raise TypeError(f"model must be a DynamicsModel, got {type(model).__name__}")
+        self.layout = model.layout
+        self.limits_config = limits_config
+        # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
+        self.pmpc = PMPC.from_model(model, loss, limits_config, pmpc_config)
+        self.set_model(model)
+
+    @classmethod
+    def for_task(cls, task: Task, config: MBRLConfig,
+                 model: DynamicsModel | None = None) -> ContactSafeController:
+        """The controller a run of ``config`` on ``task`` uses: limits ``config.limits`` with the
+        task's base limits, ``config.pmpc`` with the braking fallback u = -v / brake_dt in
+        control units (brake_dt = dt x action_scale: the control that stops the joints in one
+        step; 1 for the arms, whose control is delta(v) per step), and ``model`` (default: an
+        untrained ``DynamicsModel`` of ``config.model`` seeded with ``config.seed``)."""
+        if model is None:
+            model = DynamicsModel(StateLayout(task.n_joints), seed=config.seed,
+                                  config=config.model)
+        pmpc_config = replace(config.pmpc, brake_dt=task.dt * task.action_scale)
+        return cls(model, task.loss, config.limits_config(task.u_min, task.u_max), pmpc_config)
+
+    # ------------------------------------------------------------------ model and state
+    def set_model(self, model: DynamicsModel) -> None:
+        """Use ``model``'s weights from now on (after a refit); same layout and settings as the
+        model the pMPC was built with (the NLP's f_d is shared)."""
+        if not isinstance(model, DynamicsModel) or model.layout != self.layout:
+            raise ValueError(f"model must be a DynamicsModel of layout {self.layout}")
+        self.model = model
+        #: theta (P,), the model weights the pMPC and f_d are evaluated with
+        self.model_params = model.parameters()
+
+    @property
+    def trained(self) -> bool:
+        """True once the model has been fitted (the pMPC plans; else random controls)."""
+        return self.model.is_trained
+
+    @property
+    def horizon(self) -> int:
+        """H, the plan's length in steps (Eq. 10): ``refs`` has H rows."""
+        return self.pmpc.H
+
+    def reset(self) -> None:
+        """Start of a trial / of a robot run: forget the previous plan (warm start)."""
+        self.pmpc.reset()
+
+    def state(self, joint_angles: np.ndarray, joint_velocities: np.ndarray) -> np.ndarray:
+        """s = [sin theta; cos theta; theta_dot; 0] (2D,) of a measurement (variance 0)."""
+        mu = self.layout.from_angles(np.asarray(joint_angles, float),
+                                     np.asarray(joint_velocities, float))
+        if not np.all(np.isfinite(mu)):
+            raise ValueError(f"measurement gives a non-finite state: {mu}")
+        return np.concatenate([mu, np.zeros_like(mu)])
+
+    def limits_at(self, s: np.ndarray, n_samples: int = 0) -> ControlLimits:
+        """Limits (Eqs. 11-14) at state ``s`` (2D,); baseline-2's r = 1/N with N = n_samples
+        collected before the control is applied (N = 0 counts as 1)."""
+        return control_limits(self.layout, self.limits_config, s, _n_inv(n_samples))
+
+    def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """s_hat_{t+1} = f_d(s_t, u_t, theta) (Eq. 9), (2D,)."""
+        return self.pmpc.predict(s, u, self.model_params)
+
+    # ------------------------------------------------------------------ planning
+    def act(self, s: np.ndarray, refs: np.ndarray | None = None, *, n_samples: int = 0,
+            rng: np.random.Generator | None = None) -> ControlStep:
+        """The control to apply at the state ``s`` (2D,) (measured, or s_hat predicted).
+
+        Trained model: the pMPC's first control for ``refs`` (H, R), the references of the
+        states after this control and the H - 1 next ones. Untrained model: a uniform draw
+        from ``rng`` inside the limits at ``s`` (``refs`` unused). ``n_samples``: samples
+        collected before this control runs (baseline-2's N)."""
+        n_inv = _n_inv(n_samples)
+        lim = control_limits(self.layout, self.limits_config, s, n_inv)
+        if not self.trained:
+            if rng is None:
+                raise ValueError("the untrained model's policy draws random controls: pass rng")
+            u = rng.uniform(lim.u_min, lim.u_max)
+            return ControlStep(u, lim.u_min, lim.u_max, lim.Ks, lim.Kt, lim.sigma_p_norm, 0.0,
+                               "random", True, False)
+        if refs is None:
+            raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
+        res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv)
+        H = self.horizon
+        return ControlStep(np.asarray(res.u0, dtype=float).ravel(), np.asarray(res.u_min)[0],
+                           np.asarray(res.u_max)[0], float(np.ravel(res.Ks)[0]),
+                           np.asarray(res.Kt).reshape(H, -1)[0], lim.sigma_p_norm,
+                           float(res.solve_time_s), str(res.status), bool(res.success),
+                           res.fallback is not None, res)
+
+    def plan_ahead(self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray | None = None, *,
+                   n_samples: int = 0, rng: np.random.Generator | None = None
+                   ) -> tuple[np.ndarray, ControlStep]:
+        """One-step-ahead planning (Algorithm 1, Sec. IV-A.4): while ``u_t`` runs from the
+        measured ``s_t``, predict s_hat_{t+1} = f_d(s_t, u_t) and plan u_{t+1} from it.
+        ``refs`` (H, R): references of the states after u_{t+1} .. u_{t+H}; ``n_samples``:
+        samples collected before u_{t+1} runs. Returns (s_hat_{t+1}, the step of u_{t+1})."""
+        s_hat = self.predict(s_t, u_t)
+        return s_hat, self.act(s_hat, refs, n_samples=n_samples, rng=rng)
+
+
+def _n_inv(n_samples: Any) -> float:
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or \
+            n_samples < 0:
+        raise ValueError(f"n_samples must be an int >= 0, got {n_samples!r}")
+    return 1.0 / max(int(n_samples), 1)
