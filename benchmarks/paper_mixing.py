@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from csmbrl.cli import format_settings_table
+from csmbrl.limits import PAPER_U_MAX
 from csmbrl.mbrl import MBRLConfig
 from csmbrl.plots import make_figures
 from csmbrl.results import aggregate_settings, write_json
@@ -55,7 +56,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, help="override the number of seeds")
     parser.add_argument("--workers", type=int, help="local processes (default: all cores)")
     parser.add_argument("--address", help="Ray (ray://) or Dask (tcp://) cluster address")
-    parser.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
+    parser.add_argument("--u-max", type=float, default=PAPER_U_MAX,
+                        help="base limit |u| (rad/s per step)")
     args = parser.parse_args()
     proto = dict(QUICK if args.quick else FULL)
     if args.seeds is not None:

@@ -31,9 +31,9 @@ import numpy as np
 
 from csmbrl.checks import is_int, is_real
 from csmbrl.dynamics import DynamicsConfig
-from csmbrl.limits import LimitsConfig
+from csmbrl.limits import PAPER_U_MAX, LimitsConfig
 from csmbrl.pmpc import PMPCConfig
-from csmbrl.tasks import PAPER_U_MAX, TASKS, Task, make_task
+from csmbrl.tasks import TASKS, Task, make_task
 
 __all__ = ["FLAT_KEYS", "SETTINGS", "LimitsSettings", "MBRLConfig", "TaskSettings",
            "format_ln_alpha"]

@@ -34,10 +34,17 @@ import numpy as np
 
 from csmbrl.checks import is_real
 
-__all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "NORM_EPS"]
+__all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "NORM_EPS",
+           "PAPER_U_MAX"]
 
 #: smoothing of ||Sigma_p||_2 at zero (see the module docstring)
 NORM_EPS = 1e-12
+
+#: the paper's base limits |u| <= 0.2 rad/s (Sec. V): u is the velocity change per control step,
+#: so the limits, and gamma_t = 0.2 as the ratio u_max / v_max, are in consistent units; the
+#: env's acceleration action is u / dt (docs/design.md gives the measured reason). The one
+#: place this default lives (tasks, configs and the CLI take it from here)
+PAPER_U_MAX = 0.2
 
 _MODES = ("unsafe", "model", "global")
 #: largest ln alpha whose exp is a finite float (ln of the largest double, 709.78)
@@ -79,10 +86,10 @@ class LimitsConfig:
 
     #: u_min, base lower control limit per joint (control units; rad/s per step for the arms),
     #: Eq. 12; scalar or (U,)
-    u_min: float | tuple[float, ...] = -0.2
+    u_min: float | tuple[float, ...] = -PAPER_U_MAX
     #: u_max, base upper control limit per joint (control units; rad/s per step for the arms),
     #: Eq. 11; scalar or (U,)
-    u_max: float | tuple[float, ...] = 0.2
+    u_max: float | tuple[float, ...] = PAPER_U_MAX
     #: alpha_s >= 0, uncertainty awareness of the scaling Ks (1/variance), Eq. 13
     alpha_s: float = math.exp(6.0)
     #: alpha_t >= 0, uncertainty awareness of the translation Kt (1/variance), Eq. 14

@@ -28,6 +28,8 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from csmbrl.limits import PAPER_U_MAX
+
 
 class StepMetrics(NamedTuple):
     """Quantities logged after each step: ``tracking_error`` (m for the arms, task units
@@ -81,10 +83,10 @@ class Task:
     metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics]
     #: Delta t, the step interval (s)
     dt: float
-    #: base control limits u_min, u_max (Eqs. 12-13), in control units (rad/s for the arms: the
+    #: base control limits u_min, u_max (Eqs. 11-12), in control units (rad/s for the arms: the
     #: velocity change per step, see ``action_scale``)
-    u_min: float | tuple[float, ...] = -0.2
-    u_max: float | tuple[float, ...] = 0.2
+    u_min: float | tuple[float, ...] = -PAPER_U_MAX
+    u_max: float | tuple[float, ...] = PAPER_U_MAX
     #: the env's action = control * action_scale. The arms' control is the paper's
     #: u = delta(theta_dot) per step (rad/s) and their env action the acceleration (rad/s^2), so
     #: action_scale = 1/dt; other envs take the control as their action (1.0)
@@ -240,10 +242,6 @@ class _ArmEnvFactory:
         return gym.make(self.env_id, max_episode_steps=n_steps, config=config)
 
 
-#: the paper's base limits |u| <= 0.2 rad/s (Sec. V): u is the velocity change per control step,
-#: so the limits, and gamma_t = 0.2 as the ratio u_max / v_max, are in consistent units; the
-#: env's acceleration action is u / dt (docs/design.md gives the measured reason)
-PAPER_U_MAX = 0.2
 
 
 def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
