@@ -1,4 +1,4 @@
-"""Deterministic reformulated dynamics f_d (paper Eq. 7) on the sin/cos/velocity state (Eq. 8).
+"""Deterministic reformulated dynamics f_d (paper Eq. 9) on the sin/cos/velocity state.
 
 State of a k-joint arm: mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)], D = 3k, and
 s = [mu; diag(Sigma)] (2D,); control u = delta(theta_dot)/dt (U = k, deterministic). One LGM-FF
@@ -24,8 +24,7 @@ were within 5% of each other.
 The model's numbers enter f_d only through the input ``theta`` (P,), so one ``casadi.Function``
 serves every retrained model.
 
-Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex; SPEC and
-docs/design.md call f_d "Eq. 9": the same equation, counted differently.
+Equation numbers: the table of docs/design.md.
 """
 
 from __future__ import annotations
@@ -53,7 +52,8 @@ Targets = Literal["delta", "absolute"]
 
 
 class StateLayout:
-    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 8), D = 3k."""
+    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 9), D = 3k;
+    theta are the joint angles."""
 
     def __init__(self, n_joints: int) -> None:
         if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)):
@@ -229,7 +229,8 @@ def build_fd_function(
     n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX",
     theta_derivatives: bool = True,
 ) -> ca.Function:
-    """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 7), cached per settings.
+    """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 9), cached per settings; the
+    input ``theta`` is the model parameters (not joint angles).
 
     theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)]. The MX version carries a
     custom Jacobian (blocks (2D, 2D), (2D, U), (2D, P)) assembled per output and map instance

@@ -18,7 +18,7 @@ marginal likelihood, by Woodbury and the determinant lemma in O(N F^2 + F^3):
 with its analytic gradient in the log hyperparameters (see ``log_marginal_likelihood``),
 using L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor).
 
-Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex.
+Equation numbers: the table of docs/design.md.
 """
 
 from __future__ import annotations

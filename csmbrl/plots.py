@@ -2,7 +2,7 @@
 
 - :func:`plot_learning_curves`: per-trial tracking error and top-3/5/10% contact force, mean over
   seeds with a 95% Student-t interval (paper Figs. 7-8);
-- :func:`plot_ks_over_trials`: the mean scaling factor Ks (Eq. 14) per trial (Fig. 8, middle);
+- :func:`plot_ks_over_trials`: the mean scaling factor Ks (Eq. 13) per trial (Fig. 8, middle);
 - :func:`plot_force_velocity_map`: top view of the maximum contact force and end-effector speed
   seen at each place over the bowl, across all trials of a run (Fig. 9);
 - :func:`plot_control_limits`: u_min, u_max and u over one trial for runs with and without
@@ -120,7 +120,7 @@ def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path) -
 
 
 def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path) -> list[Path]:
-    """Fig. 8 (middle): mean Ks per trial (Eq. 14), mean and 95% CI over seeds per setting."""
+    """Fig. 8 (middle): mean Ks per trial (Eq. 13), mean and 95% CI over seeds per setting."""
     fig = Figure(figsize=(6.5, 3.8))
     ax = fig.subplots()
     for name, runs in sorted(groups.items()):
@@ -282,7 +282,7 @@ def plot_force_velocity_map(
 def plot_control_limits(
     runs: Mapping[str, Path], out_stem: Path, trial: int = 0, joint: int = 0
 ) -> list[Path]:
-    """Fig. 10: u_min(s), u_max(s) (Eqs. 12-13) and the applied u of one joint over one trial,
+    """Fig. 10: u_min(s), u_max(s) (Eqs. 11-12) and the applied u of one joint over one trial,
     one panel per run (e.g. with and without scaling, with and without translating)."""
     if not runs:
         raise ValueError("plot_control_limits needs at least one run")

@@ -53,7 +53,7 @@ class RunSpec:
     #: particles in the bowl (None: the environment's default)
     n_particles: int | None = None
     resume: bool = False
-    #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 12-13
+    #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 11-12
     u_max: float = PAPER_U_MAX
 
     def __post_init__(self) -> None:
