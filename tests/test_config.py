@@ -45,7 +45,9 @@ def _pendulum_like_task() -> Task:
 
 def test_groups_hold_the_component_defaults() -> None:
     cfg = MBRLConfig()
-    assert cfg.pmpc == PMPCConfig() and cfg.model == DynamicsConfig() and cfg.task is None
+    assert cfg.pmpc == PMPCConfig() and cfg.task is None
+    # a run predicts var f + sigma_n^2 (variance="latent+noise", the calibrated choice)
+    assert cfg.model == DynamicsConfig(include_noise=True) and cfg.variance == "latent+noise"
     assert cfg.model.lgmff == LGMFFConfig() and cfg.model.n_features == 65  # paper Sec. V
     lim = cfg.limits_config(-PAPER_U_MAX, PAPER_U_MAX)
     assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX)  # the paper's best setting
@@ -85,6 +87,14 @@ def test_flat_names_map_to_their_fields() -> None:
     assert not MBRLConfig(variance="latent").model.include_noise
 
 
+def test_numpy_scalars_are_stored_as_python_numbers() -> None:
+    cfg = MBRLConfig(n_trials=np.int64(3), seed=np.int32(2), beta_s=np.float32(0.5))
+    assert type(cfg.n_trials) is int and type(cfg.seed) is int
+    assert type(cfg.limits.beta_s) is float and cfg.limits.beta_s == 0.5
+    with pytest.raises(ValueError, match="n_trials"):
+        MBRLConfig(n_trials=True)
+
+
 def test_nested_form_round_trips_through_json() -> None:
     cfg = MBRLConfig(task=TaskSettings("scooping", 20)).override(
         {"pmpc.solver_options": {"ipopt": {"mu_init": 1e-3}}, "model.lgmff.n_restarts": 1})
@@ -94,7 +104,9 @@ def test_nested_form_round_trips_through_json() -> None:
 def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> None:
     old = read_json(FLAT_FILE)
     task = _pendulum_like_task()
-    cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25)
+    # the file predates the variance option: its run predicted var f only ("latent")
+    cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25,
+                     variance="latent")
     new = json.loads(json.dumps(run_config_dict(task, cfg)))
     assert "pmpc" in new and "horizon" not in new  # nested form
     assert json.loads(json.dumps(upgrade_run_config(old))) == new
@@ -109,10 +121,11 @@ def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> No
     shorter["pmpc"] = {k: v for k, v in new["pmpc"].items() if k != "max_cpu_time"}
     assert json.loads(json.dumps(upgrade_run_config(shorter))) == new
     assert json.loads(json.dumps(upgrade_run_config(old))) == new
-    other = dataclasses.replace(cfg, seed=4)
-    with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
-        prepare_run_dir(tmp_path, run_config_dict(task, other), resume=True,
-                        upgrade=upgrade_run_config)
+    for other, diff in ((dataclasses.replace(cfg, seed=4), "seed"),
+                        (dataclasses.replace(cfg, variance="latent+noise"), "model")):
+        with pytest.raises(ValueError, match=rf"differs in \['{diff}'\]"):
+            prepare_run_dir(tmp_path, run_config_dict(task, other), resume=True,
+                            upgrade=upgrade_run_config)
 
 
 def test_cli_set_reaches_nested_fields(tmp_path: Path,
