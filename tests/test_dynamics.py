@@ -72,6 +72,7 @@ def test_untrained_model_predicts_prior(targets: str) -> None:
     np.testing.assert_allclose(s_next[6:], expect_var, rtol=0, atol=1e3 * EPS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("targets", ["delta", "absolute"])
 def test_fd_matches_monte_carlo_through_trained_model(targets: str) -> None:
     model = trained(targets)
@@ -230,6 +231,7 @@ def trained_noisy() -> DynamicsModel:
                          max_iter=40).fit(S, U, S_next)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["delta", "absolute", "noise"])
 def test_fd_without_theta_derivatives_matches_default_in_s_and_u(variant: str) -> None:
     model = trained_noisy() if variant == "noise" else trained(variant)

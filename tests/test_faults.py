@@ -55,6 +55,7 @@ def _loss() -> ca.Function:
 
 
 # ---------------------------------------------------------------- model fingerprint (item 7)
+@pytest.mark.slow
 def test_theta_of_another_model_configuration_is_refused_by_solve() -> None:
     data = _transitions(0)
     delta = DynamicsModel(LAYOUT, n_features=4, seed=0, targets="delta").fit(*data)
@@ -94,6 +95,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_refit_error_keeps_the_trial_and_resume_recomputes_the_refit(
         reference: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     class RefitFailed(RuntimeError):
@@ -114,6 +116,7 @@ def test_refit_error_keeps_the_trial_and_resume_recomputes_the_refit(
     _same_trials(reference, tmp_path, CONFIG.n_trials)
 
 
+@pytest.mark.slow
 def test_kill_before_the_refit_keeps_the_trial_and_an_extended_resume_matches(
         reference: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
@@ -208,6 +211,7 @@ def _damage(path: Path, how: str) -> None:
         path.write_bytes(b"")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["truncate", "flip", "empty"])
 def test_damaged_trial_file_clear_error_and_plot_skips_it(
         reference: Path, tmp_path: Path, how: str, capsys: pytest.CaptureFixture[str],

@@ -146,6 +146,7 @@ def test_same_seed_same_model_and_fixed_frequencies_across_refits() -> None:
     np.testing.assert_array_equal(a.packed_parameters(), a.moment_params().pack())
 
 
+@pytest.mark.slow
 def test_warm_started_refit_starts_from_the_previous_optimum() -> None:
     rng = np.random.default_rng(8)
     X = arm_inputs(rng, 500)
@@ -162,6 +163,7 @@ def test_warm_started_refit_starts_from_the_previous_optimum() -> None:
 
 
 # an irrelevant input drives its length-scale to the upper bound, which sklearn warns about
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
 def test_paper_size_held_out_error_within_1_5x_of_exact_gp() -> None:
     # N = 1200, D = 8, 6 outputs of a known smooth function; the exact GP uses the same ARD

@@ -176,6 +176,7 @@ def test_no_registry_solver_asks_for_parameter_sensitivities() -> None:
         assert opts["calc_lam_p"] is False, name
 
 
+@pytest.mark.slow
 def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", horizon=1, tol=1e-10))
@@ -397,6 +398,7 @@ def test_codegen_compiles_caches_and_reports_errors(tmp_path, monkeypatch) -> No
         compile_source("int x;", "bad name")
 
 
+@pytest.mark.slow
 def test_four_joint_arm() -> None:
     lay = StateLayout(4)
     rng = np.random.default_rng(4)
