@@ -352,3 +352,38 @@ def test_velocity_command_ramp_starts_where_documented(mode: str) -> None:
 def test_bad_velocity_command_raises() -> None:
     with pytest.raises(ValueError, match="velocity_command"):
         MixingEnv(n_particles=0, velocity_command="hidden")
+
+
+# ----------------------------------------------------------------------------- scene template
+@pytest.mark.parametrize("env_class", [MixingEnv, ScoopingEnv])
+def test_contact_settings_reach_every_geom(env_class: type) -> None:
+    """SimulationConfig's contact settings are applied once, to the whole built scene: every
+    geom of the compiled model (robot, bowls, guards, particles) carries its solref."""
+    sim = SimulationConfig(contact_timeconst=0.03, contact_dampratio=0.8)
+    env = env_class(n_particles=5, sim=sim)
+    m = env.model
+    np.testing.assert_array_equal(m.geom_solref, np.tile([0.03, 0.8], (m.ngeom, 1)))
+    assert (m.opt.timestep, m.opt.iterations) == (sim.timestep, sim.iterations)
+
+
+def test_scene_template_builds_both_tasks_from_their_hooks() -> None:
+    for env in (MixingEnv(n_particles=7), ScoopingEnv(n_particles=7)):
+        cfg = env.config
+        parts = cfg.build(seed=3)
+        # the particles' bowl comes first and holds the unsettled start of the seed
+        assert parts.particle_bodies == tuple(f"particle{i}" for i in range(7))
+        start = cfg.particle_start(3, parts)
+        assert parts.pile_bowl.contains(start, margin=cfg.particle_diameter).all()
+        model = parts.spec.compile()
+        assert (model.nbody, model.ngeom, model.nu) == (env.model.nbody, env.model.ngeom,
+                                                        env.model.nu)
+        assert [model.actuator(i).name for i in range(model.nu)] == [
+            f"{j}_velocity" for j in cfg.joints]
+    # the mixing stick's start position is kept clear of particles
+    mixing = MixingEnv(n_particles=200, wall_height=0.2)
+    parts = mixing.config.build(seed=0)
+    tip = parts.reference.pose(0.0)[0]
+    start = mixing.config.particle_start(0, parts)
+    assert np.min(np.hypot(*(start[:, :2] - tip[:2]).T)) >= mixing.config.start_keepout()
+    with pytest.raises(TypeError, match="MixingConfig"):
+        MixingEnv(config=ScoopingEnv(n_particles=0).config)  # type: ignore[arg-type]

@@ -39,65 +39,20 @@ from __future__ import annotations
 import logging
 import math
 from collections import OrderedDict
-from collections.abc import Callable
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-from csmbrl.checks import is_real
-from csmbrl.envs.scene import ParticleConfig
+from csmbrl.envs.task_config import ArmTaskConfig, Reference, SceneParts, check_arm_config
 from csmbrl.resources import robot_urdf
 
 __all__ = ["ArmSceneEnv", "ArmTaskConfig", "SimulationUnstableError", "Reference",
            "SETTLED_CACHE_SIZE", "check_arm_config", "robot_urdf_path", "settled_cache_len"]
 
-
-class ArmTaskConfig:
-    """Mixin of the task configs (frozen dataclasses with the fields annotated here): the URDF
-    and the particle set, from the class constants ``robot_name`` and ``particle_mass``."""
-
-    robot_name: ClassVar[str]
-    particle_mass: ClassVar[float]  # kg per particle when total_mass is None
-    # fields of the dataclasses that use the mixin (annotations only: not fields here)
-    urdf_path: str
-    n_particles: int
-    particle_diameter: float
-    total_mass: float | None
-    particle_friction: float
-
-    @property
-    def urdf(self) -> Path:
-        """Resolved URDF path: ``urdf_path``, or the shipped csmbrl/robots/<robot_name>.urdf."""
-        return Path(self.urdf_path) if self.urdf_path else robot_urdf_path(self.robot_name)
-
-    @property
-    def particles(self) -> ParticleConfig:
-        """The particle set; total mass ``particle_mass`` x N unless ``total_mass`` is given."""
-        total = self.total_mass
-        if total is None:
-            total = self.particle_mass * max(self.n_particles, 1)
-        return ParticleConfig(self.n_particles, self.particle_diameter, total,
-                              self.particle_friction)
-
-
-def check_arm_config(config: Any, positive: tuple[str, ...]) -> None:
-    """Checks shared by the task configs: ``velocity_command``, ``total_mass`` (None or > 0),
-    the particle fields (``config.particles``) and the fields named in ``positive`` (> 0)."""
-    if config.velocity_command not in ("measured", "integrated"):
-        raise ValueError("velocity_command must be 'measured' or 'integrated', got "
-                         f"{config.velocity_command!r}")
-    mass = config.total_mass
-    if mass is not None and not (is_real(mass) and math.isfinite(mass)
-                                 and mass > 0):
-        raise ValueError(f"total_mass must be None or positive, got {mass!r}")
-    config.particles  # noqa: B018  (validates the particle fields)
-    for name in positive:
-        v = getattr(config, name)
-        if not (is_real(v) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a positive finite number, got {v!r}")
 
 logger = logging.getLogger(__name__)
 
@@ -118,66 +73,63 @@ class SimulationUnstableError(RuntimeError):
     """The MuJoCo simulation diverged (NaN/inf state or a bad-acceleration warning)."""
 
 
-class Reference(Protocol):
-    """A task reference: pose of the tool frame and joint angles at time t (s)."""
-
-    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(position (3,), rotation (3, 3)) at time t."""
-        ...
-
-    def joint_positions(self, t: float) -> np.ndarray:
-        """(k,) joint angles that reach the reference at time t."""
-        ...
-
-
 def robot_urdf_path(name: str) -> Path:
     """Path of the shipped ``csmbrl/robots/<name>.urdf`` (package data, csmbrl.resources)."""
     return robot_urdf(name)
 
 
 class ArmSceneEnv(gym.Env):
-    """Base of the task envs: a compiled scene, a joint set, a tool frame and a reference.
+    """Base of the task envs: a scene built by ``config.build()`` (the template method of
+    :class:`~csmbrl.envs.task_config.ArmTaskConfig`), its joints, tool frame and reference.
 
-    Subclasses build the ``mujoco.MjModel`` and call :meth:`_setup`.
+    A subclass names its config class (``config_class``); keyword overrides replace fields of
+    the config (unknown names raise ``TypeError``). :meth:`_scene_built` lets it keep what it
+    needs of the built parts (e.g. its bowls).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    config_class: ClassVar[type[ArmTaskConfig]]
 
-    def _setup(self, model: mujoco.MjModel, *, joints: list[str], frame_name: str,
-               tool_body: str, reference: Reference, dt: float, max_acceleration: float,
-               max_velocity: float, max_episode_steps: int, settle_time: float,
-               scene_key: Any, urdf_path: Path, particle_bodies: list[str],
-               particle_start: Callable[[int], np.ndarray], settle_iterations: int,
-               render_mode: str | None, render_size: tuple[int, int] = (480, 640),
-               velocity_command: str = "measured") -> None:
+    def __init__(self, config: ArmTaskConfig | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        cls = self.config_class
+        config = config if config is not None else cls()
+        if not isinstance(config, cls):
+            raise TypeError(f"config must be a {cls.__name__}, got {type(config).__name__}")
+        unknown = set(overrides) - {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        if unknown:
+            raise TypeError(f"unknown {type(self).__name__} options {sorted(unknown)}")
+        config = replace(config, **overrides)  # type: ignore[type-var]
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if velocity_command not in ("measured", "integrated"):
-            raise ValueError("velocity_command must be 'measured' or 'integrated', got "
-                             f"{velocity_command!r}")
-        self.velocity_command = velocity_command
-        n_sub = dt / model.opt.timestep
+        self.config = config
+        parts = config.build()
+        self._parts = parts
+        self._scene_built(parts)
+        model = parts.spec.compile()
+        self.velocity_command = config.velocity_command
+        n_sub = config.dt / model.opt.timestep
         if abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
-            raise ValueError(f"dt = {dt} s is not a multiple of the timestep "
+            raise ValueError(f"dt = {config.dt} s is not a multiple of the timestep "
                              f"{model.opt.timestep} s")
         self.model = model
         self.data = mujoco.MjData(model)
-        self.dt = float(dt)
+        self.dt = float(config.dt)
         self.n_substeps = int(round(n_sub))
+        joints = list(config.joints)
         self.n_joints = len(joints)
-        self.joint_names = list(joints)
-        self.frame_name = frame_name
-        self.urdf_path = Path(urdf_path)
-        self.max_episode_steps = int(max_episode_steps)
-        self.max_acceleration = float(max_acceleration)
-        self.max_velocity = float(max_velocity)
+        self.joint_names = joints
+        self.frame_name = config.frame_name
+        self.urdf_path = Path(config.urdf)
+        self.max_episode_steps = int(config.max_episode_steps)
+        self.max_acceleration = float(config.max_acceleration)
+        self.max_velocity = float(config.max_velocity)
         self.render_mode = render_mode
-        self._reference = reference
-        self._settle_time = float(settle_time)
-        self._settle_iterations = int(settle_iterations)
-        self._scene_key = scene_key
-        self._particle_start = particle_start
-        self._render_size = render_size
+        self._reference = parts.reference
+        self._settle_time = float(config.settle_time)
+        self._settle_iterations = int(config.sim.settle_iterations)
+        self._scene_key = config
+        self._render_size = (480, 640)
         self._renderer: mujoco.Renderer | None = None
 
         jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
@@ -185,9 +137,10 @@ class ArmSceneEnv(gym.Env):
             raise ValueError(f"scene lacks one of the joints {joints}")
         self._qadr = np.array([model.jnt_qposadr[j] for j in jids])
         self._vadr = np.array([model.jnt_dofadr[j] for j in jids])
-        self._frame_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame_name)
+        self._frame_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.frame_name)
         if self._frame_body < 0:
-            raise ValueError(f"scene has no frame {frame_name!r}")
+            raise ValueError(f"scene has no frame {self.frame_name!r}")
+        tool_body = config.tool_body
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool_body) < 0:
             raise ValueError(f"scene has no tool body {tool_body!r}")
         self.tool_body = tool_body
@@ -198,8 +151,8 @@ class ArmSceneEnv(gym.Env):
         self._contact_adr = model.sensor_adr[model.sensor("tool_contact").id]
         self._ft_adr = model.sensor_adr[model.sensor("tool_ft").id]
         self._particle_bodies = np.array(
-            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in particle_bodies],
-            dtype=int)
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b)
+             for b in parts.particle_bodies], dtype=int)
         # settling guards (see scene.add_bowl): collidable only while settling
         self._guards = np.array([i for i in range(model.ngeom)
                                  if "_guard" in (model.geom(i).name or "")], dtype=int)
@@ -217,6 +170,9 @@ class ArmSceneEnv(gym.Env):
         self._t0 = 0.0
         self._steps = 0
         self._pile_seed: int | None = None
+
+    def _scene_built(self, parts: SceneParts) -> None:
+        """Hook: keep what the subclass needs of the built scene (default: nothing)."""
 
     # ------------------------------------------------------------------ public API
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -386,7 +342,7 @@ class ArmSceneEnv(gym.Env):
             mujoco.mj_resetData(self.model, self.data)
             if len(self._particle_bodies):
                 adr = self.model.jnt_qposadr[self.model.body_jntadr[self._particle_bodies]]
-                start = np.asarray(self._particle_start(seed), dtype=float)
+                start = np.asarray(self.config.particle_start(seed, self._parts), dtype=float)
                 self.data.qpos[adr[:, None] + np.arange(3)] = start
                 self.data.qpos[adr[:, None] + np.arange(3, 7)] = [1.0, 0.0, 0.0, 0.0]
             q0 = self._reference.joint_positions(0.0)

@@ -14,8 +14,8 @@ import argparse
 import logging
 from pathlib import Path
 
-from csmbrl.envs.mixing import MixingConfig, build_mixing_spec
-from csmbrl.envs.scooping import ScoopingConfig, build_scooping_spec
+from csmbrl.envs.mixing import MixingConfig
+from csmbrl.envs.scooping import ScoopingConfig
 
 __all__ = ["export_scene", "main"]
 
@@ -26,12 +26,10 @@ def export_scene(task: str, path: str | Path, n_particles: int | None = None,
                  seed: int = 0) -> Path:
     """Write the MJCF of task ``"mixing"`` or ``"scooping"`` (unsettled particles of seed)."""
     kwargs = {} if n_particles is None else {"n_particles": n_particles}
-    if task == "mixing":
-        spec = build_mixing_spec(MixingConfig(**kwargs), seed)[0]
-    elif task == "scooping":
-        spec = build_scooping_spec(ScoopingConfig(**kwargs), seed)[0]
-    else:
+    configs = {"mixing": MixingConfig, "scooping": ScoopingConfig}
+    if task not in configs:
         raise ValueError(f"unknown task {task!r}: use 'mixing' or 'scooping'")
+    spec = configs[task](**kwargs).build(seed).spec
     spec.compile()  # to_xml needs a compiled spec; also validates the scene
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

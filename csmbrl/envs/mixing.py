@@ -1,9 +1,9 @@
 """Bowl mixing with the 2-DoF arm (paper Sec. V-A): ``csmbrl/Mixing-v0``.
 
-Scene (built by :func:`build_mixing_spec` from ``csmbrl/robots/mixing_arm.urdf`` with MjSpec): the
-planar arm (joints ``joint1``, ``joint2`` about z) with its 0.5 m stick, a fixed bowl of
-0.24 m inner diameter centred 0.45 m from the base along x, filled with 900 spheres of 0.03 m
-(9 kg in all), a force sensor at ``ft_sensor`` and the net contact force on the stick.
+Scene (built by :meth:`MixingConfig.build` from ``csmbrl/robots/mixing_arm.urdf`` with
+MjSpec): the planar arm (joints ``joint1``, ``joint2`` about z) with its 0.5 m stick, a fixed
+bowl of 0.24 m inner diameter centred 0.45 m from the base along x, filled with 900 spheres of
+0.03 m (9 kg in all), a force sensor at ``ft_sensor`` and the net contact force on the stick.
 
 Resolution of the paper's geometry (decisions, all parameters of :class:`MixingConfig`):
 
@@ -29,34 +29,28 @@ Resolution of the paper's geometry (decisions, all parameters of :class:`MixingC
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
-from typing import Any, ClassVar
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from csmbrl.checks import is_real
-from csmbrl.envs.base import ArmSceneEnv, ArmTaskConfig, check_arm_config
+from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.references import CircleReference, FrameKinematics
 from csmbrl.envs.scene import (
     BowlConfig,
     SimulationConfig,
-    add_bowl,
-    add_environment,
-    add_particles,
-    add_tool_sensors,
-    add_velocity_actuators,
     check_bowl_holds,
     collide_tool_only,
-    lattice_height,
-    load_urdf_spec,
-    particle_lattice,
     pile_height,
 )
+from csmbrl.envs.task_config import ArmTaskConfig, SceneParts, check_arm_config
 
 __all__ = ["MixingConfig", "MixingEnv", "build_mixing_spec"]
 
-JOINTS = ["joint1", "joint2"]
+JOINTS = ("joint1", "joint2")
 FRAME = "stick_tip"
 MOUNT = "ft_sensor"  # the arm's sensor frame; the stick hangs from it
 STICK = "stick"  # tool body: its origin coincides with ft_sensor (csmbrl/robots/mixing_arm.urdf)
@@ -91,6 +85,10 @@ class MixingConfig(ArmTaskConfig):
 
     robot_name: ClassVar[str] = "mixing_arm"
     particle_mass: ClassVar[float] = 0.01  # kg per particle when total_mass is None
+    joints: ClassVar[tuple[str, ...]] = JOINTS
+    frame_name: ClassVar[str] = FRAME
+    tool_body: ClassVar[str] = STICK
+    mount_body: ClassVar[str] = STICK
 
     def __post_init__(self) -> None:
         check_arm_config(self, ("bowl_diameter", "tip_clearance", "fill_ratio", "rim_clearance",
@@ -107,12 +105,27 @@ class MixingConfig(ArmTaskConfig):
                              "pass under the stick tip")
         if self.circle_diameter + 2 * 0.01 >= self.bowl_diameter:
             raise ValueError("the reference circle (plus the stick) must fit inside the bowl")
-        if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be an int >= 1, got "
-                             f"{self.max_episode_steps!r}")
-        if not isinstance(self.sim, SimulationConfig):
-            raise TypeError("sim must be a SimulationConfig")
 
+    # ------------------------------------------------------------------ scene hooks
+    def bowls(self, kin: FrameKinematics) -> dict[str, BowlConfig]:
+        """The deep bowl (see the module docstring), body ``bowl``."""
+        return {"bowl": _bowl(self, kin)}
+
+    def make_reference(self, kin: FrameKinematics, bowls: Mapping[str, BowlConfig]
+                       ) -> CircleReference:
+        """The circle around the bowl centre at the stick tip's height."""
+        bowl = bowls["bowl"]
+        tip_z = kin(np.zeros(2))[0][2]
+        return CircleReference(kin, np.array([bowl.center_x, bowl.center_y, tip_z]),
+                               self.circle_diameter, self.period)
+
+    def prepare_robot(self, spec: mujoco.MjSpec) -> None:
+        """Only the stick collides (the links move above the rim)."""
+        collide_tool_only(spec, MOUNT, spec.worldbody.first_body().name)
+
+    def start_keepout(self) -> float:
+        """The stick's start position stays free of particles (stick radius + 0.6 d)."""
+        return 0.01 + 0.6 * self.particle_diameter
 
 
 def _bowl(config: MixingConfig, kin: FrameKinematics) -> BowlConfig:
@@ -144,59 +157,19 @@ def _bowl(config: MixingConfig, kin: FrameKinematics) -> BowlConfig:
 
 def build_mixing_spec(config: MixingConfig, seed: int = 0
                       ) -> tuple[mujoco.MjSpec, BowlConfig, CircleReference]:
-    """MjSpec of the mixing scene, the bowl geometry and the reference (particles for seed)."""
-    kin = FrameKinematics(config.urdf, JOINTS, FRAME)
-    bowl = _bowl(config, kin)
-    tip_z = kin(np.zeros(2))[0][2]
-    reference = CircleReference(kin, np.array([bowl.center_x, bowl.center_y, tip_z]),
-                                config.circle_diameter, config.period)
-    spec = load_urdf_spec(config.urdf)
-    config.sim.apply(spec)
-    spec.option.o_solref = [config.sim.contact_timeconst, config.sim.contact_dampratio]
-    add_environment(spec, camera_target=bowl.center + [0, 0, 0.15])
-    guard = lattice_height(config.n_particles, bowl, config.particle_diameter) \
-        + config.particle_diameter - bowl.wall_height
-    add_bowl(spec, "bowl", bowl, guard_height=max(guard, 0.0))
-    start_tip = reference.pose(0.0)[0]
-    lattice = particle_lattice(config.n_particles, bowl, config.particle_diameter,
-                               np.random.default_rng(seed), exclude_xy=start_tip[:2],
-                               exclude_radius=0.01 + 0.6 * config.particle_diameter)
-    add_particles(spec, lattice, config.particles)
-    add_velocity_actuators(spec, JOINTS, config.kv, config.force_limit)
-    add_tool_sensors(spec, STICK, STICK)
-    collide_tool_only(spec, MOUNT, spec.worldbody.first_body().name)
-    return spec, bowl, reference
+    """(MjSpec, bowl, reference) of ``config.build(seed)`` (kept for callers of the old API)."""
+    parts = config.build(seed)
+    return parts.spec, parts.bowls["bowl"], parts.reference  # type: ignore[return-value]
 
 
 class MixingEnv(ArmSceneEnv):
     """The 2-DoF mixing task; see the module docstring for the scene and the conventions."""
 
-    def __init__(self, config: MixingConfig | None = None, render_mode: str | None = None,
-                 **overrides: Any) -> None:
-        config = config or MixingConfig()
-        names = {f.name for f in fields(MixingConfig)}
-        unknown = set(overrides) - names
-        if unknown:
-            raise TypeError(f"unknown MixingEnv options {sorted(unknown)}")
-        config = replace(config, **overrides)
-        self.config = config
-        spec, self.bowl, reference = build_mixing_spec(config)
-        model = spec.compile()
-        names_p = [f"particle{i}" for i in range(config.n_particles)]
-        start_tip = reference.pose(0.0)[0]
+    config_class = MixingConfig
+    config: MixingConfig
 
-        def start(seed: int) -> np.ndarray:
-            return particle_lattice(config.n_particles, self.bowl, config.particle_diameter,
-                                    np.random.default_rng(seed), exclude_xy=start_tip[:2],
-                                    exclude_radius=0.01 + 0.6 * config.particle_diameter)
-
-        self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=STICK,
-                    reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
-                    velocity_command=config.velocity_command,
-                    max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
-                    settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
-                    particle_bodies=names_p, particle_start=start,
-                    settle_iterations=config.sim.settle_iterations, render_mode=render_mode)
+    def _scene_built(self, parts: SceneParts) -> None:
+        self.bowl = parts.bowls["bowl"]
 
     def particles_in_bowl(self) -> int:
         """Number of particles inside the bowl (centre within the bowl's cylinder)."""

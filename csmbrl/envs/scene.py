@@ -115,7 +115,15 @@ class SimulationConfig:
                 f"{self.contact_timeconst / 2} s: contacts would not be resolved")
 
     def apply(self, spec: mujoco.MjSpec) -> None:
-        """Write these settings into ``spec.option``."""
+        """Write these settings into ``spec.option`` and the contact settings into every geom
+        of ``spec`` (call it once the scene is complete: the one place they are set).
+
+        Contacts: solref = (contact_timeconst, contact_dampratio) on each geom (MuJoCo mixes
+        the two geoms' solref of a contact; equal values give these).
+        """
+        solref = [self.contact_timeconst, self.contact_dampratio]
+        for geom in spec.geoms:
+            geom.solref = solref
         opt = spec.option
         opt.timestep = self.timestep
         opt.solver = _SOLVERS[self.solver]

@@ -1,9 +1,10 @@
 """Scooping with the 4-DoF arm (paper Sec. V-B): ``csmbrl/Scooping-v0``.
 
-Scene (built by :func:`build_scooping_spec` from ``csmbrl/robots/scooping_arm.urdf`` with MjSpec):
-the arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its pedestal with a
-spoon, a source bowl filled with particles and an empty target bowl on the table (z = 0), both
-at ``bowl_distance`` from the base, at yaw -``bowl_yaw`` (source) and +``bowl_yaw`` (target).
+Scene (built by :meth:`ScoopingConfig.build` from ``csmbrl/robots/scooping_arm.urdf`` with
+MjSpec): the arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its
+pedestal with a spoon, a source bowl filled with particles and an empty target bowl on the table
+(z = 0), both at ``bowl_distance`` from the base, at yaw -``bowl_yaw`` (source) and +``bowl_yaw``
+(target).
 
 Decisions (all parameters of :class:`ScoopingConfig`):
 
@@ -29,31 +30,21 @@ Decisions (all parameters of :class:`ScoopingConfig`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
 
-from csmbrl.envs.base import ArmSceneEnv, ArmTaskConfig, check_arm_config
+from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.references import FrameKinematics, JointPathReference
-from csmbrl.envs.scene import (
-    BowlConfig,
-    SimulationConfig,
-    add_bowl,
-    add_environment,
-    add_particles,
-    add_tool_sensors,
-    add_velocity_actuators,
-    check_bowl_holds,
-    lattice_height,
-    load_urdf_spec,
-    particle_lattice,
-)
+from csmbrl.envs.scene import BowlConfig, SimulationConfig, check_bowl_holds
+from csmbrl.envs.task_config import ArmTaskConfig, SceneParts, check_arm_config
 
 __all__ = ["ScoopingConfig", "ScoopingEnv", "build_scooping_spec", "scoop_knots"]
 
-JOINTS = ["base_yaw", "shoulder", "elbow", "wrist"]
+JOINTS = ("base_yaw", "shoulder", "elbow", "wrist")
 FRAME = "spoon_bowl"
 SPOON = "spoon"  # tool body; its origin is the wrist flange, where the F/T sensor sits
 
@@ -96,22 +87,20 @@ class ScoopingConfig(ArmTaskConfig):
 
     robot_name: ClassVar[str] = "scooping_arm"
     particle_mass: ClassVar[float] = 0.001  # kg per particle when total_mass is None
+    joints: ClassVar[tuple[str, ...]] = JOINTS
+    frame_name: ClassVar[str] = FRAME
+    tool_body: ClassVar[str] = SPOON
+    mount_body: ClassVar[str] = SPOON
 
     def __post_init__(self) -> None:
         check_arm_config(self, ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw",
                                 "dt", "max_acceleration", "max_velocity", "kv", "force_limit"))
         if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be >= 0, got {self.settle_time!r}")
-        if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be an int >= 1, got "
-                             f"{self.max_episode_steps!r}")
         gap = 2 * self.bowl_distance * math.sin(self.bowl_yaw) - self.bowl_diameter
         if gap <= 0.02:
             raise ValueError(f"the bowls overlap or touch (gap {gap:.3f} m): increase "
                              "bowl_yaw or bowl_distance")
-        if not isinstance(self.sim, SimulationConfig):
-            raise TypeError("sim must be a SimulationConfig")
-
 
     def bowl(self, side: int) -> BowlConfig:
         """Source (side = -1) or target (side = +1) bowl, floor 0.01 m thick on the table."""
@@ -121,6 +110,31 @@ class ScoopingConfig(ArmTaskConfig):
                           diameter=self.bowl_diameter, floor_z=0.01,
                           wall_height=self.bowl_wall_height, wall_thickness=0.01,
                           friction=self.particle_friction, pedestal=False)
+
+    # ------------------------------------------------------------------ scene hooks
+    def bowls(self, kin: FrameKinematics) -> dict[str, BowlConfig]:
+        """The filled source bowl, then the empty target bowl."""
+        source = self.bowl(-1)
+        check_bowl_holds(self.n_particles, source, self.particle_diameter, "source bowl")
+        return {"source_bowl": source, "target_bowl": self.bowl(1)}
+
+    def make_reference(self, kin: FrameKinematics, bowls: Mapping[str, BowlConfig]
+                       ) -> JointPathReference:
+        """The scripted scoop-and-pour joint path (:func:`scoop_knots`)."""
+        return JointPathReference(kin, *scoop_knots(self, kin))
+
+    def prepare_robot(self, spec: mujoco.MjSpec) -> None:
+        """Gravity-compensated arm (only the robot's bodies exist when this runs)."""
+        for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
+            body.gravcomp = 1.0
+
+    def camera_target(self, bowls: Mapping[str, BowlConfig]) -> np.ndarray:
+        """Between the base and the two bowls."""
+        return np.array([0.35, 0.0, 0.1])
+
+    def bowl_rgba(self, name: str) -> tuple[float, float, float, float]:
+        """The target bowl green, the source bowl grey."""
+        return (0.6, 0.8, 0.6, 0.5) if name == "target_bowl" else super().bowl_rgba(name)
 
 
 def _planar_ik(kin: FrameKinematics, yaw: float, r: float, z: float, phi: float) -> np.ndarray:
@@ -158,55 +172,21 @@ def scoop_knots(config: ScoopingConfig, kin: FrameKinematics) -> tuple[np.ndarra
 
 def build_scooping_spec(config: ScoopingConfig, seed: int = 0
                         ) -> tuple[mujoco.MjSpec, BowlConfig, BowlConfig, JointPathReference]:
-    """MjSpec of the scooping scene, (source, target) bowls and the reference."""
-    kin = FrameKinematics(config.urdf, JOINTS, FRAME)
-    reference = JointPathReference(kin, *scoop_knots(config, kin))
-    source, target = config.bowl(-1), config.bowl(1)
-    check_bowl_holds(config.n_particles, source, config.particle_diameter, "source bowl")
-    spec = load_urdf_spec(config.urdf)
-    config.sim.apply(spec)
-    spec.option.o_solref = [config.sim.contact_timeconst, config.sim.contact_dampratio]
-    for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
-        body.gravcomp = 1.0  # gravity-compensated arm (only robot bodies exist so far)
-    add_environment(spec, camera_target=np.array([0.35, 0.0, 0.1]))
-    guard = lattice_height(config.n_particles, source, config.particle_diameter) \
-        + config.particle_diameter - source.wall_height
-    add_bowl(spec, "source_bowl", source, guard_height=max(guard, 0.0))
-    add_bowl(spec, "target_bowl", target, rgba=(0.6, 0.8, 0.6, 0.5))
-    lattice = particle_lattice(config.n_particles, source, config.particle_diameter,
-                               np.random.default_rng(seed))
-    add_particles(spec, lattice, config.particles)
-    add_velocity_actuators(spec, JOINTS, config.kv, config.force_limit)
-    add_tool_sensors(spec, SPOON, SPOON)
-    return spec, source, target, reference
+    """(MjSpec, source, target, reference) of ``config.build(seed)`` (the old API)."""
+    parts = config.build(seed)
+    return (parts.spec, parts.bowls["source_bowl"], parts.bowls["target_bowl"],
+            parts.reference)  # type: ignore[return-value]
 
 
 class ScoopingEnv(ArmSceneEnv):
     """The 4-DoF scooping task; info adds ``particles_transferred`` and ``particles_spilled``."""
 
-    def __init__(self, config: ScoopingConfig | None = None, render_mode: str | None = None,
-                 **overrides: Any) -> None:
-        config = config or ScoopingConfig()
-        unknown = set(overrides) - {f.name for f in fields(ScoopingConfig)}
-        if unknown:
-            raise TypeError(f"unknown ScoopingEnv options {sorted(unknown)}")
-        config = replace(config, **overrides)
-        self.config = config
-        spec, self.source_bowl, self.target_bowl, reference = build_scooping_spec(config)
-        model = spec.compile()
+    config_class = ScoopingConfig
+    config: ScoopingConfig
 
-        def start(seed: int) -> np.ndarray:
-            return particle_lattice(config.n_particles, self.source_bowl,
-                                    config.particle_diameter, np.random.default_rng(seed))
-
-        self._setup(model, joints=JOINTS, frame_name=FRAME, tool_body=SPOON,
-                    reference=reference, dt=config.dt, max_acceleration=config.max_acceleration,
-                    velocity_command=config.velocity_command,
-                    max_velocity=config.max_velocity, max_episode_steps=config.max_episode_steps,
-                    settle_time=config.settle_time, scene_key=config, urdf_path=config.urdf,
-                    particle_bodies=[f"particle{i}" for i in range(config.n_particles)],
-                    particle_start=start, settle_iterations=config.sim.settle_iterations,
-                    render_mode=render_mode)
+    def _scene_built(self, parts: SceneParts) -> None:
+        self.source_bowl = parts.bowls["source_bowl"]
+        self.target_bowl = parts.bowls["target_bowl"]
 
     def particle_counts(self) -> tuple[int, int]:
         """(transferred, spilled) particle counts, see the module docstring."""
