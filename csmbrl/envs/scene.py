@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,6 +89,11 @@ class SimulationConfig:
     islands: bool = False  # constraint-island discovery; a pile is one island: pure overhead
     contact_timeconst: float = 0.02  # solref[0] (s), contact spring time constant
     contact_dampratio: float = 1.0  # solref[1], contact damping ratio (1 = critical)
+    particle_condim: int = 3  # contact dimension of particle-particle pairs: 3 (sliding
+    # friction) or 1 (frictionless); pairs with the tool and the bowl keep condim 3 (MuJoCo
+    # takes the larger condim of the two geoms)
+    sleep: bool = False  # MuJoCo's sleeping of islands at rest (needs island discovery)
+    sleep_tolerance: float = 1e-3  # velocity below which an island may sleep (MuJoCo's default)
 
     def __post_init__(self) -> None:
         _check_positive("timestep", self.timestep)
@@ -109,21 +115,29 @@ class SimulationConfig:
         if not isinstance(self.noslip_iterations, int) or self.noslip_iterations < 0:
             raise ValueError(
                 f"noslip_iterations must be an int >= 0, got {self.noslip_iterations!r}")
+        if self.particle_condim not in (1, 3) or isinstance(self.particle_condim, bool):
+            raise ValueError(f"particle_condim must be 1 or 3, got {self.particle_condim!r}")
+        if not isinstance(self.sleep, bool):
+            raise TypeError(f"sleep must be a bool, got {self.sleep!r}")
+        _check_positive("sleep_tolerance", self.sleep_tolerance)
         if self.timestep > self.contact_timeconst / 2:
             raise ValueError(
                 f"timestep {self.timestep} s exceeds contact_timeconst/2 = "
                 f"{self.contact_timeconst / 2} s: contacts would not be resolved")
 
-    def apply(self, spec: mujoco.MjSpec) -> None:
+    def apply(self, spec: mujoco.MjSpec, particle_geoms: Iterable[str] = ()) -> None:
         """Write these settings into ``spec.option`` and the contact settings into every geom
         of ``spec`` (call it once the scene is complete: the one place they are set).
 
         Contacts: solref = (contact_timeconst, contact_dampratio) on each geom (MuJoCo mixes
-        the two geoms' solref of a contact; equal values give these).
+        the two geoms' solref of a contact; equal values give these); condim
+        ``particle_condim`` on the geoms named in ``particle_geoms``.
         """
         solref = [self.contact_timeconst, self.contact_dampratio]
         for geom in spec.geoms:
             geom.solref = solref
+        for name in particle_geoms:
+            spec.geom(name).condim = self.particle_condim
         opt = spec.option
         opt.timestep = self.timestep
         opt.solver = _SOLVERS[self.solver]
@@ -134,8 +148,12 @@ class SimulationConfig:
         opt.integrator = _INTEGRATORS[self.integrator]
         opt.noslip_iterations = self.noslip_iterations
         island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
-        opt.disableflags = (opt.disableflags & ~island) if self.islands \
+        # sleeping works on constraint islands, so it turns island discovery on
+        opt.disableflags = (opt.disableflags & ~island) if (self.islands or self.sleep) \
             else (opt.disableflags | island)
+        sleep = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        opt.enableflags = (opt.enableflags | sleep) if self.sleep else (opt.enableflags & ~sleep)
+        opt.sleep_tolerance = self.sleep_tolerance
 
 
 @dataclass(frozen=True)

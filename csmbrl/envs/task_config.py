@@ -142,7 +142,8 @@ class ArmTaskConfig:
         add_particles(spec, self.particle_start(seed, parts), self.particles)
         add_velocity_actuators(spec, list(self.joints), self.kv, self.force_limit)
         add_tool_sensors(spec, self.mount_body, self.tool_body)
-        self.sim.apply(spec)  # solver options and every contact setting, in one place
+        # solver options and every contact setting, in one place
+        self.sim.apply(spec, [f"{b}_geom" for b in parts.particle_bodies])
         return parts
 
     def particle_start(self, seed: int, parts: SceneParts) -> np.ndarray:
