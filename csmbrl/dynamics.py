@@ -1,7 +1,9 @@
 """Deterministic reformulated dynamics f_d (paper Eq. 7) on the sin/cos/velocity state (Eq. 8).
 
 State of a k-joint arm: mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)], D = 3k, and
-s = [mu; diag(Sigma)] (2D,); control u = delta(theta_dot)/dt (U = k, deterministic). One LGM-FF
+s = [mu; diag(Sigma)] (2D,); control u = delta(theta_dot)/dt (U = k, deterministic). Other
+robots (cart-poles, prismatic joints, unactuated angles) declare their coordinates with a general
+:class:`StateLayout`; f_d depends on its D and U only. One LGM-FF
 output per state entry is moment matched on z = [x; u] ~ N([mu; u], blkdiag(diag(var), 0)):
 
     "absolute" targets y = x_{t+1}:  mu' = E[f],       var' = var(f)
@@ -31,6 +33,7 @@ docs/design.md call f_d "Eq. 9": the same equation, counted differently.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -51,43 +54,160 @@ __all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function"
 Targets = Literal["delta", "absolute"]
 
 
-class StateLayout:
-    """Index sets of mu = [sin(theta) (k); cos(theta) (k); theta_dot (k)] (Eq. 8), D = 3k."""
+#: kinds of the observed coordinates x (StateLayout): an angle is embedded as (sin, cos)
+KINDS = ("angle", "position", "velocity")
 
-    def __init__(self, n_joints: int) -> None:
-        if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)):
-            raise TypeError(f"n_joints must be an int, got {type(n_joints).__name__}")
-        if n_joints < 1:
-            raise ValueError(f"n_joints must be >= 1, got {n_joints}")
-        k = int(n_joints)
-        self.n_joints = k
-        self.D = 3 * k
-        self.U = k
-        self.sin = slice(0, k)
-        self.cos = slice(k, 2 * k)
-        self.pos = slice(0, 2 * k)
-        self.vel = slice(2 * k, 3 * k)
+
+def _int_tuple(values: Sequence[int], name: str) -> tuple[int, ...]:
+    out = []
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"{name} entries must be ints, got {v!r}")
+        out.append(int(v))
+    return tuple(out)
+
+
+def _index(idx: Sequence[int]) -> slice | list[int]:
+    """A slice when ``idx`` is a contiguous increasing run (as the arms' index sets are), else
+    the list; both index numpy arrays and CasADi vectors alike."""
+    idx = list(idx)
+    if idx and idx == list(range(idx[0], idx[0] + len(idx))):
+        return slice(idx[0], idx[0] + len(idx))
+    return idx
+
+
+class StateLayout:
+    """Index sets of the state mean mu (D,) built from observed coordinates x (n_x,) (Eq. 8).
+
+    Each coordinate of x is declared an ``"angle"`` (rad, embedded as sin and cos),
+    a ``"position"`` (any plain coordinate: prismatic joint, cart position, in its own unit) or a
+    ``"velocity"`` (its unit per s); ``actuated`` names, for each control entry in control order,
+    the x index of the velocity that control drives. The mean is ordered
+
+        mu = [sin(angles) (a); cos(angles) (a); positions (p); velocities (n_v)],  D = 2a + p + n_v
+
+    (angles, positions and velocities each in their order in x), s = [mu; diag(Sigma)] (2D,).
+    Index sets (slices or index lists into mu): ``sin``, ``cos`` (a,), ``position`` (p,),
+    ``pos`` (2a + p,): every position-like entry, whose variances give ||Sigma_p|| (Eq. 13),
+    ``velocities`` (n_v,), ``vel`` (U,): the actuated velocities, mu_v of Kt (Eq. 14) and of the
+    braking fallback; U = len(actuated).
+
+    ``StateLayout(k)`` is the k-joint arm of the paper: x = [theta (k); theta_dot (k)], every
+    joint an actuated angle, so mu = [sin theta; cos theta; theta_dot], D = 3k, U = k, and it
+    equals ``StateLayout(kinds=("angle",) * k + ("velocity",) * k, actuated=range(k, 2k))``.
+    """
+
+    def __init__(
+        self,
+        n_joints: int | StateLayout | None = None,
+        *,
+        kinds: Sequence[str] | None = None,
+        actuated: Sequence[int] | None = None,
+    ) -> None:
+        if isinstance(n_joints, StateLayout):  # copy (f_d builders take a layout or a k)
+            if kinds is not None or actuated is not None:
+                raise TypeError("give a StateLayout or kinds/actuated, not both")
+            kinds, actuated = n_joints.kinds, n_joints.actuated
+        elif n_joints is not None:
+            if kinds is not None or actuated is not None:
+                raise TypeError("give n_joints or kinds/actuated, not both")
+            if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)):
+                raise TypeError(f"n_joints must be an int, got {type(n_joints).__name__}")
+            if n_joints < 1:
+                raise ValueError(f"n_joints must be >= 1, got {n_joints}")
+            k = int(n_joints)
+            kinds, actuated = ("angle",) * k + ("velocity",) * k, range(k, 2 * k)
+        elif kinds is None or actuated is None:
+            raise TypeError("StateLayout needs n_joints, or both kinds and actuated")
+        kinds = tuple(kinds)
+        if not kinds or any(kd not in KINDS for kd in kinds):
+            raise ValueError(f"kinds must be a non-empty sequence of {KINDS}, got {kinds}")
+        actuated = _int_tuple(actuated, "actuated")
+        if not actuated:
+            raise ValueError("actuated must name at least one velocity entry")
+        if len(set(actuated)) != len(actuated):
+            raise ValueError(f"actuated entries must be distinct, got {actuated}")
+        for i in actuated:
+            if not 0 <= i < len(kinds) or kinds[i] != "velocity":
+                raise ValueError(f"actuated entry {i} is not a velocity of kinds {kinds}")
+        self.kinds: tuple[str, ...] = kinds
+        self.actuated: tuple[int, ...] = actuated
+        ang = [i for i, kd in enumerate(kinds) if kd == "angle"]
+        plain = [i for i, kd in enumerate(kinds) if kd == "position"]
+        vels = [i for i, kd in enumerate(kinds) if kd == "velocity"]
+        a, p, nv = len(ang), len(plain), len(vels)
+        self._x_angle, self._x_position, self._x_velocity = ang, plain, vels
+        #: number of observed coordinates x
+        self.n_x = len(kinds)
+        self.n_angles, self.n_positions, self.n_velocities = a, p, nv
+        self.D = 2 * a + p + nv
+        self.U = len(actuated)
+        self.sin = slice(0, a)
+        self.cos = slice(a, 2 * a)
+        self.position = slice(2 * a, 2 * a + p)
+        self.pos = slice(0, 2 * a + p)
+        self.velocities = slice(2 * a + p, self.D)
+        self.vel = _index([2 * a + p + vels.index(i) for i in actuated])
+        self._arm = (a == nv == self.U and p == 0 and kinds == ("angle",) * a + ("velocity",) * a
+                     and actuated == tuple(range(a, 2 * a)))
+
+    @property
+    def is_arm(self) -> bool:
+        """True for the paper's layout of a fully actuated revolute arm (``StateLayout(k)``)."""
+        return self._arm
+
+    @property
+    def n_joints(self) -> int:
+        """k of an arm layout; a general layout has none (use D, U or the layout itself)."""
+        if not self._arm:
+            raise AttributeError("a general StateLayout has no n_joints: use .D, .U, .kinds")
+        return self.U
 
     def __repr__(self) -> str:
-        return f"StateLayout(n_joints={self.n_joints})"
+        if self._arm:
+            return f"StateLayout(n_joints={self.U})"
+        return f"StateLayout(kinds={self.kinds!r}, actuated={self.actuated!r})"
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, StateLayout) and other.n_joints == self.n_joints
+        return (isinstance(other, StateLayout) and other.kinds == self.kinds
+                and other.actuated == self.actuated)
 
     def __hash__(self) -> int:
-        return hash(("StateLayout", self.n_joints))
+        return hash(("StateLayout", self.kinds, self.actuated))
+
+    def embed(self, x: np.ndarray) -> np.ndarray:
+        """mu (..., D) of observed coordinates x (..., n_x) (angles in rad)."""
+        x = np.asarray(x, dtype=float)
+        if x.shape[-1:] != (self.n_x,):
+            raise ValueError(f"x must have shape (..., {self.n_x}) for kinds {self.kinds}, "
+                             f"got {x.shape}")
+        th = x[..., self._x_angle]
+        return np.concatenate([np.sin(th), np.cos(th), x[..., self._x_position],
+                               x[..., self._x_velocity]], axis=-1)
+
+    def coordinates(self, mu: np.ndarray) -> np.ndarray:
+        """x (..., n_x) of a mean mu (..., D): the inverse of :meth:`embed` (angles by atan2)."""
+        mu = np.asarray(mu, dtype=float)
+        if mu.shape[-1:] != (self.D,):
+            raise ValueError(f"mu must have shape (..., {self.D}), got {mu.shape}")
+        x = np.empty(mu.shape[:-1] + (self.n_x,))
+        x[..., self._x_angle] = np.arctan2(mu[..., self.sin], mu[..., self.cos])
+        x[..., self._x_position] = mu[..., self.position]
+        x[..., self._x_velocity] = mu[..., self.velocities]
+        return x
 
     def from_angles(self, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-        """mu (..., D) = [sin theta, cos theta, theta_dot] from theta, theta_dot (..., k)."""
+        """mu (..., D) = embed([theta, theta_dot]): for an arm [sin theta, cos theta, theta_dot]
+        from theta, theta_dot (..., k); in general x split into its first and last entries."""
         theta = np.asarray(theta, dtype=float)
         theta_dot = np.asarray(theta_dot, dtype=float)
-        if theta.shape[-1:] != (self.n_joints,) or theta_dot.shape != theta.shape:
+        if self._arm and (theta.shape[-1:] != (self.U,) or theta_dot.shape != theta.shape):
             raise ValueError(f"theta and theta_dot must have the same shape (..., "
-                             f"{self.n_joints}), got {theta.shape} and {theta_dot.shape}")
-        return np.concatenate([np.sin(theta), np.cos(theta), theta_dot], axis=-1)
+                             f"{self.U}), got {theta.shape} and {theta_dot.shape}")
+        return self.embed(np.concatenate([theta, theta_dot], axis=-1))
 
     def angles(self, mu: Any) -> Any:
-        """theta = atan2(mu_sin, mu_cos) from mu (..., D) numpy, or (D,) CasADi."""
+        """theta (a,) = atan2(mu_sin, mu_cos) from mu (..., D) numpy, or (D,) CasADi."""
         if isinstance(mu, (ca.SX, ca.MX, ca.DM)):
             if mu.shape != (self.D, 1):
                 raise ValueError(f"mu must have shape ({self.D}, 1), got {mu.shape}")
@@ -213,10 +333,13 @@ def _theta_jacobian_sparsity(D: int, P1: int) -> ca.Sparsity:
 
 
 def build_fd_function(
-    n_joints: int, n_features: int, targets: Targets, include_noise: bool, kind: str = "MX",
-    theta_derivatives: bool = True,
+    n_joints: int | StateLayout, n_features: int, targets: Targets, include_noise: bool,
+    kind: str = "MX", theta_derivatives: bool = True,
 ) -> ca.Function:
     """f_d: (s (2D,), u (U,), theta (P,)) -> s_next (2D,)  (Eq. 7), cached per settings.
+
+    ``n_joints``: k of a k-joint arm (``StateLayout(k)``), or any :class:`StateLayout` (f_d
+    depends on its D and U only).
 
     theta = [MomentParams.pack() of the D outputs; sigma_n^2 (D,)]. The MX version carries a
     custom Jacobian (blocks (2D, 2D), (2D, U), (2D, P)) assembled per output and map instance
@@ -245,8 +368,8 @@ def build_fd_function(
 
 
 @functools.lru_cache(maxsize=32)
-def _cached_fd_function(n_joints: int, n_features: int, targets: Targets, include_noise: bool,
-                        kind: str, theta_derivatives: bool) -> ca.Function:
+def _cached_fd_function(n_joints: int | StateLayout, n_features: int, targets: Targets,
+                        include_noise: bool, kind: str, theta_derivatives: bool) -> ca.Function:
     """``build_fd_function`` after validation of kind and theta_derivatives."""
     layout = StateLayout(n_joints)
     D, U = layout.D, layout.U
@@ -377,7 +500,8 @@ class DynamicsModel:
         ``theta_derivatives=False``: derivatives in s and u only, d s_next / d theta is
         structurally zero; for NLPs with theta as a parameter (``build_fd_function``).
         """
-        return build_fd_function(self.layout.n_joints, self.config.n_features,
+        lay = self.layout
+        return build_fd_function(lay.n_joints if lay.is_arm else lay, self.config.n_features,
                                  self.config.targets, self.config.include_noise, kind,
                                  theta_derivatives)
 

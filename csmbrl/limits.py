@@ -7,15 +7,41 @@ For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
     Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)
     u_max(s) = Ks(s) u_max - Kt(s),   u_min(s) = Ks(s) u_min - Kt(s)   (Eqs. 11-12)
 
+(mu_v (U,): the velocities the controls drive, ``layout.vel``),
+
+intersected with the base box [u_min, u_max] (the actuator's range in control units; see
+"Limits in force" below):
+
+    u_min*(s) = clip(Ks u_min - Kt, u_min, u_max),   u_max*(s) = clip(Ks u_max - Kt, u_min, u_max)
+
 with the uncertainty measure ``r`` chosen by the mode:
 
 - ``"unsafe"`` (baseline-1): r = 0, so Ks = 1, Kt = 0 and the limits are the base limits;
 - ``"model"`` (the paper's contact-safe MBRL): r = ||Sigma_p||_2, the Euclidean norm of the
-  2k position variances (the sin/cos entries) of s_hat;
+  position variances of s_hat (``layout.pos``: the sin/cos entries of the angles and the plain
+  positions; for a k-joint arm the 2k sin/cos entries);
 - ``"global"`` (baseline-2): r = 1/N, N the number of samples collected so far.
 
-Since Ks >= beta_s > 0 and u_min < u_max, u_min(s) < u_max(s) at every state: the feasible set of
-one step is never empty.
+Limits in force. Eqs. 11-12 scale the box [u_min, u_max] by Ks in (0, 1] and translate it by
+-Kt. Scaling alone keeps it inside the box (for u_min <= 0 <= u_max); the translation does not:
+with Kt = gamma_t mu_v, a fast joint (|mu_v| gamma_t > (1 - Ks) max|u|) pushes one bound past
+the actuator's range, which the environment then clips silently, so the model would learn from
+controls it never received. The paper sets gamma_t = (control bound) / (max velocity) "to prevent
+over translation": then |Kt| <= u_bound whenever |mu_v| <= v_max, and the translated interval
+always overlaps the box (for a symmetric box, Ks u_max - Kt >= (beta_s - 1) u_max > u_min). The
+intersection is what that rule intends, made exact for every state and setting:
+
+- partial overlap: the part of the translated interval inside the box (the translation still
+  removes the controls that accelerate along mu_v, as the paper's safety-measure B asks);
+- wholly outside (only when |mu_v| > u_bound / gamma_t: faster than the velocity the rule
+  assumes): both bounds collapse to the box bound nearest the translated interval. The
+  translation is -Kt, against mu_v, so that bound is the one that decelerates hardest: the
+  controller brakes, the contact-safe reaction to a fast uncertain motion.
+
+So u_min*(s) <= u_max*(s) at every state (clip is monotone and Ks u_min - Kt < Ks u_max - Kt):
+the feasible set of one step is never empty (a single point when collapsed), and every control
+in it lies inside [u_min, u_max]. Without translation (Kt = 0) and u_min <= 0 <= u_max the
+intersection changes nothing.
 
 The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: it is exact at
 Sigma_p = 0 (the measured state has zero variance), differs from the norm by at most eps elsewhere,
@@ -34,7 +60,8 @@ import numpy as np
 
 from csmbrl.checks import is_real
 
-__all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "NORM_EPS"]
+__all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "paper_gamma_t",
+           "NORM_EPS"]
 
 #: smoothing of ||Sigma_p||_2 at zero (see the module docstring)
 NORM_EPS = 1e-12
@@ -89,7 +116,9 @@ class LimitsConfig:
     alpha_t: float = math.exp(6.0)
     #: beta_s in (0, 1], minimum scaling of the limits (dimensionless), Eq. 13
     beta_s: float = 0.3
-    #: gamma_t >= 0, velocity sensitivity of the translation (1/s), Eq. 14
+    #: gamma_t >= 0, velocity sensitivity of the translation (control units per velocity unit;
+    #: dimensionless for the arms, whose control is a velocity change per step), Eq. 14; the
+    #: paper's rule: gamma_t = control bound / max velocity (see :func:`paper_gamma_t`)
     gamma_t: float = 0.2
     #: uncertainty measure r: "unsafe" (r = 0), "model" (||Sigma_p||_2), "global" (1/N)
     mode: str = "model"
@@ -166,8 +195,9 @@ class LimitsConfig:
 
 @dataclass(frozen=True)
 class ControlLimits:
-    """Limits at one state (numpy): ``u_min``, ``u_max``, ``Kt`` (U,), ``Ks`` and
-    ``sigma_p_norm`` (floats)."""
+    """Limits in force at one state (numpy): ``u_min``, ``u_max``, ``Kt`` (U,), ``Ks`` and
+    ``sigma_p_norm`` (floats). [u_min, u_max] lies inside the base box (Eqs. 11-12 intersected
+    with it, module docstring), so :meth:`clip` never leaves the actuator's range."""
 
     u_min: np.ndarray
     u_max: np.ndarray
@@ -181,10 +211,36 @@ class ControlLimits:
         return bool(np.all(u >= self.u_min - tol) and np.all(u <= self.u_max + tol))
 
     def clip(self, u: np.ndarray) -> np.ndarray:
-        """Projection of ``u`` (U,) onto [u_min, u_max]; NaN entries map to the bound nearest 0."""
+        """Projection of ``u`` (U,) onto [u_min, u_max] (inside the base box); NaN entries map to
+        the bound nearest 0."""
         u = np.asarray(u, dtype=float)
         u = np.where(np.isfinite(u), u, 0.0)
         return np.minimum(np.maximum(u, self.u_min), self.u_max)
+
+
+def paper_gamma_t(
+    u_min: float | Sequence[float], u_max: float | Sequence[float], v_max: float | Sequence[float]
+) -> float:
+    """gamma_t = min_j u_bound_j / v_max_j, the paper's rule (Sec. IV-A.3: "the ratio of the
+    control's feasible upper bound to the agent's max velocity to prevent over translation").
+
+    u_bound_j = max(|u_min_j|, |u_max_j|) in control units, v_max_j > 0 the largest speed of the
+    velocity control j drives (its unit). The minimum over the controls keeps every joint's
+    translation within its bound up to its max velocity. Arms: 0.2 / 1 = 0.2 (paper Sec. V).
+    """
+    lo = np.atleast_1d(np.asarray(u_min, dtype=float))
+    hi = np.atleast_1d(np.asarray(u_max, dtype=float))
+    v = np.atleast_1d(np.asarray(v_max, dtype=float))
+    try:
+        lo, hi, v = np.broadcast_arrays(lo, hi, v)
+    except ValueError as err:
+        raise ValueError(f"u_min, u_max, v_max do not broadcast: {err}") from None
+    if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+        raise ValueError(f"v_max must be finite and > 0, got {v}")
+    bound = np.maximum(np.abs(lo), np.abs(hi))
+    if not np.all(np.isfinite(bound)):
+        raise ValueError(f"control bounds must be finite, got {lo}, {hi}")
+    return float(np.min(bound / v))
 
 
 def _check_layout(layout: _Layout) -> None:
@@ -194,7 +250,7 @@ def _check_layout(layout: _Layout) -> None:
 
 
 def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:
-    """casadi.Function of Eqs. 11-14.
+    """casadi.Function of Eqs. 11-14, the limits in force intersected with the base box.
 
     Inputs ``s`` (2D,) and ``n_inv`` (1,) (= 1/N, used by mode "global" only); outputs
     ``u_min`` (U,), ``u_max`` (U,), ``Ks`` (1,), ``Kt`` (U,), ``sigma_p_norm`` (1,) (the smoothed
@@ -217,8 +273,10 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
         r = n_inv
     Ks = (1.0 - config.beta_s) * ca.exp(-config.alpha_s * r) + config.beta_s
     Kt = (1.0 - ca.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
-    u_max = Ks * ca.DM(hi) - Kt
-    u_min = Ks * ca.DM(lo) - Kt
+    lo_dm, hi_dm = ca.DM(lo), ca.DM(hi)
+    # Eqs. 11-12 intersected with the box (module docstring)
+    u_max = ca.fmin(ca.fmax(Ks * hi_dm - Kt, lo_dm), hi_dm)
+    u_min = ca.fmin(ca.fmax(Ks * lo_dm - Kt, lo_dm), hi_dm)
     return ca.Function(
         name,
         [s, n_inv],
@@ -254,5 +312,6 @@ def control_limits(
     Ks = (1.0 - config.beta_s) * math.exp(-config.alpha_s * r) + config.beta_s
     Kt = (1.0 - math.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
     return ControlLimits(
-        u_min=Ks * lo - Kt, u_max=Ks * hi - Kt, Ks=float(Ks), Kt=np.asarray(Kt), sigma_p_norm=norm
+        u_min=np.clip(Ks * lo - Kt, lo, hi), u_max=np.clip(Ks * hi - Kt, lo, hi), Ks=float(Ks),
+        Kt=np.asarray(Kt), sigma_p_norm=norm,
     )

@@ -11,7 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmbrl.dynamics import StateLayout
-from csmbrl.limits import NORM_EPS, LimitsConfig, control_limits, limits_function
+from csmbrl.limits import (
+    NORM_EPS,
+    LimitsConfig,
+    control_limits,
+    limits_function,
+    paper_gamma_t,
+)
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D
@@ -28,7 +34,10 @@ def _closed_form(cfg: LimitsConfig, s: np.ndarray, n_inv: float = 0.0):
     r = {"unsafe": 0.0, "model": float(np.linalg.norm(var_p)), "global": n_inv}[cfg.mode]
     Ks = (1 - cfg.beta_s) * math.exp(-cfg.alpha_s * r) + cfg.beta_s
     Kt = (1 - math.exp(-cfg.alpha_t * r)) * cfg.gamma_t * v
-    return Ks * cfg.u_min - Kt, Ks * cfg.u_max - Kt, Ks, Kt
+    # Eqs. 11-12, then intersected with the base box [u_min, u_max]
+    lo, hi = cfg.u_min, cfg.u_max
+    return (np.minimum(np.maximum(Ks * lo - Kt, lo), hi),
+            np.minimum(np.maximum(Ks * hi - Kt, lo), hi), Ks, Kt)
 
 
 states = st.builds(
@@ -59,8 +68,9 @@ def test_numpy_and_casadi_match_the_closed_form(cfg: LimitsConfig, s: np.ndarray
                           (Ks, lim.Ks, f["Ks"]), (Kt, lim.Kt, f["Kt"])):
         np.testing.assert_allclose(num, ref, rtol=0, atol=tol)
         np.testing.assert_allclose(np.asarray(sym).ravel(), np.ravel(num), rtol=0, atol=1e-14)
-    # the feasible interval of one step is never empty (Ks >= beta_s > 0)
-    assert np.all(lim.u_min < lim.u_max)
+    # the feasible interval of one step is never empty and lies in the base box
+    assert np.all(lim.u_min <= lim.u_max)
+    assert np.all(lim.u_min >= cfg.u_min) and np.all(lim.u_max <= cfg.u_max)
     assert cfg.beta_s - 1e-15 <= lim.Ks <= 1.0 + 1e-15
 
 
@@ -90,7 +100,9 @@ def test_translation_pushes_the_limits_against_the_velocity() -> None:
     # Kt = gamma_t v at saturated uncertainty: joint 1 (v > 0) shifted down, joint 2 up
     np.testing.assert_allclose(lim.Kt, [0.3, -0.3], rtol=1e-15)
     assert lim.u_max[0] < 0.0 < lim.u_min[1]  # only decelerating controls remain
-    np.testing.assert_allclose(lim.u_max - lim.u_min, [0.4, 0.4], rtol=1e-14)
+    # Eqs. 11-12 give [-0.5, -0.1] and [0.1, 0.5]; the parts inside the box +-0.2 remain
+    np.testing.assert_allclose(lim.u_min, [-0.2, 0.1], rtol=1e-14)
+    np.testing.assert_allclose(lim.u_max, [-0.1, 0.2], rtol=1e-14)
 
 
 def test_unsafe_mode_ignores_the_variance_and_global_mode_uses_n_inv() -> None:
@@ -171,3 +183,93 @@ def test_bad_states_are_rejected() -> None:
         control_limits(LAYOUT, cfg, np.zeros(12), n_inv=-1.0)
     with pytest.raises(TypeError):
         limits_function(object(), cfg)  # type: ignore[arg-type]
+
+
+def test_translation_wholly_outside_the_box_collapses_to_the_braking_bound() -> None:
+    # v = 3 rad/s > u_max / gamma_t = 1: Eq. 11 gives u_max = 0.2 - 0.6 = -0.4 < u_min = -0.2
+    cfg = LimitsConfig(alpha_s=0.0, alpha_t=math.exp(10), gamma_t=0.2)
+    s = _state(np.zeros(2), np.array([3.0, -3.0]), np.full(6, 0.1))
+    lim = control_limits(LAYOUT, cfg, s)
+    # joint 1 (v > 0): both bounds at -0.2, the hardest deceleration; joint 2 mirrored
+    np.testing.assert_array_equal(lim.u_min, [-0.2, 0.2])
+    np.testing.assert_array_equal(lim.u_max, [-0.2, 0.2])
+    f = limits_function(LAYOUT, cfg)(s=s, n_inv=0.0)
+    np.testing.assert_array_equal(np.ravel(f["u_min"]), lim.u_min)
+    np.testing.assert_array_equal(np.ravel(f["u_max"]), lim.u_max)
+    np.testing.assert_array_equal(lim.clip(np.array([0.15, np.nan])), [-0.2, 0.2])
+
+
+# general layouts: a cart-pole (x [m], theta [rad], x_dot, theta_dot; only the cart actuated) and
+# a 2-joint arm with one unactuated angle and a prismatic joint
+CARTPOLE = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))
+MIXED = StateLayout(kinds=("angle", "position", "angle", "velocity", "velocity", "velocity"),
+                    actuated=(5, 3))
+
+
+@st.composite
+def general_cases(draw: st.DrawFn):
+    layout = draw(st.sampled_from([LAYOUT, CARTPOLE, MIXED, StateLayout(4)]))
+    U = layout.U
+    lo = np.array(draw(st.lists(st.floats(-5.0, 1.0), min_size=U, max_size=U)))
+    width = np.array(draw(st.lists(st.floats(1e-3, 6.0), min_size=U, max_size=U)))
+    cfg = LimitsConfig(u_min=tuple(lo), u_max=tuple(lo + width),
+                       alpha_s=math.exp(draw(st.floats(-2.0, 10.0))),
+                       alpha_t=math.exp(draw(st.floats(-2.0, 10.0))),
+                       beta_s=draw(st.floats(0.05, 1.0)), gamma_t=draw(st.floats(0.0, 10.0)),
+                       mode=draw(st.sampled_from(["unsafe", "model", "global"])))
+    mu = np.array(draw(st.lists(st.floats(-20.0, 20.0), min_size=layout.D,
+                                max_size=layout.D)))
+    var = 10.0 ** np.array(draw(st.lists(st.floats(-12.0, 2.0), min_size=layout.D,
+                                         max_size=layout.D)))
+    u = np.array(draw(st.lists(st.floats(-1e3, 1e3) | st.just(math.nan),
+                               min_size=U, max_size=U)))
+    return layout, cfg, np.concatenate([mu, var]), draw(st.floats(0.0, 1.0)), u
+
+
+@settings(max_examples=150, deadline=None)
+@given(case=general_cases())
+def test_limits_in_force_never_leave_the_box(case) -> None:
+    layout, cfg, s, n_inv, u = case
+    lo, hi = cfg.base_limits(layout.U)
+    lim = control_limits(layout, cfg, s, n_inv)
+    f = limits_function(layout, cfg)(s=s, n_inv=n_inv)
+    for num, sym in ((lim.u_min, f["u_min"]), (lim.u_max, f["u_max"]), (lim.Kt, f["Kt"])):
+        np.testing.assert_allclose(np.ravel(sym), num, rtol=1e-14, atol=1e-14)
+    assert np.all(lo <= lim.u_min) and np.all(lim.u_min <= lim.u_max)
+    assert np.all(lim.u_max <= hi)
+    applied = lim.clip(u)
+    assert np.all(lo <= applied) and np.all(applied <= hi) and lim.contains(applied)
+    # Kt reads the actuated velocities only (Eq. 14)
+    Ks = lim.Ks
+    r = {"unsafe": 0.0, "model": lim.sigma_p_norm, "global": n_inv}[cfg.mode]
+    mu_v = s[: layout.D][layout.vel]
+    np.testing.assert_allclose(lim.Kt, (1 - math.exp(-cfg.alpha_t * r)) * cfg.gamma_t * mu_v,
+                               rtol=1e-14, atol=1e-300)
+    assert cfg.beta_s - 1e-15 <= Ks <= 1 + 1e-15
+
+
+@settings(max_examples=60, deadline=None)
+@given(b=st.floats(0.01, 5.0), v_max=st.floats(0.1, 20.0), frac=st.floats(-1.0, 1.0),
+       beta=st.floats(0.05, 1.0), ln_a=st.floats(-2.0, 10.0), var=st.floats(1e-8, 10.0))
+def test_paper_gamma_t_prevents_over_translation(b: float, v_max: float, frac: float,
+                                                 beta: float, ln_a: float, var: float) -> None:
+    """gamma_t = u_bound / v_max: up to the max velocity Eqs. 11-12 keep an interval of width
+    >= beta_s u_bound inside the box +-b (the intersection never collapses)."""
+    g = paper_gamma_t(-b, b, v_max)
+    assert g == pytest.approx(b / v_max, rel=1e-15)
+    cfg = LimitsConfig(u_min=-b, u_max=b, alpha_s=math.exp(ln_a), alpha_t=math.exp(ln_a),
+                       beta_s=beta, gamma_t=g)
+    mu = CARTPOLE.embed(np.array([0.0, 0.3, frac * v_max, -2.0]))  # x_dot = frac v_max
+    s = np.concatenate([mu, [var, var, var, 0.0, 0.0]])
+    lim = control_limits(CARTPOLE, cfg, s)
+    assert lim.u_max[0] - lim.u_min[0] >= beta * b * (1 - 1e-12)
+
+
+def test_paper_gamma_t_rule_and_validation() -> None:
+    assert paper_gamma_t(-0.2, 0.2, 1.0) == pytest.approx(0.2)  # the arms (paper Sec. V)
+    assert paper_gamma_t(-2.0, 2.0, 8.0) == pytest.approx(0.25)  # Pendulum-v1
+    # per control: the smallest ratio, so no control is over-translated
+    assert paper_gamma_t((-1.0, -3.0), (1.0, 3.0), (10.0, 10.0)) == pytest.approx(0.1)
+    for bad in ((-1.0, 1.0, 0.0), (-1.0, 1.0, math.inf), ((-1.0, -1.0), 1.0, (1.0, 2.0, 3.0))):
+        with pytest.raises(ValueError):
+            paper_gamma_t(*bad)
