@@ -9,8 +9,10 @@ refit keeps the trial, and its resume recomputes the refit from the trial files.
 
 Conventions (docs/design.md):
 
-- the environment observes [theta; theta_dot]; the state is mu = [sin theta; cos theta;
-  theta_dot] with variance 0, s = [mu; 0] (2D,);
+- the task observes the coordinates of its ``StateLayout`` (an arm: [theta; theta_dot]); the
+  state is mu = layout.embed(x) (an arm: [sin theta; cos theta; theta_dot]) with variance 0,
+  s = [mu; 0] (2D,); the control applied, and logged, lies in the limits in force, inside the
+  task's box and the env's action space;
 - **untrained model** (first trial, no samples): the controls are seeded uniformly random
   inside the limits in force at the planning state (Ks, Kt from the prior variance of
   s_hat_{j+1}), because a zero-data model predicts no effect of u and the pMPC has no gradient;
@@ -100,9 +102,10 @@ class MBRLConfig:
     ln_alpha_t: float | None = 6.0
     #: beta_s, minimum scaling (dimensionless), Eq. 14
     beta_s: float = 0.3
-    #: gamma_t, velocity sensitivity (control units per rad/s; dimensionless for the arms, whose
-    #: control is the velocity change per step), Eq. 14
-    gamma_t: float = 0.2
+    #: gamma_t, velocity sensitivity (control units per velocity unit; dimensionless for the arms,
+    #: whose control is the velocity change per step), Eq. 14; None: the task's (Task.gamma_t:
+    #: 0.2 for the arms, derived from the env by gym_task)
+    gamma_t: float | None = None
     #: seed of the run: model features, environment resets, random first-trial controls
     seed: int = 0
     #: regression targets of the dynamics model: "delta" (x_{t+1} - x_t) or "absolute" (Eq. 1)
@@ -157,12 +160,15 @@ class MBRLConfig:
                 f"ln_at={format_ln_alpha(self.ln_alpha_t)})")
 
     def limits_config(
-        self, u_min: float | Sequence[float], u_max: float | Sequence[float]
+        self, u_min: float | Sequence[float], u_max: float | Sequence[float],
+        gamma_t: float = 0.2,
     ) -> LimitsConfig:
-        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14)."""
+        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14) and, unless
+        this config sets its own, the task's ``gamma_t``."""
         lo = u_min if np.isscalar(u_min) else tuple(u_min)  # type: ignore[arg-type]
         hi = u_max if np.isscalar(u_max) else tuple(u_max)  # type: ignore[arg-type]
-        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": self.gamma_t}
+        g = gamma_t if self.gamma_t is None else self.gamma_t
+        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": g}
         if self.setting == "baseline-1":
             return LimitsConfig.unsafe(**common)
         return LimitsConfig.from_log(
@@ -189,16 +195,16 @@ class _Loop:
 
     def __init__(self, task: Task, config: MBRLConfig) -> None:
         self.task, self.config = task, config
-        self.layout = StateLayout(task.n_joints)
-        self.limits = config.limits_config(task.u_min, task.u_max)
+        assert task.layout is not None  # Task.__post_init__ sets it
+        self.layout: StateLayout = task.layout
+        self.limits = config.limits_config(task.u_min, task.u_max, task.gamma_t)
         self.model = self._new_model()
         self.fd = self.model.fd_function()
-        # braking fallback u = -v / brake_dt: the control that stops the joints in one step
-        # (the arms' control is delta(v) per step, so brake_dt = dt * action_scale = 1)
+        # braking fallback u = -v / brake_dt in the task's control units (Task.brake_dt: for the
+        # arms, whose control is delta(v) per step, dt * action_scale = 1 stops them in one step)
         pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
                                  variant=config.pmpc_variant, tol=config.solver_tol,
-                                 cost_scale=config.cost_scale,
-                                 brake_dt=task.dt * task.action_scale)
+                                 cost_scale=config.cost_scale, brake_dt=task.brake_dt)
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)
         self.theta = self.model.parameters()
@@ -230,10 +236,7 @@ class _Loop:
 
     def state(self, obs: np.ndarray) -> np.ndarray:
         """s = [mu; 0] (2D,) of an observation."""
-        theta, theta_dot = self.task.observe(obs)
-        mu = self.layout.from_angles(np.asarray(theta, float), np.asarray(theta_dot, float))
-        if not np.all(np.isfinite(mu)):
-            raise ValueError(f"observation gives a non-finite state: {mu}")
+        mu = self.task.state_mean(obs)
         return np.concatenate([mu, np.zeros_like(mu)])
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -265,6 +268,17 @@ class _Loop:
                 "solver_status": str(res.status), "success": bool(res.success),
                 "fallback": res.fallback is not None}
 
+    def _applied(self, u: np.ndarray, space: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(control, env action) actually applied. The limits in force lie in the task's box,
+        itself inside the action space (Task.check_env), so the clip below changes nothing but
+        round-off of the cast; if it ever changed more, the log keeps the applied control."""
+        raw = self.task.action(u)
+        action = np.clip(raw, space.low, space.high).astype(space.dtype)
+        if np.any(np.abs(action - raw) > 1e-6 * np.maximum(1.0, np.abs(raw))):
+            logger.warning("control %s left the action space; applied %s", u, action)
+            return action.astype(float) / self.task.action_scale, action
+        return u, action
+
     def run_trial(self, env: Any, trial: int, progress: tqdm | None) -> TrialLog:
         """One trial of Algorithm 1; returns its log and stores its samples."""
         cfg, dt = self.config, self.task.dt
@@ -277,8 +291,7 @@ class _Loop:
         entry = self.plan(s, 0, env, rng, trained)  # u* from the observed s_1
         rows: list[dict[str, Any]] = []
         for j in range(cfg.n_steps):
-            u = entry["control"]
-            action = self.task.action(u).astype(env.action_space.dtype)
+            u, action = self._applied(entry["control"], env.action_space)
             obs_next, _, terminated, truncated, info = env.step(action)
             t_next = (j + 1) * dt
             s_hat = self.predict(s, u)
@@ -320,9 +333,13 @@ def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
 
 def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:
     """What ``config.json`` of a run holds: the MBRL config, the task and its metadata."""
+    assert task.layout is not None
     return {**asdict(config), "task": task.name, "dt": task.dt, "n_joints": task.n_joints,
             "u_min": task.u_min, "u_max": task.u_max, "action_scale": task.action_scale,
             "setting_name": config.setting_name,
+            "gamma_t_used": config.limits_config(task.u_min, task.u_max, task.gamma_t).gamma_t,
+            "brake_dt": task.brake_dt,
+            "layout": {"kinds": list(task.layout.kinds), "actuated": list(task.layout.actuated)},
             **dict(task.metadata)}
 
 

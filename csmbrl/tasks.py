@@ -4,21 +4,27 @@ state of Eq. 9, the stage loss of Eq. 10 and the reference over time.
 :class:`Task` is the one object the MBRL loop (:func:`csmbrl.mbrl.run_mbrl`) talks to. It wraps
 any gymnasium environment with a ``Box`` action space:
 
-- ``observe(obs) -> (theta (k,), theta_dot (k,))``: the joint angles and velocities (the loop
-  forms mu = [sin theta; cos theta; theta_dot], variance 0 for an observed state);
+- ``layout``: a :class:`csmbrl.dynamics.StateLayout` declaring the observed coordinates x
+  (angle, plain position or velocity each) and which velocities the controls drive; default
+  ``StateLayout(n_joints)``, the arm x = [theta; theta_dot] with every joint actuated;
+- ``observe(obs) -> x (n_x,)``: the coordinates of the layout (angles in rad); the loop forms
+  mu = layout.embed(x) (angles as sin/cos), variance 0 for an observed state. For an arm layout
+  ``observe`` may also return the pair ``(theta (k,), theta_dot (k,))`` (the original contract);
 - ``loss``: a ``casadi.Function`` l(s (2D,), ref (R,)) -> (1,), the stage loss of Eq. 10;
 - ``reference(env, t) -> ref (R,)``: the reference at time t (s) from the trial start;
 - ``metrics(obs, info, ref) -> StepMetrics``: tracking error, contact force and the end-effector
   and reference positions after a step, for the logs and figures.
 
 :func:`mixing_task` and :func:`scooping_task` build the paper's two tasks on the ``csmbrl``
-MuJoCo environments; :func:`gym_task` builds one for any other gymnasium environment from the
-indices of its angle and velocity entries (see ``examples/pendulum_mbrl.py``).
+MuJoCo environments; :func:`gym_task` builds one for any other gymnasium environment and
+derives its limits, gamma_t and braking fallback from the env (see docs/own_env.md and
+``examples/``).
 """
 
 from __future__ import annotations
 
 import importlib
+import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -27,6 +33,14 @@ from typing import Any, NamedTuple
 import casadi as ca
 import gymnasium as gym
 import numpy as np
+
+from csmbrl.dynamics import StateLayout
+from csmbrl.limits import paper_gamma_t
+
+logger = logging.getLogger(__name__)
+
+#: the paper's gamma_t (Sec. V) for the arms: u_max / v_max = 0.2 rad/s per step / 1 rad/s
+PAPER_GAMMA_T = 0.2
 
 
 class StepMetrics(NamedTuple):
@@ -69,14 +83,14 @@ class Task:
     #: factory of a fresh environment that runs at least ``n_steps`` steps per episode;
     #: called once per run (and once per resumed run)
     make_env: Callable[[int], gym.Env]
-    #: k, number of actuated joints; the state mean has D = 3k entries (Eq. 9)
+    #: U, number of controls (= actuated joints k of an arm, whose state mean has D = 3k entries)
     n_joints: int
     #: stage loss l(s (2D,), ref (R,)) -> (1,) of Eq. 10
     loss: ca.Function
     #: ref (R,) at time t (s) from the trial start
     reference: Callable[[gym.Env, float], np.ndarray]
-    #: obs -> (theta (k,) rad, theta_dot (k,) rad/s)
-    observe: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+    #: obs -> x (n_x,), the coordinates of ``layout`` (or (theta (k,), theta_dot (k,)) for an arm)
+    observe: Callable[[np.ndarray], Any]
     #: (obs, info, ref) -> StepMetrics after a step
     metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics]
     #: Delta t, the step interval (s)
@@ -91,6 +105,16 @@ class Task:
     action_scale: float = 1.0
     #: JSON-able facts stored in the run's config.json (e.g. bowl_center, bowl_radius for Fig. 9)
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    #: the state layout (Eq. 8) of the coordinates ``observe`` returns; None: StateLayout(n_joints)
+    layout: StateLayout | None = None
+    #: gamma_t of Eq. 14 (control units per velocity unit): the paper's rule is control bound /
+    #: max velocity (``limits.paper_gamma_t``); 0.2 for the arms (Sec. V). MBRLConfig.gamma_t,
+    #: when set, overrides it
+    gamma_t: float = PAPER_GAMMA_T
+    #: braking fallback of the pMPC: u = -v / brake_dt on the actuated velocities v, clipped into
+    #: the limits (velocity units per control unit). None: dt * action_scale, the control that
+    #: stops a velocity-controlled joint in one step (1 for the arms, u = delta(v) per step)
+    brake_dt: float | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):
@@ -99,12 +123,19 @@ class Task:
             raise ValueError(f"n_joints must be a positive int, got {self.n_joints!r}")
         if not isinstance(self.loss, ca.Function):
             raise TypeError(f"loss must be a casadi.Function, got {type(self.loss).__name__}")
-        D = 3 * self.n_joints
+        if self.layout is None:
+            object.__setattr__(self, "layout", StateLayout(self.n_joints))
+        if not isinstance(self.layout, StateLayout):
+            raise TypeError(f"layout must be a StateLayout, got {type(self.layout).__name__}")
+        if self.layout.U != self.n_joints:
+            raise ValueError(f"layout has {self.layout.U} actuated entries, the task "
+                             f"{self.n_joints} controls")
+        D = self.layout.D
         if self.loss.n_in() != 2 or self.loss.n_out() != 1:
             raise ValueError("loss must take (s, ref) and return the stage loss only")
         if self.loss.size1_in(0) * self.loss.size2_in(0) != 2 * D:
             raise ValueError(
-                f"loss input s must have {2 * D} entries for {self.n_joints} joints, "
+                f"loss input s must have {2 * D} entries for {self.layout!r}, "
                 f"got {self.loss.size_in(0)}"
             )
         if self.loss.numel_out(0) != 1:
@@ -118,9 +149,32 @@ class Task:
         if not (isinstance(self.action_scale, (int, float)) and np.isfinite(self.action_scale)
                 and self.action_scale > 0):
             raise ValueError(f"action_scale must be a positive number, got {self.action_scale!r}")
+        g = self.gamma_t
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0 <= g < math.inf):
+            raise ValueError(f"gamma_t must be a finite number >= 0, got {g!r}")
+        if self.brake_dt is None:
+            object.__setattr__(self, "brake_dt", float(self.dt * self.action_scale))
+        b = self.brake_dt
+        if isinstance(b, bool) or not isinstance(b, (int, float)) or not (0 < b < math.inf):
+            raise ValueError(f"brake_dt must be a finite number > 0, got {b!r}")
+
+    def state_mean(self, obs: np.ndarray) -> np.ndarray:
+        """mu (D,) of an observation: ``layout.embed(observe(obs))`` (or, for an arm's
+        ``(theta, theta_dot)`` pair, ``layout.from_angles``). Raises ValueError when it is not
+        finite."""
+        x = self.observe(obs)
+        lay = self.layout
+        assert lay is not None  # set in __post_init__
+        if isinstance(x, tuple) and len(x) == 2:
+            mu = lay.from_angles(np.asarray(x[0], float).ravel(), np.asarray(x[1], float).ravel())
+        else:
+            mu = lay.embed(np.asarray(x, dtype=float).ravel())
+        if not np.all(np.isfinite(mu)):
+            raise ValueError(f"task {self.name}: observation gives a non-finite state {mu}")
+        return mu
 
     def action(self, control: np.ndarray) -> np.ndarray:
-        """The env action (k,) of a control (k,): control * action_scale."""
+        """The env action (U,) of a control (U,): control * action_scale."""
         return np.asarray(control, dtype=float) * self.action_scale
 
     @property
@@ -163,20 +217,46 @@ def gym_task(
     env_id: str,
     loss: ca.Function,
     reference: Callable[[gym.Env, float], np.ndarray],
-    observe: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    observe: Callable[[np.ndarray], Any],
     metrics: Callable[[np.ndarray, Mapping[str, Any], np.ndarray], StepMetrics],
     dt: float | None = None,
     u_min: float | tuple[float, ...] | None = None,
     u_max: float | tuple[float, ...] | None = None,
     name: str | None = None,
     wrapper: Callable[[gym.Env], gym.Env] | None = None,
+    *,
+    layout: StateLayout | None = None,
+    action_scale: float = 1.0,
+    gamma_t: float | None = None,
+    velocity_bound: float | Sequence[float] | None = None,
+    brake_dt: float | None = None,
     **env_kwargs: Any,
 ) -> Task:
-    """Task on any registered gymnasium environment with a Box action space.
+    """Task on any registered gymnasium environment with a 1-D Box action space.
 
-    ``dt`` defaults to ``env.unwrapped.dt`` and the limits to the action space's bounds;
-    ``wrapper`` (e.g. a ``gym.Wrapper`` class changing the reset) is applied to every env made.
+    Units: the control u is the env action divided by ``action_scale`` (default 1: u is the
+    action, e.g. a torque in N m). Defaults derived from the env:
+
+    - ``dt``: ``env.unwrapped.dt``;
+    - ``u_min``, ``u_max``: the action space's bounds / action_scale (the actuator's box; the
+      limits in force never leave it, csmbrl.limits);
+    - ``layout``: ``StateLayout(k)`` for k = the action size (an arm: ``observe`` returns
+      (theta, theta_dot)); pass a general layout for anything else (docs/own_env.md);
+    - ``gamma_t`` (Eq. 14): the paper's rule u_bound / v_max (``limits.paper_gamma_t``) with
+      ``velocity_bound`` v_max of the actuated velocities (their unit, scalar or (U,)); without
+      either, the arms' 0.2 is kept and a warning says so (its unit is then control units per
+      velocity unit, rarely what an env needs);
+    - ``brake_dt``: the pMPC's braking fallback u = -v / brake_dt becomes the damping
+      u = -gamma_t v (brake_dt = 1 / gamma_t): it opposes every actuated velocity, reaches the
+      control bound at v_max under the paper's rule and is clipped into the limits. With
+      gamma_t = 0 there is no velocity scale to brake with: pass ``brake_dt``.
+
+    ``wrapper`` (e.g. a ``gym.Wrapper`` class changing the reset) is applied to every env made;
+    ``env_kwargs`` go to ``gym.make``.
     """
+    if not (isinstance(action_scale, (int, float)) and math.isfinite(action_scale)
+            and action_scale > 0):
+        raise ValueError(f"action_scale must be a positive number, got {action_scale!r}")
     probe = gym.make(env_id, **env_kwargs)
     try:
         space = probe.action_space
@@ -187,10 +267,29 @@ def gym_task(
             dt = getattr(probe.unwrapped, "dt", None)
             if dt is None:
                 raise ValueError(f"{env_id} has no unwrapped.dt; pass dt")
-        lo = tuple(float(x) for x in space.low) if u_min is None else u_min
-        hi = tuple(float(x) for x in space.high) if u_max is None else u_max
+        scale = float(action_scale)
+        lo = tuple(float(x) / scale for x in space.low) if u_min is None else u_min
+        hi = tuple(float(x) / scale for x in space.high) if u_max is None else u_max
     finally:
         probe.close()
+    meta: dict[str, Any] = {}
+    if gamma_t is None:
+        if velocity_bound is not None:
+            gamma_t = paper_gamma_t(lo, hi, velocity_bound)
+            meta["gamma_t_rule"] = "u_bound / velocity_bound"
+        else:
+            gamma_t = PAPER_GAMMA_T
+            logger.warning("%s: gamma_t not given and no velocity_bound to derive it from "
+                           "(paper: u_bound / v_max); using the arms' %g", env_id, gamma_t)
+            meta["gamma_t_rule"] = "arm default (no velocity_bound)"
+    if velocity_bound is not None:
+        meta["velocity_bound"] = np.broadcast_to(
+            np.asarray(velocity_bound, dtype=float), (k,)).tolist()
+    if brake_dt is None:
+        if gamma_t <= 0:
+            raise ValueError(f"{env_id}: gamma_t = 0 gives no braking scale; pass brake_dt "
+                             "(u = -v / brake_dt)")
+        brake_dt = 1.0 / gamma_t
     return Task(
         name=name or env_id.replace("/", "_"),
         make_env=_GymFactory(env_id, env_kwargs, wrapper),
@@ -202,6 +301,11 @@ def gym_task(
         dt=float(dt),
         u_min=lo,
         u_max=hi,
+        action_scale=scale,
+        metadata=meta,
+        layout=layout,
+        gamma_t=float(gamma_t),
+        brake_dt=float(brake_dt),
     )
 
 
