@@ -402,3 +402,45 @@ def make_task(name: str, n_particles: int | None = None, u_max: float = PAPER_U_
     if not (isinstance(u_max, (int, float)) and math.isfinite(u_max) and u_max > 0):
         raise ValueError(f"u_max must be a positive number (rad/s per step), got {u_max!r}")
     return TASKS[name](n_particles=n_particles, u_max=float(u_max))
+
+
+class EpisodeResult(NamedTuple):
+    """One episode of :func:`random_actions`: mean and final tracking error (task units), the
+    steps run (fewer than asked when the env terminated) and the largest |control| applied."""
+
+    mean_error: float
+    final_error: float
+    n_steps: int
+    max_abs_control: float
+
+
+def random_actions(task: Task, n_steps: int, n_episodes: int, seed: int = 0) -> list[EpisodeResult]:
+    """The random-action reference of the examples: per episode, controls drawn uniformly from
+    the task's box [u_min, u_max] (what the loop's first trial does at zero variance), env
+    resets seeded from ``SeedSequence([seed, episode])``."""
+    for name, v in (("n_steps", n_steps), ("n_episodes", n_episodes)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    lo = np.broadcast_to(np.asarray(task.u_min, dtype=float), (task.n_joints,))
+    hi = np.broadcast_to(np.asarray(task.u_max, dtype=float), (task.n_joints,))
+    env = task.make_env(n_steps)
+    out = []
+    try:
+        task.check_env(env)
+        for ep in range(n_episodes):
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), ep]))
+            env.reset(seed=int(rng.integers(2**31 - 1)))
+            errors, umax = [], 0.0
+            for j in range(n_steps):
+                u = rng.uniform(lo, hi)
+                obs, _, terminated, truncated, info = env.step(
+                    task.action(u).astype(env.action_space.dtype))
+                ref = task.reference(env, (j + 1) * task.dt)
+                errors.append(float(task.metrics(obs, info, ref).tracking_error))
+                umax = max(umax, float(np.max(np.abs(u))))
+                if terminated or truncated:
+                    break
+            out.append(EpisodeResult(float(np.mean(errors)), errors[-1], len(errors), umax))
+    finally:
+        env.close()
+    return out

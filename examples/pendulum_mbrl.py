@@ -11,17 +11,21 @@ once we say
   torque needed to hold 0.3 rad off the bottom is 5 sin(0.3) = 1.5 N m < 2, so it is reachable);
 - what to log after a step: tracking error |theta - theta_ref| (rad), no contact force, and the
   tip position (unit length) for the figures;
-- and, with a small wrapper, that every trial starts hanging at rest (Pendulum-v1 itself resets
-  to a random angle anywhere on the circle, so trials would not be comparable).
+- with a small wrapper, that every trial starts hanging at rest (Pendulum-v1 itself resets
+  to a random angle anywhere on the circle, so trials would not be comparable);
+- gamma_t by the paper's rule: torque bound 2 N m / the env's speed bound 8 rad/s = 0.25.
 
-Run:  python examples/pendulum_mbrl.py --trials 4 --steps 60 --out runs/pendulum
+Run:  python examples/pendulum_mbrl.py                (3 seeds, 4 trials of 60 steps = 3 s)
+      python examples/pendulum_mbrl.py --seeds 0 --out runs/pendulum   (run folder + figures)
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -30,10 +34,11 @@ import numpy as np
 
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.plots import make_figures
-from csmbrl.tasks import StepMetrics, Task, gym_task
+from csmbrl.tasks import StepMetrics, Task, gym_task, random_actions
 
 SWING_RAD = 0.3  # amplitude of the reference swing around the hanging position (rad)
 PERIOD_S = 3.0  # period of the reference swing (s)
+VELOCITY_BOUND = 8.0  # rad/s, Pendulum-v1's speed limit (its observation space)
 
 
 def reference(env: gym.Env, t: float) -> np.ndarray:
@@ -41,9 +46,10 @@ def reference(env: gym.Env, t: float) -> np.ndarray:
     return np.array([math.pi + SWING_RAD * math.sin(2.0 * math.pi * t / PERIOD_S)])
 
 
-def observe(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pendulum-v1 obs [cos, sin, theta_dot] -> (theta (1,), theta_dot (1,))."""
-    return np.array([math.atan2(obs[1], obs[0])]), np.array([obs[2]])
+def observe(obs: np.ndarray) -> np.ndarray:
+    """Pendulum-v1 obs [cos, sin, theta_dot] -> x = [theta, theta_dot] (the 1-joint arm layout
+    StateLayout(1), gym_task's default for one action)."""
+    return np.array([math.atan2(obs[1], obs[0]), float(obs[2])])
 
 
 def pendulum_loss() -> ca.Function:
@@ -74,30 +80,52 @@ class HangingStart(gym.Wrapper):
 
 
 def pendulum_task() -> Task:
-    """The Task: limits = the action space's +-2 N m, dt = the env's 0.05 s."""
+    """The Task: torque box +-2 N m, dt = the env's 0.05 s, gamma_t = 2 / 8 by the paper's rule
+    (the env's speed bound 8 rad/s, its observation space), braking = damping -0.25 theta_dot."""
     return gym_task("Pendulum-v1", pendulum_loss(), reference, observe, metrics,
-                    name="pendulum", wrapper=HangingStart)
+                    name="pendulum", wrapper=HangingStart, velocity_bound=VELOCITY_BOUND)
+
+
+def run(seed: int, trials: int, steps: int, features: int, setting: str,
+        out: str | None) -> dict[str, Any]:
+    """One MBRL run and the random-action reference on as many episodes; JSON-able summary."""
+    task = pendulum_task()
+    config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
+                        seed=seed)
+    out_dir = None if out is None else f"{out}/seed{seed}"
+    result = run_mbrl(task, config, out_dir=out_dir)
+    if out_dir is not None:
+        make_figures(out_dir)
+    rows = [{"trial": lg.trial + 1, "mean_err_rad": float(np.mean(lg["tracking_error"])),
+             "max_abs_u": float(np.max(np.abs(lg["control"])))} for lg in result.logs]
+    rand = random_actions(task, steps, trials, seed=1000 + seed)
+    return {"seed": seed, "trials": rows,
+            "random": {"mean_err_rad": float(np.mean([r.mean_error for r in rand]))}}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--trials", type=int, default=4)
     parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--features", type=int, default=30, help="M, Fastfood frequencies")
     parser.add_argument("--setting", default="contact-safe")
-    parser.add_argument("--out", default="runs/pendulum")
+    parser.add_argument("--out", default=None, help="run folders and figures (default: none)")
+    parser.add_argument("--json", default=None, help="write the table as JSON here")
     args = parser.parse_args()
-    config = MBRLConfig(n_trials=args.trials, n_steps=args.steps, n_features=args.features,
-                        setting=args.setting, seed=args.seed,
-                        gamma_t=0.25)  # paper: gamma_t = u_max / max speed = 2 / 8
-    result = run_mbrl(pendulum_task(), config, out_dir=args.out, progress=True)
-    print(f"{'trial':>5} {'mean |theta - ref| [rad]':>25} {'mean Ks':>8} {'solve [ms]':>10}")
-    for rec in result.trials:
-        print(f"{rec['trial'] + 1:>5} {rec['tracking_error_m']:>25.3f} {rec['mean_Ks']:>8.3f} "
-              f"{1e3 * rec['mean_solve_time_s']:>10.1f}")
-    for path in make_figures(args.out):
-        print("wrote", path)
+    results = []
+    for seed in args.seeds:
+        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out)
+        results.append(res)
+        print(f"seed {seed}: mean |theta - ref| (rad), random actions: "
+              f"{res['random']['mean_err_rad']:.3f}")
+        print(f"{'trial':>5} {'mean |theta - ref| [rad]':>25} {'max |u| [N m]':>14}")
+        for r in res["trials"]:
+            print(f"{r['trial']:>5} {r['mean_err_rad']:>25.3f} {r['max_abs_u']:>14.3f}",
+                  flush=True)
+        if args.json:  # after every seed, so a long run keeps what it finished
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":
