@@ -443,7 +443,9 @@ class DynamicsModel:
         self.n_samples = 0
         seed_id = int(seed) if isinstance(seed, (int, np.integer)) else f"generator {id(seed)}"
         #: what makes thetas of two models interchangeable (checked by PMPC.solve)
-        self.fingerprint = ModelFingerprint(layout.n_joints, int(n_features), str(targets),
+        # an arm is fingerprinted by k as before; a general layout by itself (hashable, ==)
+        lay_id: Any = layout.n_joints if layout.is_arm else layout
+        self.fingerprint = ModelFingerprint(lay_id, int(n_features), str(targets),
                                             seed_id, bool(include_noise))
 
     @property
