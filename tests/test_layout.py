@@ -108,3 +108,24 @@ def test_general_layout_fd_and_limits_have_the_layout_sizes(x: list, u: float, l
     assert out.shape == (10,) and np.all(out[5:] >= 0)
     lim = limits_function(CARTPOLE, LimitsConfig(u_min=-3.0, u_max=3.0))(s=s, n_inv=0)
     assert lim["u_min"].shape == (1, 1) and float(lim["u_min"]) >= -3.0
+
+
+@pytest.mark.parametrize("name, k", [("mixing", 2), ("scooping", 4)])
+def test_arm_runs_are_unchanged_under_the_general_layout(name: str, k: int) -> None:
+    """The 2-DoF and 4-DoF arm tasks give the same numbers, seed for seed, when their layout is
+    declared kind by kind (a general layout) instead of StateLayout(k)."""
+    from dataclasses import replace
+
+    from csmbrl.mbrl import MBRLConfig, run_mbrl
+    from csmbrl.tasks import make_task
+
+    task = make_task(name, n_particles=3)
+    general = StateLayout(kinds=("angle",) * k + ("velocity",) * k, actuated=range(k, 2 * k))
+    cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=4, seed=5)
+    a = run_mbrl(task, cfg).logs
+    b = run_mbrl(replace(task, layout=general), cfg).logs
+    for la, lb in zip(a, b, strict=True):
+        for field in ("state", "control", "predicted_next", "observed_next", "u_min", "u_max",
+                      "Ks", "Kt", "sigma_p_norm", "tracking_error"):
+            np.testing.assert_array_equal(la[field], lb[field], err_msg=field)
+    assert not np.all(a[1]["solver_status"] == "random")  # the second trial is planned
