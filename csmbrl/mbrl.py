@@ -299,7 +299,7 @@ class _Loop:
             nxt = self.plan(s_hat, j + 1, env, rng, trained) if j + 1 < cfg.n_steps else entry
             s_next = self.state(obs_next)
             m = self.task.metrics(obs_next, info, self.task.reference(env, t_next))
-            rows.append({**entry, "time": j * dt, "state": s, "predicted_next": s_hat,
+            rows.append({**entry, "control": u, "time": j * dt, "state": s, "predicted_next": s_hat,
                          "observed_next": s_next, "tracking_error": float(m.tracking_error),
                          "contact_force": float(m.contact_force),
                          "joint_torque": _joint_torque(info, len(u)),
