@@ -34,6 +34,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from csmbrl.checks import is_real
 from csmbrl.dynamics import StateLayout
 from csmbrl.limits import paper_gamma_t
 
@@ -150,13 +151,15 @@ class Task:
                 and self.action_scale > 0):
             raise ValueError(f"action_scale must be a positive number, got {self.action_scale!r}")
         g = self.gamma_t
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not (0 <= g < math.inf):
+        if not is_real(g) or not (0 <= g < math.inf):
             raise ValueError(f"gamma_t must be a finite number >= 0, got {g!r}")
+        object.__setattr__(self, "gamma_t", float(g))
         if self.brake_dt is None:
             object.__setattr__(self, "brake_dt", float(self.dt * self.action_scale))
         b = self.brake_dt
-        if isinstance(b, bool) or not isinstance(b, (int, float)) or not (0 < b < math.inf):
+        if not is_real(b) or not (0 < b < math.inf):
             raise ValueError(f"brake_dt must be a finite number > 0, got {b!r}")
+        object.__setattr__(self, "brake_dt", float(b))
 
     def state_mean(self, obs: np.ndarray) -> np.ndarray:
         """mu (D,) of an observation: ``layout.embed(observe(obs))`` (or, for an arm's
