@@ -1,37 +1,44 @@
-"""The paper's simulated mixing protocol (Sec. V-B, Figs. 7-8): settings x seeds of Algorithm 1.
+"""The paper's simulated mixing study (Sec. V-A, Figs. 7-8): settings x seeds of Algorithm 1.
 
-Full protocol: 12 trials x 100 steps x 0.1 s, 900 particles, 20 seeds, the settings
-alpha_s, alpha_t in {0, e^6, e^9} (alpha_s = alpha_t = 0 is baseline-1) and baseline-2
-(ln alpha_s = ln alpha_t = 6 with ||Sigma_p|| replaced by 1/N). ``--quick`` is a laptop size:
-baseline-1, contact-safe ln alpha = 6 and baseline-2, 2 seeds, 8 trials x 50 steps, 100
-particles, M = 30. ``--u-max`` sets the base limits |u| <= u_max in rad/s per 0.1 s step
-(default 0.2, the paper's number; docs/design.md).
+Default, the paper's protocol: baseline-1, baseline-2 (ln alpha_s = ln alpha_t = 6, ||Sigma_p||
+replaced by 1/N) and contact-safe with (ln alpha_s, ln alpha_t) in {off, 6, 9} x {off, 6, 9}
+(off, off is baseline-1), 20 seeds, 900 particles, M = 65, 12 trials x 100 steps x 0.1 s.
+``--quick`` is a laptop size: baseline-1, contact-safe (6, 6) and baseline-2 (6, 6), 2 seeds,
+8 trials x 50 steps, 100 particles, M = 30. ``--settings`` / ``--seeds`` override either.
 
-Prints the table (tracking error at trial 8, mean top-5% stick force per setting) and writes
-``--out`` (default ``benchmarks/results/paper_mixing.json``): setting name -> at least
-``error_trial8_cm`` and ``top5_force_n``, plus the per-trial curves, the protocol and the wall
-time per run over the simulated time. Every run writes its trials under ``--runs-dir`` as they
-finish (default ``runs/paper_mixing_<size>_u<u_max>``); rerunning the same command resumes where
-it stopped. Figures go to ``--runs-dir``/figures.
+Runs go to local processes (``--workers``, default all cores) or to a running cluster
+(``--address tcp://HOST:8786`` Dask, ``ray://HOST:10001`` Ray client, or ``--engine ray
+--address HOST:6379`` on a Ray node; docs/mbrl.md). Every run writes its trials under
+``--runs-dir`` (default ``runs/paper_mixing_<quick|full>_u<u_max>``); rerunning the same
+command resumes where it stopped (locally trial by trial, on a cluster run by run).
 
-    python benchmarks/paper_mixing.py --quick
-    python benchmarks/paper_mixing.py --workers 16 --address ray://head:10001
+Writes ``--out`` (default ``benchmarks/results/paper_mixing[_quick].json``): setting name ->
+the record of :func:`csmbrl.study.mixing_statistics` (``error_by_trial_cm``,
+``error_trial8_cm``, ``top5_force_n``, ``top5_force_by_trial_n``, ``mean_Ks``, ``n_seeds``,
+95% intervals ``*_ci95``, spreads ``*_sd``, ``per_seed``) plus ``protocol`` (particles,
+features, trials, steps, seeds, u_max, quick) and the timing with the load average; next to it
+``<out>.md``, the findings table (a)-(e) (docs/mbrl.md); figures in ``--runs-dir``/figures.
+``--table-only`` rebuilds the table from an existing ``--out``.
+
+    python benchmarks/paper_mixing.py --quick --seeds 3 --workers 2
+    python benchmarks/paper_mixing.py --address tcp://scheduler:8786
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from csmbrl.cli import format_settings_table
-from csmbrl.mbrl import MBRLConfig
-from csmbrl.plots import make_figures
-from csmbrl.results import aggregate_settings, write_json
-from csmbrl.sweep import run_sweep, sweep_specs
+from csmbrl.results import read_json, write_json
+from csmbrl.study import mixing_findings_table, mixing_statistics
+
+# the run path imports csmbrl.sweep / csmbrl.mbrl (CasADi, MuJoCo) only when it runs
+ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.sweep.ENGINES
 
 FULL: dict[str, Any] = {
     "settings": ["baseline-1", "contact-safe:off:6", "contact-safe:off:9",
@@ -47,25 +54,74 @@ QUICK: dict[str, Any] = {
 DT_S = 0.1  # mixing step interval (paper Sec. V-A)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="laptop size (see module doc)")
-    parser.add_argument("--out", default="benchmarks/results/paper_mixing.json")
-    parser.add_argument("--runs-dir", help="per-run folders (default: runs/paper_mixing_...)")
-    parser.add_argument("--seeds", type=int, help="override the number of seeds")
-    parser.add_argument("--workers", type=int, help="local processes (default: all cores)")
-    parser.add_argument("--address", help="Ray (ray://) or Dask (tcp://) cluster address")
-    parser.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
-    args = parser.parse_args()
-    proto = dict(QUICK if args.quick else FULL)
-    if args.seeds is not None:
-        if args.seeds < 1:
-            parser.error("--seeds must be >= 1")
-        proto["seeds"] = args.seeds
-    out = Path(args.out)
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="laptop size (see module doc)")
+    p.add_argument("--out", help="JSON (default benchmarks/results/paper_mixing[_quick].json)")
+    p.add_argument("--runs-dir", help="per-run folders (default: runs/paper_mixing_...)")
+    p.add_argument("--settings", nargs="+",
+                   help="baseline-1, baseline-2[:LS:LT], contact-safe:LS:LT (LS/LT number or off)")
+    p.add_argument("--seeds", type=int, help="number of seeds 0..N-1")
+    p.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    p.add_argument("--engine", choices=ENGINES, default="auto")
+    p.add_argument("--address", help="Dask tcp://, Ray ray:// or (with --engine ray) HOST:PORT")
+    p.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
+    p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
+    args = p.parse_args(argv)
+    if args.seeds is not None and args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        p.error("--workers must be >= 1")
     if not args.u_max > 0:
-        parser.error("--u-max must be > 0")
+        p.error("--u-max must be > 0")
+    for text in args.settings or []:
+        from csmbrl.sweep import parse_setting
+
+        try:
+            parse_setting(text)
+        except ValueError as err:
+            p.error(str(err))
+    if args.out is None:
+        args.out = f"benchmarks/results/paper_mixing{'_quick' if args.quick else ''}.json"
+    return args
+
+
+def protocol(args: argparse.Namespace) -> dict[str, Any]:
+    """The protocol asked for: settings, seeds, trials, steps, particles, features, u_max."""
+    proto = dict(QUICK if args.quick else FULL)
+    if args.settings:
+        proto["settings"] = list(args.settings)
+    if args.seeds is not None:
+        proto["seeds"] = args.seeds
     proto["u_max"] = args.u_max
+    proto["quick"] = bool(args.quick)
+    return proto
+
+
+def write_table(out: Path, stats: dict[str, Any]) -> Path:
+    """``<out>.md``: the findings table of ``stats`` under a line naming the protocol."""
+    any_rec = next(iter(stats.values()))
+    pr = any_rec["protocol"]
+    head = (f"{'QUICK protocol (not the paper sizes)' if pr.get('quick') else 'Paper protocol'}:"
+            f" {pr['particles']} particles, M = {pr['features']}, {pr['trials']} trials x "
+            f"{pr['steps']} steps, {pr['seeds']} seeds asked; `{out}`")
+    path = out.with_suffix(".md")
+    path.write_text(head + "\n\n" + mixing_findings_table(stats) + "\n")
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    out = Path(args.out)
+    if args.table_only:
+        print(write_table(out, read_json(out)).read_text())
+        return
+    from csmbrl.mbrl import MBRLConfig
+    from csmbrl.sweep import ENGINES as SWEEP_ENGINES
+    from csmbrl.sweep import run_sweep, sweep_specs
+
+    assert SWEEP_ENGINES == ENGINES, "keep ENGINES in step with csmbrl.sweep"
+    proto = protocol(args)
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
         Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
@@ -75,27 +131,35 @@ def main() -> None:
     print(f"paper_mixing{' --quick' if args.quick else ''}: {len(proto['settings'])} settings x "
           f"{proto['seeds']} seeds, {proto['trials']} trials x {proto['steps']} steps x {DT_S} s, "
           f"{proto['particles']} particles, M = {proto['features']}, "
-          f"|u| <= {args.u_max} rad/s/step -> {runs_dir}")
+          f"|u| <= {args.u_max} rad/s/step -> {runs_dir}", flush=True)
     t0 = time.perf_counter()
-    results = run_sweep(specs, address=args.address, workers=args.workers)
+    results = run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
     wall = time.perf_counter() - t0
-    agg = aggregate_settings(runs_dir)
+    load = os.getloadavg()[0]
+    stats = mixing_statistics(runs_dir, n_trials=proto["trials"])
+    asked = {r.config.setting_name for r in specs}
+    stats = {k: v for k, v in stats.items() if k in asked}
     sim_s = proto["trials"] * proto["steps"] * DT_S
-    for name, rec in agg.items():
+    for name, rec in stats.items():
         walls = [r["wall_time_s"] for r in results if r["setting_name"] == name]
-        rec["protocol"] = {k: v for k, v in proto.items() if k != "settings"}
-        # runs share the cores (and resumed runs only count their new trials): an upper bound
+        rec["protocol"] = {"particles": proto["particles"], "features": proto["features"],
+                           "trials": proto["trials"], "steps": proto["steps"],
+                           "seeds": proto["seeds"], "dt_s": DT_S, "u_max": args.u_max,
+                           "quick": proto["quick"]}
+        # runs share the cores, and resumed runs count only their new trials: an upper bound
         rec["wall_over_sim_time"] = float(np.mean(walls) / sim_s) if walls else None
-    write_json(out, agg)
-    print(format_settings_table(agg))
-    b1 = agg.get("baseline-1")
-    cs = agg.get("contact-safe(ln_as=6,ln_at=6)")
-    if b1 and cs:
-        ratio = cs["top5_force_n"] / b1["top5_force_n"] if b1["top5_force_n"] > 0 else float("nan")
-        print(f"targets: error@trial{b1['error_trial']} < 2 cm: baseline-1 "
-              f"{b1['error_trial8_cm']:.2f} cm, contact-safe(6,6) {cs['error_trial8_cm']:.2f} cm; "
-              f"top-5% force contact-safe(6,6) / baseline-1 = {ratio:.2f}")
-    print(f"wall time {wall:.1f} s for {len(specs)} runs; wrote {out}")
+        rec["sweep_wall_s"] = wall
+        rec["load_avg_1min"] = load
+    write_json(out, stats)
+    for name, r in stats.items():
+        print(f"{name:<34} seeds {r['n_seeds']:>2}  error@{r['error_trial']} "
+              f"{r['error_trial8_cm']:.3g} cm {np.round(r['error_trial8_cm_ci95'], 3).tolist()}"
+              f"  top-5% {r['top5_force_n']:.3g} N {np.round(r['top5_force_n_ci95'], 2).tolist()}"
+              f"  mean Ks {r['mean_Ks']:.3f}")
+    print(write_table(out, stats).read_text())
+    print(f"wall time {wall:.1f} s for {len(specs)} runs (load {load:.1f}); wrote {out}")
+    from csmbrl.plots import make_figures
+
     for path in make_figures(runs_dir):
         print(f"figure {path}")
 

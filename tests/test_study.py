@@ -1,0 +1,162 @@
+"""Study statistics over seeds: intervals against closed forms and scipy, the per-setting record
+against the trial files of a synthetic study folder, the findings table and its script entry."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from csmbrl.results import STEP_FIELDS, TrialLog, save_trial, top_fraction_mean, write_json
+from csmbrl.study import (
+    diff_ci95,
+    mean_ci95,
+    mixing_findings_table,
+    mixing_statistics,
+    scalar_record,
+    sd_ci95,
+    series_record,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_mean_ci95_is_the_student_t_interval() -> None:
+    x = np.array([[1.0, 10.0], [2.0, 14.0], [4.0, 12.0]])
+    mean, ci = mean_ci95(x)
+    half = sps.t.ppf(0.975, 2) * x.std(axis=0, ddof=1) / math.sqrt(3)
+    np.testing.assert_allclose(mean, [7 / 3, 12.0], rtol=1e-15)
+    np.testing.assert_allclose(ci, np.stack([mean - half, mean + half], axis=-1), rtol=1e-14)
+    m1, c1 = mean_ci95(np.array([3.0, 5.0]))  # (S,) gives a scalar and one interval
+    assert m1 == 4.0 and c1.shape == (2,)
+    _, c_one = mean_ci95(np.array([[1.0, 2.0]]))  # one seed: no interval
+    assert np.all(np.isnan(c_one))
+    with pytest.raises(ValueError, match="non-finite"):
+        mean_ci95([1.0, math.nan])
+
+
+def test_sd_ci95_bootstrap_covers_the_sd_and_is_seeded() -> None:
+    rng = np.random.default_rng(4)
+    x = rng.normal(0.0, 2.0, size=(20, 3))
+    sd, ci = sd_ci95(x)
+    np.testing.assert_allclose(sd, x.std(axis=0, ddof=1), rtol=1e-15)
+    assert np.all(ci[:, 0] < sd) and np.all(sd < ci[:, 1])
+    np.testing.assert_array_equal(ci, sd_ci95(x)[1])  # same seed, same interval
+    # the bootstrap's spread shrinks with more seeds (sd of the sd ~ sigma / sqrt(2 S))
+    _, ci_big = sd_ci95(rng.normal(0.0, 2.0, size=(400, 3)))
+    assert np.all(ci_big[:, 1] - ci_big[:, 0] < ci[:, 1] - ci[:, 0])
+    assert np.all(np.isnan(sd_ci95(x[:1])[1]))
+
+
+def test_diff_ci95_is_welchs_interval() -> None:
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(1.0, 1.0, 12), rng.normal(0.0, 3.0, 7)
+    d, (lo, hi) = diff_ci95(a, b)
+    ref = sps.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert d == pytest.approx(a.mean() - b.mean(), rel=1e-14)
+    assert (lo, hi) == pytest.approx((ref.low, ref.high), rel=1e-10)
+    assert all(math.isnan(v) for v in diff_ci95([1.0], [2.0, 3.0])[1])
+
+
+def _log(trial: int, rng: np.random.Generator, L: int = 20, k: int = 2) -> TrialLog:
+    a = {"time": 0.1 * np.arange(L), "state": np.zeros((L, 6 * k)),
+         "control": rng.uniform(-0.2, 0.2, (L, k)), "u_min": np.full((L, k), -0.2),
+         "u_max": np.full((L, k), 0.2), "Ks": rng.uniform(0.3, 1.0, L), "Kt": np.zeros((L, k)),
+         "sigma_p_norm": np.zeros(L), "predicted_next": np.zeros((L, 6 * k)),
+         "observed_next": np.zeros((L, 6 * k)), "tracking_error": rng.uniform(0, 0.05, L),
+         "contact_force": rng.exponential(2.0, L), "ee_position": np.zeros((L, 3)),
+         "ref_position": np.zeros((L, 3)), "solve_time": np.full(L, 0.01),
+         "solver_status": np.array(["Solve_Succeeded"] * L), "success": np.ones(L, bool),
+         "fallback": np.zeros(L, bool)}
+    for name in STEP_FIELDS:  # fields added later (e.g. joint torque): per-joint zeros
+        a.setdefault(name, np.zeros((L, k)))
+    return TrialLog(trial, a)
+
+
+NAMES = {"baseline-1": ("baseline-1", None, None),
+         "contact-safe(ln_as=6,ln_at=6)": ("contact-safe", 6.0, 6.0),
+         "baseline-2(ln_as=6,ln_at=6)": ("baseline-2", 6.0, 6.0)}
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """3 settings x 3 seeds x 4 trials of seeded random logs, and the logs by setting."""
+    root = tmp_path_factory.mktemp("study")
+    logs: dict[str, list[list[TrialLog]]] = {}
+    rng = np.random.default_rng(7)
+    for name, (setting, ls, lt) in NAMES.items():
+        for seed in range(3):
+            run = root / name.split("(")[0] / f"seed_{seed:03d}"
+            write_json(run / "config.json", {"setting_name": name, "setting": setting,
+                                             "ln_alpha_s": ls, "ln_alpha_t": lt, "seed": seed})
+            run_logs = [_log(t, rng) for t in range(4)]
+            for lg in run_logs:
+                save_trial(run, lg)
+            logs.setdefault(name, []).append(run_logs)
+    return root, logs
+
+
+def test_mixing_statistics_equal_the_trial_files(study: tuple[Path, dict]) -> None:
+    root, logs = study
+    st = mixing_statistics(root, error_trial=3)
+    assert sorted(st) == sorted(NAMES)
+    for name, runs in logs.items():
+        r = st[name]
+        assert r["n_seeds"] == 3 and r["seeds"] == [0, 1, 2] and r["n_trials"] == 4
+        err = np.array([[100 * lg["tracking_error"].mean() for lg in run] for run in runs])
+        top5 = np.array([[top_fraction_mean(lg["contact_force"], 0.05) for lg in run]
+                         for run in runs])
+        ks = np.array([[lg["Ks"].mean() for lg in run] for run in runs])
+        np.testing.assert_allclose(r["error_by_trial_cm"], err.mean(axis=0), rtol=1e-12)
+        np.testing.assert_allclose(r["error_by_trial_cm_ci95"], mean_ci95(err)[1], rtol=1e-12)
+        assert r["error_trial8_cm"] == pytest.approx(err[:, 2].mean(), rel=1e-12)
+        np.testing.assert_allclose(r["top5_force_by_trial_n"], top5.mean(axis=0), rtol=1e-12)
+        np.testing.assert_allclose(r["top5_force_by_trial_n_sd"], top5.std(axis=0, ddof=1),
+                                   rtol=1e-12)
+        assert r["top5_force_n"] == pytest.approx(top5.mean(), rel=1e-12)
+        assert r["mean_Ks"] == pytest.approx(ks.mean(), rel=1e-12)
+        np.testing.assert_allclose(r["Ks_sd_by_trial"],
+                                   np.mean([[lg["Ks"].std() for lg in run] for run in runs],
+                                           axis=0), rtol=1e-12)
+        assert len(r["top5_force_n_ci95"]) == 2 and np.shape(r["mean_Ks_by_trial_ci95"]) == (4, 2)
+    # runs shorter than asked are left out
+    assert mixing_statistics(root, n_trials=5) == {}
+
+
+def test_records_and_findings_table(study: tuple[Path, dict]) -> None:
+    assert series_record("x", [[1.0, 2.0], [3.0, 4.0]])["x"] == [2.0, 3.0]
+    assert scalar_record("y", [1.0, 3.0])["y"] == 2.0
+    st = mixing_statistics(study[0])
+    table = mixing_findings_table(st)
+    lines = table.splitlines()
+    assert len(lines) == 2 + 5 and all(line.startswith("| (") for line in lines[2:])
+    assert "not run (no ln alpha_s = 9" in lines[4]  # finding (c) needs an ln alpha_s = 9 run
+    assert "trial 4: sd of top-5% force" in lines[5]  # later trials clipped to the 4 there are
+    b1 = np.mean(st["baseline-1"]["per_seed"]["top5_force_n"], axis=1)
+    cs = np.mean(st["contact-safe(ln_as=6,ln_at=6)"]["per_seed"]["top5_force_n"], axis=1)
+    d, ci = diff_ci95(cs, b1)
+    assert f"difference {d:.2f} N" in lines[3] or f"difference {d:.2g} N" in lines[3]
+    assert "settings missing" in mixing_findings_table({})
+
+
+def test_script_rebuilds_the_table_from_json(study: tuple[Path, dict], tmp_path: Path) -> None:
+    st = mixing_statistics(study[0])
+    for rec in st.values():
+        rec["protocol"] = {"particles": 20, "features": 10, "trials": 4, "steps": 20,
+                           "seeds": 3, "quick": True}
+    out = tmp_path / "mix.json"
+    out.write_text(json.dumps(st))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_mixing.py"),
+                          "--table-only", "--out", str(out)], capture_output=True, text=True,
+                         env=env, cwd=tmp_path, check=True)
+    md = (tmp_path / "mix.md").read_text()
+    assert md.startswith("QUICK protocol") and mixing_findings_table(st) in md
+    assert "| (a)" in res.stdout
