@@ -22,10 +22,12 @@ mid-run restarts from the trials that reached this machine).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import importlib
 import logging
 import math
 import multiprocessing
 import os
+import re
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -54,6 +56,9 @@ class RunSpec:
     resume: bool = False
     #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 12-13
     u_max: float = 0.2
+    #: "module:function" called as f(task, out_dir, seed) in the worker after the run (e.g.
+    #: csmbrl.replay:scooping_outcomes); its files in out_dir travel back with the run's
+    after_run: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.config, MBRLConfig):
@@ -66,6 +71,8 @@ class RunSpec:
         if not (isinstance(self.u_max, (int, float)) and math.isfinite(self.u_max)
                 and self.u_max > 0):
             raise ValueError(f"u_max must be a positive number, got {self.u_max!r}")
+        if self.after_run is not None and not re.fullmatch(r"[\w.]+:\w+", self.after_run):
+            raise ValueError(f"after_run must be 'module:function', got {self.after_run!r}")
 
 
 def parse_ln_alpha(text: str) -> float | None:
@@ -127,6 +134,7 @@ def sweep_specs(
     n_particles: int | None = None,
     resume: bool = False,
     u_max: float = 0.2,
+    after_run: str | None = None,
 ) -> list[RunSpec]:
     """The settings x seeds grid as RunSpecs in ``out_dir/<setting>/seed_XXX``."""
     if not settings:
@@ -141,17 +149,21 @@ def sweep_specs(
         for seed in seeds:
             cfg = replace(base, setting=name, ln_alpha_s=ls, ln_alpha_t=lt, seed=int(seed))
             run_dir = Path(out_dir) / setting_slug(cfg) / f"seed_{int(seed):03d}"
-            specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume, u_max))
+            specs.append(RunSpec(task, cfg, str(run_dir), n_particles, resume, u_max, after_run))
     return specs
 
 
 def run_job(spec: RunSpec) -> dict[str, Any]:
-    """Worker entry point: run one spec and return {out_dir, setting_name, seed, trials}."""
+    """Worker entry point: run one spec (then its ``after_run`` hook) and return
+    {out_dir, setting_name, seed, trials, wall_time_s}."""
     from csmbrl.mbrl import run_mbrl
     from csmbrl.tasks import make_task
 
     task = make_task(spec.task, n_particles=spec.n_particles, u_max=spec.u_max)
     result = run_mbrl(task, spec.config, out_dir=spec.out_dir, resume=spec.resume)
+    if spec.after_run is not None:
+        module, name = spec.after_run.split(":")
+        getattr(importlib.import_module(module), name)(task, spec.out_dir, spec.config.seed)
     return {"out_dir": spec.out_dir, "setting_name": spec.config.setting_name,
             "seed": spec.config.seed, "trials": result.trials, "wall_time_s": result.wall_time_s}
 
