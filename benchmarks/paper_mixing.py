@@ -4,7 +4,8 @@ Default, the paper's protocol: baseline-1, baseline-2 (ln alpha_s = ln alpha_t =
 replaced by 1/N) and contact-safe with (ln alpha_s, ln alpha_t) in {off, 6, 9} x {off, 6, 9}
 (off, off is baseline-1), 20 seeds, 900 particles, M = 65, 12 trials x 100 steps x 0.1 s.
 ``--quick`` is a laptop size: baseline-1, contact-safe (6, 6) and baseline-2 (6, 6), 2 seeds,
-8 trials x 50 steps, 100 particles, M = 30. ``--settings`` / ``--seeds`` override either.
+8 trials x 50 steps, 100 particles, M = 30. ``--settings`` / ``--seeds`` / ``--trials``
+override either.
 
 Runs go to local processes (``--workers``, default all cores) or to a running cluster
 (``--address tcp://HOST:8786`` Dask, ``ray://HOST:10001`` Ray client, or ``--engine ray
@@ -12,7 +13,7 @@ Runs go to local processes (``--workers``, default all cores) or to a running cl
 ``--runs-dir`` (default ``runs/paper_mixing_<quick|full>_u<u_max>``); rerunning the same
 command resumes where it stopped (locally trial by trial, on a cluster run by run).
 
-Writes ``--out`` (default ``benchmarks/results/paper_mixing[_quick].json``): setting name ->
+Writes ``--out`` (default ``benchmarks/results/paper_mixing_{full,quick}.json``): setting name ->
 the record of :func:`csmbrl.study.mixing_statistics` (``error_by_trial_cm``,
 ``error_trial8_cm``, ``top5_force_n``, ``top5_force_by_trial_n``, ``mean_Ks``, ``n_seeds``,
 95% intervals ``*_ci95``, spreads ``*_sd``, ``per_seed``) plus ``protocol`` (particles,
@@ -27,7 +28,9 @@ features, trials, steps, seeds, u_max, quick) and the timing with the load avera
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -57,19 +60,25 @@ DT_S = 0.1  # mixing step interval (paper Sec. V-A)
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="laptop size (see module doc)")
-    p.add_argument("--out", help="JSON (default benchmarks/results/paper_mixing[_quick].json)")
+    p.add_argument("--out", help="JSON (default benchmarks/results/paper_mixing_{full,quick}.json)")
     p.add_argument("--runs-dir", help="per-run folders (default: runs/paper_mixing_...)")
     p.add_argument("--settings", nargs="+",
                    help="baseline-1, baseline-2[:LS:LT], contact-safe:LS:LT (LS/LT number or off)")
     p.add_argument("--seeds", type=int, help="number of seeds 0..N-1")
+    p.add_argument("--trials", type=int, help="override the trials per run")
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--address", help="Dask tcp://, Ray ray:// or (with --engine ray) HOST:PORT")
     p.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
+    p.add_argument("--step-cost", type=int, metavar="STEPS",
+                   help="only measure the per-step cost at the protocol's sizes (STEPS steps) "
+                        "and write <out>_step_cost.json with the study's time estimate")
     args = p.parse_args(argv)
-    if args.seeds is not None and args.seeds < 1:
-        p.error("--seeds must be >= 1")
+    for name in ("seeds", "trials"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            p.error(f"--{name} must be >= 1")
     if args.workers is not None and args.workers < 1:
         p.error("--workers must be >= 1")
     if not args.u_max > 0:
@@ -82,7 +91,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         except ValueError as err:
             p.error(str(err))
     if args.out is None:
-        args.out = f"benchmarks/results/paper_mixing{'_quick' if args.quick else ''}.json"
+        args.out = f"benchmarks/results/paper_mixing_{'quick' if args.quick else 'full'}.json"
     return args
 
 
@@ -93,6 +102,8 @@ def protocol(args: argparse.Namespace) -> dict[str, Any]:
         proto["settings"] = list(args.settings)
     if args.seeds is not None:
         proto["seeds"] = args.seeds
+    if args.trials is not None:
+        proto["trials"] = args.trials
     proto["u_max"] = args.u_max
     proto["quick"] = bool(args.quick)
     return proto
@@ -110,6 +121,32 @@ def write_table(out: Path, stats: dict[str, Any]) -> Path:
     return path
 
 
+def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
+              n_runs: int) -> None:
+    """Measure the per-step cost (csmbrl.study.measure_step_cost, contact-safe (6, 6))
+    at the protocol's particles and M, and write it with the study's time estimate."""
+    import tempfile
+
+    from csmbrl.mbrl import MBRLConfig
+    from csmbrl.study import measure_step_cost, study_time_estimate
+    from csmbrl.tasks import make_task
+
+    task = make_task(task_name, n_particles=proto["particles"])
+    cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=6.0,
+                     ln_alpha_t=6.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        cost = measure_step_cost(task, cfg, args.step_cost, tmp)
+    cores = args.workers or os.cpu_count() or 1
+    est = study_time_estimate(cost, n_runs, proto["trials"], proto["steps"], cores)
+    rec = {"protocol": proto, "n_runs": n_runs, "cores": cores, "step_cost": cost,
+           "estimate": est,
+           "command": "python benchmarks/paper_mixing.py " + " ".join(sys.argv[1:])}
+    path = Path(str(Path(args.out).with_suffix("")) + "_step_cost.json")
+    write_json(path, rec)
+    print(json.dumps(rec, indent=1))
+    print(f"wrote {path}")
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     out = Path(args.out)
@@ -122,6 +159,9 @@ def main(argv: list[str] | None = None) -> None:
 
     assert SWEEP_ENGINES == ENGINES, "keep ENGINES in step with csmbrl.sweep"
     proto = protocol(args)
+    if args.step_cost:
+        step_cost(args, proto, "mixing", len(proto["settings"]) * proto["seeds"])
+        return
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
         Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],

@@ -371,3 +371,54 @@ def scooping_findings_table(stats: Mapping[str, Any], safe: Sequence[str] = (
             ok.append("yes" if c[1] < 0 else "lower, n.s." if d < 0 else "no")
         rows.append(f"| contact-safe: {what} | " + "; ".join(parts) + f" | {' / '.join(ok)} |")
     return "\n".join(rows)
+
+
+def measure_step_cost(task: Any, config: Any, n_steps: int,
+                      work_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Per-step costs of Algorithm 1 on ``task`` at ``config``'s model size, for planning a
+    study: the scene step alone (zero action, CPU and wall s), and the loop's CPU s per step of
+    a trained trial, (CPU of a 2-trial run - CPU of its first, random, trial) / ``n_steps``
+    (pMPC solve, prediction, scene step and the refit after trial 2), with the pMPC solve times
+    of that trial (wall s) and the 1-minute load average. Runs in ``work_dir``."""
+    import time
+    from dataclasses import replace
+
+    from csmbrl.mbrl import run_mbrl
+
+    env = task.make_env(n_steps)
+    try:
+        env.reset(seed=0)
+        zero = np.zeros(env.action_space.shape, env.action_space.dtype)
+        w, c = time.perf_counter(), time.process_time()
+        for _ in range(n_steps):
+            env.step(zero)
+        sim_wall, sim_cpu = time.perf_counter() - w, time.process_time() - c
+    finally:
+        env.close()
+    cpu = []
+    for n in (1, 2):
+        c = time.process_time()
+        res = run_mbrl(task, replace(config, n_trials=n, n_steps=n_steps),
+                       out_dir=os.path.join(work_dir, f"trials{n}"))
+        cpu.append(time.process_time() - c)
+    solve = np.array([lg["solve_time"] for lg in res.logs[1:]]).ravel()
+    return {"n_steps": n_steps, "sim_step_cpu_s": sim_cpu / n_steps,
+            "sim_step_wall_s": sim_wall / n_steps,
+            "trained_step_cpu_s": (cpu[1] - cpu[0]) / n_steps,
+            "random_trial_cpu_s": cpu[0],
+            "solve_wall_s_median": float(np.median(solve)),
+            "solve_wall_s_mean": float(np.mean(solve)),
+            "solve_wall_s_max": float(np.max(solve)),
+            "fallbacks": int(sum(t["n_fallback"] for t in res.trials[1:])),
+            "load_avg_1min": os.getloadavg()[0]}
+
+
+def study_time_estimate(cost: Mapping[str, Any], n_runs: int, n_trials: int, n_steps: int,
+                        n_cores: int) -> dict[str, float]:
+    """CPU hours of a study from :func:`measure_step_cost` (trial 1 random, the others at the
+    trained-step cost) and its wall hours on ``n_cores`` busy cores (one run per core)."""
+    random_step = cost["random_trial_cpu_s"] / cost["n_steps"]
+    per_run = n_steps * (random_step + (n_trials - 1) * cost["trained_step_cpu_s"])
+    cpu_h = n_runs * per_run / 3600.0
+    return {"cpu_hours": cpu_h, "wall_hours": cpu_h / max(1, min(n_cores, n_runs)),
+            "run_cpu_hours": per_run / 3600.0}
