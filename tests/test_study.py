@@ -160,3 +160,22 @@ def test_script_rebuilds_the_table_from_json(study: tuple[Path, dict], tmp_path:
     md = (tmp_path / "mix.md").read_text()
     assert md.startswith("QUICK protocol") and mixing_findings_table(st) in md
     assert "| (a)" in res.stdout
+
+
+def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
+    from csmbrl.mbrl import MBRLConfig
+    from csmbrl.study import measure_step_cost, study_time_estimate
+    from csmbrl.tasks import make_task
+
+    cost = {"n_steps": 10, "random_trial_cpu_s": 20.0, "trained_step_cpu_s": 0.5}
+    est = study_time_estimate(cost, n_runs=6, n_trials=12, n_steps=100, n_cores=2)
+    per_run = 100 * (2.0 + 11 * 0.5)  # the first trial random, 11 trained ones
+    assert est["run_cpu_hours"] == pytest.approx(per_run / 3600, rel=1e-12)
+    assert est["cpu_hours"] == pytest.approx(6 * per_run / 3600, rel=1e-12)
+    assert est["wall_hours"] == pytest.approx(3 * per_run / 3600, rel=1e-12)
+    assert study_time_estimate(cost, 1, 12, 100, 16)["wall_hours"] == est["run_cpu_hours"]
+    task = make_task("mixing", n_particles=10)
+    m = measure_step_cost(task, MBRLConfig(n_features=5), 3, tmp_path)
+    assert m["n_steps"] == 3 and m["sim_step_cpu_s"] > 0 and m["random_trial_cpu_s"] > 0
+    assert m["solve_wall_s_median"] > 0 and m["fallbacks"] >= 0  # trial 2 was planned
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trials1", "trials2"]
