@@ -328,12 +328,31 @@ def test_save_frames_rejects_bad_input(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("kw", [{"solver": "sor"}, {"timestep": 0.02}, {"iterations": 0},
-                                {"cone": "round"}, {"tolerance": float("nan")}])
+                                {"cone": "round"}, {"tolerance": float("nan")},
+                                {"particle_condim": 2}, {"sleep_tolerance": 0.0}])
 def test_bad_simulation_config_raises(kw: dict) -> None:
     with pytest.raises(ValueError):
         SimulationConfig(**kw)
     with pytest.raises(TypeError, match="islands"):
         SimulationConfig(islands=1)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="sleep"):
+        SimulationConfig(sleep=1)  # type: ignore[arg-type]
+
+
+def test_particle_condim_and_sleep_reach_the_model() -> None:
+    """particle_condim sets the particles' geoms only (the stick and bowl keep condim 3, so
+    MuJoCo's max rule keeps friction on those pairs); sleep sets mjENBL_SLEEP and islands."""
+    sim = SimulationConfig(particle_condim=1, sleep=True, sleep_tolerance=0.01)
+    m = MixingEnv(n_particles=6, sim=sim).model
+    particle = np.array([(m.geom(i).name or "").startswith("particle") for i in range(m.ngeom)])
+    assert particle.sum() == 6
+    assert np.all(m.geom_condim[particle] == 1) and np.all(m.geom_condim[~particle] == 3)
+    assert m.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP
+    assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ISLAND
+    assert m.opt.sleep_tolerance == 0.01
+    default = MixingEnv(n_particles=6).model
+    assert not default.opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP
+    assert np.all(default.geom_condim == 3)
 
 
 @pytest.mark.parametrize("mode", ["measured", "integrated"])
@@ -387,3 +406,44 @@ def test_scene_template_builds_both_tasks_from_their_hooks() -> None:
     assert np.min(np.hypot(*(start[:, :2] - tip[:2]).T)) >= mixing.config.start_keepout()
     with pytest.raises(TypeError, match="MixingConfig"):
         MixingEnv(config=ScoopingEnv(n_particles=0).config)  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- paper scene
+def _stir_at_paper_limits(env: MixingEnv, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Track the reference circle with |u| <= 0.2 rad/s per step (the paper's limits, action
+    u / dt); returns the observations (steps + 1, 4) and the per-step contact forces (steps,)."""
+    from csmbrl.tasks import PAPER_U_MAX
+
+    obs, info = env.reset(seed=0)
+    out, forces = [obs], []
+    for _ in range(steps):
+        t1 = info["time"] + env.dt
+        q1, q2 = env.reference_joints(t1), env.reference_joints(t1 + env.dt)
+        u = ((q2 - q1) / env.dt - obs[2:]) / env.dt + 0.2 * (q1 - obs[:2]) / env.dt ** 2
+        limit = PAPER_U_MAX / env.dt
+        obs, _, _, _, info = env.step(np.clip(u, -limit, limit))
+        out.append(obs)
+        forces.append(info["contact_force"])
+    return np.array(out), np.array(forces)
+
+
+def test_paper_scene_keeps_its_pile_feels_it_and_repeats_bit_for_bit() -> None:
+    """The default scene (900 particles of 0.03 m, 9 kg, paper Sec. V-A), stirred at the
+    paper's limits for 3 s: every particle stays in the bowl, the stick meets a force above the
+    hydrostatic lower bound rho_b g d h^2 / 2 (see the 150-particle test) where the empty bowl
+    gives exactly 0 N, and a second env on the same seed repeats the run bit for bit."""
+    steps = 30
+    full = MixingEnv()
+    assert full.config.n_particles == 900
+    obs_a, f_full = _stir_at_paper_limits(full, steps)
+    assert full.particles_in_bowl() == 900
+    obs_b, f_again = _stir_at_paper_limits(MixingEnv(), steps)
+    assert np.array_equal(obs_a, obs_b) and np.array_equal(f_full, f_again)
+    empty = MixingEnv(n_particles=0, wall_height=full.bowl.wall_height)
+    _, f_empty = _stir_at_paper_limits(empty, steps)
+    assert np.all(f_empty == 0.0)
+    cfg = full.config
+    rho_b = RANDOM_LOOSE_PACKING * cfg.particles.mass / (math.pi * cfg.particle_diameter ** 3 / 6)
+    h = full.particle_positions()[:, 2].max() - full.reference(0.0)[0][2]  # immersed length
+    f_hydro = rho_b * G * 0.02 * h ** 2 / 2
+    assert np.mean(f_full[5:]) > f_hydro, (np.mean(f_full[5:]), f_hydro)
