@@ -260,6 +260,7 @@ def main() -> None:
     parser.add_argument("--protocol", action="store_true",
                         help="only the paper's 12 x 100-step protocol at the first count")
     parser.add_argument("--workers", type=int, default=1, help="processes for --protocol")
+    parser.add_argument("--trials", type=int, default=12, help="trials of --protocol")
     parser.add_argument("--no-scooping", action="store_true")
     parser.add_argument("--render", type=Path, default=None,
                         help="also write GIFs/PNGs of both scenes with this path prefix")
@@ -328,7 +329,8 @@ def main() -> None:
                   f"{r['particles_in_bowl_after_stirring']:8d} "
                   f"{r['top_particle_z_after_stirring_m']:6.3f}")
     if args.protocol:
-        result["protocol"] = bench_protocol(counts[0], workers=args.workers)
+        result["protocol"] = bench_protocol(counts[0], trials=args.trials,
+                                            workers=args.workers)
         write()
     result["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
     write()
