@@ -107,9 +107,10 @@ class LimitsSettings:
     ln_alpha_t: float | None = _PAPER_LN_ALPHA
     #: beta_s, minimum scaling (dimensionless), Eq. 13
     beta_s: float = LimitsConfig.beta_s
-    #: gamma_t, velocity sensitivity (control units per rad/s; dimensionless for the arms, whose
-    #: control is the velocity change per step), Eq. 14
-    gamma_t: float = LimitsConfig.gamma_t
+    #: gamma_t, velocity sensitivity (control units per velocity unit; dimensionless for the
+    #: arms, whose control is the velocity change per step), Eq. 14; None: the task's
+    #: (``Task.gamma_t``: 0.2 for the arms, derived from the env by gym_task)
+    gamma_t: float | None = None
 
     def __post_init__(self) -> None:
         if self.setting not in SETTINGS:
@@ -132,12 +133,15 @@ class LimitsSettings:
                 f"ln_at={format_ln_alpha(self.ln_alpha_t)})")
 
     def build(
-        self, u_min: float | Sequence[float], u_max: float | Sequence[float]
+        self, u_min: float | Sequence[float], u_max: float | Sequence[float],
+        gamma_t: float = LimitsConfig.gamma_t,
     ) -> LimitsConfig:
-        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14)."""
+        """LimitsConfig of this setting with the task's base limits (Eqs. 11-14) and, unless
+        these settings fix their own, the task's ``gamma_t``."""
         lo = u_min if np.isscalar(u_min) else tuple(u_min)  # type: ignore[arg-type]
         hi = u_max if np.isscalar(u_max) else tuple(u_max)  # type: ignore[arg-type]
-        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": self.gamma_t}
+        g = gamma_t if self.gamma_t is None else self.gamma_t
+        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": g}
         if self.setting == "baseline-1":
             return LimitsConfig.unsafe(**common)
         return LimitsConfig.from_log(
@@ -228,10 +232,12 @@ class MBRLConfig:
         return self.limits.setting_name
 
     def limits_config(
-        self, u_min: float | Sequence[float], u_max: float | Sequence[float]
+        self, u_min: float | Sequence[float], u_max: float | Sequence[float],
+        gamma_t: float = LimitsConfig.gamma_t,
     ) -> LimitsConfig:
-        """LimitsConfig of this run's setting with the task's base limits (Eqs. 11-14)."""
-        return self.limits.build(u_min, u_max)
+        """LimitsConfig of this run's setting with the task's base limits (Eqs. 11-14) and,
+        unless ``limits.gamma_t`` is set, the task's ``gamma_t``."""
+        return self.limits.build(u_min, u_max, gamma_t)
 
     # ------------------------------------------------------------------ dotted paths
     def override(self, changes: Mapping[str, Any]) -> MBRLConfig:

@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.config import MBRLConfig
-from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.dynamics import DynamicsModel
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig, PMPCResult
 from csmbrl.tasks import Task
@@ -84,15 +84,18 @@ class ContactSafeController:
     def for_task(cls, task: Task, config: MBRLConfig,
                  model: DynamicsModel | None = None) -> ContactSafeController:
         """The controller a run of ``config`` on ``task`` uses: limits ``config.limits`` with the
-        task's base limits, ``config.pmpc`` with the braking fallback u = -v / brake_dt in
-        control units (brake_dt = dt x action_scale: the control that stops the joints in one
-        step; 1 for the arms, whose control is delta(v) per step), and ``model`` (default: an
-        untrained ``DynamicsModel`` of ``config.model`` seeded with ``config.seed``)."""
+        task's base limits (and the task's gamma_t unless ``config.limits.gamma_t`` is set),
+        ``config.pmpc`` with the task's braking fallback u = -v / brake_dt (``Task.brake_dt``:
+        dt x action_scale by default, the control that stops the joints in one step; 1 for the
+        arms, whose control is delta(v) per step), and ``model`` (default: an untrained
+        ``DynamicsModel`` on the task's layout, of ``config.model``, seeded with
+        ``config.seed``)."""
+        assert task.layout is not None  # Task.__post_init__ sets it
         if model is None:
-            model = DynamicsModel(StateLayout(task.n_joints), seed=config.seed,
-                                  config=config.model)
-        pmpc_config = replace(config.pmpc, brake_dt=task.dt * task.action_scale)
-        return cls(model, task.loss, config.limits_config(task.u_min, task.u_max), pmpc_config)
+            model = DynamicsModel(task.layout, seed=config.seed, config=config.model)
+        pmpc_config = replace(config.pmpc, brake_dt=task.brake_dt)
+        limits = config.limits_config(task.u_min, task.u_max, task.gamma_t)
+        return cls(model, task.loss, limits, pmpc_config)
 
     # ------------------------------------------------------------------ model and state
     def set_model(self, model: DynamicsModel) -> None:
@@ -119,7 +122,8 @@ class ContactSafeController:
         self.pmpc.reset()
 
     def state(self, joint_angles: np.ndarray, joint_velocities: np.ndarray) -> np.ndarray:
-        """s = [sin theta; cos theta; theta_dot; 0] (2D,) of a measurement (variance 0)."""
+        """s = [sin theta; cos theta; theta_dot; 0] (2D,) of an arm's measurement (variance 0;
+        the arm layout, ``StateLayout(k)``; other layouts: ``[layout.embed(x); 0]``)."""
         mu = self.layout.from_angles(np.asarray(joint_angles, float),
                                      np.asarray(joint_velocities, float))
         if not np.all(np.isfinite(mu)):

@@ -9,8 +9,10 @@ refit keeps the trial, and its resume recomputes the refit from the trial files.
 
 Conventions (docs/design.md):
 
-- the environment observes [theta; theta_dot]; the state is mu = [sin theta; cos theta;
-  theta_dot] with variance 0, s = [mu; 0] (2D,);
+- the task observes the coordinates of its ``StateLayout`` (an arm: [theta; theta_dot]); the
+  state is mu = layout.embed(x) (an arm: [sin theta; cos theta; theta_dot]) with variance 0,
+  s = [mu; 0] (2D,); the control applied, and logged, lies in the limits in force, inside the
+  task's box and the env's action space;
 - **untrained model** (first trial, no samples): the controls are seeded uniformly random
   inside the limits in force at the planning state (Ks, Kt from the prior variance of
   s_hat_{j+1}), because a zero-data model predicts no effect of u and the pMPC has no gradient;
@@ -40,6 +42,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from csmbrl.checks import is_int
 from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
 from csmbrl.controller import ContactSafeController, ControlStep
 from csmbrl.dynamics import DynamicsModel, StateLayout
@@ -80,7 +83,8 @@ class _Loop:
 
     def __init__(self, task: Task, config: MBRLConfig) -> None:
         self.task, self.config = task, config
-        self.layout = StateLayout(task.n_joints)
+        assert task.layout is not None  # Task.__post_init__ sets it
+        self.layout: StateLayout = task.layout
         self.controller = ContactSafeController.for_task(task, config, self._new_model())
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
@@ -107,11 +111,8 @@ class _Loop:
 
     def state(self, obs: np.ndarray) -> np.ndarray:
         """s = [mu; 0] (2D,) of an observation."""
-        joint_angles, joint_velocities = self.task.observe(obs)
-        try:
-            return self.controller.state(joint_angles, joint_velocities)
-        except ValueError as err:
-            raise ValueError(f"observation gives a non-finite state: {err}") from err
+        mu = self.task.state_mean(obs)
+        return np.concatenate([mu, np.zeros_like(mu)])
 
     def refs(self, env: Any, step: int) -> np.ndarray | None:
         """References (H, R) of a plan for u_step: the loss of Eq. 10 is on s_hat_2..s_hat_{H+1},
@@ -129,6 +130,17 @@ class _Loop:
         return self.controller.act(s_plan, self.refs(env, step),
                                    n_samples=self.n_samples + step, rng=rng)
 
+    def _applied(self, u: np.ndarray, space: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(control, env action) actually applied. The limits in force lie in the task's box,
+        itself inside the action space (Task.check_env), so the clip below changes nothing but
+        round-off of the cast; if it ever changed more, the log keeps the applied control."""
+        raw = self.task.action(u)
+        action = np.clip(raw, space.low, space.high).astype(space.dtype)
+        if np.any(np.abs(action - raw) > 1e-6 * np.maximum(1.0, np.abs(raw))):
+            logger.warning("control %s left the action space; applied %s", u, action)
+            return action.astype(float) / self.task.action_scale, action
+        return u, action
+
     def run_trial(self, env: Any, trial: int, progress: tqdm | None) -> TrialLog:
         """One trial of Algorithm 1; returns its log and stores its samples."""
         cfg, dt = self.config, self.task.dt
@@ -140,8 +152,7 @@ class _Loop:
         step = self.plan(s, 0, env, rng)  # u* from the observed s_1
         rows: list[StepRecord] = []
         for j in range(cfg.n_steps):
-            u = step.control
-            action = self.task.action(u).astype(env.action_space.dtype)
+            u, action = self._applied(step.control, env.action_space)
             obs_next, _, terminated, truncated, info = env.step(action)
             t_next = (j + 1) * dt
             # one-step-ahead (Sec. IV-A.4): u_{j+1} from s_hat_{j+1} (none after the last step)
@@ -187,35 +198,48 @@ def _joint_torque(info: dict[str, Any], k: int) -> np.ndarray:
 
 def _pmpc_config(task: Task, config: MBRLConfig) -> PMPCConfig:
     """The run's PMPCConfig (as ContactSafeController.for_task builds it): the braking fallback
-    u = -v / brake_dt in control units, brake_dt = dt * action_scale."""
-    return replace(config.pmpc, brake_dt=task.dt * task.action_scale)
+    u = -v / brake_dt in the task's control units (``Task.brake_dt``)."""
+    return replace(config.pmpc, brake_dt=task.brake_dt)
 
 
-def _task_facts(task: Task) -> dict[str, Any]:
+def _task_facts(task: Task, config: MBRLConfig) -> dict[str, Any]:
+    assert task.layout is not None
     return {"task": task.name, "dt": task.dt, "n_joints": task.n_joints, "u_min": task.u_min,
-            "u_max": task.u_max, "action_scale": task.action_scale, **dict(task.metadata)}
+            "u_max": task.u_max, "action_scale": task.action_scale,
+            "gamma_t_used": config.limits_config(task.u_min, task.u_max, task.gamma_t).gamma_t,
+            "brake_dt": task.brake_dt,
+            "layout": {"kinds": list(task.layout.kinds), "actuated": list(task.layout.actuated)},
+            **dict(task.metadata)}
 
 
 def run_config_dict(task: Task, config: MBRLConfig) -> dict[str, Any]:
     """What ``config.json`` of a run holds: the nested MBRL config (``MBRLConfig.to_dict``, with
     the pMPC settings as used), ``setting_name``, and the task's facts at the top level (``task``
-    name, ``dt``, ``n_joints``, base limits ``u_min``/``u_max``, ``action_scale``, metadata)."""
+    name, ``dt``, ``n_joints``, base limits ``u_min``/``u_max``, ``action_scale``,
+    ``gamma_t_used``, ``brake_dt``, ``layout``, metadata)."""
     cfg = replace(config, pmpc=_pmpc_config(task, config)).to_dict()
     cfg.pop("task")  # the task settings are in the facts (name, n_particles, u_max)
-    return {**cfg, "setting_name": config.setting_name, **_task_facts(task)}
+    return {**cfg, "setting_name": config.setting_name, **_task_facts(task, config)}
 
 
 def upgrade_run_config(stored: dict[str, Any]) -> dict[str, Any]:
     """A stored ``config.json`` in the current form: the flat form of files written before the
     configs were composed (``horizon``, ``n_features``, ``pmpc_variant`` ... at the top level)
     and nested files missing fields added since (their defaults) read as today's nested form.
-    The task facts are kept as stored; the pMPC's ``brake_dt`` is the one the loop used."""
+    The task facts are kept as stored; facts added since that an older run's settings imply are
+    filled in (``brake_dt`` = dt x action_scale, ``gamma_t_used`` = its gamma_t, the arm
+    ``layout`` of its n_joints); the pMPC's ``brake_dt`` is the one the loop used."""
     config = MBRLConfig.from_dict(stored)
     config_keys = (set(config.to_dict()) - {"task"}) | set(FLAT_KEYS) | {"setting_name"}
     facts = {k: v for k, v in stored.items() if k not in config_keys}
     if "dt" in facts:
-        brake_dt = float(facts["dt"]) * float(facts.get("action_scale", 1.0))
-        config = replace(config, pmpc=replace(config.pmpc, brake_dt=brake_dt))
+        facts.setdefault("brake_dt", float(facts["dt"]) * float(facts.get("action_scale", 1.0)))
+        config = replace(config, pmpc=replace(config.pmpc, brake_dt=float(facts["brake_dt"])))
+    if config.limits.gamma_t is not None:
+        facts.setdefault("gamma_t_used", config.limits.gamma_t)
+    if is_int(facts.get("n_joints")) and "layout" not in facts:
+        arm = StateLayout(int(facts["n_joints"]))
+        facts["layout"] = {"kinds": list(arm.kinds), "actuated": list(arm.actuated)}
     cfg = config.to_dict()
     cfg.pop("task")
     return {**cfg, "setting_name": config.setting_name, **facts}
