@@ -44,12 +44,14 @@ from csmbrl.fingerprint import ModelFingerprint, ModelParameters
 from csmbrl.lgmff import LGMFF
 from csmbrl.moments import (
     MomentParams,
+    mean_jacobian_expressions,
     moment_expressions,
     moment_jacobian_expressions,
     n_params_per_output,
 )
 
-__all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function"]
+__all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function",
+           "build_fd_linearization"]
 
 Targets = Literal["delta", "absolute"]
 
@@ -282,22 +284,33 @@ def _ramp_slope(x: ca.MX) -> ca.MX:
     return (x > 0) + 0.5 * (x == 0)
 
 
-def _output_su_jacobian(z: ca.MX, var: ca.MX, p: ca.MX, sel: ca.MX, noise: ca.MX,
-                        targets: Targets, include_noise: bool, n_features: int) -> ca.MX:
-    """(2, 2D + U) Jacobian of (mu_next_i, var_next_i) in (z, var), from the hand-written
-    moment Jacobians (``moment_jacobian_expressions``): values and derivatives share one pass."""
+def _output_su_linearization(z: ca.MX, var: ca.MX, p: ca.MX, sel: ca.MX, noise: ca.MX,
+                             targets: Targets, include_noise: bool,
+                             n_features: int) -> tuple[ca.MX, ca.MX, ca.MX]:
+    """(mu_next_i, var_next_i, J) with J (2, 2D + U) their Jacobian in (z, var), from the
+    hand-written moment Jacobians (``moment_jacobian_expressions``): values and derivatives
+    share one pass."""
     D = var.shape[0]
     mean, out_var, cov, d_mean, d_var, d_cov = moment_jacobian_expressions(z, var, p, n_features)
     if targets == "delta":
         eye = ca.horzcat(sel.T, ca.MX(1, z.shape[0] - D))  # d(sel' x)/dz
+        mu_next = ca.dot(sel, z[:D]) + mean
         d_mu = ca.horzcat(eye, ca.MX(1, D)) + d_mean
         pre = ca.dot(sel, var) + out_var + 2 * ca.dot(sel, cov)
         d_pre = ca.horzcat(ca.MX(1, z.shape[0]), sel.T) + d_var + 2 * ca.mtimes(sel.T, d_cov)
     else:
-        d_mu, pre, d_pre = d_mean, out_var, d_var
+        mu_next, d_mu, pre, d_pre = mean, d_mean, out_var, d_var
     if include_noise:
         pre = pre + noise
-    return ca.densify(ca.vertcat(d_mu, _ramp_slope(pre) * d_pre))
+    jac = ca.densify(ca.vertcat(d_mu, _ramp_slope(pre) * d_pre))
+    return mu_next, ca.fmax(pre, 0), jac
+
+
+def _output_su_jacobian(z: ca.MX, var: ca.MX, p: ca.MX, sel: ca.MX, noise: ca.MX,
+                        targets: Targets, include_noise: bool, n_features: int) -> ca.MX:
+    """(2, 2D + U) Jacobian of (mu_next_i, var_next_i) in (z, var) (see
+    ``_output_su_linearization``)."""
+    return _output_su_linearization(z, var, p, sel, noise, targets, include_noise, n_features)[2]
 
 
 def _output_step_jacobian(step: ca.Function, theta_derivatives: bool, targets: Targets,
@@ -367,6 +380,69 @@ def build_fd_function(
                                theta_derivatives or kind == "SX")
 
 
+def _su_blocks(G: ca.MX, D: int, U: int, L: int, rows: int) -> tuple[ca.MX, ca.MX]:
+    """(jac_s (rows D, 2D), jac_u (rows D, U)) from the mapped per-output Jacobians G
+    (rows, D L), each block ordered [d/dmu (D), d/du (U), d/dvar (D), ...]; rows = 2 stacks
+    the mean rows of all outputs over their variance rows."""
+    blocks = [G[:, i * L : (i + 1) * L] for i in range(D)]
+    A = [ca.vertcat(*[g[r, : 2 * D + U] for g in blocks]) for r in range(rows)]
+    jac_s = ca.vertcat(*[ca.horzcat(a[:, :D], a[:, D + U :]) for a in A])
+    jac_u = ca.vertcat(*[a[:, D : D + U] for a in A])
+    return jac_s, jac_u
+
+
+def build_fd_linearization(
+    n_joints: int, n_features: int, targets: Targets, include_noise: bool,
+    mean_only: bool = False,
+) -> ca.Function:
+    """f_d (Eq. 7) and its Jacobian in (s, u), in one pass, for Gauss-Newton solvers.
+
+    ``mean_only=False``: ``f_d_lin``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,),
+    jac_s (2D, 2D) = d s_next / d s, jac_u (2D, U) = d s_next / d u; the same numbers as
+    ``build_fd_function`` and its Jacobian, without evaluating the moments twice.
+    ``mean_only=True``: ``f_d_mean_lin``: -> mu_next (D,), jac_s (D, 2D), jac_u (D, U) from
+    ``mean_jacobian_expressions`` (O(M D) per output, no pair terms): for the last step of a
+    horizon, whose variance no loss reads. theta as in ``build_fd_function``; no derivative in
+    theta is formed (theta is a parameter of the NLP).
+    """
+    for name, v in (("mean_only", mean_only), ("include_noise", include_noise)):
+        if not isinstance(v, bool):
+            raise TypeError(f"{name} must be a bool, got {type(v).__name__}")
+    return _cached_fd_linearization(int(n_joints), int(n_features), targets, include_noise,
+                                    mean_only)
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_fd_linearization(n_joints: int, n_features: int, targets: Targets,
+                             include_noise: bool, mean_only: bool) -> ca.Function:
+    layout = StateLayout(n_joints)
+    D, U = layout.D, layout.U
+    P1 = n_params_per_output(n_features, D + U)
+    z, var, p = ca.MX.sym("z", D + U), ca.MX.sym("var", D), ca.MX.sym("theta", P1)
+    sel, noise = ca.MX.sym("sel", D), ca.MX.sym("noise")
+    if mean_only:
+        mean, d_mean = mean_jacobian_expressions(z, var, p, n_features)
+        if targets == "delta":
+            mean = ca.dot(sel, z[:D]) + mean
+            d_mean = ca.horzcat(sel.T, ca.MX(1, U + D)) + d_mean
+        outs = [mean, ca.densify(d_mean)]
+    else:
+        outs = list(_output_su_linearization(z, var, p, sel, noise, targets, include_noise,
+                                             n_features))
+    step = ca.Function("f_d_output_lin", [z, var, p, sel, noise], outs)
+    s, u = ca.MX.sym("s", 2 * D), ca.MX.sym("u", U)
+    theta = ca.MX.sym("theta", D * P1 + D)
+    res = step.map(D, "serial")(ca.vertcat(s[:D], u), s[D:], ca.reshape(theta[: D * P1], P1, D),
+                                ca.DM.eye(D), theta[D * P1 :].T)
+    rows = 1 if mean_only else 2
+    jac_s, jac_u = _su_blocks(res[-1], D, U, 2 * D + U, rows)
+    value = res[0].T if mean_only else ca.vertcat(res[0].T, res[1].T)
+    name = "f_d_mean_lin" if mean_only else "f_d_lin"
+    out_name = "mu_next" if mean_only else "s_next"
+    return ca.Function(name, [s, u, theta], [value, jac_s, jac_u],
+                       ["s", "u", "theta"], [out_name, "jac_s", "jac_u"])
+
+
 @functools.lru_cache(maxsize=32)
 def _cached_fd_function(n_joints: int | StateLayout, n_features: int, targets: Targets,
                         include_noise: bool, kind: str, theta_derivatives: bool) -> ca.Function:
@@ -392,11 +468,7 @@ def _cached_fd_function(n_joints: int | StateLayout, n_features: int, targets: T
                               n_features).map(D, "serial")(*args)
     L = 2 * D + U + (P1 + 1 if theta_derivatives else 0)
     blocks = [G[:, i * L : (i + 1) * L] for i in range(D)]
-    A_mu = ca.vertcat(*[g[0, : 2 * D + U] for g in blocks])  # (D, 2D + U): [mu, u, var]
-    A_var = ca.vertcat(*[g[1, : 2 * D + U] for g in blocks])
-    jac_s = ca.vertcat(ca.horzcat(A_mu[:, :D], A_mu[:, D + U :]),
-                       ca.horzcat(A_var[:, :D], A_var[:, D + U :]))
-    jac_u = ca.vertcat(A_mu[:, D : D + U], A_var[:, D : D + U])
+    jac_s, jac_u = _su_blocks(G, D, U, L, 2)
     if theta_derivatives:
         # the theta blocks' column-major data is already in the order of the sparse Jacobian's
         # nonzeros (column j of block i: rows i, D + i), so a sparsity cast assembles it for free
@@ -506,6 +578,11 @@ class DynamicsModel:
         return build_fd_function(lay.n_joints if lay.is_arm else lay, self.config.n_features,
                                  self.config.targets, self.config.include_noise, kind,
                                  theta_derivatives)
+
+    def fd_linearization(self, mean_only: bool = False) -> ca.Function:
+        """f_d and its (s, u) Jacobian in one pass (``build_fd_linearization``)."""
+        return build_fd_linearization(self.layout.n_joints, self.config.n_features,
+                                      self.config.targets, self.config.include_noise, mean_only)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_next (2D,) = f_d(s, u, parameters()) for s (2D,), u (U,); or (N, 2D) for (N, .)."""

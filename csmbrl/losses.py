@@ -87,3 +87,32 @@ def pose_loss(fk_sincos: ca.Function, n_joints: int, config: PoseLossConfig | No
     l_ori = ca.sqrt(e_ori**2 + eps**2) - eps
     loss = cfg.k_s * l_pos + cfg.k_o * l_ori
     return ca.Function(name, [s, ref], [loss], ["s", "ref"], ["l"])
+
+
+def pose_loss_hessian(fk_sincos: ca.Function, n_joints: int,
+                      config: PoseLossConfig | None = None,
+                      name: str = "stage_loss_hessian") -> ca.Function:
+    """Curvature model of :func:`pose_loss` in s for Gauss-Newton solvers: ``hess_s``
+    (6k, 6k), positive semi-definite,
+
+        H = k_s / rho_p J_p' J_p + k_o / rho_o J_o' J_o,   rho = sqrt(||r||^2 + eps^2)
+
+    with r_p = p_ref - p_ee (3,), r_o = vec(R_ee - R_ref) (9,) (||r_o|| is the chordal error) and
+    J = d r / d s. Each term is the Hessian of the quadratic k / (2 rho) ||r||^2 that touches
+    k (sqrt(||r||^2 + eps^2) - eps) at r and lies above it everywhere (the iteratively
+    reweighted least-squares majorizer of a norm): a Gauss-Newton step on it moves a norm's
+    residual to zero in one step where the linearisation holds, where the norm's own Hessian has
+    no curvature along r and would send the step to the bounds. Inputs as ``pose_loss``.
+    """
+    cfg = config or PoseLossConfig()
+    k = n_joints
+    s = ca.SX.sym("s", 6 * k)
+    ref = ca.SX.sym("ref", REF_SIZE)
+    p, R = fk_sincos(s[: 2 * k])[:2]
+    r_p = ref[:3] - p
+    r_o = ca.vec(R) - ref[3:]
+    hess = ca.SX(6 * k, 6 * k)
+    for weight, r in ((cfg.k_s, r_p), (cfg.k_o, r_o)):
+        J = ca.jacobian(r, s)
+        hess += weight / ca.sqrt(ca.sumsqr(r) + cfg.eps**2) * ca.mtimes(J.T, J)
+    return ca.Function(name, [s, ref], [hess], ["s", "ref"], ["hess_s"])

@@ -115,8 +115,8 @@ class MBRLConfig:
     #: whose intervals were calibrated on held-out trials, docs/model.md) or "latent" (var f,
     #: Eqs. 2 and 6, the paper's literal definition)
     variance: str = "latent+noise"
-    #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS)
-    solver: str = "ipopt"
+    #: NLP solver of the pMPC (a name of csmbrl.solvers.SOLVERS; PMPCConfig's default)
+    solver: str = PMPCConfig.solver
     #: how the pMPC's NLP is built: "MX", "SX" (f_d expanded) or "compiled" (C code), PMPCConfig
     pmpc_variant: str = "MX"
     #: solver tolerance of the pMPC (PMPCConfig.tol)
@@ -206,7 +206,8 @@ class _Loop:
                                  variant=config.pmpc_variant, tol=config.solver_tol,
                                  cost_scale=config.cost_scale, brake_dt=task.brake_dt)
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
-        self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config)
+        self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config,
+                                    loss_hessian=task.loss_hessian)
         self.theta = self.model.parameters()
         self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 

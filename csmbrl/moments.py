@@ -36,6 +36,7 @@ __all__ = [
     "build_moment_function",
     "feature_moments_numpy",
     "moment_expressions",
+    "mean_jacobian_expressions",
     "moment_jacobian_expressions",
     "moment_match_numpy",
     "n_params_per_output",
@@ -471,3 +472,34 @@ def moment_jacobian_expressions(
              + ca.horzcat(ca.MX(Dv, D), ca.diag(grad_w)))
     y_mean = t.y_mean
     return y_mean + f_bar, var_out, var * grad_w, d_mean, d_var, d_cov
+
+
+def mean_jacobian_expressions(
+    mu: ca.MX, var: ca.MX, theta1: ca.MX, M: int
+) -> tuple[ca.MX, ca.MX]:
+    """Mean of ONE output, y_mean + w'q (Eq. 5), and its Jacobian (1, D + Dv) in
+    x = [mu (D,); var (Dv,)], without the M (M + 1) / 2 pair terms of the variance:
+
+        f_bar = M^-1/2 (w_c' (e * c) + w_s' (e * sn)),  e = exp(-s/2),  s = (Wv o Wv) var
+        d f_bar / d mu = W' g,    g = e * (w_s * c - w_c * sn) / sqrt(M)
+        d f_bar / d var = (Wv o Wv)' f_s,   f_s = -e * (w_c * c + w_s * sn) / (2 sqrt(M))
+
+    O(M D) work: the last step of the pMPC horizon, whose variance nothing reads."""
+    Dv = var.shape[0]
+    D = mu.shape[0]
+    o = _offsets(M, D)
+    W = ca.reshape(theta1[: o["b"]], M, D)
+    b = theta1[o["b"] : o["w"]]
+    w = theta1[o["w"] : o["y_mean"]]
+    Wv = W[:, :Dv]
+    W2 = Wv * Wv
+    m = ca.mtimes(W, mu) + b
+    e = ca.exp(-ca.mtimes(W2, var) / 2)
+    c, sn = ca.cos(m), ca.sin(m)
+    wc, ws = w[:M], w[M:]
+    rM = np.sqrt(M)
+    f_bar = (ca.dot(wc, e * c) + ca.dot(ws, e * sn)) / rM
+    g = e * (ws * c - wc * sn) / rM
+    f_s = -e * (wc * c + ws * sn) / (2 * rM)
+    d_mean = ca.horzcat(ca.mtimes(W.T, g).T, ca.mtimes(W2.T, f_s).T)
+    return theta1[o["y_mean"]] + f_bar, d_mean

@@ -4,26 +4,30 @@
     subject to           s_hat_{k+1} = f_d(s_hat_k, u_k, theta),   s_hat_1 = s_t
                          u_min(s_hat_k) <= u_k <= u_max(s_hat_k),  k = 1..H      (Eqs. 11-14)
 
-Single shooting: the decisions are the H*U controls; the predicted states are functions of them.
-The NLP is built once; its parameters are ``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``,
-so retraining the model, moving the reference or collecting samples changes values, never the
-graph. The limits of step 1 depend on the parameter s_t only and are passed as simple bounds
-(lbx/ubx) computed by the numpy twin :func:`csmbrl.limits.control_limits`; those of steps 2..H
-depend on earlier decisions through s_hat_k and are nonlinear inequality constraints
-``u_k - u_min(s_hat_k) >= 0`` and ``u_max(s_hat_k) - u_k >= 0``.
+Single shooting (:mod:`csmbrl.horizon`): the decisions are the H*U controls; the predicted states
+are functions of them. The NLP is built once; its parameters are
+``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``, so retraining the model, moving the reference
+or collecting samples changes values, never the graph. The limits of step 1 depend on the
+parameter s_t only and are simple bounds computed by the numpy twin
+:func:`csmbrl.limits.control_limits`; those of steps 2..H are nonlinear inequality constraints.
+
+Solvers (:mod:`csmbrl.solvers`): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
+(:mod:`csmbrl.sqp`) on the fused f_d linearisation, with a wall-clock deadline; the casadi
+plugins (Ipopt with its exact or the same Gauss-Newton Hessian, casadi's SQP) remain available.
 
 Safety of the output: ``PMPCResult.u0`` always lies in the limits at the state it is planned
-from (evaluated in numpy). Fallbacks, reported in ``result.fallback`` (None when the solver's
-answer is used):
+from (evaluated in numpy). When the solver fails (iteration, time or deadline limit, infeasible,
+NaN) ``PMPCConfig.fallback`` chooses the control (``result.fallback`` names it):
 
-- ``"shifted_plan"``: the solver failed (iteration / time limit, infeasible, NaN); the previous
-  plan shifted by one step (last control repeated), clipped to the limits at s_t;
-- ``"clipped_iterate"``: the same without a previous plan: the solver's last iterate, clipped;
-- ``"zero_plan"``: neither is finite: u = 0 clipped to the limits (the bound nearest zero);
-- ``"brake"``: the state, the model weights, the references or n_inv are not finite; u0 drives
-  the velocity to zero in one interval, u0 = clip(-v / dt, beta_s u_min, beta_s u_max) (v = 0
-  where not finite), within the limits at s_t when they can be evaluated (finite s_t),
-  otherwise within beta_s times the base limits, the tightest scaling Eq. 13 allows.
+- ``"brake"`` (default): u0 = clip(-v / dt, limits at s_t): the joints slow down as fast as the
+  limits in force allow; a braking arm does not push harder into what it touches (measured in
+  ``benchmarks/closed_loop.py``, docs/pmpc.md), where the previous plan may keep accelerating;
+- ``"shifted_plan"``: the previous plan shifted by one step, clipped (``"clipped_iterate"``
+  without a previous plan: the solver's last iterate; ``"zero_plan"`` if nothing is finite).
+
+Non-finite state, weights, references or n_inv always brake (``"brake"``): clip(-v / dt,
+beta_s u_min, beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can be
+evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
 """
 
 from __future__ import annotations
@@ -40,14 +44,21 @@ import numpy as np
 
 from csmbrl.codegen import compile_nlpsol
 from csmbrl.fingerprint import check_parameters
+from csmbrl.horizon import build_gauss_newton, build_horizon, generic_linearization
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
-from csmbrl.solvers import SOLVERS, solver_options, solver_report
+from csmbrl.solvers import SOLVERS, SolverOutcome, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
 _log = logging.getLogger(__name__)
 
 _VARIANTS = ("MX", "SX", "compiled")
+_FALLBACKS = ("brake", "shifted_plan")
+
+
+def _positive(v: Any) -> bool:
+    return (isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
+            and math.isfinite(v) and v > 0)
 
 
 @dataclass(frozen=True)
@@ -56,42 +67,47 @@ class PMPCConfig:
 
     #: H, planning horizon (steps), Eq. 10
     horizon: int = 3
-    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`; default Ipopt with the exact
-    #: Hessian (the paper's). "sqp-qpoases" (tol 1e-4, cost_scale 100) is the fastest on the
-    #: benchmark problems, but in closed-loop mixing runs, once tracking is near exact and the
-    #: norm loss of Eq. 15 sits at its (smoothed) kink, the BFGS-based solvers (SQP, Ipopt
-    #: L-BFGS) hit 100 iterations on over half of the steps, while Ipopt converged on every
-    #: one (docs/pmpc.md)
-    solver: str = "ipopt"
+    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`. Default "sqp-gn", csmbrl's
+    #: Gauss-Newton SQP: on the closed-loop problem sets and in the loop it is the fastest
+    #: solver that converges on every step (docs/pmpc.md, benchmarks/closed_loop.py); "ipopt"
+    #: is the paper's (exact Hessian), "ipopt-gn" Ipopt with the same Gauss-Newton Hessian
+    solver: str = "sqp-gn"
     #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
     solver_options: Mapping[str, Any] = field(default_factory=dict)
-    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the NLP)
+    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the
+    #: NLP oracles; casadi plugins only)
     variant: str = "MX"
-    #: iteration limit of one solve
+    #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
-    #: CPU-time limit of one solve (s), enforced by the plugins that support it (Ipopt). The
-    #: default only catches runaways: a limit near the solve time makes results depend on the
-    #: machine's load; a real-time driver sets it to its control period
+    #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
-    #: optimality / feasibility tolerance of the solver
+    #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
+    #: before an evaluation that would pass it, Ipopt gets it as max_wall_time; casadi's SQP
+    #: cannot be interrupted and is only reported late. Out of time -> the fallback
+    time_budget_s: float | None = None
+    #: optimality / feasibility tolerance. "sqp-gn": step size (control units) and constraint
+    #: violation; Ipopt: tol, constr_viol_tol, compl_inf_tol; casadi SQP: tol_pr, tol_du
     tol: float = 1e-6
-    #: c, objective scale: the NLP minimises c * sum_k l(s_hat_k, ref_k) (Eq. 10; same
-    #: minimisers). The SQP plugins' BFGS Hessian starts at the identity, so c ~ 1 / (curvature
-    #: of the cost in u) lets the first steps reach the optimum instead of crawling; the
-    #: optimality tolerance ``tol`` then applies to c times the cost (stricter for c > 1)
+    #: c, objective scale of the casadi plugins: they minimise c * sum_k l (same minimisers);
+    #: BFGS starts at the identity, so c ~ 1 / (curvature in u) shortens cold starts. "sqp-gn"
+    #: needs none (its Hessian model has the loss's own scale)
     cost_scale: float = 1.0
     #: start from the shifted previous plan (and multipliers where the solver uses them)
     warm_start: bool = True
     #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
     prune_last_step: bool = True
-    #: C compiler flags of the "compiled" variant (measured: -O3 -march=native gains < 5 % on
-    #: f_d; -ffast-math is avoided, it drops the NaN checks the fallbacks rely on)
+    #: C compiler flags of the "compiled" variant (-ffast-math is avoided, it drops the NaN checks
+    #: the fallbacks rely on)
     compile_flags: tuple[str, ...] = ("-O2",)
-    #: dt, control interval (s) used by the braking fallback u = -v / dt
+    #: dt, control interval (s) of the braking control u = -v / dt (1 for the arms, whose
+    #: control is the velocity change per step)
     brake_dt: float = 0.1
+    #: what a failed solve applies: "brake" (decelerate within the limits) or "shifted_plan"
+    fallback: str = "brake"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.horizon, int) or self.horizon < 1:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) \
+                or self.horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {sorted(SOLVERS)}")
@@ -99,18 +115,31 @@ class PMPCConfig:
             raise TypeError("solver_options must be a mapping")
         if self.variant not in _VARIANTS:
             raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+        if self.variant == "compiled" and SOLVERS[self.solver].plugin not in ("ipopt",
+                                                                              "sqpmethod"):
+            raise ValueError(f"variant 'compiled' needs a casadi nlpsol plugin; {self.solver!r} "
+                             f"runs csmbrl's SQP on the MX functions")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) \
+                or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         for name in ("max_cpu_time", "brake_dt", "cost_scale"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            if not _positive(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number > 0, got "
+                                 f"{getattr(self, name)!r}")
+        if self.time_budget_s is not None and not _positive(self.time_budget_s):
+            raise ValueError(f"time_budget_s must be None or a finite number > 0 (s), got "
+                             f"{self.time_budget_s!r}")
         if (not isinstance(self.compile_flags, tuple) or
                 not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
             raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
                              f"{self.compile_flags!r}")
-        if not isinstance(self.tol, (int, float)) or not (0 < self.tol < 1):
+        if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float, np.floating)) \
+                or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
+        if not isinstance(self.warm_start, bool) or not isinstance(self.prune_last_step, bool):
+            raise TypeError("warm_start and prune_last_step must be bools")
+        if self.fallback not in _FALLBACKS:
+            raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
 
 
 @dataclass(frozen=True)
@@ -179,9 +208,13 @@ class PMPC:
     ``config``.
 
     ``layout`` gives the position / velocity index sets (``csmbrl.dynamics.StateLayout``); by
-    default the design.md layout for U = f_d's control size joints. ``solve`` plans from a state,
-    ``plan_ahead`` implements the one-step-ahead planning of Algorithm 1. Build from a
-    ``DynamicsModel`` with :meth:`from_model` (theta-free f_d, several times cheaper Jacobian).
+    default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
+    (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
+    :func:`csmbrl.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to PSD).
+    ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
+    (:func:`csmbrl.dynamics.build_fd_linearization`). :meth:`from_model` supplies both from a
+    ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
+    one-step-ahead planning.
     """
 
     def __init__(
@@ -191,6 +224,9 @@ class PMPC:
         limits: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
         layout: Any = None,
+        loss_hessian: ca.Function | None = None,
+        f_d_lin: ca.Function | None = None,
+        f_d_mean_lin: ca.Function | None = None,
     ) -> None:
         self.config = config if config is not None else PMPCConfig()
         self.limits_config = limits if limits is not None else LimitsConfig()
@@ -218,15 +254,23 @@ class PMPC:
                              f"D={self.D}, U={self.U}")
         if loss.numel_in(0) != n_s or loss.numel_out(0) != 1:
             raise ValueError(f"loss must map s ({n_s},) and ref to a scalar")
+        if loss_hessian is not None:
+            loss_hessian = _check_function(loss_hessian, "loss_hessian", 2, None)
+            if loss_hessian.sparsity_out(0).shape != (n_s, n_s):
+                raise ValueError(f"loss_hessian must give a ({n_s}, {n_s}) matrix")
         self.R = int(loss.numel_in(1))
         self.H = self.config.horizon
         self.f_d = f_d
         self.loss = loss
-        self.limits = limits_function(self.layout, self.limits_config)
+        self.loss_hessian = loss_hessian
+        self.limits_fn = limits_function(self.layout, self.limits_config)
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
-        self._build()
+        self.spec = SOLVERS[self.config.solver]
+        self._build(f_d_lin, f_d_mean_lin)
         self._theta_key: np.ndarray | None = None
         self._theta_dm: ca.DM | None = None
+        #: fingerprint of the model configuration theta must come from (set by from_model)
+        self.model_fingerprint: Any = None
         self.reset()
 
     @classmethod
@@ -236,102 +280,59 @@ class PMPC:
         loss: ca.Function,
         limits: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
+        loss_hessian: ca.Function | None = None,
     ) -> PMPC:
         """The pMPC of ``model`` (a ``csmbrl.dynamics.DynamicsModel``) built for solving: f_d =
-        ``model.fd_function(theta_derivatives=False)``, the same values as the default f_d with a
-        Jacobian in (s, u) only (d s_next / d theta is structurally zero). theta is an NLP
-        parameter and every registry solver runs with ``calc_lam_p=False``, so no derivative in
-        theta is ever asked for; the Jacobian skips the P model-weight columns (P = 55,782 at
-        k = 2, M = 65), which made up most of a solve's time. Layout: ``model.layout``."""
-        fd_function = getattr(model, "fd_function", None)
-        if not callable(fd_function) or not hasattr(model, "layout"):
-            raise TypeError(f"model must be a DynamicsModel (fd_function, layout), got "
-                            f"{type(model).__name__}")
-        pmpc = cls(fd_function(theta_derivatives=False), loss, limits, config,
-                   layout=model.layout)
+        ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d with a
+        Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
+        parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
+        the Gauss-Newton solvers. Layout: ``model.layout``."""
+        for attr in ("fd_function", "fd_linearization", "layout"):
+            if not hasattr(model, attr):
+                raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
+                                f"layout), got {type(model).__name__}")
+        pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits, config,
+                   layout=model.layout, loss_hessian=loss_hessian,
+                   f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True))
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
 
     # ------------------------------------------------------------------ construction
-    def _build(self) -> None:
-        H, U, D, P, R = self.H, self.U, self.D, self.P, self.R
-        cfg = self.config
-        f = _as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
-        # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step
-        # needs the predicted mean only, a far smaller graph (no M^2 pair terms)
-        # (not in the compiled variant: that flat SX graph becomes straight-line C that gcc needs
-        # minutes for, and runs slower than the virtual machine)
-        prune = cfg.prune_last_step and cfg.variant != "compiled"
+    def _build(self, f_d_lin: ca.Function | None, f_d_mean_lin: ca.Function | None) -> None:
+        cfg, D = self.config, self.D
+        # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step needs
+        # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled
+        # variant (that flat SX graph takes gcc minutes and runs slower than the VM)
+        prune = (cfg.prune_last_step and cfg.variant != "compiled"
+                 and not _reads_variance(self.loss, D))
         f_last = _mean_only(self.f_d, D) if prune else None
-        if f_last is not None and _reads_variance(self.loss, D):
-            f_last = None
-        self.pruned_last_step = f_last is not None
-        x = ca.MX.sym("u", H * U)
-        theta = ca.MX.sym("theta", P)
-        s0 = ca.MX.sym("s0", 2 * D)
-        refs = ca.MX.sym("refs", H * R)
-        n_inv = ca.MX.sym("n_inv", 1)
-        cost, g = self._graph(f, f_last, x, theta, s0, refs, n_inv)
-        # the same plan rolled out with the full f_d, for the results and logs
-        s = s0
-        states = [s0]
-        lims = []
-        log_cost = 0
-        for k in range(H):
-            lims.append(self.limits(s=s, n_inv=n_inv))
-            s = self.f_d(s, x[k * U:(k + 1) * U], theta)
-            states.append(s)
-            log_cost = log_cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
-        p = ca.vertcat(theta, s0, refs, n_inv)
-        self._n_g = 2 * U * (H - 1)
-        nlp = {"x": x, "p": p, "f": cfg.cost_scale * cost,
-               "g": ca.vertcat(*g) if g else ca.MX(0, 1)}
-        spec, opts = solver_options(cfg.solver, max_iter=cfg.max_iter,
-                                    max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
-                                    user_options=cfg.solver_options)
-        if cfg.warm_start and spec.plugin == "ipopt":
-            # warm-start Ipopt from the given primal and dual point
-            opts = dict(opts)
-            opts["ipopt"] = dict(opts["ipopt"])
-            opts["ipopt"].setdefault("warm_start_init_point", "yes")
-            opts["ipopt"].setdefault("mu_init", 1e-4)
-            opts["ipopt"].setdefault("warm_start_bound_push", 1e-9)
-            opts["ipopt"].setdefault("warm_start_mult_bound_push", 1e-9)
-        self.spec = spec
-        name = f"pmpc_{cfg.solver.replace('-', '_')}"
-        solver = ca.nlpsol(name, spec.plugin, nlp, opts)
-        if cfg.variant == "compiled":
-            solver = compile_nlpsol(solver, spec.plugin, opts,
-                                    flags=(*cfg.compile_flags, "-fPIC", "-shared"))
-        self.solver = solver
-        self._trajectory = ca.Function(
-            "trajectory", [x, p],
-            [ca.horzcat(*states).T, log_cost,
-             ca.horzcat(*[lm["Ks"] for lm in lims]).T,
-             ca.horzcat(*[lm["Kt"] for lm in lims]).T,
-             ca.horzcat(*[lm["u_min"] for lm in lims]).T,
-             ca.horzcat(*[lm["u_max"] for lm in lims]).T,
-             ca.horzcat(*[lm["sigma_p_norm"] for lm in lims]).T],
-            ["u", "p"], ["states", "cost", "Ks", "Kt", "u_min", "u_max", "sigma_p_norm"])
+        f = _as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
+        hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
+        self.pruned_last_step = hz.pruned_last_step
+        self._trajectory = hz.trajectory
+        gn = None
+        if self.spec.hessian == "gauss-newton":
+            if f_d_lin is None:
+                f_d_lin = generic_linearization(self.f_d)
+            gn = build_gauss_newton(f_d_lin, f_d_mean_lin if prune else None, self.loss,
+                                    self.loss_hessian, self.limits_fn, self.H)
+        nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
+        self._backend = make_backend(
+            self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,
+            max_iter=cfg.max_iter, max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
+            time_budget_s=cfg.time_budget_s, warm_start=cfg.warm_start,
+            user_options=cfg.solver_options,
+            compile_fn=self._compile if cfg.variant == "compiled" else None)
 
-    def _graph(self, f: ca.Function, f_last: ca.Function | None, x: ca.MX, theta: ca.MX,
-               s0: ca.MX, refs: ca.MX, n_inv: ca.MX) -> tuple[ca.MX, list[ca.MX]]:
-        """Cost sum_{k=2}^{H+1} l(s_hat_k) and constraints g of steps 2..H (single shooting)."""
-        H, U, D, R = self.H, self.U, self.D, self.R
-        s = s0
-        cost = 0
-        g: list[ca.MX] = []
-        for k in range(H):
-            uk = x[k * U:(k + 1) * U]
-            if k > 0:  # step 1 limits are simple bounds, see the module docstring
-                lim = self.limits(s=s, n_inv=n_inv)
-                g += [uk - lim["u_min"], lim["u_max"] - uk]
-            if k == H - 1 and f_last is not None:
-                s = ca.vertcat(f_last(s, uk, theta), ca.MX.zeros(D))
-            else:
-                s = f(s, uk, theta)
-            cost = cost + self.loss.call([s, refs[k * R:(k + 1) * R]])[0]
-        return cost, g
+    @property
+    def solver(self) -> Any:
+        """The solver built once for this NLP (a casadi nlpsol Function, or csmbrl's
+        :class:`~csmbrl.sqp.GaussNewtonSQP`)."""
+        return self._backend.solver
+
+    def _compile(self, solver: ca.Function, plugin: str, opts: Mapping[str, Any]) -> ca.Function:
+        return compile_nlpsol(solver, plugin, opts,
+                              flags=(*self.config.compile_flags, "-fPIC", "-shared"))
 
     # ------------------------------------------------------------------ helpers
     def reset(self) -> None:
@@ -375,71 +376,112 @@ class PMPC:
         "global"). ``u_init`` (H, U) replaces the warm start as the initial guess (its first row
         is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
         ValueError; non-finite values give the braking fallback."""
-        H, U, D = self.H, self.U, self.D
-        check_parameters(theta, getattr(self, "model_fingerprint", None))  # theta of this model?
-        s0 = self._vector(s0, (2 * D,), "s0")
-        refs = self._vector(refs, (H, self.R), "refs")
+        t_start = time.perf_counter()
+        check_parameters(theta, self.model_fingerprint)  # theta of this model's configuration?
+        s0, refs, theta, n_inv = self._checked(s0, refs, theta, n_inv)
+        if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
+                np.all(np.isfinite(theta)) and math.isfinite(n_inv)):
+            return self._brake_invalid(s0, theta, refs, n_inv)
+        lim0 = self.limits_at(s0, n_inv)
+        x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
+        p = ca.vertcat(self._theta(theta), ca.DM(np.concatenate([s0, refs.ravel(), [n_inv]])))
+        out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
+        success = self._accept(out, p)
+        u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
+        u = u.copy()
+        u[0] = lim0.clip(u[0])
+        self._remember(u, out, fallback)
+        return self._result(u, p, out.status, success, fallback, out.iterations, out.time_s)
+
+    def _checked(self, s0: Any, refs: Any, theta: Any,
+                 n_inv: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Shapes checked (ValueError); values may still be non-finite."""
+        s0 = self._vector(s0, (2 * self.D,), "s0")
+        refs = self._vector(refs, (self.H, self.R), "refs")
         theta = self._vector(theta, (self.P,), "theta")
         if isinstance(n_inv, (np.ndarray, list, tuple)) and np.size(n_inv) != 1:
             raise ValueError(f"n_inv must be a scalar, got shape {np.shape(n_inv)}")
         n_inv = float(np.asarray(n_inv).ravel()[0])
         if n_inv < 0:
             raise ValueError(f"n_inv = 1/N must be >= 0, got {n_inv}")
-        finite = (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
-                  np.all(np.isfinite(theta)) and math.isfinite(n_inv))
-        if not finite:
-            return self._brake(s0, theta, refs, n_inv)
-        lim0 = self.limits_at(s0, n_inv)
+        return s0, refs, theta, n_inv
+
+    def _warm_start(
+        self, lim0: ControlLimits, u_init: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Initial plan (flattened) and multipliers: ``u_init``, else the previous plan shifted
+        by one step (last control repeated) with its multipliers, else the bound nearest 0."""
+        H, U = self.H, self.U
+        lam_x = lam_g = None
         if u_init is not None:
-            u_init = self._vector(u_init, (H, U), "u_init")
-            if not np.all(np.isfinite(u_init)):
+            u = self._vector(u_init, (H, U), "u_init").copy()
+            if not np.all(np.isfinite(u)):
                 raise ValueError("u_init contains NaN or inf")
-            x0 = u_init.copy()
-            x0[0] = lim0.clip(x0[0])
-            x0, lam_x0, lam_g0 = x0.ravel(), None, None
+        elif self.config.warm_start and self._prev_u is not None:
+            u = self._shifted(self._prev_u)
+            if (self.spec.dual_warm_start and self._prev_lam_x is not None and
+                    self._prev_lam_g is not None):
+                lam_x, lam_g = self._shifted_multipliers(self._prev_lam_x, self._prev_lam_g)
         else:
-            x0, lam_x0, lam_g0 = self._initial_guess(lim0)
+            u = np.tile(lim0.clip(np.zeros(U)), (H, 1))
+        u[0] = lim0.clip(u[0])
+        return u.ravel(), lam_x, lam_g
+
+    def _shifted_multipliers(self, lam_x: np.ndarray,
+                             lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        H, U = self.H, self.U
+        lx = lam_x.reshape(H, U)
+        lam_x0 = np.vstack([lx[1:], lx[-1:]]).ravel()
+        if H == 1:
+            return lam_x0, np.zeros(0)
+        lg = lam_g.reshape(H - 1, 2 * U)
+        # step 2's constraints become step 1's bounds (lam_x); the rest shift by one
+        # (casadi signs: lower bound active -> lam < 0, upper -> lam > 0)
+        lam_x0[:U] = lg[0, :U] - lg[0, U:]
+        return lam_x0, np.vstack([lg[1:], lg[-1:]]).ravel()
+
+    def _run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
+             p: ca.DM, lim0: ControlLimits, t_start: float) -> SolverOutcome:
+        """The solver on the NLP: step 1's limits as bounds, steps 2..H's as g >= 0."""
+        H, U = self.H, self.U
         lbx = np.full(H * U, -np.inf)
         ubx = np.full(H * U, np.inf)
         lbx[:U], ubx[:U] = lim0.u_min, lim0.u_max
-        p = ca.vertcat(self._theta(theta), ca.DM(np.concatenate([s0, refs.ravel(), [n_inv]])))
-        args: dict[str, Any] = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx,
-                                "lbg": 0.0, "ubg": np.inf}
-        if lam_x0 is not None:
-            args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        t0 = time.perf_counter()
-        try:
-            sol = self.solver(**args)
-            status, success, iters = solver_report(self.solver)
-            u = np.asarray(sol["x"]).reshape(H, U)
-            lam_x = np.asarray(sol["lam_x"]).ravel()
-            lam_g = np.asarray(sol["lam_g"]).ravel()
-        except RuntimeError as err:  # plugins that raise instead of reporting
-            status, success, iters = f"exception: {err}".splitlines()[0], False, -1
-            u = np.full((H, U), np.nan)
-            lam_x = lam_g = np.full(0, np.nan)
-        dt = time.perf_counter() - t0
-        if (not success and status in self.spec.acceptable_status and np.all(np.isfinite(u))
-                and self._feasible(u, p)):
-            success = True
-        fallback = None
-        if not (success and np.all(np.isfinite(u))):
-            if self._prev_u is not None and np.all(np.isfinite(self._prev_u)):
-                u, fallback = self._shifted(self._prev_u), "shifted_plan"
-            elif np.all(np.isfinite(u)):
-                fallback = "clipped_iterate"
-            else:
-                u, fallback = np.zeros((H, U)), "zero_plan"
-            _log.warning("pMPC solver %s: %s (%d iterations); fallback %s",
-                         self.config.solver, status, iters, fallback)
-        u = u.copy()
-        u[0] = lim0.clip(u[0])
+        budget = self.config.time_budget_s
+        deadline = None if budget is None else t_start + budget
+        out = self._backend.run(x0, lam_x0, lam_g0, p, lbx, ubx, deadline)
+        return out._replace(u=out.u.reshape(H, U))
+
+    def _accept(self, out: SolverOutcome, p: ca.DM) -> bool:
+        """The solver's answer is used when it converged, or stopped at a point it cannot improve
+        (the plugin's acceptable statuses) that satisfies every limit within 10 tol."""
+        if not np.all(np.isfinite(out.u)):
+            return False
+        if out.success:
+            return True
+        return out.status in self.spec.acceptable_status and self._feasible(out.u, p)
+
+    def _fallback(self, out: SolverOutcome, s0: np.ndarray,
+                  lim0: ControlLimits) -> tuple[np.ndarray, str]:
+        """(plan, name) replacing a failed solve (module docstring)."""
+        if self.config.fallback == "brake":
+            u, name = self._brake_plan(s0, lim0.u_min, lim0.u_max), "brake"
+        elif self._prev_u is not None and np.all(np.isfinite(self._prev_u)):
+            u, name = self._shifted(self._prev_u), "shifted_plan"
+        elif np.all(np.isfinite(out.u)):
+            u, name = out.u, "clipped_iterate"
+        else:
+            u, name = np.zeros((self.H, self.U)), "zero_plan"
+        _log.warning("pMPC solver %s: %s (%d iterations); fallback %s",
+                     self.config.solver, out.status, out.iterations, name)
+        return u, name
+
+    def _remember(self, u: np.ndarray, out: SolverOutcome, fallback: str | None) -> None:
         if fallback is None:
-            self._prev_lam_x, self._prev_lam_g = lam_x, lam_g
+            self._prev_lam_x, self._prev_lam_g = out.lam_x, out.lam_g
         else:
             self._prev_lam_x = self._prev_lam_g = None
         self._prev_u = u.copy()
-        return self._result(u, p, status, success, fallback, iters, dt)
 
     def plan_ahead(
         self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray, theta: np.ndarray,
@@ -469,29 +511,17 @@ class PMPC:
     def _shifted(self, u: np.ndarray) -> np.ndarray:
         return np.vstack([u[1:], u[-1:]])
 
-    def _initial_guess(
-        self, lim0: ControlLimits
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        H, U = self.H, self.U
-        if self.config.warm_start and self._prev_u is not None:
-            u = self._shifted(self._prev_u)
-        else:
-            u = np.tile(lim0.clip(np.zeros(U)), (H, 1))
-        u[0] = lim0.clip(u[0])
-        lam_x = lam_g = None
-        if (self.config.warm_start and self.spec.dual_warm_start and
-                self._prev_lam_x is not None and self._prev_lam_g is not None):
-            lx = self._prev_lam_x.reshape(H, U)
-            lam_x = np.vstack([lx[1:], lx[-1:]]).ravel()
-            if H > 1:
-                lg = self._prev_lam_g.reshape(H - 1, 2 * U)
-                # step 2's constraints become step 1's bounds (lam_x); the rest shift by one
-                # (casadi signs: lower bound active -> lam < 0, upper -> lam > 0)
-                lam_x[:U] = lg[0, :U] - lg[0, U:]
-                lam_g = np.vstack([lg[1:], lg[-1:]]).ravel()
-            else:
-                lam_g = np.zeros(0)
-        return u.ravel(), lam_x, lam_g
+    def _brake_plan(self, s0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """u_k = clip(-v_k / dt, lo, hi), v_{k+1} = v_k + dt u_k: the joints stop as fast as
+        [lo, hi] allows (v = 0 where not finite)."""
+        v = s0[: self.D][self.layout.vel]
+        v = np.where(np.isfinite(v), v, 0.0)
+        dt = self.config.brake_dt
+        u = np.zeros((self.H, self.U))
+        for k in range(self.H):
+            u[k] = np.clip(-v / dt, lo, hi)
+            v = v + dt * u[k]
+        return u
 
     def _result(self, u: np.ndarray, p: ca.DM, status: str, success: bool,
                 fallback: str | None, iters: int, dt: float) -> PMPCResult:
@@ -506,19 +536,18 @@ class PMPC:
             u_max=np.asarray(tr["u_max"]).reshape(H, self.U),
             sigma_p_norm=np.asarray(tr["sigma_p_norm"]).reshape(H), solver=self.config.solver)
 
-    def _brake(self, s0: np.ndarray, theta: np.ndarray, refs: np.ndarray,
-               n_inv: float) -> PMPCResult:
+    def _brake_invalid(self, s0: np.ndarray, theta: np.ndarray, refs: np.ndarray,
+                       n_inv: float) -> PMPCResult:
         H, U = self.H, self.U
-        v = s0[: self.D][self.layout.vel]
-        v = np.where(np.isfinite(v), v, 0.0)
-        beta = self.limits_config.beta_s
-        u0 = np.clip(-v / self.config.brake_dt, beta * self.base_u_min, beta * self.base_u_max)
         nan_h = np.full(H, np.nan)
         nan_hu = np.full((H, U), np.nan)
         u_min, u_max, Ks, Kt = nan_hu.copy(), nan_hu.copy(), nan_h.copy(), nan_hu.copy()
+        beta = self.limits_config.beta_s
+        # the tightest scaling Eq. 13 allows: the model (or the state) cannot be trusted
+        u = self._brake_plan(s0, beta * self.base_u_min, beta * self.base_u_max)
         if np.all(np.isfinite(s0)) and math.isfinite(n_inv):
             lim0 = self.limits_at(s0, n_inv)
-            u0 = lim0.clip(u0)
+            u[0] = lim0.clip(u[0])
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:
             u_min[0], u_max[0] = beta * self.base_u_min, beta * self.base_u_max
@@ -526,9 +555,8 @@ class PMPC:
                               ("n_inv", np.array([n_inv]))) if not np.all(np.isfinite(a))]
         status = "invalid_input: non-finite " + ", ".join(bad)
         _log.warning("pMPC: %s; braking fallback", status)
-        u = np.tile(u0, (H, 1))
         self.reset()
         return PMPCResult(
-            u=u, u0=u0, status=status, success=False, fallback="brake", iterations=0,
+            u=u, u0=u[0].copy(), status=status, success=False, fallback="brake", iterations=0,
             solve_time_s=0.0, cost=math.nan, states=np.full((H + 1, 2 * self.D), np.nan),
             Ks=Ks, Kt=Kt, u_min=u_min, u_max=u_max, sigma_p_norm=nan_h, solver=self.config.solver)

@@ -8,7 +8,10 @@ key), so every plugin option stays reachable.
 Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``/``has_conic``):
 
 =================  ==========================================================================
+``sqp-gn``         csmbrl's Gauss-Newton SQP (:mod:`csmbrl.sqp`) on the fused f_d linearisation,
+                   qpOASES for its QPs, with a wall-clock deadline (the default)
 ``ipopt``          interior point, exact Hessian of the Lagrangian (the paper's solver)
+``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``)
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
 ``sqp-qpoases``    sqpmethod with a BFGS Hessian and qpOASES
@@ -26,13 +29,18 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
+import numpy as np
 
-__all__ = ["SolverSpec", "SOLVERS", "available_solvers", "solver_options", "solver_report"]
+from csmbrl.sqp import GaussNewtonSQP
+
+__all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "make_backend",
+           "solver_options", "solver_report"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +63,10 @@ class SolverSpec:
     exact_hessian: bool = False
     #: statuses that mean "stopped at a point it cannot improve": accepted when feasible
     acceptable_status: tuple[str, ...] = ()
+    #: "exact", "limited-memory" or "gauss-newton" (the pMPC builds the Gauss-Newton model)
+    hessian: str = "exact"
+    #: options merged when the pMPC warm-starts (from the shifted plan and its multipliers)
+    warm_start_options: Mapping[str, Any] = field(default_factory=dict)
 
 
 _QRQP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -69,7 +81,19 @@ _SQP = {
 # sqpmethod stops so when the step is below min_step_size: a stationary point in practice
 _SQP_SMALL_STEP = ("Search_Direction_Becomes_Too_Small",)
 
+# Ipopt from a given primal-dual point: small barrier, no push away from active bounds
+_IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
+                         "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}}
+
 SOLVERS: dict[str, SolverSpec] = {
+    "sqp-gn": SolverSpec(
+        "sqp-gn",
+        "csmbrl-sqp",
+        {"qpsol": "qpoases"},
+        qp_plugin="qpoases",
+        has_time_limit=True,
+        hessian="gauss-newton",
+    ),
     "ipopt": SolverSpec(
         "ipopt",
         "ipopt",
@@ -77,6 +101,16 @@ SOLVERS: dict[str, SolverSpec] = {
         dual_warm_start=True,
         has_time_limit=True,
         exact_hessian=True,
+        warm_start_options=_IPOPT_WARM,
+    ),
+    "ipopt-gn": SolverSpec(
+        "ipopt-gn",
+        "ipopt",
+        {"ipopt": {"print_level": 0, "sb": "yes"}},
+        dual_warm_start=True,
+        has_time_limit=True,
+        hessian="gauss-newton",
+        warm_start_options=_IPOPT_WARM,
     ),
     "ipopt-lbfgs": SolverSpec(
         "ipopt-lbfgs",
@@ -84,6 +118,8 @@ SOLVERS: dict[str, SolverSpec] = {
         {"ipopt": {"print_level": 0, "sb": "yes", "hessian_approximation": "limited-memory"}},
         dual_warm_start=True,
         has_time_limit=True,
+        hessian="limited-memory",
+        warm_start_options=_IPOPT_WARM,
     ),
     "sqp-qrqp": SolverSpec(
         "sqp-qrqp",
@@ -92,6 +128,7 @@ SOLVERS: dict[str, SolverSpec] = {
         qp_plugin="qrqp",
         dual_warm_start=True,
         acceptable_status=_SQP_SMALL_STEP,
+        hessian="limited-memory",
     ),
     "sqp-qpoases": SolverSpec(
         "sqp-qpoases",
@@ -104,6 +141,7 @@ SOLVERS: dict[str, SolverSpec] = {
         qp_plugin="qpoases",
         dual_warm_start=True,
         acceptable_status=_SQP_SMALL_STEP,
+        hessian="limited-memory",
     ),
     "sqp-osqp": SolverSpec(
         "sqp-osqp",
@@ -121,6 +159,7 @@ SOLVERS: dict[str, SolverSpec] = {
         qp_plugin="osqp",
         dual_warm_start=True,
         acceptable_status=_SQP_SMALL_STEP,
+        hessian="limited-memory",
     ),
 }
 
@@ -129,7 +168,8 @@ def available_solvers() -> list[str]:
     """Registry names whose plugins are present in the installed casadi."""
     out = []
     for name, spec in SOLVERS.items():
-        if ca.has_nlpsol(spec.plugin) and (spec.qp_plugin is None or ca.has_conic(spec.qp_plugin)):
+        has_plugin = spec.plugin == "csmbrl-sqp" or ca.has_nlpsol(spec.plugin)
+        if has_plugin and (spec.qp_plugin is None or ca.has_conic(spec.qp_plugin)):
             out.append(name)
     return out
 
@@ -151,12 +191,17 @@ def solver_options(
     max_cpu_time: float,
     tol: float,
     user_options: Mapping[str, Any] | None = None,
+    time_budget_s: float | None = None,
+    warm_start: bool = False,
 ) -> tuple[SolverSpec, dict[str, Any]]:
     """(spec, nlpsol options) for registry ``name`` with the iteration / time / tolerance limits.
 
     ``tol`` is the optimality and feasibility tolerance spelt the plugin's way; ``max_cpu_time``
-    (s) is passed where the plugin can bound time (Ipopt); the SQP plugins are bounded by
-    ``max_iter``. Raises ValueError for an unknown or unavailable name or bad limits.
+    (s) and ``time_budget_s`` (wall clock, s) are passed where the plugin can bound time
+    (Ipopt); casadi's SQP is bounded by ``max_iter`` only; ``warm_start`` adds the spec's
+    ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.sqp.
+    GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``). Raises ValueError for an
+    unknown or unavailable name or bad limits.
     """
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r}; choose one of {sorted(SOLVERS)}")
@@ -170,6 +215,8 @@ def solver_options(
     if not (isinstance(tol, (int, float)) and 0 < tol < 1):
         raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
     spec = SOLVERS[name]
+    if spec.plugin == "csmbrl-sqp":
+        return spec, _merge(dict(spec.options), user_options or {})
     # lam_p would be a reverse sweep over all model weights, never needed here, and with the
     # theta-free f_d of PMPC.from_model (d s_next / d theta structurally 0) it would be 0: off
     # for every solver; no plugin here asks for other derivatives in the parameters p
@@ -180,8 +227,12 @@ def solver_options(
                                        "tol": tol, "constr_viol_tol": tol,
                                        # Ipopt's own default 1e-4 would stop 1e-5 off a bound
                                        "compl_inf_tol": tol}})
+        if time_budget_s is not None:
+            opts = _merge(opts, {"ipopt": {"max_wall_time": float(time_budget_s)}})
     elif spec.plugin == "sqpmethod":
         opts = _merge(opts, {"max_iter": max_iter, "tol_pr": tol, "tol_du": tol})
+    if warm_start:
+        opts = _merge(opts, spec.warm_start_options)
     if user_options:
         opts = _merge(opts, user_options)
     return spec, opts
@@ -194,3 +245,97 @@ def solver_report(solver: ca.Function) -> tuple[str, bool, int]:
     success = bool(stats.get("success", False))
     iterations = int(stats.get("iter_count", -1))
     return status, success, iterations
+
+
+class SolverOutcome(NamedTuple):
+    """What a backend's solve returns: the plan ``u`` (n,) (NaN if none), multipliers,
+    status, success, iterations, wall time (s)."""
+
+    u: np.ndarray
+    lam_x: np.ndarray | None
+    lam_g: np.ndarray | None
+    status: str
+    success: bool
+    iterations: int
+    time_s: float
+
+
+class _NlpsolBackend:
+    """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after."""
+
+    def __init__(self, solver: ca.Function) -> None:
+        self.solver = solver
+
+    def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
+            p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
+        args: dict[str, Any] = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": 0.0,
+                                "ubg": np.inf}
+        if lam_x0 is not None:
+            args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
+        t0 = time.perf_counter()
+        try:
+            sol = self.solver(**args)
+            status, success, iters = solver_report(self.solver)
+            u = np.asarray(sol["x"]).ravel()
+            lam_x = np.asarray(sol["lam_x"]).ravel()
+            lam_g = np.asarray(sol["lam_g"]).ravel()
+        except RuntimeError as err:  # plugins that raise instead of reporting
+            status, success, iters = f"exception: {err}".splitlines()[0], False, -1
+            u, lam_x, lam_g = np.full(x0.shape, np.nan), None, None
+        t1 = time.perf_counter()
+        if deadline is not None and t1 > deadline:
+            status, success = f"Deadline (after {status})", False
+        return SolverOutcome(u, lam_x, lam_g, status, success, iters, t1 - t0)
+
+
+class _GaussNewtonBackend:
+    """:class:`csmbrl.sqp.GaussNewtonSQP` on the horizon's ``lin`` function."""
+
+    def __init__(self, sqp: GaussNewtonSQP) -> None:
+        self.solver = sqp
+
+    def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
+            p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
+        del lam_x0, lam_g0  # the Gauss-Newton Hessian needs no multipliers
+        t0 = time.perf_counter()
+        r = self.solver.solve(x0, p, lbx, ubx, 0.0, np.inf, deadline)
+        return SolverOutcome(r.x, r.lam_x, r.lam_g, r.status, r.success, r.iterations,
+                             time.perf_counter() - t0)
+
+
+def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Function | None,
+                 cost_scale: float, max_iter: int, max_cpu_time: float, tol: float,
+                 time_budget_s: float | None, warm_start: bool,
+                 user_options: Mapping[str, Any] | None,
+                 compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
+                 ) -> _NlpsolBackend | _GaussNewtonBackend:
+    """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
+    ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
+    (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
+    gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian (constraint curvature
+    dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles."""
+    _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
+                             user_options=user_options, time_budget_s=time_budget_s,
+                             warm_start=warm_start)
+    if spec.hessian == "gauss-newton" and gauss_newton is None:
+        raise ValueError(f"solver {spec.name!r} needs the Gauss-Newton function of the horizon")
+    if spec.plugin == "csmbrl-sqp":
+        assert gauss_newton is not None
+        return _GaussNewtonBackend(GaussNewtonSQP(
+            gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
+            regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options")))
+    if spec.hessian == "gauss-newton":
+        assert gauss_newton is not None
+        x, p = nlp["x"], nlp["p"]
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
+        B = gauss_newton(x, p)[2]
+        hess = cost_scale * lam_f * B
+        if spec.plugin == "ipopt":
+            hess = ca.triu(hess)  # Ipopt takes the upper triangle, casadi's SQP the full matrix
+        opts = _merge(opts, {"hess_lag": ca.Function(
+            "nlp_hess_l", [x, p, lam_f, lam_g], [hess],
+            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])})
+    solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
+    if compile_fn is not None:
+        solver = compile_fn(solver, spec.plugin, opts)
+    return _NlpsolBackend(solver)

@@ -116,6 +116,10 @@ class Task:
     #: the limits (velocity units per control unit). None: dt * action_scale, the control that
     #: stops a velocity-controlled joint in one step (1 for the arms, u = delta(v) per step)
     brake_dt: float | None = None
+    #: optional PSD curvature model of the loss, (s, ref) -> (2D, 2D), for the Gauss-Newton
+    #: solvers (``PMPC(loss_hessian=...)``; the arms: ``losses.pose_loss_hessian``); None: the
+    #: loss's exact Hessian, lifted to PSD
+    loss_hessian: ca.Function | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):
@@ -356,7 +360,7 @@ PAPER_U_MAX = 0.2
 def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
               n_particles: int | None, metadata: Mapping[str, Any], u_max: float) -> Task:
     from csmbrl.kinematics import load_robot
-    from csmbrl.losses import pose_loss
+    from csmbrl.losses import pose_loss, pose_loss_hessian
 
     rob = load_robot(robot)
     k = rob.nv
@@ -366,8 +370,10 @@ def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
         dt = float(probe.unwrapped.dt)  # type: ignore[attr-defined]
     finally:
         probe.close()
-    loss = pose_loss(rob.fk_from_sincos(frame), k)
+    fk = rob.fk_from_sincos(frame)
+    loss = pose_loss(fk, k)
     return Task(name=name, make_env=factory, n_joints=k, loss=loss,
+                loss_hessian=pose_loss_hessian(fk, k),
                 reference=_arm_reference, observe=index_observer(range(k), range(k, 2 * k)),
                 metrics=_arm_metrics, dt=dt, u_min=-u_max, u_max=u_max, action_scale=1.0 / dt,
                 metadata={"n_particles": n_particles, **metadata})

@@ -345,3 +345,34 @@ def test_bad_inputs_raise() -> None:
         model.predict(np.full(12, np.nan), U[0])
     with pytest.raises(ValueError, match="kind"):
         model.fd_function("DM")
+
+
+@pytest.mark.parametrize("variant", ["delta", "absolute", "noise"])
+def test_fused_linearization_equals_fd_and_its_jacobian(variant: str) -> None:
+    model = trained_noisy() if variant == "noise" else trained(variant)
+    theta = model.parameters()
+    f = model.fd_function(theta_derivatives=False)
+    s = np.concatenate([LAYOUT.from_angles(np.array([0.7, -1.9]), np.array([-0.2, 0.5])),
+                        np.array([0.01, 0.02, 0.004, 0.02, 0.03, 0.01])])
+    u = np.array([0.12, -0.05])
+    s_sym, u_sym = ca.MX.sym("s", 12), ca.MX.sym("u", 2)
+    jac = ca.Function("j", [s_sym, u_sym], [ca.jacobian(f(s_sym, u_sym, theta), s_sym),
+                                            ca.jacobian(f(s_sym, u_sym, theta), u_sym)])
+    J_s, J_u = (np.array(a) for a in jac(s, u))
+    value, L_s, L_u = (np.array(a) for a in model.fd_linearization()(s, u, theta))
+    # the same expressions in one pass (sums in another order): equal to round-off
+    scale = max(1.0, np.abs(J_s).max())
+    np.testing.assert_allclose(value.ravel(), np.array(f(s, u, theta)).ravel(), rtol=0,
+                               atol=1e3 * EPS)
+    np.testing.assert_allclose(L_s, J_s, rtol=0, atol=1e3 * EPS * scale)
+    np.testing.assert_allclose(L_u, J_u, rtol=0, atol=1e3 * EPS * scale)
+    mu, M_s, M_u = (np.array(a) for a in model.fd_linearization(mean_only=True)(s, u, theta))
+    # the mean part alone (no pair terms): same numbers to round-off, and against central
+    # differences (truncation h^2 |f'''| / 6 ~ 1e-12 at h = 1e-6, round-off eps / h ~ 1e-10)
+    np.testing.assert_allclose(mu.ravel(), value.ravel()[:6], rtol=0, atol=1e2 * EPS)
+    np.testing.assert_allclose(M_s, J_s[:6], rtol=0, atol=1e3 * EPS * scale)
+    np.testing.assert_allclose(M_u, J_u[:6], rtol=0, atol=1e3 * EPS * scale)
+    fd = _central_jacobian(f, s, u, theta)
+    np.testing.assert_allclose(np.hstack([M_s, M_u]), fd[:6], rtol=0, atol=1e-7 * scale)
+    with pytest.raises(TypeError, match="mean_only"):
+        model.fd_linearization(mean_only=1)  # type: ignore[arg-type]

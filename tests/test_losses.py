@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from csmbrl.kinematics import load_robot
-from csmbrl.losses import PoseLossConfig, pose_loss, reference_vector
+from csmbrl.losses import PoseLossConfig, pose_loss, pose_loss_hessian, reference_vector
 
 ARMS = [("mixing_arm", "stick_tip"), ("scooping_arm", "spoon_bowl")]
 
@@ -64,6 +64,34 @@ def test_loss_gradient_matches_central_differences(robot: str, frame: str) -> No
     # for |l'''| = O(1) away from the reference; 1e-7 leaves three orders of margin
     np.testing.assert_allclose(g, fd, atol=1e-7)
     assert np.all(g[3 * k:] == 0.0)  # the loss is of the mean only (Eq. 15)
+
+
+@pytest.mark.parametrize(("robot", "frame"), ARMS)
+def test_gauss_newton_hessian_is_psd_and_exact_at_the_reference(robot: str, frame: str) -> None:
+    rob = load_robot(robot)
+    k = rob.nv
+    cfg = PoseLossConfig(k_s=1.3, k_o=0.7, eps=1e-3)
+    fk = rob.fk_from_sincos(frame)
+    loss, hess = pose_loss(fk, k, cfg), pose_loss_hessian(fk, k, cfg)
+    s, ref = ca.SX.sym("s", 6 * k), ca.SX.sym("ref", 12)
+    exact = ca.Function("h", [s, ref], [ca.hessian(loss(s, ref), s)[0]])
+    rng = np.random.default_rng(2)
+    theta = rng.uniform(-1, 1, k)
+    # 1e-7 rad off the reference: ||r|| ~ 1e-7 << eps, where the smoothed norm is
+    # (k / 2 eps) ||r(s)||^2 up to relative O(||r|| / eps) = 1e-4 terms (residual curvature,
+    # r r' / rho^2): the model equals the exact Hessian (~k / eps ~ 1e3 entries) to that order.
+    # (Exactly at R = R_ref the guarded chordal error has a zero AD Hessian, not the limit.)
+    near = _state(theta + 1e-7, rng)
+    p_ref, R_ref = rob.forward_kinematics(frame, rob.configuration(theta))
+    r = reference_vector(p_ref, R_ref)
+    H0, E0 = np.array(hess(near, r)), np.array(exact(near, r))
+    np.testing.assert_allclose(H0, E0, rtol=0, atol=1e-3 * np.abs(E0).max())
+    for _ in range(5):
+        s0 = _state(theta + rng.normal(0, 0.3, k), rng)
+        H = np.array(hess(s0, r))
+        np.testing.assert_allclose(H, H.T, atol=1e-12)
+        assert np.linalg.eigvalsh(H)[0] >= -1e-10 * np.abs(H).max()
+        assert np.all(H[3 * k:] == 0.0) and np.all(H[:, 3 * k:] == 0.0)  # mean only
 
 
 def test_bad_loss_inputs_raise() -> None:

@@ -112,7 +112,10 @@ def test_translation_makes_the_planner_brake(model, loss) -> None:
     assert res.u0[1] >= -0.2 + 0.2 * 1.5 - 1e-12 > 0.0
 
 
-@pytest.mark.parametrize("solver", [s for s in available_solvers() if s != "ipopt"])
+# Ipopt with the Gauss-Newton Hessian converges linearly on large residuals (this reference is
+# out of reach, cost 0.33): it is compared on a reachable reference below
+@pytest.mark.parametrize("solver", [s for s in available_solvers() if s not in ("ipopt",
+                                                                                "ipopt-gn")])
 def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     states = [_s0(), _s0(theta=(-0.5, 1.2), v=(-0.3, 0.2), var=5e-4)]
@@ -172,8 +175,13 @@ def test_cost_scale_keeps_the_solution(model, loss) -> None:
 def test_no_registry_solver_asks_for_parameter_sensitivities() -> None:
     # the theta-free f_d has a structurally zero theta Jacobian: lam_p would be silently 0
     for name in available_solvers():
-        _, opts = solver_options(name, max_iter=10, max_cpu_time=1.0, tol=1e-6)
-        assert opts["calc_lam_p"] is False, name
+        spec, opts = solver_options(name, max_iter=10, max_cpu_time=1.0, tol=1e-6)
+        if spec.plugin == "csmbrl-sqp":
+            # csmbrl's SQP is no nlpsol: it evaluates only its (x, p) linearisation, whose
+            # derivatives are in x alone (horizon.build_gauss_newton)
+            assert "calc_lam_p" not in opts and spec.hessian == "gauss-newton"
+        else:
+            assert opts["calc_lam_p"] is False, name
 
 
 def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
@@ -292,7 +300,8 @@ def test_nan_state_brakes_within_beta_scaled_limits(model, loss) -> None:
 def test_iteration_limit_and_failed_solves_fall_back_safely(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1,
+                                                      fallback="shifted_plan"))
     s0 = _s0(v=(0.6, 0.6), var=1e-3)
     lim = control_limits(LAYOUT, cfg, s0)
     res = pm.solve(s0, REFS, theta)
@@ -426,3 +435,64 @@ def test_global_mode_uses_one_over_n_and_untrained_model_is_solvable(model, loss
     prior = DynamicsModel(LAYOUT, n_features=M, seed=0)  # untrained: f_d predicts no change
     res = PMPC.from_model(prior, loss, LimitsConfig()).solve(_s0(), REFS, prior.parameters())
     assert res.success and control_limits(LAYOUT, LimitsConfig(), _s0()).contains(res.u0)
+
+
+def _reachable_refs(model, loss) -> np.ndarray:
+    """References the arm reaches: the tip positions of a plan rolled out through the model."""
+    s, refs = _s0(v=(0.1, -0.1), var=1e-4), []
+    for u in ([0.05, -0.03], [0.02, 0.04], [-0.03, 0.01]):
+        s = np.asarray(model.fd_function()(s, u, model.parameters())).ravel()
+        q = np.arctan2(s[0:2], s[2:4])
+        refs.append([L1 * np.cos(q[0]) + L2 * np.cos(q[0] + q[1]),
+                     L1 * np.sin(q[0]) + L2 * np.sin(q[0] + q[1])])
+    return np.array(refs)
+
+
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt-gn"])
+def test_gauss_newton_solvers_reach_ipopts_point_on_a_reachable_reference(model, loss,
+                                                                           solver: str) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    refs = _reachable_refs(model, loss)
+    s0 = _s0(v=(0.1, -0.1), var=1e-4)
+    ref = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-10,
+                                                       warm_start=False))
+    gn = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, tol=1e-10,
+                                                      warm_start=False))
+    a, b = ref.solve(s0, refs, model.parameters()), gn.solve(s0, refs, model.parameters())
+    assert a.success and b.success, (a.status, b.status)
+    # the references are a rollout of the model, so the optimal cost is 0 (closed form): both
+    # get there to ~1e-10 m^2 of squared tip distance (1e-5 m). The plans need not agree: the
+    # tip positions depend weakly (dt^2 order) on the controls of their own step, so the
+    # zero-cost plans lie in a nearly flat valley, and each solver ends at another point of it
+    assert a.cost < 1e-9 and b.cost < 1e-9
+
+
+def test_failed_solve_brakes_within_the_limits_in_force(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_iter=1, tol=1e-12, brake_dt=1.0))
+    s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)
+    lim = control_limits(LAYOUT, cfg, s0)
+    res = pm.solve(s0, REFS, model.parameters())
+    assert not res.success and res.fallback == "brake"
+    # the default fallback: u0 = clip(-v / dt, limits at s0), here inside them: v -> 0
+    np.testing.assert_allclose(res.u0, lim.clip(np.array([-0.15, 0.05])), rtol=1e-14)
+    assert lim.contains(res.u0) and np.all(np.sign(res.u0) == -np.sign([0.15, -0.05]))
+    # the whole plan brakes to rest: v + sum(u) = 0 once the limits allow it
+    np.testing.assert_allclose(np.array([0.15, -0.05]) + res.u.sum(axis=0), 0.0, atol=1e-15)
+
+
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt"])
+def test_a_solve_past_its_deadline_falls_back_and_says_so(model, loss, solver: str) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    # a budget no evaluation fits in: the solve must stop, not overrun its iterations
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, time_budget_s=1e-7,
+                                                      brake_dt=1.0))
+    s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)
+    res = pm.solve(s0, REFS, model.parameters())
+    assert not res.success and res.fallback == "brake"
+    assert "deadline" in res.status.lower() or "wall" in res.status.lower(), res.status
+    assert control_limits(LAYOUT, cfg, s0).contains(res.u0)
+    with pytest.raises(ValueError, match="time_budget_s"):
+        PMPCConfig(time_budget_s=0.0)
+    with pytest.raises(ValueError, match="fallback"):
+        PMPCConfig(fallback="coast")

@@ -1,0 +1,196 @@
+"""Gauss-Newton SQP with a wall-clock deadline, for the pMPC's small dense NLP (paper Eq. 10).
+
+    minimise f(x)  subject to  lbx <= x <= ubx,  lbg <= g(x) <= ubg        x (n,), g (m,)
+
+Each iteration evaluates ONE function, ``lin(x, p) -> (f, grad_f (n,), B (n, n), g (m,),
+jac_g (m, n))``, where B is a positive semi-definite curvature model of f (for the pMPC the
+generalized Gauss-Newton matrix sum_k J_k' H_k J_k of the stage losses through the predicted
+states: first derivatives of the dynamics only, no second derivatives of f_d), and solves the QP
+
+    min_d  1/2 d' (B + rho I) d + grad_f' d
+    s.t.   lbx - x <= d <= ubx - x,   lbg - g <= jac_g d <= ubg - g
+
+with a dense active-set solver (casadi ``conic``, qpOASES by default). The step is globalised by
+backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu above the QP's
+largest multiplier), the trial point evaluated with ``lin`` so that an accepted step's derivatives
+come for free. The iterate never leaves [lbx, ubx].
+
+Convergence: ||d||_inf <= tol and max violation <= tol at x; then x + d is returned (the QP's
+KKT conditions at x with a vanishing step are those of the NLP, because grad_f and jac_g are
+exact: only the curvature B is approximate, which moves the iterates, not the fixed points).
+
+Deadline: before each evaluation the solver predicts its end from the slowest evaluation so far
+and stops with status ``"Deadline"`` (success False) when that would pass ``deadline``
+(``time.perf_counter()`` seconds). A real-time iteration mode is ``max_iter=1``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["GaussNewtonSQP", "SQPResult"]
+
+_QP_OPTIONS: dict[str, dict[str, Any]] = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False,
+             "error_on_fail": False},
+}
+_ARMIJO = 1e-4  # sufficient-decrease fraction of the merit's directional derivative
+_MAX_BACKTRACKS = 10  # step 2^-10 of the QP step: below that the direction is useless
+_ROUNDOFF = 1e-14  # relative round-off of f (sums of ~1e2 terms in double precision)
+_STALLED = 3  # accepted steps in a row that change the merit by round-off only: converged
+
+
+@dataclass(frozen=True)
+class SQPResult:
+    """Outcome of :meth:`GaussNewtonSQP.solve`: ``x`` (n,), multipliers ``lam_x`` (n,),
+    ``lam_g`` (m,) (casadi signs), ``f`` at the last evaluated point (on convergence the
+    point before the final step of size <= tol), ``status``, ``success``, ``iterations`` (QPs
+    solved), ``evaluations`` (calls of ``lin``)."""
+
+    x: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    f: float
+    status: str
+    success: bool
+    iterations: int
+    evaluations: int
+
+
+class GaussNewtonSQP:
+    """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
+    docstring). ``tol``: step and feasibility tolerance (units of x and g); ``max_iter``: QPs per
+    solve; ``qpsol``: casadi conic plugin; ``regularization``: rho relative to max(1, ||B||)."""
+
+    def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
+                 qpsol: str = "qpoases", regularization: float = 1e-9,
+                 qp_options: dict[str, Any] | None = None) -> None:
+        if lin.n_in() != 2 or lin.n_out() != 5:
+            raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
+                             f"{lin.n_in()} inputs and {lin.n_out()} outputs")
+        if not (0 < tol < 1):
+            raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
+        if not isinstance(max_iter, int) or max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+        self.lin = lin
+        self.n = int(lin.numel_in(0))
+        self.m = int(lin.numel_out(3))
+        self.tol, self.max_iter, self.regularization = float(tol), max_iter, float(regularization)
+        opts = dict(_QP_OPTIONS.get(qpsol, {}))
+        opts.update(qp_options or {})
+        self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
+                                            "a": ca.Sparsity.dense(self.m, self.n)}, opts)
+
+    def _eval(self, x: np.ndarray, p: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+        f, grad, B, g, J = self.lin.call([ca.DM(x), p])
+        return (float(f), np.asarray(grad).ravel(), np.asarray(B), np.asarray(g).ravel(),
+                np.asarray(J).reshape(self.m, self.n))
+
+    @staticmethod
+    def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
+        return np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
+
+    def _psd(self, B: np.ndarray) -> np.ndarray:
+        """B symmetrised with each eigenvalue replaced by max(|lambda|, rho ||B||): positive
+        definite, and a direction of negative curvature keeps its curvature's size, so the step
+        along it is as long as the model is trustworthy (not the whole bound box)."""
+        B = (B + B.T) / 2
+        lam, V = np.linalg.eigh(B)
+        floor = self.regularization * max(1.0, float(np.abs(lam).max(initial=0.0)))
+        if lam[0] >= floor:
+            return B
+        return (V * np.maximum(np.abs(lam), floor)) @ V.T
+
+    @staticmethod
+    def _secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
+                y: np.ndarray) -> np.ndarray:
+        """Structured PSB update: the smallest symmetric change of S such that
+        (B_new + S_new) step = y, y the change of the Lagrangian's gradient along the step. It
+        learns what the Gauss-Newton model leaves out (second derivatives of the dynamics times
+        the loss gradient, constraint curvature), which decides the convergence on problems
+        whose optimum keeps a residual (an unreachable reference, active limits)."""
+        ss = float(step @ step)
+        if ss <= 1e-30:
+            return S
+        r = y - (B_new + S) @ step
+        return S + (np.outer(r, step) + np.outer(step, r)) / ss \
+            - float(r @ step) * np.outer(step, step) / ss**2
+
+    def solve(self, x0: np.ndarray, p: Any, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
+              ubg: np.ndarray, deadline: float | None = None) -> SQPResult:
+        """Solve from ``x0`` (clipped into the bounds) for parameters ``p`` (DM or array)."""
+        x = np.clip(np.asarray(x0, dtype=float), lbx, ubx)
+        lbg = np.broadcast_to(np.asarray(lbg, float), (self.m,))
+        ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
+        lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
+        slowest = 0.0
+
+        def timed_eval(xx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
+                                                np.ndarray]:
+            nonlocal slowest
+            t = time.perf_counter()
+            out = self._eval(xx, p)
+            slowest = max(slowest, time.perf_counter() - t)
+            return out
+
+        def out_of_time() -> bool:
+            return deadline is not None and time.perf_counter() + slowest > deadline
+
+        f, grad, B, g, J = timed_eval(x)
+        n_eval, nu = 1, 0.0
+        if not (np.isfinite(f) and np.all(np.isfinite(grad)) and np.all(np.isfinite(g))):
+            return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
+        S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
+        stalled = 0
+        for it in range(1, self.max_iter + 1):
+            qp = self.qp(h=self._psd(B + S), g=grad, a=J, lba=lbg - g, uba=ubg - g,
+                         lbx=lbx - x, ubx=ubx - x)
+            if not self.qp.stats().get("success", False):
+                return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " +
+                                 str(self.qp.stats().get("return_status", "")), False, it, n_eval)
+            d = np.asarray(qp["x"]).ravel()
+            lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
+            viol = self._violation(g, lbg, ubg)
+            # a step within tol, or steps that change the merit by round-off only (3 in a row:
+            # the gradient's own round-off then decides the step, nothing can be verified)
+            small = np.abs(d).max() <= self.tol or stalled >= _STALLED
+            if small and viol.max(initial=0.0) <= self.tol:
+                return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
+                                 True, it, n_eval)
+            # l1 merit: nu above the multipliers makes the QP step a descent direction of phi
+            nu = max(nu, 1.1 * float(np.abs(lam_g).max(initial=0.0)), 1e-12)
+            phi = f + nu * viol.sum()
+            dphi = float(grad @ d) - nu * viol.sum()
+            alpha, accepted = 1.0, False
+            for _ in range(_MAX_BACKTRACKS + 1):
+                if out_of_time():
+                    return SQPResult(x, lam_x, lam_g, f, "Deadline", False, it, n_eval)
+                x_t = np.clip(x + alpha * d, lbx, ubx)
+                trial = timed_eval(x_t)
+                n_eval += 1
+                f_t, g_t = trial[0], trial[3]
+                if np.isfinite(f_t) and np.all(np.isfinite(g_t)):
+                    phi_t = f_t + nu * self._violation(g_t, lbg, ubg).sum()
+                    slack = _ROUNDOFF * (1.0 + abs(phi))
+                    if phi_t <= phi + _ARMIJO * alpha * min(dphi, 0.0) + slack:
+                        accepted = True
+                        break
+                alpha /= 2
+            if not accepted:
+                return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
+            f_n, grad_n, B_n, g_n, J_n = trial
+            if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
+                return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
+                                 n_eval)
+            stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
+            S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
+            x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
+        return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded", False, self.max_iter,
+                         n_eval)

@@ -1,0 +1,72 @@
+"""csmbrl's Gauss-Newton SQP (csmbrl.sqp) against Ipopt on small constrained problems."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from csmbrl.sqp import GaussNewtonSQP
+
+
+def _problem(a: float) -> tuple[ca.Function, dict]:
+    """min ||r(x)||^2 / 2, r = [10 (x1 - x0^2); 1 - x0; a sin(x2)], s.t. x0 + x1 + x2 >= c,
+    x0^2 + x2^2 <= 2 (a Rosenbrock valley with a nonlinear constraint), with its Gauss-Newton
+    linearisation: B = J_r' J_r (the residual curvature left out)."""
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 1)
+    r = ca.vertcat(10 * (x[1] - x[0] ** 2), 1 - x[0], a * ca.sin(x[2]))
+    f = ca.sumsqr(r) / 2
+    g = ca.vertcat(x[0] + x[1] + x[2] - p, 2 - x[0] ** 2 - x[2] ** 2)
+    J = ca.jacobian(r, x)
+    lin = ca.Function("lin", [x, p], [f, ca.gradient(f, x), ca.mtimes(J.T, J), g,
+                                      ca.jacobian(g, x)])
+    return lin, {"x": x, "p": p, "f": f, "g": g}
+
+
+@pytest.mark.parametrize(("a", "c"), [(1.0, 1.5), (3.0, 2.5), (0.5, -5.0)])
+def test_sqp_reaches_ipopts_kkt_point(a: float, c: float) -> None:
+    lin, nlp = _problem(a)
+    ref = ca.nlpsol("ref", "ipopt", nlp, {"print_time": False,
+                                          "ipopt": {"print_level": 0, "sb": "yes",
+                                                    "tol": 1e-12}})
+    lbx, ubx = np.array([-2.0, -1.0, -1.0]), np.array([2.0, 3.0, 1.0])
+    x0 = np.array([-1.2, 1.0, 0.5])
+    sol = ref(x0=x0, p=c, lbx=lbx, ubx=ubx, lbg=0, ubg=np.inf)
+    assert ref.stats()["success"]
+    sqp = GaussNewtonSQP(lin, tol=1e-10, max_iter=200)
+    res = sqp.solve(x0, c, lbx, ubx, np.zeros(2), np.full(2, np.inf))
+    assert res.success, res.status
+    # the same KKT point (the structured secant update makes the large-residual cases converge).
+    # Ipopt ends 1e-8 inside its relaxed bounds (g ~ -1e-8, so its f is lower by ~lam 1e-8,
+    # lam ~ 1e2), the SQP on them: x agrees to ~1e-7, f to ~1e-6
+    np.testing.assert_allclose(res.x, np.asarray(sol["x"]).ravel(), atol=1e-6)
+    assert res.f == pytest.approx(float(sol["f"]), rel=1e-7)
+    np.testing.assert_allclose(res.lam_g, np.asarray(sol["lam_g"]).ravel(), rtol=1e-4, atol=1e-6)
+    assert np.all(np.asarray(lin(res.x, c)[3]).ravel() >= -1e-12)  # feasible, not relaxed
+    assert np.all(res.x >= lbx) and np.all(res.x <= ubx)
+
+
+def test_sqp_stops_at_its_deadline_and_iteration_limit() -> None:
+    lin, _ = _problem(1.0)
+    args = (np.array([-1.2, 1.0, 0.5]), 1.5, -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2),
+            np.full(2, np.inf))
+    sqp = GaussNewtonSQP(lin, tol=1e-10, max_iter=1)
+    res = sqp.solve(*args)
+    assert not res.success and res.status == "Maximum_Iterations_Exceeded" and res.iterations == 1
+    # a deadline already passed: one evaluation (the start), no step
+    res = GaussNewtonSQP(lin, tol=1e-10).solve(*args, deadline=0.0)
+    assert not res.success and res.status == "Deadline" and res.evaluations == 1
+    np.testing.assert_array_equal(res.x, args[0])
+
+
+def test_sqp_rejects_bad_settings_and_reports_nan() -> None:
+    lin, _ = _problem(1.0)
+    with pytest.raises(ValueError, match="tol"):
+        GaussNewtonSQP(lin, tol=0.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        GaussNewtonSQP(lin, max_iter=0)
+    x, p = ca.SX.sym("x", 1), ca.SX.sym("p", 1)
+    bad = ca.Function("lin", [x, p], [ca.log(-1 - x**2), x, ca.SX.eye(1), x, ca.SX.eye(1)])
+    res = GaussNewtonSQP(bad).solve(np.zeros(1), 0.0, -np.ones(1), np.ones(1), np.zeros(1),
+                                    np.ones(1))
+    assert not res.success and res.status == "Non_Finite_Evaluation"
