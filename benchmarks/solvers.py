@@ -1,30 +1,36 @@
-"""Benchmark of the pMPC (paper Eq. 10) by solver and build variant, at the paper's defaults.
+"""Benchmark of the pMPC (paper Eq. 10) by solver and build variant, on the problems the closed
+loop solves.
 
-Problem: the 2-DoF mixing task, M = 65 frequencies per output, H = 3, D = 6, U = 2, limits at
-ln alpha_s = ln alpha_t = 6 (the paper's best setting). The model is trained on exploration data
-of ``csmbrl/Mixing-v0`` (uniformly random controls inside the base limits); the problems are the
-one-step-ahead planning states of a second exploration rollout, s_hat_{j+1} = f_d([mu_j; 0], u_j)
-(so they carry one step of predicted variance), with the env's references, solved in sequence so
-that warm starts act as in the closed loop. Every row solves the same problems.
+Problem sets (``problem_set`` in every row):
+
+- ``closed_loop_2dof`` / ``closed_loop_4dof``: planning problems of real runs of Algorithm 1
+  (``csmbrl.run_mbrl``; mixing 2-DoF and scooping 4-DoF, M = 65, H = 3, limits +-0.2,
+  contact-safe ln alpha_s = ln alpha_t = 6 and baseline-1). For a step j of trial n the problem
+  is exactly what the loop solved for u_{j+1}: the planning state s_hat_{j+1} = f_d(s_j, u_j)
+  (logged ``predicted_next``), the references of s_hat_{j+2}..s_hat_{j+H+1}, theta of the model
+  refit on trials 1..n-1 (the loop's deterministic refit: a fresh model from the seed and all
+  samples), 1/N, and as warm start the plan of the problem before it (solved first, untimed, by
+  the same row). Steps are drawn from three stages: the first trained trial (large uncertainty,
+  active Ks/Kt), the middle trial, and converged trials (mean tracking error <= 1 mm, where the
+  norm loss of Eq. 15 sits at its kink). Runs are made on first use (resumable, ``--runs``).
+- ``corner``: the earlier set, one-step-ahead problems of a random-control rollout, whose
+  solutions all sit at the bound corner u = +0.2 (a warm solve is one SQP iteration there).
+
+For each problem the reference solution is classified: ``interior`` (no limit active at any
+step), ``active_nonlinear`` (a limit of steps 2..H, a nonlinear constraint, active within 1e-6).
 
 Reference row: the straightforward build, MX graph + Ipopt with the exact Hessian, no warm start,
 full last step, on the DEFAULT f_d (``model.fd_function()``, whose Jacobian includes d s_next /
-d theta). Every other row is built by ``PMPC.from_model``: the theta-free f_d
-(``fd_function(theta_derivatives=False)``, Jacobian in (s, u) only), so the ratio to the
-reference shows the whole gain. The confirmation below also runs on the default f_d, independent
-of the theta-free one. The problem is non-convex (several local minima; warm starts from the
-shifted plan and different solvers reach different ones), so a solution is checked as Ipopt sees
-it: Ipopt (exact Hessian, tol 1e-8) is started from it with a barrier parameter of 1e-9 and no push
-off the bounds, so that it acts as a local Newton method on the KKT conditions (with its default
-mu_init = 0.1 it leaves bang-bang solutions for the opposite corner, another local minimum), and
-the solution is "confirmed" when Ipopt converges without lowering the cost by more than
-COST_TOL (1 + |cost|), i.e. it is a KKT point of the same NLP to that accuracy. A row
-"matches" when it has no failure and every solution is confirmed. ``best_median_ms`` /
-``best_p99_ms`` are those of the fastest matching row. Each row also reports its cost against
-the reference on the same problems.
-The 4-DoF scooping problem (``csmbrl/Scooping-v0``, D = 12, U = 4) is run on a subset of rows.
+d theta). Every other row is built by ``PMPC.from_model``. The problem is non-convex, so a
+solution is checked as Ipopt sees it: Ipopt (exact Hessian, tol 1e-8) is started from it with a
+barrier parameter of 1e-9 and no push off the bounds (a local Newton method on the KKT
+conditions), and the solution is "confirmed" when Ipopt converges without lowering the cost by
+more than COST_TOL (1 + |cost|): a KKT point of the same NLP to that accuracy. A row "matches"
+when it has no failure and every solution is confirmed. Times are wall clock and the solve's CPU
+time on its thread (``cpu_*``), with the load average: the machine is shared.
 
-Usage: ``python benchmarks/solvers.py [--quick] [--out PATH]``; measure with OMP_NUM_THREADS=1.
+Usage: ``python benchmarks/solvers.py [--quick] [--out PATH] [--runs DIR]``; measure with
+OMP_NUM_THREADS=1.
 """
 
 from __future__ import annotations
@@ -37,13 +43,15 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
+from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.results import load_trials, read_json
 from csmbrl.solvers import available_solvers
 from csmbrl.tasks import Task, mixing_task, scooping_task
 
@@ -79,73 +87,201 @@ def explore(task: Task, n_steps: int, seed: int) -> tuple[np.ndarray, ...]:
     return np.array(mus), np.array(us), np.array(nxt), np.array(refs)
 
 
-def problems(task: Task, n_train: int, n_problems: int, seed: int, horizon: int = 3
-             ) -> tuple[DynamicsModel, list[tuple[np.ndarray, np.ndarray]]]:
-    """Trained model and (s_plan, refs (H, R)) one-step-ahead planning problems."""
+class Problem(NamedTuple):
+    """One planning problem: state (2D,), refs (H, R), theta (P,), 1/N, the setting's limits,
+    and the problem before it (s_plan, refs, n_inv) whose plan is the warm start, or None."""
+
+    s_plan: np.ndarray
+    refs: np.ndarray
+    theta: np.ndarray
+    n_inv: float
+    setting: str
+    stage: str
+    prev: tuple[np.ndarray, np.ndarray, float] | None
+
+
+SETTINGS = {"contact-safe(6,6)": ("contact-safe", 6.0, 6.0), "baseline-1": ("baseline-1",
+                                                                          None, None)}
+
+
+def limits_of(setting: str, task: Task) -> LimitsConfig:
+    name, ls, lt = SETTINGS[setting]
+    return MBRLConfig(setting=name, ln_alpha_s=ls, ln_alpha_t=lt).limits_config(task.u_min,
+                                                                               task.u_max)
+
+
+def corner_problems(task: Task, n_train: int, n_problems: int, seed: int, horizon: int = 3,
+                    features: int = 65) -> tuple[DynamicsModel, list[Problem]]:
+    """Trained model and the one-step-ahead problems of a random-control rollout (``corner``)."""
     layout = StateLayout(task.n_joints)
     S, U, S1, _ = explore(task, n_train, seed)
-    model = DynamicsModel(layout, n_features=65, seed=seed).fit(S, U, S1)
+    model = DynamicsModel(layout, n_features=features, seed=seed).fit(S, U, S1)
     mu, u, _, refs = explore(task, n_problems, seed + 1)
     theta = model.parameters()
     fd = model.fd_function()
-    out = []
+    out: list[Problem] = []
     for j in range(mu.shape[0]):
         s = np.concatenate([mu[j], np.zeros(layout.D)])
         s_plan = np.asarray(fd(s, u[j], theta)).ravel()
-        out.append((s_plan, refs[j + 1:j + 1 + horizon]))
+        prev = None if not out else (out[-1].s_plan, out[-1].refs, 0.0)
+        out.append(Problem(s_plan, refs[j + 1:j + 1 + horizon], theta, 0.0,
+                           "contact-safe(6,6)", "corner", prev))
     return model, out
 
 
-def run_row(model: DynamicsModel, task: Task, probs: list, solver: str, variant: str,
-            limits: LimitsConfig, straightforward: bool = False,
+def closed_loop_runs(task: Task, runs: Path, trials: int, steps: int, seed: int,
+                     features: int = 65) -> list[Path]:
+    """Run folders of Algorithm 1 (both settings; made, or resumed, here)."""
+    out = []
+    for setting, (name, ls, lt) in SETTINGS.items():
+        folder = runs / task.name / setting.replace("(", "_").replace(",", "_").rstrip(")")
+        cfg = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, seed=seed,
+                         setting=name, ln_alpha_s=ls, ln_alpha_t=lt)
+        t0 = time.perf_counter()
+        run_mbrl(task, cfg, out_dir=folder, resume=(folder / "config.json").exists())
+        print(f"  run {folder}: {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f})",
+              flush=True)
+        out.append(folder)
+    return out
+
+
+def _planned(task: Task, env: Any, log: Any, j: int, n_prev: int,
+             horizon: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """What the loop solved for u_{j+1} (csmbrl.mbrl): s_hat_{j+1}, the references of
+    s_hat_{j+2}..s_hat_{j+H+1}, and 1/N with N the samples before u_{j+1} is applied."""
+    refs = np.vstack([task.reference(env, (j + 2 + h) * task.dt) for h in range(horizon)])
+    return log["predicted_next"][j], refs, 1.0 / max(n_prev + j + 1, 1)
+
+
+def closed_loop_problems(task: Task, folders: list[Path], per_stage: int, seed: int,
+                         horizon: int = 3) -> tuple[DynamicsModel, list[Problem]]:
+    """Problems of the runs in ``folders`` (module docstring), ``per_stage`` per stage and run."""
+    rng = np.random.default_rng(seed)
+    layout = StateLayout(task.n_joints)
+    env = task.make_env(10)
+    probs: list[Problem] = []
+    template = None
+    try:
+        for folder in folders:
+            cfg = read_json(folder / "config.json")
+            setting = next(k for k, v in SETTINGS.items() if v[0] == cfg["setting"])
+            logs = load_trials(folder, range(cfg["n_trials"]))
+            err = [float(np.mean(lg["tracking_error"])) for lg in logs]
+            late = [i for i in range(1, len(logs)) if err[i] <= 1e-3][-2:]
+            # (stage, trial, number of steps drawn): converged trials share per_stage steps
+            picks = [("early", 1, per_stage), ("middle", max(1, len(logs) // 2), per_stage)]
+            picks += [("converged", n, per_stage // len(late)) for n in late] if late else \
+                [("late", len(logs) - 1, per_stage)]  # no trial reached 1 mm: labelled so
+            for stage, n, k in picks:
+                D = layout.D
+                S = np.vstack([lg["state"][:, :D] for lg in logs[:n]])
+                U = np.vstack([lg["control"] for lg in logs[:n]])
+                S1 = np.vstack([lg["observed_next"][:, :D] for lg in logs[:n]])
+                model = DynamicsModel(layout, n_features=cfg["n_features"],
+                                      seed=cfg["seed"]).fit(S, U, S1)
+                template = template or model
+                theta = model.parameters()
+                L = logs[n].n_steps
+                steps = np.sort(rng.choice(np.arange(1, L - 1), size=min(k, L - 2),
+                                           replace=False))
+                for j in steps:
+                    s_plan, refs, n_inv = _planned(task, env, logs[n], int(j), S.shape[0],
+                                                   horizon)
+                    probs.append(Problem(s_plan, refs, theta, n_inv, setting, stage,
+                                         _planned(task, env, logs[n], int(j) - 1, S.shape[0],
+                                                  horizon)))
+    finally:
+        env.close()
+    assert template is not None
+    return template, probs
+
+
+def _solve(pm: PMPC, pr: Problem, warm: bool) -> Any:
+    pm.reset()
+    if warm and pr.prev is not None:
+        pm.solve(pr.prev[0], pr.prev[1], pr.theta, n_inv=pr.prev[2])
+    return pm.solve(pr.s_plan, pr.refs, pr.theta, n_inv=pr.n_inv)
+
+
+def run_row(model: DynamicsModel, task: Task, probs: list[Problem], solver: str, variant: str,
+            straightforward: bool = False,
             options: dict[str, Any] | None = None) -> dict[str, Any]:
     options = options or {}
     settings: dict[str, Any] = {"max_cpu_time": 60.0, "warm_start": not straightforward,
                                 "prune_last_step": not straightforward}
     cfg = PMPCConfig(solver=solver, variant=variant, **{**settings, **options})
     t0 = time.perf_counter()
-    if straightforward:
-        pm = PMPC(model.fd_function(), task.loss, limits, cfg)
-    else:
-        pm = PMPC.from_model(model, task.loss, limits, cfg)
+    pms = {}
+    for setting in sorted({pr.setting for pr in probs}):
+        limits = limits_of(setting, task)
+        if straightforward:
+            pms[setting] = PMPC(model.fd_function(), task.loss, limits, cfg)
+        else:
+            pms[setting] = PMPC.from_model(model, task.loss, limits, cfg,
+                                           loss_hessian=task.loss_hessian)
     build_s = time.perf_counter() - t0
-    theta = model.parameters()
-    times, iters, costs, u0s, plans, fails = [], [], [], [], [], 0
-    for s_plan, refs in probs:
-        res = pm.solve(s_plan, refs, theta)
+    times, cpus, iters, costs, u0s, plans, fails, results = [], [], [], [], [], [], 0, []
+    for pr in probs:
+        res = _solve(pms[pr.setting], pr, cfg.warm_start)
         times.append(res.solve_time_s * 1e3)
+        cpus.append(res.solve_cpu_s * 1e3)
         iters.append(res.iterations)
         costs.append(res.cost)
         u0s.append(res.u0)
         plans.append(res.u)
+        results.append(res)
         fails += int(res.fallback is not None or not res.success)
-    t = np.array(times)
+    t, c = np.array(times), np.array(cpus)
     return {"solver": solver, "variant": variant, "options": options,
             "straightforward": straightforward,
             "f_d": "exact" if straightforward else "theta_derivatives=False",
             "build_s": build_s, "median_ms": float(np.median(t)),
             "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max()),
+            "cpu_median_ms": float(np.median(c)), "cpu_p99_ms": float(np.percentile(c, 99)),
+            "cpu_max_ms": float(c.max()),
             "iterations_median": float(np.median(iters)), "iterations_max": int(max(iters)),
             "first_solve_ms": float(t[0]), "failures": fails,
             "n_problems": len(probs), "mean_cost": float(np.mean(costs)),
-            "_costs": np.array(costs), "_u0": np.array(u0s), "_plans": plans}
+            "load_average_1min": os.getloadavg()[0],
+            "_costs": np.array(costs), "_u0": np.array(u0s), "_plans": plans,
+            "_results": results}
 
 
-def confirm(model: DynamicsModel, task: Task, probs: list, limits: LimitsConfig,
+def activity(task: Task, probs: list[Problem], ref: dict[str, Any]) -> dict[str, Any]:
+    """Per stage: shares of problems whose reference solution is interior / has an active
+    nonlinear limit (steps 2..H) / an active step-1 bound, within 1e-6."""
+    out: dict[str, Any] = {}
+    for stage in sorted({pr.stage for pr in probs}):
+        idx = [i for i, pr in enumerate(probs) if pr.stage == stage]
+        inner, nonlin, first = 0, 0, 0
+        for i in idx:
+            r = ref["_results"][i]
+            act = (np.abs(r.u - r.u_min) <= 1e-6) | (np.abs(r.u_max - r.u) <= 1e-6)
+            inner += int(not act.any())
+            nonlin += int(act[1:].any())
+            first += int(act[0].any())
+        out[stage] = {"n": len(idx), "interior_share": inner / len(idx),
+                      "active_nonlinear_share": nonlin / len(idx),
+                      "active_step1_bound_share": first / len(idx)}
+    return out
+
+
+def confirm(model: DynamicsModel, task: Task, probs: list[Problem],
             rows: list[dict[str, Any]]) -> None:
     """Start Ipopt (exact Hessian, tol 1e-8) from each row's solutions (module docstring)."""
     local = {"mu_init": 1e-9, "bound_push": 1e-12, "bound_frac": 1e-12,
              "warm_start_bound_push": 1e-12, "warm_start_mult_bound_push": 1e-12,
              "warm_start_slack_bound_push": 1e-12}
-    checker = PMPC(model.fd_function(), task.loss, limits,
-                   PMPCConfig(solver="ipopt", tol=1e-8, warm_start=True, max_cpu_time=60.0,
-                              solver_options={"ipopt": local}))
-    theta = model.parameters()
+    checkers = {st: PMPC(model.fd_function(), task.loss, limits_of(st, task),
+                         PMPCConfig(solver="ipopt", tol=1e-8, warm_start=True, max_cpu_time=60.0,
+                                    solver_options={"ipopt": local}))
+                for st in {pr.setting for pr in probs}}
     for r in rows:
         gains, moves = [], []
-        for (s_plan, refs), u, c in zip(probs, r["_plans"], r["_costs"], strict=True):
+        for pr, u, c in zip(probs, r["_plans"], r["_costs"], strict=True):
+            checker = checkers[pr.setting]
             checker.reset()
-            res = checker.solve(s_plan, refs, theta, u_init=u)
+            res = checker.solve(pr.s_plan, pr.refs, pr.theta, n_inv=pr.n_inv, u_init=u)
             ok = res.success and np.isfinite(c)
             gains.append((c - res.cost) / (1 + abs(c)) if ok else np.inf)
             moves.append(float(np.max(np.abs(res.u - u))) if ok else np.inf)
@@ -168,7 +304,7 @@ def compare(rows: list[dict[str, Any]], ref: dict[str, Any]) -> None:
 
 
 def table(title: str, rows: list[dict[str, Any]]) -> None:
-    print(f"\n{title}")
+    print(f"\n{title} (load {os.getloadavg()[0]:.1f})")
     print(f"{'solver':12s} {'variant':31s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
           f"{'first':>7s} {'iters':>6s} {'max':>4s} {'fails':>5s} {'mean cost':>10s} "
           f"{'ratio':>6s} {'<=ref':>5s} {'confirmed':>9s} match")
@@ -195,23 +331,25 @@ def table(title: str, rows: list[dict[str, Any]]) -> None:
 Grid = list[tuple[str, str, dict[str, Any]]]
 
 
-def bench(task: Task, n_train: int, n_problems: int, grid: Grid, seed: int) -> dict[str, Any]:
-    limits = LimitsConfig.from_log(6.0, 6.0, u_min=task.u_min, u_max=task.u_max)
-    t0 = time.perf_counter()
-    model, probs = problems(task, n_train, n_problems, seed)
-    data_s = time.perf_counter() - t0
-    ref = run_row(model, task, probs, "ipopt", "MX", limits, straightforward=True)
-    rows = [ref] + [run_row(model, task, probs, s, v, limits, options=o) for s, v, o in grid]
-    confirm(model, task, probs, limits, rows)
+def bench(task: Task, model: DynamicsModel, probs: list[Problem], grid: Grid,
+          problem_set: str) -> dict[str, Any]:
+    ref = run_row(model, task, probs, "ipopt", "MX", straightforward=True)
+    rows = [ref] + [run_row(model, task, probs, s, v, options=o) for s, v, o in grid]
+    confirm(model, task, probs, rows)
     compare(rows, ref)
+    act = activity(task, probs, ref)
     matching = [r for r in rows if r["matches_reference"]]
     best = min(matching, key=lambda r: r["median_ms"]) if matching else None
     for r in rows:
-        for key in ("_costs", "_u0", "_plans"):
+        r["problem_set"] = problem_set
+        for key in ("_costs", "_u0", "_plans", "_results"):
             r.pop(key)
-    return {"task": task.name, "n_joints": task.n_joints, "M": 65, "H": 3,
-            "ln_alpha_s": 6.0, "ln_alpha_t": 6.0, "n_train_samples": n_train,
-            "n_problems": len(probs), "data_s": data_s, "rows": rows,
+    stages = {st: sum(pr.stage == st for pr in probs) for st in sorted({p.stage for p in probs})}
+    return {"task": task.name, "problem_set": problem_set, "n_joints": task.n_joints,
+            "M": int(model.config.n_features),
+            "H": 3, "settings": sorted({pr.setting for pr in probs}),
+            "n_problems": len(probs), "problems_by_stage": stages, "activity": act,
+            "rows": rows,
             "best_row": None if best is None else f"{best['solver']}:{best['variant']}",
             "best_median_ms": None if best is None else best["median_ms"],
             "best_p99_ms": None if best is None else best["p99_ms"]}
@@ -219,10 +357,13 @@ def bench(task: Task, n_train: int, n_problems: int, grid: Grid, seed: int) -> d
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer problems and rows (< 2 min)")
+    ap.add_argument("--quick", action="store_true", help="fewer problems and rows")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output path")
+    ap.add_argument("--runs", type=Path, default=Path("runs/solvers"),
+                    help="folder of the closed-loop runs the problems are drawn from")
     ap.add_argument("--n-particles", type=int, default=100, help="particles in the bowl")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--features", type=int, default=65, help="M (the paper's: 65)")
     args = ap.parse_args()
     if args.n_particles < 1:
         ap.error("--n-particles must be >= 1")
@@ -230,42 +371,47 @@ def main() -> None:
     if os.environ.get("OMP_NUM_THREADS") != "1":
         print("note: set OMP_NUM_THREADS=1 for one-core timings")
     solvers = available_solvers()
-    fast = {"tol": 1e-4}  # KKT tolerance of the fast rows; checked by the confirmation
-    # objective scale c = 100 ~ 1 / curvature of the metre-scale loss in u (PMPCConfig):
-    # the BFGS Hessian starts at the identity, so unscaled SQP crawls to the optimum
+    # the previous recommendation: BFGS SQP at KKT tolerance 1e-4 with objective scale c = 100
     scaled = {"tol": 1e-4, "cost_scale": 100.0}
     if args.quick:
-        grid: Grid = [(s, "MX", {}) for s in solvers if s != "ipopt"]
-        grid += [("sqp-qrqp", "MX", fast), ("sqp-qrqp", "compiled", fast),
-                 ("sqp-qpoases", "MX", scaled)]
-        grid4: Grid = [("sqp-qrqp", "MX", fast), ("sqp-qpoases", "MX", scaled)]
-        n_train, n_prob, n_prob4 = 50, 6, 2
+        grid: Grid = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}),
+                      ("sqp-qpoases", "MX", scaled)]
+        grid4: Grid = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {})]
+        n_train, n_corner = 50, 6
+        runs2, runs4, per_stage2, per_stage4 = (3, 40), (3, 30), 4, 2
     else:
-        # left out: the SX build of Ipopt's exact Hessian (a flat scalar graph of f_d's second
-        # derivatives takes seconds per evaluation) and its compiled build (C of the exact
-        # Hessian of the whole NLP: gcc time out of proportion to a benchmark)
-        grid = [(s, v, {}) for v in ("MX", "SX", "compiled") for s in solvers
-                if not (v != "MX" and s == "ipopt")]
-        grid += [(s, v, fast) for s in solvers if s.startswith("sqp") for v in ("MX", "compiled")]
-        grid += [(s, "MX", scaled) for s in solvers if s.startswith("sqp")]
-        grid += [("sqp-qpoases", "MX", {"cost_scale": 100.0}),
-                 ("sqp-qpoases", "compiled", scaled),
-                 ("sqp-qpoases", "MX", dict(scaled, warm_start=False))]
-        grid4 = [("ipopt-lbfgs", "MX", {}), ("sqp-qrqp", "MX", {}), ("sqp-qrqp", "MX", fast),
-                 ("sqp-qrqp", "compiled", fast), ("sqp-qpoases", "MX", fast),
+        grid = [(s, "MX", {}) for s in solvers if s != "ipopt"] + [("ipopt", "MX", {})]
+        grid += [("sqp-gn", "MX", {"tol": 1e-4}), ("sqp-gn", "MX", {"warm_start": False}),
+                 ("ipopt-gn", "compiled", {}), ("sqp-qpoases", "MX", scaled),
+                 ("sqp-qrqp", "MX", scaled)]
+        grid4 = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}),
                  ("sqp-qpoases", "MX", scaled)]
-        n_train, n_prob, n_prob4 = 200, 20, 6
+        n_train, n_corner = 200, 20
+        # 2 settings x (early + middle + converged) x per_stage: >= 200 / >= 60 problems
+        runs2, runs4, per_stage2, per_stage4 = (12, 100), (6, 65), 34, 10
     t0 = time.perf_counter()
-    two = bench(mixing_task(args.n_particles), n_train, n_prob, grid, args.seed)
-    table(f"2-DoF mixing, M=65, H=3, {two['n_problems']} problems", two["rows"])
-    four = bench(scooping_task(args.n_particles), n_train, n_prob4, grid4, args.seed)
-    table(f"4-DoF scooping, M=65, H=3, {four['n_problems']} problems", four["rows"])
+    sets = []
+    mixing = mixing_task(args.n_particles)
+    scooping = scooping_task(args.n_particles)
+    for task, (trials, steps), per_stage, g, name in (
+            (mixing, runs2, per_stage2, grid, "closed_loop_2dof"),
+            (scooping, runs4, per_stage4, grid4, "closed_loop_4dof")):
+        print(f"{name}: runs of Algorithm 1 ({trials} x {steps} steps, M = 65)", flush=True)
+        folders = closed_loop_runs(task, args.runs, trials, steps, args.seed, args.features)
+        model, probs = closed_loop_problems(task, folders, per_stage, args.seed)
+        sets.append(bench(task, model, probs, g, name))
+        table(f"{name}: {len(probs)} problems {sets[-1]['problems_by_stage']}", sets[-1]["rows"])
+        print("activity by stage:", json.dumps(sets[-1]["activity"]), flush=True)
+    model, probs = corner_problems(mixing, n_train, n_corner, args.seed,
+                                   features=args.features)
+    sets.append(bench(mixing, model, probs, grid, "corner"))
+    table(f"corner (random-control rollout): {len(probs)} problems", sets[-1]["rows"])
     result = {
-        "rows": two["rows"], "best_row": two["best_row"],
-        "best_median_ms": two["best_median_ms"], "best_p99_ms": two["best_p99_ms"],
+        "rows": [r for st in sets for r in st["rows"]],
+        "problem_sets": {st["problem_set"]: {k: v for k, v in st.items() if k != "rows"}
+                         for st in sets},
         "target_median_ms": 5.0, "target_p99_ms": 20.0,
-        "problem": {k: v for k, v in two.items() if k not in ("rows",)},
-        "four_dof": four, "quick": args.quick, "n_particles": args.n_particles,
+        "quick": args.quick, "n_particles": args.n_particles,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         "machine": platform.platform(), "processor": platform.processor() or platform.machine(),
         "wall_s": time.perf_counter() - t0,
@@ -274,10 +420,6 @@ def main() -> None:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=_json))
-    bm = result["best_median_ms"]
-    print(f"\nbest matching row {result['best_row']}: median {bm:.1f} ms, p99 "
-          f"{result['best_p99_ms']:.1f} ms (target 5 / 20 ms)" if bm is not None else
-          "\nno row matches the reference")
     print(f"wrote {args.out} ({result['wall_s']:.0f} s)")
 
 

@@ -26,12 +26,49 @@ step (:func:`csmbrl.dynamics.build_fd_linearization`).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 
-__all__ = ["Horizon", "build_horizon", "build_gauss_newton", "generic_linearization",
-           "loss_linearization", "limits_linearization"]
+__all__ = ["Horizon", "as_sx", "build_horizon", "build_gauss_newton", "check_function",
+           "generic_linearization", "limits_linearization", "loss_linearization", "mean_only",
+           "reads_variance"]
+
+
+def as_sx(f: ca.Function) -> ca.Function:
+    """``f`` evaluated on SX symbols: one flat scalar graph (casadi's ``expand`` of a graph with
+    ``map`` nodes gives a function whose derivatives fail to build in casadi 3.8.2)."""
+    args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return ca.Function(f.name(), args, f.call(args), f.name_in(), f.name_out())
+
+
+def mean_only(f_d: ca.Function, D: int) -> ca.Function | None:
+    """mu_next (D,) = the first D outputs of f_d as a pruned SX graph; None if f_d cannot be
+    evaluated symbolically (e.g. an external library)."""
+    args = [ca.SX.sym(f_d.name_in(i), f_d.sparsity_in(i)) for i in range(3)]
+    try:
+        out = f_d.call(args)[0]
+    except RuntimeError:
+        return None
+    return ca.Function("f_d_mean", args, [out[:D]], ["s", "u", "theta"], ["mu_next"])
+
+
+def reads_variance(loss: ca.Function, D: int) -> bool:
+    """True when the loss depends structurally on the variance entries s[D:]."""
+    return any(c >= D for c in loss.sparsity_jac(0, 0).get_col())
+
+
+def check_function(f: Any, what: str, n_in: int, n_out: int | None) -> ca.Function:
+    """``n_out`` None: at least one output (the first is used)."""
+    if not isinstance(f, ca.Function):
+        raise TypeError(f"{what} must be a casadi.Function, got {type(f).__name__}")
+    if f.n_in() != n_in or (f.n_out() != n_out if n_out else f.n_out() < 1):
+        raise ValueError(f"{what} must have {n_in} inputs and {n_out or 'at least 1'} "
+                         f"output(s), got {f.n_in()} and {f.n_out()}")
+    for i in range(n_in):
+        if f.size2_in(i) != 1 and f.size1_in(i) != 1 and f.numel_in(i) > 0:
+            raise ValueError(f"{what} input {f.name_in(i)!r} must be a vector")
+    return f
 
 
 class Horizon(NamedTuple):

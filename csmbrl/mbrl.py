@@ -124,6 +124,9 @@ class MBRLConfig:
     #: c, the pMPC minimises c x cost (PMPCConfig.cost_scale): same minimiser; c ~ 100 suits
     #: losses in metres with SQP, whose first Hessian guess is the identity (docs/pmpc.md)
     cost_scale: float = 1.0
+    #: wall-clock budget of one pMPC solve (s; PMPCConfig.time_budget_s), e.g. the control
+    #: period dt; None: none (runs stay bit-reproducible whatever the machine's load)
+    time_budget_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("n_trials", "n_steps", "horizon", "n_features"):
@@ -149,7 +152,7 @@ class MBRLConfig:
         self.limits_config(-0.2, 0.2)
         # solver, variant, tolerance and cost scale are checked by PMPCConfig
         PMPCConfig(solver=self.solver, variant=self.pmpc_variant, tol=self.solver_tol,
-                   cost_scale=self.cost_scale)
+                   cost_scale=self.cost_scale, time_budget_s=self.time_budget_s)
 
     @property
     def setting_name(self) -> str:
@@ -204,7 +207,8 @@ class _Loop:
         # arms, whose control is delta(v) per step, dt * action_scale = 1 stops them in one step)
         pmpc_config = PMPCConfig(horizon=config.horizon, solver=config.solver,
                                  variant=config.pmpc_variant, tol=config.solver_tol,
-                                 cost_scale=config.cost_scale, brake_dt=task.brake_dt)
+                                 cost_scale=config.cost_scale, brake_dt=task.brake_dt,
+                                 time_budget_s=config.time_budget_s)
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(self.model, task.loss, self.limits, pmpc_config,
                                     loss_hessian=task.loss_hessian)
@@ -257,7 +261,8 @@ class _Loop:
             u = rng.uniform(lim.u_min, lim.u_max)
             return {"control": u, "u_min": lim.u_min, "u_max": lim.u_max, "Ks": lim.Ks,
                     "Kt": lim.Kt, "sigma_p_norm": lim.sigma_p_norm, "solve_time": 0.0,
-                    "solver_status": "random", "success": True, "fallback": False}
+                    "solver_status": "random", "success": True, "fallback": False,
+                    "iterations": 0, "solve_cpu_time": 0.0}
         H, dt = self.config.horizon, self.task.dt
         # the loss of Eq. 10 is on s_hat_2..s_hat_{H+1}: the states after u_step .. u_{step+H-1}
         refs = np.vstack([self.task.reference(env, (step + k + 1) * dt) for k in range(H)])
@@ -267,7 +272,8 @@ class _Loop:
                 "Ks": float(np.ravel(res.Ks)[0]), "Kt": np.asarray(res.Kt).reshape(H, -1)[0],
                 "sigma_p_norm": lim.sigma_p_norm, "solve_time": float(res.solve_time_s),
                 "solver_status": str(res.status), "success": bool(res.success),
-                "fallback": res.fallback is not None}
+                "fallback": res.fallback is not None, "iterations": int(res.iterations),
+                "solve_cpu_time": float(res.solve_cpu_s)}
 
     def _applied(self, u: np.ndarray, space: Any) -> tuple[np.ndarray, np.ndarray]:
         """(control, env action) actually applied. The limits in force lie in the task's box,

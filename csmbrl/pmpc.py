@@ -44,7 +44,15 @@ import numpy as np
 
 from csmbrl.codegen import compile_nlpsol
 from csmbrl.fingerprint import check_parameters
-from csmbrl.horizon import build_gauss_newton, build_horizon, generic_linearization
+from csmbrl.horizon import (
+    as_sx,
+    build_gauss_newton,
+    build_horizon,
+    check_function,
+    generic_linearization,
+    mean_only,
+    reads_variance,
+)
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.solvers import SOLVERS, SolverOutcome, make_backend
 
@@ -163,42 +171,8 @@ class PMPCResult:
     u_max: np.ndarray
     sigma_p_norm: np.ndarray
     solver: str
-
-
-def _as_sx(f: ca.Function) -> ca.Function:
-    """``f`` evaluated on SX symbols: one flat scalar graph (casadi's ``expand`` of a graph with
-    ``map`` nodes gives a function whose derivatives fail to build in casadi 3.8.2)."""
-    args = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
-    return ca.Function(f.name(), args, f.call(args), f.name_in(), f.name_out())
-
-
-def _mean_only(f_d: ca.Function, D: int) -> ca.Function | None:
-    """mu_next (D,) = the first D outputs of f_d as a pruned SX graph; None if f_d cannot be
-    evaluated symbolically (e.g. an external library)."""
-    args = [ca.SX.sym(f_d.name_in(i), f_d.sparsity_in(i)) for i in range(3)]
-    try:
-        out = f_d.call(args)[0]
-    except RuntimeError:
-        return None
-    return ca.Function("f_d_mean", args, [out[:D]], ["s", "u", "theta"], ["mu_next"])
-
-
-def _reads_variance(loss: ca.Function, D: int) -> bool:
-    """True when the loss depends structurally on the variance entries s[D:]."""
-    return any(c >= D for c in loss.sparsity_jac(0, 0).get_col())
-
-
-def _check_function(f: Any, what: str, n_in: int, n_out: int | None) -> ca.Function:
-    """``n_out`` None: at least one output (the first is used)."""
-    if not isinstance(f, ca.Function):
-        raise TypeError(f"{what} must be a casadi.Function, got {type(f).__name__}")
-    if f.n_in() != n_in or (f.n_out() != n_out if n_out else f.n_out() < 1):
-        raise ValueError(f"{what} must have {n_in} inputs and {n_out or 'at least 1'} "
-                         f"output(s), got {f.n_in()} and {f.n_out()}")
-    for i in range(n_in):
-        if f.size2_in(i) != 1 and f.size1_in(i) != 1 and f.numel_in(i) > 0:
-            raise ValueError(f"{what} input {f.name_in(i)!r} must be a vector")
-    return f
+    #: CPU time of the solve on the calling thread (s): its own work, whatever the load
+    solve_cpu_s: float = 0.0
 
 
 class PMPC:
@@ -234,8 +208,8 @@ class PMPC:
             raise TypeError(f"limits must be a LimitsConfig, got {type(limits).__name__}")
         if not isinstance(self.config, PMPCConfig):
             raise TypeError(f"config must be a PMPCConfig, got {type(config).__name__}")
-        f_d = _check_function(f_d, "f_d", 3, 1)
-        loss = _check_function(loss, "loss", 2, None)
+        f_d = check_function(f_d, "f_d", 3, 1)
+        loss = check_function(loss, "loss", 2, None)
         self.U = int(f_d.numel_in(1))
         self.P = int(f_d.numel_in(2))
         n_s = int(f_d.numel_in(0))
@@ -255,7 +229,7 @@ class PMPC:
         if loss.numel_in(0) != n_s or loss.numel_out(0) != 1:
             raise ValueError(f"loss must map s ({n_s},) and ref to a scalar")
         if loss_hessian is not None:
-            loss_hessian = _check_function(loss_hessian, "loss_hessian", 2, None)
+            loss_hessian = check_function(loss_hessian, "loss_hessian", 2, None)
             if loss_hessian.sparsity_out(0).shape != (n_s, n_s):
                 raise ValueError(f"loss_hessian must give a ({n_s}, {n_s}) matrix")
         self.R = int(loss.numel_in(1))
@@ -304,9 +278,9 @@ class PMPC:
         # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled
         # variant (that flat SX graph takes gcc minutes and runs slower than the VM)
         prune = (cfg.prune_last_step and cfg.variant != "compiled"
-                 and not _reads_variance(self.loss, D))
-        f_last = _mean_only(self.f_d, D) if prune else None
-        f = _as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
+                 and not reads_variance(self.loss, D))
+        f_last = mean_only(self.f_d, D) if prune else None
+        f = as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
         hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
         self.pruned_last_step = hz.pruned_last_step
         self._trajectory = hz.trajectory
@@ -322,7 +296,9 @@ class PMPC:
             max_iter=cfg.max_iter, max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
             time_budget_s=cfg.time_budget_s, warm_start=cfg.warm_start,
             user_options=cfg.solver_options,
-            compile_fn=self._compile if cfg.variant == "compiled" else None)
+            compile_fn=self._compile if cfg.variant == "compiled" else None,
+            # a loss's own curvature model is a majorizer: no secant correction on top of it
+            secant=self.loss_hessian is None)
 
     @property
     def solver(self) -> Any:
@@ -391,7 +367,7 @@ class PMPC:
         u = u.copy()
         u[0] = lim0.clip(u[0])
         self._remember(u, out, fallback)
-        return self._result(u, p, out.status, success, fallback, out.iterations, out.time_s)
+        return self._result(u, p, out, success, fallback)
 
     def _checked(self, s0: Any, refs: Any, theta: Any,
                  n_inv: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -523,13 +499,14 @@ class PMPC:
             v = v + dt * u[k]
         return u
 
-    def _result(self, u: np.ndarray, p: ca.DM, status: str, success: bool,
-                fallback: str | None, iters: int, dt: float) -> PMPCResult:
+    def _result(self, u: np.ndarray, p: ca.DM, out: SolverOutcome, success: bool,
+                fallback: str | None) -> PMPCResult:
         tr = self._trajectory(u=u.ravel(), p=p)
         H = self.H
         return PMPCResult(
-            u=u, u0=u[0].copy(), status=status, success=success, fallback=fallback,
-            iterations=iters, solve_time_s=dt, cost=float(tr["cost"]),
+            u=u, u0=u[0].copy(), status=out.status, success=success, fallback=fallback,
+            iterations=out.iterations, solve_time_s=out.time_s, solve_cpu_s=out.cpu_s,
+            cost=float(tr["cost"]),
             states=np.asarray(tr["states"]), Ks=np.asarray(tr["Ks"]).reshape(H),
             Kt=np.asarray(tr["Kt"]).reshape(H, self.U),
             u_min=np.asarray(tr["u_min"]).reshape(H, self.U),

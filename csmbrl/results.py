@@ -67,7 +67,15 @@ STEP_FIELDS: dict[str, str] = {
     "solver_status": "(L,) str, solver return status ('random' for untrained-model controls)",
     "success": "(L,) bool, solver reported success",
     "fallback": "(L,) bool, u_t is the pMPC's safe fallback rather than a converged plan",
+    "solve_cpu_time": "(L,) s, CPU time of that solve on the planning thread (NaN in files "
+                      "written before the field existed)",
+    "iterations": "(L,) int, solver iterations of the plan that gave u_t (0 for random "
+                  "controls, -1 in files written before the field existed)",
 }
+
+#: step fields added later: (field of the same length, fill value) for logs without them
+_LATER_FIELDS: dict[str, tuple[str, Any]] = {"solve_cpu_time": ("solve_time", np.nan),
+                                             "iterations": ("solve_time", -1)}
 
 #: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
 TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
@@ -151,6 +159,12 @@ class TrialLog:
     arrays: Mapping[str, np.ndarray]
 
     def __post_init__(self) -> None:
+        arrays = dict(self.arrays)
+        for name, (like, fill) in _LATER_FIELDS.items():
+            # fields added after files (or hand-made logs) without them existed
+            if name not in arrays and like in arrays:
+                arrays[name] = np.full(np.shape(arrays[like])[:1], fill)
+        object.__setattr__(self, "arrays", arrays)
         missing = sorted(set(STEP_FIELDS) - set(self.arrays))
         if missing:
             raise ValueError(f"trial {self.trial} log lacks fields {missing}")

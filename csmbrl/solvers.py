@@ -249,7 +249,7 @@ def solver_report(solver: ca.Function) -> tuple[str, bool, int]:
 
 class SolverOutcome(NamedTuple):
     """What a backend's solve returns: the plan ``u`` (n,) (NaN if none), multipliers,
-    status, success, iterations, wall time (s)."""
+    status, success, iterations, wall time (s) and the calling thread's CPU time (s)."""
 
     u: np.ndarray
     lam_x: np.ndarray | None
@@ -258,6 +258,7 @@ class SolverOutcome(NamedTuple):
     success: bool
     iterations: int
     time_s: float
+    cpu_s: float
 
 
 class _NlpsolBackend:
@@ -272,7 +273,7 @@ class _NlpsolBackend:
                                 "ubg": np.inf}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             sol = self.solver(**args)
             status, success, iters = solver_report(self.solver)
@@ -285,7 +286,8 @@ class _NlpsolBackend:
         t1 = time.perf_counter()
         if deadline is not None and t1 > deadline:
             status, success = f"Deadline (after {status})", False
-        return SolverOutcome(u, lam_x, lam_g, status, success, iters, t1 - t0)
+        return SolverOutcome(u, lam_x, lam_g, status, success, iters, t1 - t0,
+                             time.thread_time() - c0)
 
 
 class _GaussNewtonBackend:
@@ -297,10 +299,10 @@ class _GaussNewtonBackend:
     def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
             p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
         del lam_x0, lam_g0  # the Gauss-Newton Hessian needs no multipliers
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         r = self.solver.solve(x0, p, lbx, ubx, 0.0, np.inf, deadline)
         return SolverOutcome(r.x, r.lam_x, r.lam_g, r.status, r.success, r.iterations,
-                             time.perf_counter() - t0)
+                             time.perf_counter() - t0, time.thread_time() - c0)
 
 
 def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Function | None,
@@ -308,12 +310,13 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  time_budget_s: float | None, warm_start: bool,
                  user_options: Mapping[str, Any] | None,
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
-                 ) -> _NlpsolBackend | _GaussNewtonBackend:
+                 secant: bool = True) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
     gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian (constraint curvature
-    dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles."""
+    dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
+    ``secant``: "sqp-gn" adds its structured secant correction (:class:`GaussNewtonSQP`)."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)
@@ -323,7 +326,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         assert gauss_newton is not None
         return _GaussNewtonBackend(GaussNewtonSQP(
             gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
-            regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options")))
+            regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
+            secant=opts.get("secant", secant)))
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]

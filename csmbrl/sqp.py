@@ -15,13 +15,17 @@ backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu
 largest multiplier), the trial point evaluated with ``lin`` so that an accepted step's derivatives
 come for free. The iterate never leaves [lbx, ubx].
 
-Convergence: ||d||_inf <= tol and max violation <= tol at x; then x + d is returned (the QP's
-KKT conditions at x with a vanishing step are those of the NLP, because grad_f and jac_g are
-exact: only the curvature B is approximate, which moves the iterates, not the fixed points).
+Convergence: max violation <= tol at x and either the dual residual
+||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) or the
+step ||d||_inf is <= tol; then x + d is returned. grad_f and jac_g are exact, only the curvature B
+is a model, so the fixed points are the NLP's KKT points; B decides how fast they are reached.
+B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
+the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
 
-Deadline: before each evaluation the solver predicts its end from the slowest evaluation so far
-and stops with status ``"Deadline"`` (success False) when that would pass ``deadline``
-(``time.perf_counter()`` seconds). A real-time iteration mode is ``max_iter=1``.
+Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
+from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
+that would pass ``deadline``; an answer found after it is not returned as a success either. A
+real-time iteration mode is ``max_iter=1``.
 """
 
 from __future__ import annotations
@@ -65,12 +69,17 @@ class SQPResult:
 
 class GaussNewtonSQP:
     """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
-    docstring). ``tol``: step and feasibility tolerance (units of x and g); ``max_iter``: QPs per
-    solve; ``qpsol``: casadi conic plugin; ``regularization``: rho relative to max(1, ||B||)."""
+    docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
+    ``max_iter``: QPs per solve; ``qpsol``: casadi conic plugin; ``regularization``: rho
+    relative to max(1, ||B||); ``secant``: add the structured secant correction to B. Leave it
+    off when B is a majorizer of f's curvature on purpose (the pMPC's pose loss,
+    :func:`csmbrl.losses.pose_loss_hessian`): there the secant pulls B back to the norm's flat
+    radial curvature, which the majorizer is there to avoid (measured: 4 instead of 32-52
+    iterations on closed-loop problems of the mixing task)."""
 
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
-                 qp_options: dict[str, Any] | None = None) -> None:
+                 qp_options: dict[str, Any] | None = None, secant: bool = True) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
                              f"{lin.n_in()} inputs and {lin.n_out()} outputs")
@@ -79,6 +88,7 @@ class GaussNewtonSQP:
         if not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
         self.lin = lin
+        self.secant = bool(secant)
         self.n = int(lin.numel_in(0))
         self.m = int(lin.numel_out(3))
         self.tol, self.max_iter, self.regularization = float(tol), max_iter, float(regularization)
@@ -140,17 +150,20 @@ class GaussNewtonSQP:
             slowest = max(slowest, time.perf_counter() - t)
             return out
 
-        def out_of_time() -> bool:
-            return deadline is not None and time.perf_counter() + slowest > deadline
+        def out_of_time(ahead: float = 0.0) -> bool:
+            return deadline is not None and time.perf_counter() + ahead > deadline
 
         f, grad, B, g, J = timed_eval(x)
         n_eval, nu = 1, 0.0
         if not (np.isfinite(f) and np.all(np.isfinite(grad)) and np.all(np.isfinite(g))):
             return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
+        if out_of_time():  # an answer after the deadline is not used, even a converged one
+            return SQPResult(x, lam_x, lam_g, f, "Deadline", False, 0, n_eval)
         S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
         stalled = 0
         for it in range(1, self.max_iter + 1):
-            qp = self.qp(h=self._psd(B + S), g=grad, a=J, lba=lbg - g, uba=ubg - g,
+            Bk = self._psd(B + S)
+            qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g,
                          lbx=lbx - x, ubx=ubx - x)
             if not self.qp.stats().get("success", False):
                 return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " +
@@ -158,9 +171,12 @@ class GaussNewtonSQP:
             d = np.asarray(qp["x"]).ravel()
             lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
             viol = self._violation(g, lbg, ubg)
-            # a step within tol, or steps that change the merit by round-off only (3 in a row:
-            # the gradient's own round-off then decides the step, nothing can be verified)
-            small = np.abs(d).max() <= self.tol or stalled >= _STALLED
+            # stationarity of the Lagrangian with the QP's multipliers: grad_f + jac_g' lam_g
+            # + lam_x = -Bk d exactly (the QP's optimality), the NLP's dual residual at x
+            dual = float(np.abs(Bk @ d).max())
+            # converged: that residual (as Ipopt's tol), or the step, within tol; or steps that
+            # change the merit by round-off only (3 in a row: nothing can be verified any more)
+            small = dual <= self.tol or np.abs(d).max() <= self.tol or stalled >= _STALLED
             if small and viol.max(initial=0.0) <= self.tol:
                 return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
                                  True, it, n_eval)
@@ -170,7 +186,7 @@ class GaussNewtonSQP:
             dphi = float(grad @ d) - nu * viol.sum()
             alpha, accepted = 1.0, False
             for _ in range(_MAX_BACKTRACKS + 1):
-                if out_of_time():
+                if out_of_time(slowest):  # the next evaluation would end past it
                     return SQPResult(x, lam_x, lam_g, f, "Deadline", False, it, n_eval)
                 x_t = np.clip(x + alpha * d, lbx, ubx)
                 trial = timed_eval(x_t)
@@ -190,7 +206,8 @@ class GaussNewtonSQP:
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
                                  n_eval)
             stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
-            S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
+            if self.secant:
+                S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
             x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
         return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded", False, self.max_iter,
                          n_eval)

@@ -48,6 +48,8 @@ def synthetic_log(trial: int, rng: np.random.Generator, L: int = 40, k: int = 2)
         "solver_status": np.array(["Solve_Succeeded"] * (L - 1) + ["Maximum_Iterations_Exceeded"]),
         "success": np.arange(L) < L - 1,
         "fallback": np.arange(L) == L - 1,
+        "iterations": rng.integers(0, 10, size=L),
+        "solve_cpu_time": rng.uniform(0, 0.01, size=L),
     }
     assert set(a) == set(STEP_FIELDS)
     return TrialLog(trial=trial, arrays=a)

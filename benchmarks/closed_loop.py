@@ -1,0 +1,247 @@
+"""The pMPC in the closed loop: solver configurations side by side in Algorithm 1, same seeds.
+
+Each configuration runs the MBRL loop (``csmbrl.run_mbrl``) on the mixing task at the paper's
+model size (M = 65, H = 3, limits +-0.2, contact-safe ln alpha_s = ln alpha_t = 6 and baseline-1)
+with every solve under a wall-clock budget of one control period (``time_budget_s = dt`` =
+0.1 s: a solve that would overrun it brakes and is counted as a fallback; ``--budget none``
+lifts it, for runs on a loaded machine). It reports, per
+configuration, setting and trial, what the loop really solved: the solve time median / p99 /
+max, solver iterations, fallbacks, non-converged solves, the tracking error and the top-5% stick
+force, and pooled over the trained trials (trial >= 2; trial 1 applies random controls).
+Configurations: ``sqp-gn`` (csmbrl's Gauss-Newton SQP, the ``PMPCConfig()`` default),
+``ipopt-gn`` (Ipopt with the same Gauss-Newton Hessian), optionally ``ipopt`` (the paper's Ipopt
+with the exact Hessian; about 0.5 s a solve at M = 65, so over the budget on most steps).
+
+Same seeds, same scene: the configurations differ only by the solver, so tracking error and force
+are compared per (setting, seed, trial) pair: mean difference and its 95% interval (t over the
+pairs). Runs are resumable (each run folder under ``--runs``), the JSON is rewritten after each
+run, and the 1-minute load average is recorded beside every run (the machine is shared: absolute
+times inflate with load; the configurations of one seed run back to back).
+
+Usage: ``python benchmarks/closed_loop.py [--quick] [--out PATH] [--seeds N] [--configs ...]``
+(``--quick``: 100 particles, 4 trials x 50 steps, 1 seed; full: 12 trials x 100 steps, 2 seeds,
+100 particles: the solver's cost does not depend on the particle count).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.pmpc import PMPCConfig
+from csmbrl.results import load_trials, top_fraction_mean
+from csmbrl.tasks import make_task
+
+DEFAULT_OUT = Path(__file__).parent / "results" / "closed_loop.json"
+CONFIGS = {
+    "sqp-gn": {"solver": "sqp-gn"},
+    "ipopt-gn": {"solver": "ipopt-gn"},
+    "ipopt": {"solver": "ipopt"},
+}
+SETTINGS = {"contact-safe(6,6)": {"setting": "contact-safe", "ln_alpha_s": 6.0,
+                                  "ln_alpha_t": 6.0},
+            "baseline-1": {"setting": "baseline-1", "ln_alpha_s": None, "ln_alpha_t": None}}
+# Student t quantile t_{0.975, n-1} for small n (scipy-free); n >= 31 uses the normal 1.96
+_T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+         9: 2.262, 10: 2.228, 15: 2.131, 20: 2.086, 30: 2.042}
+
+
+def _t975(dof: int) -> float:
+    keys = [k for k in sorted(_T975) if k >= dof]
+    return _T975[keys[0]] if keys else 1.96
+
+
+def _ci95(x: np.ndarray) -> list[float]:
+    """Mean +- t_{0.975} s / sqrt(n) of paired differences x (n,)."""
+    x = np.asarray(x, float)
+    if x.size < 2:
+        return [float("nan"), float("nan")]
+    h = _t975(x.size - 1) * float(np.std(x, ddof=1)) / np.sqrt(x.size)
+    return [float(x.mean() - h), float(x.mean() + h)]
+
+
+def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
+            runs: Path) -> dict[str, Any]:
+    """One MBRL run (resumed if its folder holds finished trials); per-trial statistics."""
+    task = make_task("mixing", n_particles=args.particles)
+    budget = task.dt if args.budget == "dt" else (None if args.budget == "none"
+                                                  else float(args.budget))
+    cfg = MBRLConfig(n_trials=args.trials, n_steps=args.steps, n_features=args.features,
+                     seed=seed, time_budget_s=budget, **CONFIGS[config], **SETTINGS[setting])
+    out = runs / config / setting.replace("(", "_").replace(",", "_").rstrip(")") / f"seed{seed}"
+    t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
+    run_mbrl(task, cfg, out_dir=out, resume=(out / "config.json").exists())
+    wall = time.perf_counter() - t0
+    trials = []
+    for log in load_trials(out, range(args.trials)):
+        a = log.arrays
+        solved = a["solver_status"] != "random"
+        ms = a["solve_time"][solved] * 1e3
+        cpu = a["solve_cpu_time"][solved] * 1e3
+        trials.append({
+            "trial": log.trial + 1, "solved_steps": int(solved.sum()),
+            "solve_ms_median": float(np.median(ms)) if ms.size else None,
+            "solve_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
+            "solve_ms_max": float(ms.max()) if ms.size else None,
+            "iterations_median": float(np.median(a["iterations"][solved])) if ms.size else None,
+            "iterations_max": int(a["iterations"][solved].max()) if ms.size else None,
+            "fallbacks": int(a["fallback"][solved].sum()),
+            "not_converged": int((~a["success"][solved]).sum()),
+            "statuses": sorted({str(s) for s in a["solver_status"][solved]}),
+            "error_cm": float(np.mean(a["tracking_error"]) * 100),
+            "top5_force_n": top_fraction_mean(a["contact_force"], 0.05),
+            "solve_cpu_ms_median": float(np.median(cpu)) if ms.size else None,
+            "solve_cpu_ms_p99": float(np.percentile(cpu, 99)) if ms.size else None,
+            "_solve_ms": ms.tolist(), "_solve_cpu_ms": cpu.tolist(),
+        })
+    return {"config": config, "setting": setting, "seed": seed, "wall_s": wall,
+            "load_avg_1min_start": load0, "load_avg_1min_end": os.getloadavg()[0],
+            "trials": trials}
+
+
+def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for c in configs:
+        mine = [r for r in runs if r["config"] == c]
+        if not mine:
+            continue
+        trained = [t for r in mine for t in r["trials"] if t["trial"] >= 2]
+        ms = np.concatenate([np.array(t["_solve_ms"]) for t in trained]) if trained else None
+        cpu = np.concatenate([np.array(t["_solve_cpu_ms"]) for t in trained]) if trained \
+            else np.zeros(0)
+        by_setting = {}
+        for s in SETTINGS:
+            rs = [r for r in mine if r["setting"] == s]
+            if not rs:
+                continue
+            n = min(len(r["trials"]) for r in rs)
+            by_setting[s] = {
+                "error_by_trial_cm": [float(np.mean([r["trials"][k]["error_cm"] for r in rs]))
+                                      for k in range(n)],
+                "top5_force_by_trial_n": [float(np.mean([r["trials"][k]["top5_force_n"]
+                                                         for r in rs])) for k in range(n)],
+                # trial 1 applies random controls: no solve (None)
+                "solve_ms_median_by_trial": [
+                    None if rs[0]["trials"][k]["solve_ms_median"] is None else
+                    float(np.median([r["trials"][k]["solve_ms_median"] for r in rs]))
+                    for k in range(n)],
+                "fallbacks_by_trial": [int(sum(r["trials"][k]["fallbacks"] for r in rs))
+                                       for k in range(n)],
+            }
+        main = by_setting.get("contact-safe(6,6)") or next(iter(by_setting.values()))
+        out[c] = {
+            "solver": CONFIGS[c]["solver"],
+            "solve_ms_median": float(np.median(ms)) if ms is not None and ms.size else None,
+            "solve_ms_p99": float(np.percentile(ms, 99)) if ms is not None and ms.size else None,
+            "solve_ms_max": float(ms.max()) if ms is not None and ms.size else None,
+            "n_solves_trained": int(ms.size) if ms is not None else 0,
+            # the solve's own work on its thread: what the wall time would be on a quiet core
+            "solve_cpu_ms_median": float(np.median(cpu)) if cpu.size else None,
+            "solve_cpu_ms_p99": float(np.percentile(cpu, 99)) if cpu.size else None,
+            "solve_cpu_ms_max": float(cpu.max()) if cpu.size else None,
+            "iterations_median": float(np.median([t["iterations_median"] for t in trained])),
+            "iterations_max": int(max(t["iterations_max"] for t in trained)),
+            "fallbacks_trained": int(sum(t["fallbacks"] for t in trained)),
+            "not_converged_trained": int(sum(t["not_converged"] for t in trained)),
+            "over_control_period": int(np.sum(ms >= 100.0)) if ms is not None else 0,
+            "error_by_trial_cm": main["error_by_trial_cm"],
+            "top5_force_by_trial_n": main["top5_force_by_trial_n"],
+            "by_setting": by_setting,
+            "is_default": c == default,
+        }
+    # same (setting, seed, trial): paired differences against the default
+    for c in out:
+        if c == default:
+            continue
+        diffs: dict[str, list[float]] = {"error_cm": [], "top5_force_n": []}
+        for r in runs:
+            if r["config"] != c:
+                continue
+            twin = [q for q in runs if q["config"] == default and q["setting"] == r["setting"]
+                    and q["seed"] == r["seed"]]
+            if not twin:
+                continue
+            for a, b in zip(twin[0]["trials"], r["trials"], strict=False):
+                if a["trial"] >= 2:
+                    for key in diffs:
+                        diffs[key].append(a[key] - b[key])
+        out[c]["default_minus_this"] = {
+            key: {"mean": float(np.mean(v)) if v else None, "ci95": _ci95(np.array(v)),
+                  "n_pairs": len(v)} for key, v in diffs.items()}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--runs", type=Path, default=Path("runs/closed_loop"))
+    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--configs", nargs="+", default=["sqp-gn", "ipopt-gn"],
+                    choices=sorted(CONFIGS))
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--features", type=int, default=65)
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--budget", default="dt",
+                    help="wall-clock budget per solve: 'dt' (the control period, default), "
+                         "seconds, or 'none' (no deadline: bit-reproducible on a loaded machine)")
+    args = ap.parse_args()
+    args.trials = args.trials or (4 if args.quick else 12)
+    args.steps = args.steps or (50 if args.quick else 100)
+    seeds = range(args.seeds or (1 if args.quick else 2))
+    logging.basicConfig(level=logging.WARNING)
+    default = next(c for c, v in CONFIGS.items() if v["solver"] == PMPCConfig().solver)
+    runs: list[dict[str, Any]] = []
+    protocol = {"task": "mixing", "particles": args.particles, "features": args.features,
+                "trials": args.trials, "steps": args.steps, "seeds": len(seeds),
+                "horizon": 3, "u_max": 0.2, "time_budget": args.budget,
+                "settings": args.settings}
+    for seed in seeds:
+        for setting in args.settings:
+            for config in args.configs:
+                r = run_one(config, setting, seed, args, args.runs)
+                runs.append(r)
+                last = r["trials"][-1]
+                print(f"{config:9s} {setting:18s} seed {seed}: trial {last['trial']} "
+                      f"solve median {last['solve_ms_median']:.1f} ms p99 "
+                      f"{last['solve_ms_p99']:.1f} max {last['solve_ms_max']:.1f}, "
+                      f"fallbacks {sum(t['fallbacks'] for t in r['trials'][1:])}, error "
+                      f"{last['error_cm']:.2f} cm, top-5% force {last['top5_force_n']:.2f} N "
+                      f"({r['wall_s']:.0f} s, load {r['load_avg_1min_end']:.1f})", flush=True)
+                result = {"benchmark": "closed_loop", "protocol": protocol, "default": default,
+                          "configs": summarize(runs, args.configs, default),
+                          "runs": [{k: v for k, v in r.items() if k != "trials"} |
+                                   {"trials": [{k: v for k, v in t.items()
+                                                if not k.startswith("_")}
+                                               for t in r["trials"]]} for r in runs],
+                          "machine": platform.platform(), "cpu_count": os.cpu_count(),
+                          "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+                args.out.parent.mkdir(parents=True, exist_ok=True)
+                tmp = args.out.with_suffix(".tmp")
+                tmp.write_text(json.dumps(result, indent=1))
+                os.replace(tmp, args.out)
+    print(f"\n{'config':10s} {'median ms':>9s} {'p99 ms':>8s} {'max ms':>8s} {'cpu med':>8s} "
+          f"{'cpu p99':>8s} {'iters':>6s} {'fallbacks':>9s} {'>=0.1 s':>8s}  error by trial (cm)")
+    for c, v in summarize(runs, args.configs, default).items():
+        print(f"{c:10s} {v['solve_ms_median']:9.2f} {v['solve_ms_p99']:8.2f} "
+              f"{v['solve_ms_max']:8.2f} {v['solve_cpu_ms_median']:8.2f} "
+              f"{v['solve_cpu_ms_p99']:8.2f} {v['iterations_median']:6.1f} "
+              f"{v['fallbacks_trained']:9d} {v['over_control_period']:8d}  "
+              + " ".join(f"{e:.2f}" for e in v["error_by_trial_cm"]))
+    print(f"default: {default}; written {args.out}")
+
+
+if __name__ == "__main__":
+    main()
