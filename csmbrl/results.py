@@ -73,6 +73,9 @@ STEP_FIELDS: dict[str, str] = {
                   "controls, -1 in files written before the field existed)",
 }
 
+#: step fields that measure time, the only ones that differ between identical runs
+TIMING_FIELDS: tuple[str, ...] = ("solve_time", "solve_cpu_time")
+
 #: step fields added later: (field of the same length, fill value) for logs without them
 _LATER_FIELDS: dict[str, tuple[str, Any]] = {"solve_cpu_time": ("solve_time", np.nan),
                                              "iterations": ("solve_time", -1)}

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from csmbrl.cli import SETTINGS, build_parser, main
-from csmbrl.results import STEP_FIELDS, load_trials
+from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials
 
 # tiny but complete: 2 trials (an untrained and a trained one), few particles, few features
 TINY = ["--trials", "2", "--steps", "8", "--n-particles", "20", "--features", "10"]
@@ -72,7 +72,7 @@ def test_killed_run_resumes_to_the_same_files(tiny_run: Path, tmp_path: Path) ->
     assert main([*RUN, "--out", str(out), "--resume"]) == 0
     for a, b in zip(load_trials(tiny_run), load_trials(out), strict=True):
         for name in STEP_FIELDS:
-            if name != "solve_time":  # wall-clock time
+            if name not in TIMING_FIELDS:  # timings
                 np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 

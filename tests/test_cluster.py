@@ -26,7 +26,7 @@ import pytest
 
 from csmbrl.cli import main
 from csmbrl.mbrl import MBRLConfig
-from csmbrl.results import STEP_FIELDS, completed_trials, load_trials, read_json
+from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, completed_trials, load_trials, read_json
 from csmbrl.sweep import (
     read_run_files,
     run_cluster_job,
@@ -67,7 +67,7 @@ def _assert_same_runs(reference: Path, other: Path) -> None:
         assert completed_trials(a) == completed_trials(b) == list(range(BASE.n_trials))
         for la, lb in zip(load_trials(a), load_trials(b), strict=True):
             for name in STEP_FIELDS:
-                if name != "solve_time":
+                if name not in TIMING_FIELDS:
                     np.testing.assert_array_equal(la[name], lb[name], err_msg=f"{rel}: {name}")
         # the trained trial really planned (a random-control trial compares trivially)
         assert "random" not in set(load_trials(b)[1]["solver_status"].tolist())
@@ -98,7 +98,7 @@ def test_cluster_job_resumes_from_the_files_it_is_sent(local_sweep: Path, tmp_pa
     write_run_files(tmp_path / "back", res["files"])
     (b,), (a,) = load_trials(tmp_path / "back", [1]), load_trials(local_sweep / rel, [1])
     for name in STEP_FIELDS:
-        if name != "solve_time":
+        if name not in TIMING_FIELDS:
             np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 

@@ -17,7 +17,7 @@ import pytest
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.results import STEP_FIELDS, load_trials
+from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials
 from csmbrl.tasks import StepMetrics, Task, gym_task, make_task
 
 # ---------------------------------------------------------------- a task on gymnasium's Pendulum
@@ -139,7 +139,7 @@ def test_resume_after_interrupt_equals_uninterrupted(
     run_mbrl(task, PEND, out_dir=tmp_path, resume=True)
     for a, b in zip(load_trials(full), load_trials(tmp_path), strict=True):
         for name in STEP_FIELDS:
-            if name != "solve_time":  # wall-clock time, the only non-deterministic field
+            if name not in TIMING_FIELDS:  # timings, the only non-deterministic fields
                 np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     with pytest.raises(ValueError, match="differs"):
         run_mbrl(task, replace(PEND, seed=4), out_dir=tmp_path, resume=True)
