@@ -89,7 +89,10 @@ SOLVERS: dict[str, SolverSpec] = {
     "sqp-gn": SolverSpec(
         "sqp-gn",
         "csmbrl-sqp",
-        {"qpsol": "qpoases"},
+        # step tolerance in control units (rad/s per step for the arms), min(this, 10 tol):
+        # 1e-5 moves the tool by ~L dt 1e-5 < 1 um, and saves the confirming iteration of a
+        # quadratically converging warm solve
+        {"qpsol": "qpoases", "step_tol": 1e-5},
         qp_plugin="qpoases",
         has_time_limit=True,
         hessian="gauss-newton",
@@ -200,8 +203,8 @@ def solver_options(
     (s) and ``time_budget_s`` (wall clock, s) are passed where the plugin can bound time
     (Ipopt); casadi's SQP is bounded by ``max_iter`` only; ``warm_start`` adds the spec's
     ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.sqp.
-    GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``). Raises ValueError for an
-    unknown or unavailable name or bad limits.
+    GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``, ``step_tol``, ``secant``).
+    Raises ValueError for an unknown or unavailable name or bad limits.
     """
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r}; choose one of {sorted(SOLVERS)}")
@@ -327,7 +330,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         return _GaussNewtonBackend(GaussNewtonSQP(
             gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
-            secant=opts.get("secant", secant)))
+            secant=opts.get("secant", secant),
+            step_tol=min(float(opts.get("step_tol", math.inf)), 10 * tol)))
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]

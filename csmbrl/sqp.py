@@ -12,13 +12,17 @@ states: first derivatives of the dynamics only, no second derivatives of f_d), a
 
 with a dense active-set solver (casadi ``conic``, qpOASES by default). The step is globalised by
 backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu above the QP's
-largest multiplier), the trial point evaluated with ``lin`` so that an accepted step's derivatives
-come for free. The iterate never leaves [lbx, ubx].
+largest multiplier, at most 3 halvings), the trial point evaluated with ``lin`` so that an
+accepted step's derivatives come for free; when no trial is accepted the QP is re-solved at the
+same point with Levenberg-Marquardt damping B + mu diag(B) (mu x10 per failure, /10 per full
+step), which turns a bad Gauss-Newton direction into a shorter, steeper one. The iterate never
+leaves [lbx, ubx].
 
 Convergence: max violation <= tol at x and either the dual residual
-||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) or the
-step ||d||_inf is <= tol; then x + d is returned. grad_f and jac_g are exact, only the curvature B
-is a model, so the fixed points are the NLP's KKT points; B decides how fast they are reached.
+||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) <= tol
+or the step ||d||_inf <= step_tol; then x + d is returned. grad_f and jac_g are exact, only
+the curvature B is a model, so the fixed points are the NLP's KKT points; B decides how fast
+they are reached.
 B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
 the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
 
@@ -45,7 +49,8 @@ _QP_OPTIONS: dict[str, dict[str, Any]] = {
              "error_on_fail": False},
 }
 _ARMIJO = 1e-4  # sufficient-decrease fraction of the merit's directional derivative
-_MAX_BACKTRACKS = 10  # step 2^-10 of the QP step: below that the direction is useless
+_MAX_BACKTRACKS = 3  # step 1/8 of the QP step; beyond that the damping shortens the step
+_MU_MIN, _MU_MAX = 1e-3, 1e8  # Levenberg-Marquardt damping range (relative to diag(B))
 _ROUNDOFF = 1e-14  # relative round-off of f (sums of ~1e2 terms in double precision)
 _STALLED = 3  # accepted steps in a row that change the merit by round-off only: converged
 
@@ -71,7 +76,8 @@ class GaussNewtonSQP:
     """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
     docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
     ``max_iter``: QPs per solve; ``qpsol``: casadi conic plugin; ``regularization``: rho
-    relative to max(1, ||B||); ``secant``: add the structured secant correction to B. Leave it
+    relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
+    x; ``secant``: add the structured secant correction to B. Leave it
     off when B is a majorizer of f's curvature on purpose (the pMPC's pose loss,
     :func:`csmbrl.losses.pose_loss_hessian`): there the secant pulls B back to the norm's flat
     radial curvature, which the majorizer is there to avoid (measured: 4 instead of 32-52
@@ -79,7 +85,8 @@ class GaussNewtonSQP:
 
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
-                 qp_options: dict[str, Any] | None = None, secant: bool = True) -> None:
+                 qp_options: dict[str, Any] | None = None, secant: bool = True,
+                 step_tol: float | None = None) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
                              f"{lin.n_in()} inputs and {lin.n_out()} outputs")
@@ -92,6 +99,9 @@ class GaussNewtonSQP:
         self.n = int(lin.numel_in(0))
         self.m = int(lin.numel_out(3))
         self.tol, self.max_iter, self.regularization = float(tol), max_iter, float(regularization)
+        self.step_tol = self.tol if step_tol is None else float(step_tol)
+        if not self.step_tol > 0:
+            raise ValueError(f"step_tol must be > 0, got {step_tol!r}")
         opts = dict(_QP_OPTIONS.get(qpsol, {}))
         opts.update(qp_options or {})
         self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
@@ -161,8 +171,12 @@ class GaussNewtonSQP:
             return SQPResult(x, lam_x, lam_g, f, "Deadline", False, 0, n_eval)
         S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
         stalled = 0
+        mu = 0.0  # Levenberg-Marquardt damping (module docstring)
         for it in range(1, self.max_iter + 1):
             Bk = self._psd(B + S)
+            if mu > 0.0:
+                Bk = Bk + mu * np.diag(np.maximum(np.diag(Bk), self.regularization
+                                                  * max(1.0, float(np.abs(Bk).max()))))
             qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g,
                          lbx=lbx - x, ubx=ubx - x)
             if not self.qp.stats().get("success", False):
@@ -176,7 +190,7 @@ class GaussNewtonSQP:
             dual = float(np.abs(Bk @ d).max())
             # converged: that residual (as Ipopt's tol), or the step, within tol; or steps that
             # change the merit by round-off only (3 in a row: nothing can be verified any more)
-            small = dual <= self.tol or np.abs(d).max() <= self.tol or stalled >= _STALLED
+            small = dual <= self.tol or np.abs(d).max() <= self.step_tol or stalled >= _STALLED
             if small and viol.max(initial=0.0) <= self.tol:
                 return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
                                  True, it, n_eval)
@@ -200,7 +214,12 @@ class GaussNewtonSQP:
                         break
                 alpha /= 2
             if not accepted:
-                return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
+                # the model is not trusted this far: damp it and retry from the same point
+                mu = max(10.0 * mu, _MU_MIN)
+                if mu > _MU_MAX:
+                    return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
+                continue
+            mu = mu / 10.0 if alpha == 1.0 and mu > _MU_MIN else (0.0 if alpha == 1.0 else mu)
             f_n, grad_n, B_n, g_n, J_n = trial
             if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,

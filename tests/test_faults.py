@@ -61,7 +61,9 @@ def test_theta_of_another_model_configuration_is_refused_by_solve() -> None:
     absolute = DynamicsModel(LAYOUT, n_features=4, seed=0, targets="absolute").fit(*data)
     other_seed = DynamicsModel(LAYOUT, n_features=4, seed=1, targets="delta").fit(*data)
     assert delta.parameters().shape == absolute.parameters().shape  # same size, other meaning
-    pm = PMPC.from_model(delta, _loss(), LimitsConfig(), PMPCConfig(horizon=2))
+    # Ipopt: this M = 4 model's dynamics are far too nonlinear in u for Gauss-Newton steps
+    # (the default sqp-gn falls back safely there); the test is about the fingerprint
+    pm = PMPC.from_model(delta, _loss(), LimitsConfig(), PMPCConfig(horizon=2, solver="ipopt"))
     s0 = np.concatenate([LAYOUT.from_angles(np.array([0.2, 0.5]), np.zeros(2)), np.zeros(D)])
     refs = np.full((2, 2), 0.3)
     for wrong, what in ((absolute, "targets=absolute"), (other_seed, "seed=1")):
