@@ -52,7 +52,6 @@ from csmbrl.limits import LimitsConfig
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import load_trials, read_json
-from csmbrl.solvers import available_solvers
 from csmbrl.tasks import Task, mixing_task, scooping_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "solvers.json"
@@ -100,6 +99,7 @@ class Problem(NamedTuple):
     prev: tuple[np.ndarray, np.ndarray, float] | None
 
 
+PROBLEM_SETS = ("closed_loop_2dof", "closed_loop_4dof", "corner")
 SETTINGS = {"contact-safe(6,6)": ("contact-safe", 6.0, 6.0), "baseline-1": ("baseline-1",
                                                                           None, None)}
 
@@ -364,13 +364,14 @@ def main() -> None:
     ap.add_argument("--n-particles", type=int, default=100, help="particles in the bowl")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--features", type=int, default=65, help="M (the paper's: 65)")
+    ap.add_argument("--sets", nargs="+", default=list(PROBLEM_SETS), choices=list(PROBLEM_SETS),
+                    help="problem sets to run; the rows of the others are kept from --out")
     args = ap.parse_args()
     if args.n_particles < 1:
         ap.error("--n-particles must be >= 1")
     logging.basicConfig(level=logging.ERROR)
     if os.environ.get("OMP_NUM_THREADS") != "1":
         print("note: set OMP_NUM_THREADS=1 for one-core timings")
-    solvers = available_solvers()
     # the previous recommendation: BFGS SQP at KKT tolerance 1e-4 with objective scale c = 100
     scaled = {"tol": 1e-4, "cost_scale": 100.0}
     if args.quick:
@@ -380,32 +381,37 @@ def main() -> None:
         n_train, n_corner = 50, 6
         runs2, runs4, per_stage2, per_stage4 = (3, 40), (3, 30), 4, 2
     else:
-        grid = [(s, "MX", {}) for s in solvers if s != "ipopt"] + [("ipopt", "MX", {})]
-        grid += [("sqp-gn", "MX", {"tol": 1e-4}), ("sqp-gn", "MX", {"warm_start": False}),
-                 ("ipopt-gn", "compiled", {}), ("sqp-qpoases", "MX", scaled),
-                 ("sqp-qrqp", "MX", scaled)]
+        # each row costs a KKT confirmation by Ipopt per problem: the solvers a user picks
+        grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"warm_start": False}),
+                ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}), ("ipopt-lbfgs", "MX", {}),
+                ("sqp-qpoases", "MX", scaled)]
         grid4 = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}),
                  ("sqp-qpoases", "MX", scaled)]
         n_train, n_corner = 200, 20
         # 2 settings x (early + middle + converged) x per_stage: >= 200 / >= 60 problems
         runs2, runs4, per_stage2, per_stage4 = (12, 100), (6, 65), 34, 10
     t0 = time.perf_counter()
-    sets = []
+    old = json.loads(args.out.read_text()) if args.out.exists() else {}
+    sets = [{**meta, "rows": [r for r in old.get("rows", []) if r.get("problem_set") == name]}
+            for name, meta in old.get("problem_sets", {}).items() if name not in args.sets]
     mixing = mixing_task(args.n_particles)
     scooping = scooping_task(args.n_particles)
     for task, (trials, steps), per_stage, g, name in (
             (mixing, runs2, per_stage2, grid, "closed_loop_2dof"),
             (scooping, runs4, per_stage4, grid4, "closed_loop_4dof")):
+        if name not in args.sets:
+            continue
         print(f"{name}: runs of Algorithm 1 ({trials} x {steps} steps, M = 65)", flush=True)
         folders = closed_loop_runs(task, args.runs, trials, steps, args.seed, args.features)
         model, probs = closed_loop_problems(task, folders, per_stage, args.seed)
         sets.append(bench(task, model, probs, g, name))
         table(f"{name}: {len(probs)} problems {sets[-1]['problems_by_stage']}", sets[-1]["rows"])
         print("activity by stage:", json.dumps(sets[-1]["activity"]), flush=True)
-    model, probs = corner_problems(mixing, n_train, n_corner, args.seed,
-                                   features=args.features)
-    sets.append(bench(mixing, model, probs, grid, "corner"))
-    table(f"corner (random-control rollout): {len(probs)} problems", sets[-1]["rows"])
+    if "corner" in args.sets:
+        model, probs = corner_problems(mixing, n_train, n_corner, args.seed,
+                                       features=args.features)
+        sets.append(bench(mixing, model, probs, grid, "corner"))
+        table(f"corner (random-control rollout): {len(probs)} problems", sets[-1]["rows"])
     result = {
         "rows": [r for st in sets for r in st["rows"]],
         "problem_sets": {st["problem_set"]: {k: v for k, v in st.items() if k != "rows"}

@@ -336,13 +336,18 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
-        B = gauss_newton(x, p)[2]
+        f0, grad, B, g, jac = gauss_newton(x, p)
         hess = cost_scale * lam_f * B
         if spec.plugin == "ipopt":
             hess = ca.triu(hess)  # Ipopt takes the upper triangle, casadi's SQP the full matrix
-        opts = _merge(opts, {"hess_lag": ca.Function(
-            "nlp_hess_l", [x, p, lam_f, lam_g], [hess],
-            ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])})
+        opts = _merge(opts, {
+            "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess],
+                                    ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]),
+            # first derivatives from the same forward sensitivities (one fused f_d call per
+            # step), not by casadi's AD through f_d's custom Jacobian
+            "grad_f": ca.Function("nlp_grad_f", [x, p], [cost_scale * f0, cost_scale * grad],
+                                  ["x", "p"], ["f", "grad"]),
+            "jac_g": ca.Function("nlp_jac_g", [x, p], [g, jac], ["x", "p"], ["g", "jac"])})
     solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
     if compile_fn is not None:
         solver = compile_fn(solver, spec.plugin, opts)
