@@ -52,7 +52,13 @@ from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.results import STEP_FIELDS, DamagedTrialError, completed_trials, load_trials
+from csmbrl.results import (
+    STEP_FIELDS,
+    TIMING_FIELDS,
+    DamagedTrialError,
+    completed_trials,
+    load_trials,
+)
 from csmbrl.solvers import SOLVERS, available_solvers
 from csmbrl.tasks import StepMetrics, Task, gym_task
 
@@ -262,7 +268,7 @@ def _differs(ref: Path, out: Path) -> int:
     for x, y in zip(a, b, strict=False):
         try:  # NaN entries (no joint torque on Pendulum) compare equal here
             for name in STEP_FIELDS:
-                if name != "solve_time":  # wall-clock time
+                if name not in TIMING_FIELDS:  # timings
                     np.testing.assert_array_equal(x[name], y[name])
         except AssertionError:
             bad += 1

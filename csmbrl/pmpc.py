@@ -42,6 +42,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from csmbrl.checks import is_int, is_real
 from csmbrl.codegen import compile_nlpsol
 from csmbrl.fingerprint import check_parameters
 from csmbrl.horizon import (
@@ -65,8 +66,7 @@ _FALLBACKS = ("brake", "shifted_plan")
 
 
 def _positive(v: Any) -> bool:
-    return (isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
-            and math.isfinite(v) and v > 0)
+    return is_real(v) and math.isfinite(v) and v > 0
 
 
 @dataclass(frozen=True)
@@ -114,8 +114,7 @@ class PMPCConfig:
     fallback: str = "brake"
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) \
-                or self.horizon < 1:
+        if not is_int(self.horizon) or self.horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {sorted(SOLVERS)}")
@@ -127,8 +126,7 @@ class PMPCConfig:
                                                                               "sqpmethod"):
             raise ValueError(f"variant 'compiled' needs a casadi nlpsol plugin; {self.solver!r} "
                              f"runs csmbrl's SQP on the MX functions")
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, (int, np.integer)) \
-                or self.max_iter < 1:
+        if not is_int(self.max_iter) or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         for name in ("max_cpu_time", "brake_dt", "cost_scale"):
             if not _positive(getattr(self, name)):
@@ -141,13 +139,19 @@ class PMPCConfig:
                 not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
             raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
                              f"{self.compile_flags!r}")
-        if isinstance(self.tol, bool) or not isinstance(self.tol, (int, float, np.floating)) \
-                or not (0 < self.tol < 1):
+        if not is_real(self.tol) or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
         if not isinstance(self.warm_start, bool) or not isinstance(self.prune_last_step, bool):
             raise TypeError("warm_start and prune_last_step must be bools")
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
+        # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
+        for name in ("horizon", "max_iter"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("max_cpu_time", "tol", "cost_scale", "brake_dt"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if self.time_budget_s is not None:
+            object.__setattr__(self, "time_budget_s", float(self.time_budget_s))
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from csmbrl.mbrl import run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import (
     STEP_FIELDS,
+    TIMING_FIELDS,
     DamagedTrialError,
     load_trials,
     skipping_damaged_trials,
@@ -84,7 +85,7 @@ def _same_trials(a: Path, b: Path, n: int) -> None:
     assert len(la) == len(lb) == n
     for x, y in zip(la, lb, strict=True):
         for name in STEP_FIELDS:
-            if name != "solve_time":  # wall-clock time, the only non-deterministic field
+            if name not in TIMING_FIELDS:  # timings, the only non-deterministic fields
                 np.testing.assert_array_equal(x[name], y[name], err_msg=name)
 
 
