@@ -177,8 +177,11 @@ def closed_loop_problems(task: Task, folders: list[Path], per_stage: int, seed: 
                 S = np.vstack([lg["state"][:, :D] for lg in logs[:n]])
                 U = np.vstack([lg["control"] for lg in logs[:n]])
                 S1 = np.vstack([lg["observed_next"][:, :D] for lg in logs[:n]])
-                model = DynamicsModel(layout, n_features=cfg["n_features"],
-                                      seed=cfg["seed"]).fit(S, U, S1)
+                # the loop's refit (csmbrl.mbrl): a fresh model from the seed, its variance option
+                model = DynamicsModel(layout, n_features=cfg["n_features"], seed=cfg["seed"],
+                                      targets=cfg.get("targets", "delta"),
+                                      include_noise=cfg.get("variance") == "latent+noise"
+                                      ).fit(S, U, S1)
                 template = template or model
                 theta = model.parameters()
                 L = logs[n].n_steps
