@@ -309,7 +309,8 @@ def compare(rows: list[dict[str, Any]], ref: dict[str, Any]) -> None:
 def table(title: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n{title} (load {os.getloadavg()[0]:.1f})")
     print(f"{'solver':12s} {'variant':31s} {'build s':>8s} {'median ms':>10s} {'p99 ms':>8s} "
-          f"{'first':>7s} {'iters':>6s} {'max':>4s} {'fails':>5s} {'mean cost':>10s} "
+          f"{'cpu med':>8s} {'cpu p99':>8s} {'first':>7s} {'iters':>6s} {'max':>4s} "
+          f"{'fails':>5s} {'mean cost':>10s} "
           f"{'ratio':>6s} {'<=ref':>5s} {'confirmed':>9s} match")
     for r in rows:
         name = r["variant"] + ("*" if r["straightforward"] else "")
@@ -321,7 +322,8 @@ def table(title: str, rows: list[dict[str, Any]]) -> None:
             name += " cold"
         n = r["n_problems"]
         print(f"{r['solver']:12s} {name:31s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
-              f"{r['p99_ms']:8.1f} {r['first_solve_ms']:7.1f} {r['iterations_median']:6.1f} "
+              f"{r['p99_ms']:8.1f} {r['cpu_median_ms']:8.1f} {r['cpu_p99_ms']:8.1f} "
+              f"{r['first_solve_ms']:7.1f} {r['iterations_median']:6.1f} "
               f"{r['iterations_max']:4d} {r['failures']:5d} "
               f"{r['mean_cost']:10.5f} {r['ratio_to_reference']:6.3f} "
               f"{r['not_worse_than_reference']:2d}/{n:<2d} {r['confirmed']:5d}/{n:<3d} "
