@@ -52,6 +52,7 @@ FLAT_KEYS: dict[str, str] = {
     "pmpc_variant": "pmpc.variant",
     "solver_tol": "pmpc.tol",
     "cost_scale": "pmpc.cost_scale",
+    "time_budget_s": "pmpc.time_budget_s",
     "n_features": "model.lgmff.n_features",
     "targets": "model.targets",
     "variance": "model.include_noise",

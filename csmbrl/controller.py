@@ -45,7 +45,8 @@ class ControlStep:
     ``control``, ``u_min``, ``u_max``, ``Kt`` (U,); ``Ks``, ``sigma_p_norm`` floats;
     ``solve_time`` s (0 for random controls); ``solver_status`` ("random" for the untrained
     model's controls); ``success``; ``fallback`` (the pMPC's safe fallback was used);
-    ``result`` the full pMPC solve (None for random controls)."""
+    ``iterations``, ``solve_cpu_time`` s of the solve (0 for random controls); ``result`` the
+    full pMPC solve (None for random controls)."""
 
     control: np.ndarray
     u_min: np.ndarray
@@ -57,6 +58,8 @@ class ControlStep:
     solver_status: str
     success: bool
     fallback: bool
+    iterations: int = 0
+    solve_cpu_time: float = 0.0
     result: PMPCResult | None = None
 
 
@@ -68,16 +71,20 @@ class ContactSafeController:
         loss: stage loss l(s (2D,), ref (R,)) -> (1,) of Eq. 10.
         limits_config: the limits of Eqs. 11-14 with the base limits in control units.
         pmpc_config: horizon, solver and fallback settings (default ``PMPCConfig()``).
+        loss_hessian: the loss's Gauss-Newton Hessian for the "sqp-gn" / "ipopt-gn" solvers
+            (``Task.loss_hessian``; see ``PMPC.from_model``).
     """
 
     def __init__(self, model: DynamicsModel, loss: ca.Function, limits_config: LimitsConfig,
-                 pmpc_config: PMPCConfig | None = None) -> None:
+                 pmpc_config: PMPCConfig | None = None,
+                 loss_hessian: ca.Function | None = None) -> None:
         if not isinstance(model, DynamicsModel):
             raise TypeError(f"model must be a DynamicsModel, got {type(model).__name__}")
         self.layout = model.layout
         self.limits_config = limits_config
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
-        self.pmpc = PMPC.from_model(model, loss, limits_config, pmpc_config)
+        self.pmpc = PMPC.from_model(model, loss, limits_config, pmpc_config,
+                                    loss_hessian=loss_hessian)
         self.set_model(model)
 
     @classmethod
@@ -95,7 +102,7 @@ class ContactSafeController:
             model = DynamicsModel(task.layout, seed=config.seed, config=config.model)
         pmpc_config = replace(config.pmpc, brake_dt=task.brake_dt)
         limits = config.limits_config(task.u_min, task.u_max, task.gamma_t)
-        return cls(model, task.loss, limits, pmpc_config)
+        return cls(model, task.loss, limits, pmpc_config, task.loss_hessian)
 
     # ------------------------------------------------------------------ model and state
     def set_model(self, model: DynamicsModel) -> None:
@@ -164,7 +171,8 @@ class ContactSafeController:
                            np.asarray(res.u_max)[0], float(np.ravel(res.Ks)[0]),
                            np.asarray(res.Kt).reshape(H, -1)[0], lim.sigma_p_norm,
                            float(res.solve_time_s), str(res.status), bool(res.success),
-                           res.fallback is not None, res)
+                           res.fallback is not None, int(res.iterations),
+                           float(res.solve_cpu_s), res)
 
     def plan_ahead(self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray | None = None, *,
                    n_samples: int = 0, rng: np.random.Generator | None = None

@@ -171,7 +171,8 @@ class _Loop:
                 ee_position=np.asarray(m.ee_position, float).reshape(3),
                 ref_position=np.asarray(m.ref_position, float).reshape(3),
                 solve_time=step.solve_time, solver_status=step.solver_status,
-                success=step.success, fallback=step.fallback))
+                success=step.success, fallback=step.fallback,
+                solve_cpu_time=step.solve_cpu_time, iterations=step.iterations))
             s, step = s_next, nxt
             if progress is not None:
                 progress.update(1)

@@ -1,0 +1,232 @@
+"""Gauss-Newton SQP with a wall-clock deadline, for the pMPC's small dense NLP (paper Eq. 10).
+
+    minimise f(x)  subject to  lbx <= x <= ubx,  lbg <= g(x) <= ubg        x (n,), g (m,)
+
+Each iteration evaluates ONE function, ``lin(x, p) -> (f, grad_f (n,), B (n, n), g (m,),
+jac_g (m, n))``, where B is a positive semi-definite curvature model of f (for the pMPC the
+generalized Gauss-Newton matrix sum_k J_k' H_k J_k of the stage losses through the predicted
+states: first derivatives of the dynamics only, no second derivatives of f_d), and solves the QP
+
+    min_d  1/2 d' (B + rho I) d + grad_f' d
+    s.t.   lbx - x <= d <= ubx - x,   lbg - g <= jac_g d <= ubg - g
+
+with a dense active-set solver (casadi ``conic``, qpOASES by default). The step is globalised by
+backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu above the QP's
+largest multiplier, at most 3 halvings), the trial point evaluated with ``lin`` so that an
+accepted step's derivatives come for free; when no trial is accepted the QP is re-solved at the
+same point with Levenberg-Marquardt damping B + mu diag(B) (mu x10 per failure, /10 per full
+step), which turns a bad Gauss-Newton direction into a shorter, steeper one. The iterate never
+leaves [lbx, ubx].
+
+Convergence: max violation <= tol at x and either the dual residual
+||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) <= tol
+or the step ||d||_inf <= step_tol; then x + d is returned. grad_f and jac_g are exact, only
+the curvature B is a model, so the fixed points are the NLP's KKT points; B decides how fast
+they are reached.
+B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
+the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
+
+Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
+from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
+that would pass ``deadline``; an answer found after it is not returned as a success either. A
+real-time iteration mode is ``max_iter=1``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["GaussNewtonSQP", "SQPResult"]
+
+_QP_OPTIONS: dict[str, dict[str, Any]] = {
+    "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False,
+             "error_on_fail": False},
+}
+_ARMIJO = 1e-4  # sufficient-decrease fraction of the merit's directional derivative
+_MAX_BACKTRACKS = 3  # step 1/8 of the QP step; beyond that the damping shortens the step
+_MU_MIN, _MU_MAX = 1e-3, 1e8  # Levenberg-Marquardt damping range (relative to diag(B))
+_ROUNDOFF = 1e-14  # relative round-off of f (sums of ~1e2 terms in double precision)
+_STALLED = 3  # accepted steps in a row that change the merit by round-off only: converged
+
+
+@dataclass(frozen=True)
+class SQPResult:
+    """Outcome of :meth:`GaussNewtonSQP.solve`: ``x`` (n,), multipliers ``lam_x`` (n,),
+    ``lam_g`` (m,) (casadi signs), ``f`` at the last evaluated point (on convergence the
+    point before the final step of size <= tol), ``status``, ``success``, ``iterations`` (QPs
+    solved), ``evaluations`` (calls of ``lin``)."""
+
+    x: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    f: float
+    status: str
+    success: bool
+    iterations: int
+    evaluations: int
+
+
+class GaussNewtonSQP:
+    """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
+    docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
+    ``max_iter``: QPs per solve; ``qpsol``: casadi conic plugin; ``regularization``: rho
+    relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
+    x; ``secant``: add the structured secant correction to B. Leave it
+    off when B is a majorizer of f's curvature on purpose (the pMPC's pose loss,
+    :func:`csmbrl.losses.pose_loss_hessian`): there the secant pulls B back to the norm's flat
+    radial curvature, which the majorizer is there to avoid (measured: 4 instead of 32-52
+    iterations on closed-loop problems of the mixing task)."""
+
+    def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
+                 qpsol: str = "qpoases", regularization: float = 1e-9,
+                 qp_options: dict[str, Any] | None = None, secant: bool = True,
+                 step_tol: float | None = None) -> None:
+        if lin.n_in() != 2 or lin.n_out() != 5:
+            raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
+                             f"{lin.n_in()} inputs and {lin.n_out()} outputs")
+        if not (0 < tol < 1):
+            raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
+        if not isinstance(max_iter, int) or max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+        self.lin = lin
+        self.secant = bool(secant)
+        self.n = int(lin.numel_in(0))
+        self.m = int(lin.numel_out(3))
+        self.tol, self.max_iter, self.regularization = float(tol), max_iter, float(regularization)
+        self.step_tol = self.tol if step_tol is None else float(step_tol)
+        if not self.step_tol > 0:
+            raise ValueError(f"step_tol must be > 0, got {step_tol!r}")
+        opts = dict(_QP_OPTIONS.get(qpsol, {}))
+        opts.update(qp_options or {})
+        self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
+                                            "a": ca.Sparsity.dense(self.m, self.n)}, opts)
+
+    def _eval(self, x: np.ndarray, p: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+        f, grad, B, g, J = self.lin.call([ca.DM(x), p])
+        return (float(f), np.asarray(grad).ravel(), np.asarray(B), np.asarray(g).ravel(),
+                np.asarray(J).reshape(self.m, self.n))
+
+    @staticmethod
+    def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
+        return np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
+
+    def _psd(self, B: np.ndarray) -> np.ndarray:
+        """B symmetrised with each eigenvalue replaced by max(|lambda|, rho ||B||): positive
+        definite, and a direction of negative curvature keeps its curvature's size, so the step
+        along it is as long as the model is trustworthy (not the whole bound box)."""
+        B = (B + B.T) / 2
+        lam, V = np.linalg.eigh(B)
+        floor = self.regularization * max(1.0, float(np.abs(lam).max(initial=0.0)))
+        if lam[0] >= floor:
+            return B
+        return (V * np.maximum(np.abs(lam), floor)) @ V.T
+
+    @staticmethod
+    def _secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
+                y: np.ndarray) -> np.ndarray:
+        """Structured PSB update: the smallest symmetric change of S such that
+        (B_new + S_new) step = y, y the change of the Lagrangian's gradient along the step. It
+        learns what the Gauss-Newton model leaves out (second derivatives of the dynamics times
+        the loss gradient, constraint curvature), which decides the convergence on problems
+        whose optimum keeps a residual (an unreachable reference, active limits)."""
+        ss = float(step @ step)
+        if ss <= 1e-30:
+            return S
+        r = y - (B_new + S) @ step
+        return S + (np.outer(r, step) + np.outer(step, r)) / ss \
+            - float(r @ step) * np.outer(step, step) / ss**2
+
+    def solve(self, x0: np.ndarray, p: Any, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
+              ubg: np.ndarray, deadline: float | None = None) -> SQPResult:
+        """Solve from ``x0`` (clipped into the bounds) for parameters ``p`` (DM or array)."""
+        x = np.clip(np.asarray(x0, dtype=float), lbx, ubx)
+        lbg = np.broadcast_to(np.asarray(lbg, float), (self.m,))
+        ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
+        lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
+        slowest = 0.0
+
+        def timed_eval(xx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
+                                                np.ndarray]:
+            nonlocal slowest
+            t = time.perf_counter()
+            out = self._eval(xx, p)
+            slowest = max(slowest, time.perf_counter() - t)
+            return out
+
+        def out_of_time(ahead: float = 0.0) -> bool:
+            return deadline is not None and time.perf_counter() + ahead > deadline
+
+        f, grad, B, g, J = timed_eval(x)
+        n_eval, nu = 1, 0.0
+        if not (np.isfinite(f) and np.all(np.isfinite(grad)) and np.all(np.isfinite(g))):
+            return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
+        if out_of_time():  # an answer after the deadline is not used, even a converged one
+            return SQPResult(x, lam_x, lam_g, f, "Deadline", False, 0, n_eval)
+        S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
+        stalled = 0
+        mu = 0.0  # Levenberg-Marquardt damping (module docstring)
+        for it in range(1, self.max_iter + 1):
+            Bk = self._psd(B + S)
+            if mu > 0.0:
+                Bk = Bk + mu * np.diag(np.maximum(np.diag(Bk), self.regularization
+                                                  * max(1.0, float(np.abs(Bk).max()))))
+            qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g,
+                         lbx=lbx - x, ubx=ubx - x)
+            if not self.qp.stats().get("success", False):
+                return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " +
+                                 str(self.qp.stats().get("return_status", "")), False, it, n_eval)
+            d = np.asarray(qp["x"]).ravel()
+            lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
+            viol = self._violation(g, lbg, ubg)
+            # stationarity of the Lagrangian with the QP's multipliers: grad_f + jac_g' lam_g
+            # + lam_x = -Bk d exactly (the QP's optimality), the NLP's dual residual at x
+            dual = float(np.abs(Bk @ d).max())
+            # converged: that residual (as Ipopt's tol), or the step, within tol; or steps that
+            # change the merit by round-off only (3 in a row: nothing can be verified any more)
+            small = dual <= self.tol or np.abs(d).max() <= self.step_tol or stalled >= _STALLED
+            if small and viol.max(initial=0.0) <= self.tol:
+                return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
+                                 True, it, n_eval)
+            # l1 merit: nu above the multipliers makes the QP step a descent direction of phi
+            nu = max(nu, 1.1 * float(np.abs(lam_g).max(initial=0.0)), 1e-12)
+            phi = f + nu * viol.sum()
+            dphi = float(grad @ d) - nu * viol.sum()
+            alpha, accepted = 1.0, False
+            for _ in range(_MAX_BACKTRACKS + 1):
+                if out_of_time(slowest):  # the next evaluation would end past it
+                    return SQPResult(x, lam_x, lam_g, f, "Deadline", False, it, n_eval)
+                x_t = np.clip(x + alpha * d, lbx, ubx)
+                trial = timed_eval(x_t)
+                n_eval += 1
+                f_t, g_t = trial[0], trial[3]
+                if np.isfinite(f_t) and np.all(np.isfinite(g_t)):
+                    phi_t = f_t + nu * self._violation(g_t, lbg, ubg).sum()
+                    slack = _ROUNDOFF * (1.0 + abs(phi))
+                    if phi_t <= phi + _ARMIJO * alpha * min(dphi, 0.0) + slack:
+                        accepted = True
+                        break
+                alpha /= 2
+            if not accepted:
+                # the model is not trusted this far: damp it and retry from the same point
+                mu = max(10.0 * mu, _MU_MIN)
+                if mu > _MU_MAX:
+                    return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
+                continue
+            mu = mu / 10.0 if alpha == 1.0 and mu > _MU_MIN else (0.0 if alpha == 1.0 else mu)
+            f_n, grad_n, B_n, g_n, J_n = trial
+            if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
+                return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
+                                 n_eval)
+            stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
+            if self.secant:
+                S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
+            x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
+        return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded", False, self.max_iter,
+                         n_eval)
