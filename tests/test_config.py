@@ -107,7 +107,7 @@ def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> No
     task = _pendulum_like_task()
     # the file predates the variance option: its run predicted var f only ("latent")
     cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25,
-                     variance="latent")
+                     variance="latent", solver="ipopt")  # the solver of that time
     new = json.loads(json.dumps(run_config_dict(task, cfg)))
     assert "pmpc" in new and "horizon" not in new  # nested form
     assert json.loads(json.dumps(upgrade_run_config(old))) == new
