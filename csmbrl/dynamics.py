@@ -405,7 +405,7 @@ def _su_blocks(G: ca.MX, D: int, U: int, L: int, rows: int) -> tuple[ca.MX, ca.M
 
 
 def build_fd_linearization(
-    n_joints: int, n_features: int, targets: Targets, include_noise: bool,
+    n_joints: int | StateLayout, n_features: int, targets: Targets, include_noise: bool,
     mean_only: bool = False,
 ) -> ca.Function:
     """f_d (Eq. 7) and its Jacobian in (s, u), in one pass, for Gauss-Newton solvers.
@@ -421,12 +421,12 @@ def build_fd_linearization(
     for name, v in (("mean_only", mean_only), ("include_noise", include_noise)):
         if not isinstance(v, bool):
             raise TypeError(f"{name} must be a bool, got {type(v).__name__}")
-    return _cached_fd_linearization(int(n_joints), int(n_features), targets, include_noise,
-                                    mean_only)
+    lay = n_joints if isinstance(n_joints, StateLayout) else int(n_joints)  # a general layout
+    return _cached_fd_linearization(lay, int(n_features), targets, include_noise, mean_only)
 
 
 @functools.lru_cache(maxsize=32)
-def _cached_fd_linearization(n_joints: int, n_features: int, targets: Targets,
+def _cached_fd_linearization(n_joints: int | StateLayout, n_features: int, targets: Targets,
                              include_noise: bool, mean_only: bool) -> ca.Function:
     layout = StateLayout(n_joints)
     D, U = layout.D, layout.U
@@ -607,7 +607,8 @@ class DynamicsModel:
 
     def fd_linearization(self, mean_only: bool = False) -> ca.Function:
         """f_d and its (s, u) Jacobian in one pass (``build_fd_linearization``)."""
-        return build_fd_linearization(self.layout.n_joints, self.config.n_features,
+        lay = self.layout
+        return build_fd_linearization(lay.n_joints if lay.is_arm else lay, self.config.n_features,
                                       self.config.targets, self.config.include_noise, mean_only)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
