@@ -1,0 +1,379 @@
+"""Calibration of the predicted variances on real closed-loop data (issue 14).
+
+Data: runs of Algorithm 1 (``csmbrl.run_mbrl``, contact-safe ln alpha_s = ln alpha_t = 6, M = 30,
+50 steps per trial; ``benchmarks/calib_data.py``), cached under ``--runs-dir`` and resumed when
+interrupted. For n = 1..n_max: fit each model on the transitions of trials 1..n and predict the
+transitions of trial n + 1:
+
+- one step: x_{t+1} from the observed x_t and u_t, against the observed x_{t+1};
+- H = 3 (the pMPC's horizon): s_{t+3} by moment matching through csmbrl's f_d from the observed
+  s_t (variance 0) and the applied u_t, u_{t+1}, u_{t+2}, against the observed x_{t+3}.
+
+Models (``model`` field): ``lgmff-delta-latent-M{30,65,130}`` (LGM-FF as the loop uses it:
+delta targets, latent variance var f), ``lgmff-delta-noise-M*`` (var f + sigma_n^2),
+``lgmff-absolute-{latent,noise}-M65`` (the paper's targets x_{t+1}), ``gp-delta-{latent,noise}``
+(exact GP, scikit-learn, ARD RBF + WhiteKernel per output, the same standardised inputs
+[x; u] and delta targets). Scores (``csmbrl.calibration``): NLPD (nats per entry), coverage
+of the central 50 / 68 / 95% intervals, mean predicted std, RMSE, z_rms, per output entry
+(``sin1``, ``cos1``, ``vel1``, ...), over the position entries (``pos``: sin/cos, what
+||Sigma_p|| is built from) and over all entries (``pooled``; mixed units for mean_std/rmse).
+Each row also holds the reliability curve (``LEVELS`` -> observed coverage) for ``pos`` and
+``pooled``. Rows are cached in ``--out``.jsonl as they are computed (resumable).
+
+    nice -n 10 python benchmarks/calibration.py --quick --out /tmp/calib.json
+    nice -n 10 python benchmarks/calibration.py            # benchmarks/results/calibration.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from calib_data import RunSpec, ensure_run
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from csmbrl.calibration import LEVELS, calibration_metrics, reliability
+from csmbrl.dynamics import DynamicsModel, StateLayout, build_fd_function
+from csmbrl.plots import plot_ks_band, plot_reliability
+from csmbrl.results import (
+    TrialLog,
+    completed_trials,
+    load_trials,
+    summarize_run,
+    write_json,
+)
+
+#: passes over the runs, cheapest and most telling first (each rewrites the JSON when done):
+#: M values with delta / absolute targets, whether the exact GP is fitted, trials n scored
+QUICK: dict[str, Any] = {
+    "runs": [("mixing100", 0, 4)], "steps": 50, "horizons": [1, 3],
+    "passes": [{"features": [30], "absolute_features": [30], "gp": True, "n": [1, 2, 3]}],
+}
+FULL: dict[str, Any] = {
+    "runs": [("mixing100", 0, 9), ("pendulum", 0, 9), ("pendulum", 1, 9), ("scooping", 0, 2),
+             ("mixing100", 1, 9), ("mixing100", 2, 9)],
+    "steps": 50, "horizons": [1, 3],
+    "passes": [{"features": [30], "absolute_features": [], "gp": True, "n": [1, 2, 4, 8]},
+               {"features": [65], "absolute_features": [65], "gp": False, "n": [1, 2, 4, 8]},
+               {"features": [30], "absolute_features": [], "gp": True, "n": [3, 5, 6, 7]},
+               {"features": [130], "absolute_features": [], "gp": False, "n": [1, 4, 8]}],
+}
+#: ln alpha_s at which the logged ||Sigma_p|| is turned into Ks after the fact
+KS_LN_ALPHAS = (6.0, 9.0, 12.0, 15.0, 18.0)
+#: the loop's M in the data runs
+LOOP_M = 30
+
+
+def output_names(layout: StateLayout) -> list[str]:
+    k = layout.n_joints
+    return ([f"sin{j + 1}" for j in range(k)] + [f"cos{j + 1}" for j in range(k)]
+            + [f"vel{j + 1}" for j in range(k)])
+
+
+def transitions(logs: list[TrialLog], D: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S (N, D), U (N, U), S_next (N, D)) of the logs, as the loop stores its samples."""
+    return (np.vstack([lg["state"][:, :D] for lg in logs]),
+            np.vstack([lg["control"] for lg in logs]),
+            np.vstack([lg["observed_next"][:, :D] for lg in logs]))
+
+
+def windows(log: TrialLog, D: int, H: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Windows of H consecutive steps of one trial: s_t (N, 2D), u_t..u_{t+H-1} (N, H, U) and
+    the observed x_{t+H} (N, D)."""
+    L = log["state"].shape[0] - H + 1
+    s0 = log["state"][:L]
+    u = np.stack([log["control"][h : h + L] for h in range(H)], axis=1)
+    return s0, u, log["observed_next"][H - 1 : H - 1 + L, :D]
+
+
+def rollout(layout: StateLayout, M: int, targets: str, include_noise: bool, theta: np.ndarray,
+            s0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """s_{t+H} (N, 2D) by H moment-matched steps of f_d (Eq. 7) from s0 (N, 2D)."""
+    f = build_fd_function(layout.n_joints, M, targets, include_noise).map(s0.shape[0])
+    s = s0.T
+    for h in range(u.shape[1]):
+        s = np.array(f(s, u[:, h].T, theta))
+    return s.T
+
+
+def score_rows(base: dict[str, Any], names: list[str], layout: StateLayout, mean: np.ndarray,
+               var: np.ndarray, y: np.ndarray) -> list[dict[str, Any]]:
+    """One row per output entry, ``pos`` and ``pooled``; variances floored at 1e-300."""
+    var = np.maximum(var, 1e-300)
+    rows = []
+    groups = [(n, [i]) for i, n in enumerate(names)]
+    groups += [("pos", list(range(layout.pos.start, layout.pos.stop))),
+               ("pooled", list(range(layout.D)))]
+    for name, idx in groups:
+        row = {**base, "output": name, **calibration_metrics(mean[:, idx], var[:, idx],
+                                                                y[:, idx])}
+        if name in ("pos", "pooled"):
+            row["reliability"] = reliability(mean[:, idx], var[:, idx], y[:, idx])[1].tolist()
+        rows.append(row)
+    return rows
+
+
+def fit_gp(X: np.ndarray, Y: np.ndarray, Xs: np.ndarray, seed: int) -> dict[str, Any]:
+    """Exact GP per output (ARD RBF + white noise, evidence-maximised): latent and noisy
+    predictive (mean, var) at Xs and the noise variances, in output units."""
+    mu, sd = X.mean(axis=0), X.std(axis=0) + 1e-12
+    Z, Zs = (X - mu) / sd, (Xs - mu) / sd
+    means, lat, noise = [], [], []
+    for i in range(Y.shape[1]):
+        kernel = (ConstantKernel(1.0, (1e-4, 1e3)) * RBF(np.ones(X.shape[1]), (1e-2, 1e3))
+                  + WhiteKernel(1e-2, (1e-10, 1e1)))
+        gp = GaussianProcessRegressor(kernel, normalize_y=True, random_state=seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gp.fit(Z, Y[:, i])
+        nv = float(gp.kernel_.k2.noise_level)
+        # latent variance: the same posterior without the white part at the test points
+        latent = GaussianProcessRegressor(gp.kernel_.k1, alpha=nv, optimizer=None,
+                                          normalize_y=True).fit(Z, Y[:, i])
+        m, s = latent.predict(Zs, return_std=True)
+        means.append(m)
+        lat.append(s**2)
+        noise.append(nv * float(np.var(Y[:, i])))
+    return {"mean": np.stack(means, 1), "latent": np.stack(lat, 1), "noise": np.array(noise)}
+
+
+def evaluate(task: str, seed: int, logs: list[TrialLog], n: int, proto: dict[str, Any],
+             done: set[tuple[Any, ...]]) -> list[dict[str, Any]]:
+    """Rows of every model fitted on trials 1..n and scored on trial n + 1 (not in ``done``)."""
+    k = logs[0]["control"].shape[1]
+    layout = StateLayout(k)
+    D, names = layout.D, output_names(layout)
+    train, test = logs[:n], logs[n]
+    S, U, S1 = transitions(train, D)
+    St, Ut, S1t = transitions([test], D)
+    base = {"task": task, "seed": seed, "trial": n + 1, "n_train_trials": n,
+            "n_train": int(S.shape[0]), "loadavg_1min": os.getloadavg()[0]}
+    rows: list[dict[str, Any]] = []
+    specs = [("delta", M) for M in proto["features"]]
+    specs += [("absolute", M) for M in proto["absolute_features"]]
+    for targets, M in specs:
+        names_m = [f"lgmff-{targets}-{v}-M{M}" for v in ("latent", "noise")]
+        if all((names_m[0], task, seed, n + 1, h) in done for h in proto["horizons"]) and \
+                all((names_m[1], task, seed, n + 1, h) in done for h in proto["horizons"]):
+            continue
+        t0 = time.perf_counter()
+        dyn = DynamicsModel(layout, n_features=M, seed=seed, targets=targets).fit(S, U, S1)
+        fit_s = time.perf_counter() - t0
+        theta = dyn.parameters()
+        nv = dyn.model.noise_var_
+        for H in proto["horizons"]:
+            if H == 1:
+                s0 = np.hstack([St, np.zeros_like(St)])
+                pred = rollout(layout, M, targets, False, theta, s0, Ut[:, None, :])
+                y = S1t
+            else:
+                s0, u, y = windows(test, D, H)
+                pred = rollout(layout, M, targets, False, theta, s0, u)
+            for variant, name in zip(("latent", "noise"), names_m, strict=True):
+                if (name, task, seed, n + 1, H) in done:
+                    continue
+                if variant == "noise":
+                    if H == 1:
+                        var = pred[:, D:] + nv
+                    else:
+                        var = rollout(layout, M, targets, True, theta, s0, u)[:, D:]
+                else:
+                    var = pred[:, D:]
+                rows += score_rows({**base, "model": name, "horizon": H, "M": M,
+                                    "targets": targets, "variance": variant,
+                                    "fit_s": fit_s}, names, layout, pred[:, :D], var, y)
+    if proto["gp"] and not all((f"gp-delta-{v}", task, seed, n + 1, 1) in done
+                               for v in ("latent", "noise")):
+        t0 = time.perf_counter()
+        gp = fit_gp(np.hstack([S, U]), S1 - S, np.hstack([St, Ut]), seed)
+        fit_s = time.perf_counter() - t0
+        mean = St + gp["mean"]
+        for variant, var in (("latent", gp["latent"]), ("noise", gp["latent"] + gp["noise"])):
+            rows += score_rows({**base, "model": f"gp-delta-{variant}", "horizon": 1,
+                                "targets": "delta", "variance": variant, "fit_s": fit_s},
+                               names, layout, mean, var, S1t)
+    return rows
+
+
+def ks_summary(task: str, seed: int, logs: list[TrialLog]) -> list[dict[str, Any]]:
+    """Per trial of a data run: mean / 5% / 95% of the logged Ks, mean |Kt|, ||Sigma_p||."""
+    out = []
+    for i, lg in enumerate(logs):
+        ks, kt, sp = lg["Ks"], np.abs(lg["Kt"]), lg["sigma_p_norm"]
+        out.append({"task": task, "seed": seed, "trial": i + 1, "mean_Ks": float(ks.mean()),
+                    "Ks_p05": float(np.percentile(ks, 5)), "Ks_p95": float(np.percentile(ks, 95)),
+                    "mean_abs_Kt": float(kt.mean()), "median_sigma_p": float(np.median(sp))})
+    return out
+
+
+def summary(rows: list[dict[str, Any]], output: str = "pos") -> list[dict[str, Any]]:
+    """Per (task, model, horizon): means over seeds and trials of the ``output`` rows."""
+    keys = sorted({(r["task"], r["model"], r["horizon"]) for r in rows if r["output"] == output})
+    out = []
+    for task, model, H in keys:
+        sel = [r for r in rows if (r["task"], r["model"], r["horizon"], r["output"])
+               == (task, model, H, output)]
+        rec: dict[str, Any] = {"task": task, "model": model, "horizon": H, "output": output,
+                               "n_rows": len(sel),
+                               "trials": sorted({r["trial"] for r in sel})}
+        for key in ("nlpd", "coverage_50", "coverage_68", "coverage_95", "mean_std", "rmse",
+                    "z_rms"):
+            rec[key] = float(np.mean([r[key] for r in sel]))
+        out.append(rec)
+    return out
+
+
+def markdown_table(recs: list[dict[str, Any]]) -> str:
+    """The summary as a markdown table."""
+    lines = ["| task | model | H | cov 50 / 68 / 95 | z_rms | NLPD | mean std | RMSE |",
+             "| --- | --- | --: | --- | --: | --: | --: | --: |"]
+    for r in recs:
+        lines.append(f"| {r['task']} | {r['model']} | {r['horizon']} | "
+                     f"{r['coverage_50']:.2f} / {r['coverage_68']:.2f} / "
+                     f"{r['coverage_95']:.2f} | {r['z_rms']:.2f} | {r['nlpd']:.2f} | "
+                     f"{r['mean_std']:.2g} | {r['rmse']:.2g} |")
+    return "\n".join(lines)
+
+
+def compare_definitions(root: Path, task: str = "mixing100",
+                        n_trials: int = 8) -> dict[str, Any]:
+    """Ks, |Kt|, tracking error and top-5% force per trial under the two variance definitions
+    of ||Sigma_p|| ("latent": today's, "latent+noise"), on the seeds both have n_trials for:
+    per trial the mean and std over seeds of each trial's mean."""
+    folders = {"latent": root / task, "latent+noise": root / f"{task}_latent_noise"}
+    seeds = [sorted(p.name for p in f.glob("seed_*") if len(completed_trials(p)) >= n_trials)
+             for f in folders.values()]
+    common = sorted(set(seeds[0]) & set(seeds[1]))
+    out: dict[str, Any] = {"task": task, "seeds": common, "n_trials": n_trials}
+    for variance, folder in folders.items():
+        per: dict[str, list[list[float]]] = {}
+        for seed in common:
+            recs = summarize_run(folder / seed)["trials"][:n_trials]
+            logs = load_trials(folder / seed, range(n_trials))
+            vals = {"mean_Ks": [r["mean_Ks"] for r in recs],
+                    "min_Ks": [float(np.min(lg["Ks"])) for lg in logs],
+                    "mean_abs_Kt": [float(np.mean(np.abs(lg["Kt"]))) for lg in logs],
+                    "median_sigma_p": [float(np.median(lg["sigma_p_norm"])) for lg in logs],
+                    "tracking_error_cm": [r["tracking_error_cm"] for r in recs],
+                    "top5_force_n": [r["top5_force_n"] for r in recs],
+                    "max_force_n": [r["max_force_n"] for r in recs]}
+            # what Ks (Eq. 13, beta_s = 0.3) the logged ||Sigma_p|| would give at other alphas
+            # (open loop: the states are those visited with ln alpha = 6)
+            for ln_a in KS_LN_ALPHAS:
+                vals[f"mean_Ks_if_ln_alpha_{ln_a:g}"] = [
+                    float(np.mean(0.7 * np.exp(-np.exp(ln_a) * lg["sigma_p_norm"]) + 0.3))
+                    for lg in logs]
+            for key, v in vals.items():
+                per.setdefault(key, []).append(v)
+        out[variance] = {key: {"mean": np.mean(v, axis=0).tolist(),
+                               "std": np.std(v, axis=0, ddof=1).tolist() if len(v) > 1 else None}
+                         for key, v in per.items()}
+    return out
+
+
+def write_figures(rows: list[dict[str, Any]], all_logs: dict[tuple[str, int], list[TrialLog]],
+                  fig_dir: Path) -> None:
+    """Reliability diagram per task (one-step position entries, every model; trial-weighted
+    mean of the per-trial curves) and the data runs' per-trial Ks band."""
+    for task in sorted({r["task"] for r in rows}):
+        curves = {}
+        for model in sorted({r["model"] for r in rows if r["task"] == task}):
+            sel = [r for r in rows if r["task"] == task and r["model"] == model
+                   and r["output"] == "pos" and r["horizon"] == 1]
+            if sel:
+                w = np.array([r["n"] for r in sel], float)
+                curves[model] = (np.asarray(LEVELS), np.average(
+                    [r["reliability"] for r in sel], axis=0, weights=w))
+        plot_reliability(curves, fig_dir / f"calibration_reliability_{task}",
+                         title=f"{task}: one-step position entries, held-out trials")
+    for task in sorted({t for t, _ in all_logs}):
+        runs = [lg for (t, _), lg in all_logs.items() if t == task]
+        plot_ks_band({f"{task} (data runs)": runs}, fig_dir / f"calibration_ks_band_{task}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one short mixing run, M = 30")
+    parser.add_argument("--out", help="JSON (default benchmarks/results/calibration.json)")
+    parser.add_argument("--runs-dir", default="runs/calibration", help="closed-loop data cache")
+    parser.add_argument("--figures", help="figure folder (default: next to --out)")
+    parser.add_argument("--tasks", nargs="+", help="only these tasks of the protocol")
+    parser.add_argument("--no-generate", action="store_true",
+                        help="score only the runs already complete on disk (run nothing)")
+    parser.add_argument("--passes", type=int, nargs="+", help="only these passes (0-based)")
+    parser.add_argument("--seeds", type=int, nargs="+", help="only these seeds of the protocol")
+    parser.add_argument("--budget-min", type=float,
+                        help="start no new fit after this many minutes (rows so far are kept)")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    proto = dict(QUICK if args.quick else FULL)
+    out = Path(args.out or ("/tmp/calibration_quick.json" if args.quick
+                            else "benchmarks/results/calibration.json"))
+    cache = out.with_suffix(".jsonl")
+    rows: list[dict[str, Any]] = []
+    if cache.exists():
+        rows = [json.loads(line) for line in cache.read_text().splitlines() if line.strip()]
+    done = {(r["model"], r["task"], r["seed"], r["trial"], r["horizon"]) for r in rows}
+    root = Path(args.runs_dir) / ("quick" if args.quick else "")
+    t_start, load0 = time.time(), os.getloadavg()[0]
+    all_logs: dict[tuple[str, int], list[TrialLog]] = {}
+    for task, seed, trials in proto["runs"]:
+        if args.tasks and task not in args.tasks:
+            continue
+        spec = RunSpec(task, seed, trials, proto["steps"], LOOP_M)
+        if args.no_generate and len(completed_trials(spec.folder(root))) < trials:
+            print(f"skipping {task} seed {seed}: fewer than {trials} trials on disk")
+            continue
+        all_logs[(task, seed)] = ensure_run(spec, root)
+    definitions = None if args.quick else compare_definitions(root)
+    ks_rows = [r for (task, seed), logs in all_logs.items() for r in ks_summary(task, seed, logs)]
+
+    def write() -> None:
+        write_json(out, {"protocol": {**proto, "loop": "contact-safe ln_as=ln_at=6, M=30",
+                                      "levels": list(LEVELS)},
+                         "loadavg_1min_start": load0, "loadavg_1min_end": os.getloadavg()[0],
+                         "wall_s": time.time() - t_start, "rows": rows,
+                         "ks_per_trial": ks_rows, "definitions": definitions,
+                         "summary": {o: summary(rows, o) for o in ("pos", "pooled")}})
+
+    for i_pass, stage in enumerate(proto["passes"]):
+        if args.passes is not None and i_pass not in args.passes:
+            continue
+        for (task, seed), logs in all_logs.items():
+            if args.seeds is not None and seed not in args.seeds:
+                continue
+            for n in stage["n"]:
+                if n > len(logs) - 1:
+                    continue
+                if args.budget_min is not None and time.time() - t_start > 60 * args.budget_min:
+                    break
+                new = evaluate(task, seed, logs, n, {**stage, "horizons": proto["horizons"]},
+                               done)
+                with cache.open("a") as fh:
+                    for r in new:
+                        fh.write(json.dumps(r) + "\n")
+                rows += new
+                done |= {(r["model"], r["task"], r["seed"], r["trial"], r["horizon"])
+                         for r in new}
+                pos = [r for r in new if r["output"] == "pos" and r["horizon"] == 1]
+                print(f"{task} seed {seed} n={n}: " + ", ".join(
+                    f"{r['model']} cov95={r['coverage_95']:.2f} z={r['z_rms']:.2g}"
+                    for r in pos), flush=True)
+        write()
+    fig_dir = Path(args.figures) if args.figures else out.parent / "figures"
+    write_figures(rows, all_logs, fig_dir)
+    print(markdown_table(summary(rows, "pos")))
+    print(f"wrote {out} ({len(rows)} rows) and figures in {fig_dir}")
+
+
+if __name__ == "__main__":
+    main()
