@@ -311,6 +311,7 @@ def main() -> None:
                         help="score only the runs already complete on disk (run nothing)")
     parser.add_argument("--passes", type=int, nargs="+", help="only these passes (0-based)")
     parser.add_argument("--seeds", type=int, nargs="+", help="only these seeds of the protocol")
+    parser.add_argument("--note", default="", help="free text stored in the JSON")
     parser.add_argument("--budget-min", type=float,
                         help="start no new fit after this many minutes (rows so far are kept)")
     args = parser.parse_args()
@@ -335,12 +336,19 @@ def main() -> None:
             continue
         all_logs[(task, seed)] = ensure_run(spec, root)
     definitions = None if args.quick else compare_definitions(root)
+    ln15 = root / "mixing100_ln15_latent_noise" / "seed_000"
+    if definitions is not None and completed_trials(ln15):
+        definitions["latent+noise, ln alpha = 15, seed 0"] = [
+            {k: r[k] for k in ("trial", "mean_Ks", "mean_sigma_p_norm", "tracking_error_cm",
+                               "top5_force_n", "max_force_n")}
+            for r in summarize_run(ln15)["trials"]]
     ks_rows = [r for (task, seed), logs in all_logs.items() for r in ks_summary(task, seed, logs)]
 
     def write() -> None:
         write_json(out, {"protocol": {**proto, "loop": "contact-safe ln_as=ln_at=6, M=30",
                                       "levels": list(LEVELS)},
-                         "loadavg_1min_start": load0, "loadavg_1min_end": os.getloadavg()[0],
+                         "note": args.note, "loadavg_1min_start": load0,
+                         "loadavg_1min_end": os.getloadavg()[0],
                          "wall_s": time.time() - t_start, "rows": rows,
                          "ks_per_trial": ks_rows, "definitions": definitions,
                          "summary": {o: summary(rows, o) for o in ("pos", "pooled")}})
@@ -371,6 +379,14 @@ def main() -> None:
         write()
     fig_dir = Path(args.figures) if args.figures else out.parent / "figures"
     write_figures(rows, all_logs, fig_dir)
+    if not args.quick:  # item 2: Ks per trial under the two definitions (and a larger alpha)
+        groups = {name: [r for r in sorted((root / sub).glob("seed_*")) if completed_trials(r)]
+                  for name, sub in (("latent, ln a = 6", "mixing100"),
+                                    ("latent+noise, ln a = 6", "mixing100_latent_noise"),
+                                    ("latent+noise, ln a = 15", "mixing100_ln15_latent_noise"))}
+        groups = {k: v for k, v in groups.items() if v}
+        if groups:
+            plot_ks_band(groups, fig_dir / "calibration_ks_band_definitions")
     print(markdown_table(summary(rows, "pos")))
     print(f"wrote {out} ({len(rows)} rows) and figures in {fig_dir}")
 
