@@ -1,6 +1,7 @@
 """Closed-loop data for ``benchmarks/calibration.py``: runs of Algorithm 1, cached on disk.
 
-Each run is ``csmbrl.run_mbrl`` (contact-safe, ln alpha_s = ln alpha_t = 6) on one task and seed,
+Each run is ``csmbrl.run_mbrl`` (contact-safe, ln alpha_s = ln alpha_t = 6, Ipopt: the solver
+the committed data were made with) on one task and seed,
 written trial by trial into ``ROOT/<task>/seed_XXX`` (resumable: a rerun continues where it
 stopped; a folder that already holds the trials asked for is read, not rerun).
 """
@@ -94,7 +95,7 @@ class RunSpec:
         extra: dict[str, Any] = {"gamma_t": 0.25} if self.task == "pendulum" else {}
         return MBRLConfig(n_trials=self.trials, n_steps=self.steps, n_features=self.features,
                           seed=self.seed, setting="contact-safe", ln_alpha_s=6.0,
-                          ln_alpha_t=6.0, variance=self.variance, **extra)
+                          ln_alpha_t=6.0, variance=self.variance, solver="ipopt", **extra)
 
 
 def ensure_run(spec: RunSpec, root: Path, progress: bool = True) -> list[TrialLog]:
