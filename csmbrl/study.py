@@ -351,8 +351,10 @@ def scooping_findings_table(stats: Mapping[str, Any], safe: Sequence[str] = (
     rows.append("| more than six successful scoops within 40 trials, both methods (success: "
                 f">= {stats[names[0]]['scoop_min_particles']} particles in the target bowl at "
                 "the trial's end) | " + "; ".join(parts) + f" | {' / '.join(ok)} |")
+    # no '|' inside a cell: it would split the markdown table
     for key, what, unit in (("top5_torque_nm", "lower joint torques (top-5% of the largest "
-                             "|joint torque| per step, net of gravity compensation)", "N m"),
+                             "absolute joint torque per step, net of gravity compensation)",
+                             "N m"),
                             ("spilled_total", "less spilled (particles on the table, summed "
                              "over the trials)", "")):
         if B1 not in stats or len(names) < 2:
