@@ -51,7 +51,7 @@ from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.results import load_trials, read_json
+from csmbrl.results import completed_trials, load_trials, read_json
 from csmbrl.tasks import Task, mixing_task, scooping_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "solvers.json"
@@ -131,10 +131,14 @@ def corner_problems(task: Task, n_train: int, n_problems: int, seed: int, horizo
 
 def closed_loop_runs(task: Task, runs: Path, trials: int, steps: int, seed: int,
                      features: int = 65) -> list[Path]:
-    """Run folders of Algorithm 1 (both settings; made, or resumed, here)."""
+    """Run folders of Algorithm 1 (both settings): finished ones are used as they are (their
+    config.json says how they were run), others are made or resumed here."""
     out = []
     for setting, (name, ls, lt) in SETTINGS.items():
         folder = runs / task.name / setting.replace("(", "_").replace(",", "_").rstrip(")")
+        if (folder / "config.json").exists() and len(completed_trials(folder)) >= trials:
+            out.append(folder)  # a finished run (e.g. of benchmarks/closed_loop.py): reused
+            continue
         cfg = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, seed=seed,
                          setting=name, ln_alpha_s=ls, ln_alpha_t=lt)
         t0 = time.perf_counter()
