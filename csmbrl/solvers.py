@@ -81,6 +81,9 @@ _SQP = {
 # sqpmethod stops so when the step is below min_step_size: a stationary point in practice
 _SQP_SMALL_STEP = ("Search_Direction_Becomes_Too_Small",)
 
+# sqp-gn on a majorizer curvature model: Gauss-Newton alone for the first two iterations
+_SECANT_AFTER_MAJORIZER = 3
+
 # Ipopt from a given primal-dual point: small barrier, no push away from active bounds
 _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
                          "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}}
@@ -203,7 +206,8 @@ def solver_options(
     (s) and ``time_budget_s`` (wall clock, s) are passed where the plugin can bound time
     (Ipopt); casadi's SQP is bounded by ``max_iter`` only; ``warm_start`` adds the spec's
     ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.sqp.
-    GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``, ``step_tol``, ``secant``).
+    GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``, ``step_tol``,
+    ``secant_after``).
     Raises ValueError for an unknown or unavailable name or bad limits.
     """
     if name not in SOLVERS:
@@ -319,7 +323,9 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
     gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian (constraint curvature
     dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
-    ``secant``: "sqp-gn" adds its structured secant correction (:class:`GaussNewtonSQP`)."""
+    ``secant``: False when the Hessian model is a majorizer (the loss's own curvature model):
+    "sqp-gn" then adds its structured secant correction only from iteration 3 on
+    (:class:`GaussNewtonSQP`, ``secant_after``)."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)
@@ -330,7 +336,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         return _GaussNewtonBackend(GaussNewtonSQP(
             gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
-            secant=opts.get("secant", secant),
+            secant_after=opts.get("secant_after", 1 if secant else _SECANT_AFTER_MAJORIZER),
             step_tol=min(float(opts.get("step_tol", math.inf)), 10 * tol)))
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None

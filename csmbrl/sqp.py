@@ -77,15 +77,19 @@ class GaussNewtonSQP:
     docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
     ``max_iter``: QPs per solve; ``qpsol``: casadi conic plugin; ``regularization``: rho
     relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
-    x; ``secant``: add the structured secant correction to B. Leave it
-    off when B is a majorizer of f's curvature on purpose (the pMPC's pose loss,
-    :func:`csmbrl.losses.pose_loss_hessian`): there the secant pulls B back to the norm's flat
-    radial curvature, which the majorizer is there to avoid (measured: 4 instead of 32-52
-    iterations on closed-loop problems of the mixing task)."""
+    x; ``secant_after``: the structured secant correction of B is updated from the step of that
+    iteration on (1: always; None: never). When B is a majorizer of f's curvature on purpose
+    (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would pull B
+    back to the norm's flat radial curvature, which the majorizer is there to avoid (measured:
+    4 instead of 32-52 iterations on closed-loop problems of the mixing task): the pMPC then
+    starts it at iteration 3, so a solve that Gauss-Newton does not finish in two steps (large
+    residuals: early, unreachable references) learns the curvature Gauss-Newton leaves out
+    (measured on first-trained-trial baseline-1 problems: 11-31 iterations to Ipopt's KKT points
+    or better, where without it 60 iterations ended far off)."""
 
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
-                 qp_options: dict[str, Any] | None = None, secant: bool = True,
+                 qp_options: dict[str, Any] | None = None, secant_after: int | None = 1,
                  step_tol: float | None = None) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
@@ -95,7 +99,10 @@ class GaussNewtonSQP:
         if not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
         self.lin = lin
-        self.secant = bool(secant)
+        if secant_after is not None and (isinstance(secant_after, bool) or
+                                         not isinstance(secant_after, int) or secant_after < 1):
+            raise ValueError(f"secant_after must be None or an int >= 1, got {secant_after!r}")
+        self.secant_after = secant_after
         self.n = int(lin.numel_in(0))
         self.m = int(lin.numel_out(3))
         self.tol, self.max_iter, self.regularization = float(tol), max_iter, float(regularization)
@@ -225,7 +232,7 @@ class GaussNewtonSQP:
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
                                  n_eval)
             stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
-            if self.secant:
+            if self.secant_after is not None and it >= self.secant_after:
                 S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
             x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
         return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded", False, self.max_iter,
