@@ -524,14 +524,17 @@ class PMPC:
         nan_hu = np.full((H, U), np.nan)
         u_min, u_max, Ks, Kt = nan_hu.copy(), nan_hu.copy(), nan_h.copy(), nan_hu.copy()
         beta = self.limits_config.beta_s
-        # the tightest scaling Eq. 13 allows: the model (or the state) cannot be trusted
-        u = self._brake_plan(s0, beta * self.base_u_min, beta * self.base_u_max)
+        # the tightest scaling Eq. 13 allows (the model or the state cannot be trusted), inside
+        # the actuator's box also when the box does not contain 0
+        lo = np.clip(beta * self.base_u_min, self.base_u_min, self.base_u_max)
+        hi = np.clip(beta * self.base_u_max, self.base_u_min, self.base_u_max)
+        u = self._brake_plan(s0, lo, hi)
         if np.all(np.isfinite(s0)) and math.isfinite(n_inv):
             lim0 = self.limits_at(s0, n_inv)
             u[0] = lim0.clip(u[0])
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:
-            u_min[0], u_max[0] = beta * self.base_u_min, beta * self.base_u_max
+            u_min[0], u_max[0] = lo, hi
         bad = [n for n, a in (("state", s0), ("theta", theta), ("refs", refs),
                               ("n_inv", np.array([n_inv]))) if not np.all(np.isfinite(a))]
         status = "invalid_input: non-finite " + ", ".join(bad)

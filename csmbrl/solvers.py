@@ -92,10 +92,11 @@ SOLVERS: dict[str, SolverSpec] = {
     "sqp-gn": SolverSpec(
         "sqp-gn",
         "csmbrl-sqp",
-        # step tolerance in control units (rad/s per step for the arms), min(this, 10 tol):
-        # 1e-5 moves the tool by ~L dt 1e-5 < 1 um, and saves the confirming iteration of a
-        # quadratically converging warm solve
-        {"qpsol": "qpoases", "step_tol": 1e-5},
+        # step tolerance in control units (rad/s per step for the arms), min(this, 100 tol):
+        # 1e-4 moves the tool by ~L dt 1e-4 ~ 7 um (the converged tracking error is ~200 um),
+        # and saves the confirming third iteration of a quadratically converging warm solve
+        # (measured on converged-trial mixing problems: second steps 1e-5..1e-4, third 1e-9)
+        {"qpsol": "qpoases", "step_tol": 1e-4},
         qp_plugin="qpoases",
         has_time_limit=True,
         hessian="gauss-newton",
@@ -337,7 +338,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
             secant_after=opts.get("secant_after", 1 if secant else _SECANT_AFTER_MAJORIZER),
-            step_tol=min(float(opts.get("step_tol", math.inf)), 10 * tol)))
+            step_tol=min(float(opts.get("step_tol", math.inf)), 100 * tol)))
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
