@@ -167,9 +167,9 @@ def closed_loop_problems(task: Task, folders: list[Path], per_stage: int, seed: 
     template = None
     try:
         for folder in folders:
-            cfg = read_json(folder / "config.json")
-            setting = next(k for k, v in SETTINGS.items() if v[0] == cfg["setting"])
-            logs = load_trials(folder, range(cfg["n_trials"]))
+            cfg = MBRLConfig.from_dict(read_json(folder / "config.json"))  # flat or nested
+            setting = next(k for k, v in SETTINGS.items() if v[0] == cfg.setting)
+            logs = load_trials(folder, range(cfg.n_trials))
             err = [float(np.mean(lg["tracking_error"])) for lg in logs]
             late = [i for i in range(1, len(logs)) if err[i] <= 1e-3][-2:]
             # (stage, trial, number of steps drawn): converged trials share per_stage steps
@@ -182,10 +182,9 @@ def closed_loop_problems(task: Task, folders: list[Path], per_stage: int, seed: 
                 U = np.vstack([lg["control"] for lg in logs[:n]])
                 S1 = np.vstack([lg["observed_next"][:, :D] for lg in logs[:n]])
                 # the loop's refit (csmbrl.mbrl): a fresh model from the seed, its variance option
-                model = DynamicsModel(layout, n_features=cfg["n_features"], seed=cfg["seed"],
-                                      targets=cfg.get("targets", "delta"),
-                                      include_noise=cfg.get("variance") == "latent+noise"
-                                      ).fit(S, U, S1)
+                model = DynamicsModel(layout, n_features=cfg.n_features, seed=cfg.seed,
+                                      targets=cfg.model.targets,
+                                      include_noise=cfg.model.include_noise).fit(S, U, S1)
                 template = template or model
                 theta = model.parameters()
                 L = logs[n].n_steps

@@ -408,7 +408,7 @@ def build_fd_linearization(
     n_joints: int | StateLayout, n_features: int, targets: Targets, include_noise: bool,
     mean_only: bool = False,
 ) -> ca.Function:
-    """f_d (Eq. 7) and its Jacobian in (s, u), in one pass, for Gauss-Newton solvers.
+    """f_d (Eq. 9) and its Jacobian in (s, u), in one pass, for Gauss-Newton solvers.
 
     ``mean_only=False``: ``f_d_lin``: (s (2D,), u (U,), theta (P,)) -> s_next (2D,),
     jac_s (2D, 2D) = d s_next / d s, jac_u (2D, U) = d s_next / d u; the same numbers as

@@ -20,7 +20,7 @@ from the full Gamma, so the two are independent checks.
 Parameters of E outputs travel as one flat vector theta (``MomentParams.pack``), so a retrained
 model changes numbers, never the CasADi graph.
 
-Equation numbers are those of the paper source, shared/paper/contact-safe-mbrl.tex.
+Equation numbers follow the table in docs/design.md (moment matching: Eqs. 5-6 in both).
 """
 
 from __future__ import annotations
