@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.tasks import make_task
+
+pytestmark = pytest.mark.mujoco  # the mixing scene
 
 
 def test_failed_solves_in_the_pile_brake_and_the_force_falls() -> None:

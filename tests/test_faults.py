@@ -169,6 +169,7 @@ with RunLock(sys.argv[1]):
 """
 
 
+@pytest.mark.mujoco
 def test_a_second_run_fails_at_once_naming_the_owner_and_a_dead_owner_is_taken_over(
         tmp_path: Path, capsys: pytest.CaptureFixture[str],
         caplog: pytest.LogCaptureFixture) -> None:
@@ -256,6 +257,7 @@ def test_run_files_follow_the_umask(reference: Path, tmp_path: Path) -> None:
             assert p.stat().st_mode & 0o777 == expected, p
 
 
+@pytest.mark.mujoco
 def test_cli_maps_expected_errors_to_one_line(tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     blocked = tmp_path / "file"
@@ -323,6 +325,7 @@ def test_two_processes_build_one_entry_and_a_damaged_library_is_rebuilt(tmp_path
 
 
 # ---------------------------------------------------------------- entry points (item 7)
+@pytest.mark.mujoco
 def test_n_particles_is_capped_by_what_the_bowl_holds() -> None:
     import math as m
 
@@ -352,6 +355,7 @@ def test_n_particles_is_capped_by_what_the_bowl_holds() -> None:
         build_mixing_spec(replace(MixingConfig(), n_particles=cap + 1))
 
 
+@pytest.mark.mujoco
 def test_numbers_accept_numpy_scalars_and_refuse_bools() -> None:
     from csmbrl.mbrl import MBRLConfig
 
@@ -381,6 +385,7 @@ def test_numbers_accept_numpy_scalars_and_refuse_bools() -> None:
             MixingConfig(**bad)  # type: ignore[arg-type]
 
 
+@pytest.mark.mujoco
 def test_settled_pile_cache_is_bounded_lru(monkeypatch: pytest.MonkeyPatch) -> None:
     import csmbrl.envs.base as base
     from csmbrl.envs.mixing import MixingEnv

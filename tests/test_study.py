@@ -162,6 +162,7 @@ def test_script_rebuilds_the_table_from_json(study: tuple[Path, dict], tmp_path:
     assert "| (a)" in res.stdout
 
 
+@pytest.mark.mujoco  # the step cost is measured on the mixing scene
 def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
     from csmbrl.mbrl import MBRLConfig
     from csmbrl.study import measure_step_cost, study_time_estimate
