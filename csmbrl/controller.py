@@ -166,10 +166,10 @@ class ContactSafeController:
         if refs is None:
             raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
         res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv)
-        H = self.horizon
-        return ControlStep(np.asarray(res.u0, dtype=float).ravel(), np.asarray(res.u_min)[0],
-                           np.asarray(res.u_max)[0], float(np.ravel(res.Ks)[0]),
-                           np.asarray(res.Kt).reshape(H, -1)[0], lim.sigma_p_norm,
+        # step 1's limits are the numpy ones at s the solve clipped u0 to (the same as
+        # res.u_min[0] ...; those would evaluate the logged trajectory, csmbrl.plan)
+        return ControlStep(np.asarray(res.u0, dtype=float).ravel(), lim.u_min, lim.u_max,
+                           float(lim.Ks), np.asarray(lim.Kt, dtype=float), lim.sigma_p_norm,
                            float(res.solve_time_s), str(res.status), bool(res.success),
                            res.fallback is not None, int(res.iterations),
                            float(res.solve_cpu_s), res)

@@ -16,8 +16,11 @@ Solvers (:mod:`csmbrl.solvers`): the default ``"sqp-gn"`` is csmbrl's Gauss-Newt
 plugins (Ipopt with its exact or the same Gauss-Newton Hessian, casadi's SQP) remain available.
 
 Safety of the output: ``PMPCResult.u0`` always lies in the limits at the state it is planned
-from (evaluated in numpy). When the solver fails (iteration, time or deadline limit, infeasible,
-NaN) ``PMPCConfig.fallback`` chooses the control (``result.fallback`` names it):
+from (evaluated in numpy). A solve stopped by its budget (``max_evaluations``, ``max_iter``,
+``time_budget_s``) at an iterate better than its warm start that satisfies every limit is used
+(``PMPCConfig.accept_iterate``: real-time iteration; ``result.converged`` is then False). When
+the solver fails otherwise (no progress, infeasible, NaN) ``PMPCConfig.fallback`` chooses the
+control (``result.fallback`` names it):
 
 - ``"brake"`` (default): u0 = clip(-v / dt, limits at s_t): the joints slow down as fast as the
   limits in force allow; a braking arm does not push harder into what it touches (measured in
@@ -55,6 +58,7 @@ from csmbrl.horizon import (
     reads_variance,
 )
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
+from csmbrl.plan import PMPCResult
 from csmbrl.solvers import SOLVERS, SolverOutcome, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
@@ -87,6 +91,13 @@ class PMPCConfig:
     variant: str = "MX"
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
+    #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
+    #: (its unit of cost: ~1.5 ms at k = 2, M = 65, H = 3), a deterministic real-time budget;
+    #: with ``accept_iterate`` the last improved iterate is then used. 10: a warm solve in the
+    #: loop converges in 2-4 (docs/pmpc.md); the large-residual problems of the first trained
+    #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
+    #: to max_iter
+    max_evaluations: int | None = 8
     #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
     #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
@@ -112,6 +123,12 @@ class PMPCConfig:
     brake_dt: float = 0.1
     #: what a failed solve applies: "brake" (decelerate within the limits) or "shifted_plan"
     fallback: str = "brake"
+    #: use the last iterate of a solve stopped by its limits (``max_evaluations``, ``max_iter``,
+    #: ``time_budget_s``) when it improved on the warm start ("sqp-gn": every accepted step
+    #: lowered its merit; Ipopt: its cost is not above the warm start's) and satisfies every
+    #: limit within 10 tol: real-time iteration, as acados' SQP-RTI (the result has success
+    #: True, converged False); False: such a solve gets the fallback
+    accept_iterate: bool = True
 
     def __post_init__(self) -> None:
         if not is_int(self.horizon) or self.horizon < 1:
@@ -128,6 +145,10 @@ class PMPCConfig:
                              f"runs csmbrl's SQP on the MX functions")
         if not is_int(self.max_iter) or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.max_evaluations is not None and (not is_int(self.max_evaluations) or
+                                                 self.max_evaluations < 1):
+            raise ValueError(f"max_evaluations must be None or an int >= 1, got "
+                             f"{self.max_evaluations!r}")
         for name in ("max_cpu_time", "brake_dt", "cost_scale"):
             if not _positive(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number > 0, got "
@@ -141,42 +162,20 @@ class PMPCConfig:
                              f"{self.compile_flags!r}")
         if not is_real(self.tol) or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
-        if not isinstance(self.warm_start, bool) or not isinstance(self.prune_last_step, bool):
-            raise TypeError("warm_start and prune_last_step must be bools")
+        if not all(isinstance(getattr(self, n), bool) for n in ("warm_start", "prune_last_step",
+                                                                 "accept_iterate")):
+            raise TypeError("warm_start, prune_last_step and accept_iterate must be bools")
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
         # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
         for name in ("horizon", "max_iter"):
             object.__setattr__(self, name, int(getattr(self, name)))
+        if self.max_evaluations is not None:
+            object.__setattr__(self, "max_evaluations", int(self.max_evaluations))
         for name in ("max_cpu_time", "tol", "cost_scale", "brake_dt"):
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.time_budget_s is not None:
             object.__setattr__(self, "time_budget_s", float(self.time_budget_s))
-
-
-@dataclass(frozen=True)
-class PMPCResult:
-    """One solve. Shapes: ``u``, ``Kt``, ``u_min``, ``u_max`` (H, U); ``Ks``, ``sigma_p_norm``
-    (H,); ``states`` (H+1, 2D) = s_hat_1..s_hat_{H+1} under ``u``; ``u0`` (U,) = the control to
-    apply, always within ``[u_min[0], u_max[0]]``."""
-
-    u: np.ndarray
-    u0: np.ndarray
-    status: str
-    success: bool
-    fallback: str | None
-    iterations: int
-    solve_time_s: float
-    cost: float
-    states: np.ndarray
-    Ks: np.ndarray
-    Kt: np.ndarray
-    u_min: np.ndarray
-    u_max: np.ndarray
-    sigma_p_norm: np.ndarray
-    solver: str
-    #: CPU time of the solve on the calling thread (s): its own work, whatever the load
-    solve_cpu_s: float = 0.0
 
 
 class PMPC:
@@ -247,6 +246,8 @@ class PMPC:
         self._build(f_d_lin, f_d_mean_lin)
         self._theta_key: np.ndarray | None = None
         self._theta_dm: ca.DM | None = None
+        self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
+        self._p_theta: ca.DM | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
         self.reset()
@@ -288,6 +289,14 @@ class PMPC:
         hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
         self.pruned_last_step = hz.pruned_last_step
         self._trajectory = hz.trajectory
+        # the same with theta and the rest of p as separate inputs: a result evaluates its
+        # trajectory later from the cached theta DM and its own small q (csmbrl.plan)
+        u_s, th_s = ca.MX.sym("u", self.H * self.U), ca.MX.sym("theta", self.P)
+        q_s = ca.MX.sym("q", hz.p.numel() - self.P)
+        self._trajectory_split = ca.Function(
+            "trajectory_split", [u_s, th_s, q_s],
+            hz.trajectory.call([u_s, ca.vertcat(th_s, q_s)]),
+            ["u", "theta", "q"], hz.trajectory.name_out())
         gn = None
         if self.spec.hessian == "gauss-newton":
             if f_d_lin is None:
@@ -299,7 +308,7 @@ class PMPC:
             self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,
             max_iter=cfg.max_iter, max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
             time_budget_s=cfg.time_budget_s, warm_start=cfg.warm_start,
-            user_options=cfg.solver_options,
+            user_options=cfg.solver_options, max_evaluations=cfg.max_evaluations,
             compile_fn=self._compile if cfg.variant == "compiled" else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
             secant=self.loss_hessian is None)
@@ -329,6 +338,17 @@ class PMPC:
         assert self._theta_dm is not None
         return self._theta_dm
 
+    def _parameters(self, theta: np.ndarray, q: np.ndarray) -> ca.DM:
+        """p = [theta; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv]. One DM kept and updated
+        in place: q is written into it (~20 us), where a new 55,800-entry DM per solve cost
+        2.4 ms (k = 2, M = 65), a third of a converged solve."""
+        th = self._theta(theta)
+        if self._p is None or self._p_theta is not th:
+            self._p = ca.vertcat(th, ca.DM.zeros(q.size))
+            self._p_theta = th
+        self._p[self.P:] = q
+        return self._p
+
     def _vector(self, value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
         if arr.shape != shape:
@@ -356,7 +376,7 @@ class PMPC:
         "global"). ``u_init`` (H, U) replaces the warm start as the initial guess (its first row
         is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
         ValueError; non-finite values give the braking fallback."""
-        t_start = time.perf_counter()
+        t_start, c_start = time.perf_counter(), time.thread_time()
         check_parameters(theta, self.model_fingerprint)  # theta of this model's configuration?
         s0, refs, theta, n_inv = self._checked(s0, refs, theta, n_inv)
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
@@ -364,14 +384,16 @@ class PMPC:
             return self._brake_invalid(s0, theta, refs, n_inv)
         lim0 = self.limits_at(s0, n_inv)
         x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
-        p = ca.vertcat(self._theta(theta), ca.DM(np.concatenate([s0, refs.ravel(), [n_inv]])))
+        q = np.concatenate([s0, refs.ravel(), [n_inv]])
+        p = self._parameters(theta, q)
         out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-        success = self._accept(out, p)
+        success = self._accept(out, theta, q, x0)
         u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
         u = u.copy()
         u[0] = lim0.clip(u[0])
         self._remember(u, out, fallback)
-        return self._result(u, p, out, success, fallback)
+        timing = (time.perf_counter() - t_start, time.thread_time() - c_start)
+        return self._result(u, theta, q, out, success, fallback, timing)
 
     def _checked(self, s0: Any, refs: Any, theta: Any,
                  n_inv: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -432,14 +454,27 @@ class PMPC:
         out = self._backend.run(x0, lam_x0, lam_g0, p, lbx, ubx, deadline)
         return out._replace(u=out.u.reshape(H, U))
 
-    def _accept(self, out: SolverOutcome, p: ca.DM) -> bool:
+    def _accept(self, out: SolverOutcome, theta: np.ndarray, q: np.ndarray,
+                x0: np.ndarray) -> bool:
         """The solver's answer is used when it converged, or stopped at a point it cannot improve
-        (the plugin's acceptable statuses) that satisfies every limit within 10 tol."""
+        (the plugin's acceptable statuses) or, with ``accept_iterate``, by its iteration / time
+        limit at an improved iterate (``limit_status``), and satisfies every limit within 10
+        tol."""
         if not np.all(np.isfinite(out.u)):
             return False
         if out.success:
             return True
-        return out.status in self.spec.acceptable_status and self._feasible(out.u, p)
+        if out.status in self.spec.acceptable_status:
+            return self._feasible(out.u, theta, q)
+        if not (self.config.accept_iterate and out.status in self.spec.limit_status and
+                self._feasible(out.u, theta, q)):
+            return False
+        if not self.spec.limit_needs_check:
+            return True
+        # a solver without monotone descent: not worse than where it started (Eq. 10's cost)
+        th = self._theta(theta)
+        cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
+        return cost <= float(self._trajectory_split(u=x0, theta=th, q=q)["cost"])
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:
@@ -481,9 +516,9 @@ class PMPC:
         return s_next, self.solve(s_next, refs, theta, n_inv)
 
     # ------------------------------------------------------------------ internals
-    def _feasible(self, u: np.ndarray, p: ca.DM) -> bool:
+    def _feasible(self, u: np.ndarray, theta: np.ndarray, q: np.ndarray) -> bool:
         """All limits of the plan hold within 10 tol (the solver's feasibility tolerance)."""
-        tr = self._trajectory(u=u.ravel(), p=p)
+        tr = self._trajectory_split(u=u.ravel(), theta=self._theta(theta), q=q)
         lo, hi = np.asarray(tr["u_min"]), np.asarray(tr["u_max"])
         slack = 10 * self.config.tol
         return bool(np.all(u >= lo - slack) and np.all(u <= hi + slack))
@@ -503,19 +538,16 @@ class PMPC:
             v = v + dt * u[k]
         return u
 
-    def _result(self, u: np.ndarray, p: ca.DM, out: SolverOutcome, success: bool,
-                fallback: str | None) -> PMPCResult:
-        tr = self._trajectory(u=u.ravel(), p=p)
-        H = self.H
+    def _result(self, u: np.ndarray, theta: np.ndarray, q: np.ndarray, out: SolverOutcome,
+                success: bool, fallback: str | None,
+                timing: tuple[float, float]) -> PMPCResult:
+        traj, th, args = self._trajectory_split, self._theta(theta), (u.ravel(), q.copy())
         return PMPCResult(
             u=u, u0=u[0].copy(), status=out.status, success=success, fallback=fallback,
-            iterations=out.iterations, solve_time_s=out.time_s, solve_cpu_s=out.cpu_s,
-            cost=float(tr["cost"]),
-            states=np.asarray(tr["states"]), Ks=np.asarray(tr["Ks"]).reshape(H),
-            Kt=np.asarray(tr["Kt"]).reshape(H, self.U),
-            u_min=np.asarray(tr["u_min"]).reshape(H, self.U),
-            u_max=np.asarray(tr["u_max"]).reshape(H, self.U),
-            sigma_p_norm=np.asarray(tr["sigma_p_norm"]).reshape(H), solver=self.config.solver)
+            iterations=out.iterations, solve_time_s=timing[0], solve_cpu_s=timing[1],
+            solver=self.config.solver, converged=out.success,
+            # evaluated on first access (csmbrl.plan): the cached theta DM and this solve's q
+            trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, theta: np.ndarray, refs: np.ndarray,
                        n_inv: float) -> PMPCResult:
@@ -540,7 +572,9 @@ class PMPC:
         status = "invalid_input: non-finite " + ", ".join(bad)
         _log.warning("pMPC: %s; braking fallback", status)
         self.reset()
+        tr = {"states": np.full((H + 1, 2 * self.D), np.nan), "cost": math.nan, "Ks": Ks,
+              "Kt": Kt, "u_min": u_min, "u_max": u_max, "sigma_p_norm": nan_h}
         return PMPCResult(
             u=u, u0=u[0].copy(), status=status, success=False, fallback="brake", iterations=0,
-            solve_time_s=0.0, cost=math.nan, states=np.full((H + 1, 2 * self.D), np.nan),
-            Ks=Ks, Kt=Kt, u_min=u_min, u_max=u_max, sigma_p_norm=nan_h, solver=self.config.solver)
+            solve_time_s=0.0, solver=self.config.solver, converged=False,
+            trajectory_fn=lambda: tr)

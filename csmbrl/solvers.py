@@ -67,6 +67,13 @@ class SolverSpec:
     hessian: str = "exact"
     #: options merged when the pMPC warm-starts (from the shifted plan and its multipliers)
     warm_start_options: Mapping[str, Any] = field(default_factory=dict)
+    #: statuses of a solve stopped by its iteration or time limit at an iterate that improved
+    #: on the warm start: used when ``PMPCConfig.accept_iterate`` and feasible (real-time
+    #: iteration); a plugin whose iterate may be worse than its start has none
+    limit_status: tuple[str, ...] = ()
+    #: False when every iterate of the solver is better than its start (a monotone merit
+    #: descent): the limit iterate is then used without comparing its cost with the start's
+    limit_needs_check: bool = True
 
 
 _QRQP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -84,9 +91,21 @@ _SQP_SMALL_STEP = ("Search_Direction_Becomes_Too_Small",)
 # sqp-gn on a majorizer curvature model: Gauss-Newton alone for the first two iterations
 _SECANT_AFTER_MAJORIZER = 3
 
-# Ipopt from a given primal-dual point: small barrier, no push away from active bounds
+# Ipopt from a given primal-dual point: small barrier, no push away from active bounds, and the
+# adaptive barrier update (measured on closed-loop mixing problems, M = 65: 3 iterations and
+# 11 ms median instead of 5 and 17 ms with the monotone update from mu_init; docs/pmpc.md)
 _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
-                         "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}}
+                         "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                         "mu_strategy": "adaptive"}}
+# Ipopt stopped by its own limits: its last iterate, used when feasible and not worse than the
+# warm start (PMPCConfig.accept_iterate; the pMPC compares the costs)
+_IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
+                 "Maximum_CpuTime_Exceeded")
+# share of time_budget_s given to Ipopt as max_wall_time: Ipopt looks at the clock once per
+# iteration (3-6 ms here with its line search) and the pMPC then checks a limit iterate (two
+# trajectory evaluations, ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
+# 0.1 s budget in the closed loop (mixing, baseline-1, load ~2)
+_IPOPT_WALL_SHARE = 0.6
 
 SOLVERS: dict[str, SolverSpec] = {
     "sqp-gn": SolverSpec(
@@ -100,6 +119,9 @@ SOLVERS: dict[str, SolverSpec] = {
         qp_plugin="qpoases",
         has_time_limit=True,
         hessian="gauss-newton",
+        # every accepted SQP step lowers the l1 merit: the last iterate is better than the start
+        limit_status=("Maximum_Iterations_Exceeded", "Deadline", "Evaluation_Limit"),
+        limit_needs_check=False,
     ),
     "ipopt": SolverSpec(
         "ipopt",
@@ -109,6 +131,7 @@ SOLVERS: dict[str, SolverSpec] = {
         has_time_limit=True,
         exact_hessian=True,
         warm_start_options=_IPOPT_WARM,
+        limit_status=_IPOPT_LIMITS,
     ),
     "ipopt-gn": SolverSpec(
         "ipopt-gn",
@@ -118,6 +141,7 @@ SOLVERS: dict[str, SolverSpec] = {
         has_time_limit=True,
         hessian="gauss-newton",
         warm_start_options=_IPOPT_WARM,
+        limit_status=_IPOPT_LIMITS,
     ),
     "ipopt-lbfgs": SolverSpec(
         "ipopt-lbfgs",
@@ -127,6 +151,7 @@ SOLVERS: dict[str, SolverSpec] = {
         has_time_limit=True,
         hessian="limited-memory",
         warm_start_options=_IPOPT_WARM,
+        limit_status=_IPOPT_LIMITS,
     ),
     "sqp-qrqp": SolverSpec(
         "sqp-qrqp",
@@ -236,7 +261,8 @@ def solver_options(
                                        # Ipopt's own default 1e-4 would stop 1e-5 off a bound
                                        "compl_inf_tol": tol}})
         if time_budget_s is not None:
-            opts = _merge(opts, {"ipopt": {"max_wall_time": float(time_budget_s)}})
+            opts = _merge(opts, {"ipopt": {"max_wall_time":
+                                           _IPOPT_WALL_SHARE * float(time_budget_s)}})
     elif spec.plugin == "sqpmethod":
         opts = _merge(opts, {"max_iter": max_iter, "tol_pr": tol, "tol_du": tol})
     if warm_start:
@@ -269,11 +295,79 @@ class SolverOutcome(NamedTuple):
     cpu_s: float
 
 
+class _MemoLinearization(ca.Callback):
+    """``lin(x, p)`` evaluated once per point x: Ipopt asks for f, g, grad_f, jac_g and the
+    Hessian at one point in separate calls, and each would roll the horizon out again (one
+    fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the trial points of its line
+    search then also come with their derivatives, as in ``sqp-gn``. p is fixed within a solve:
+    :meth:`forget` is called before each."""
+
+    def __init__(self, lin: ca.Function) -> None:
+        ca.Callback.__init__(self)
+        self.lin = lin
+        self._key: bytes | None = None
+        self._out: list[ca.DM] = []
+        self.construct("gn_lin_memo", {})
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 5
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self.lin.sparsity_in(i)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self.lin.sparsity_out(i)
+
+    def get_name_in(self, i: int) -> str:
+        return self.lin.name_in(i)
+
+    def get_name_out(self, i: int) -> str:
+        return self.lin.name_out(i)
+
+    def forget(self) -> None:
+        self._key = None
+
+    def has_reverse(self, nadj: int) -> bool:
+        return True
+
+    def get_reverse(self, nadj: int, name: str, inames: list[str], onames: list[str],
+                    opts: dict[str, Any]) -> ca.Function:
+        """Adjoints of f and g in x from the outputs themselves (grad_f' a_f + jac_g' a_g);
+        casadi builds Ipopt's nlp_grad (f, g and their adjoints) from it. Adjoints of the
+        derivative outputs (second derivatives) and in p (the model weights: no theta
+        derivatives, as ``fd_function(theta_derivatives=False)``) are not available: NaN,
+        never a silent 0. The pMPC's Ipopt never asks for them (no lam_p)."""
+        lin = self.lin
+        ins = [ca.MX.sym(f"i{i}", lin.sparsity_in(i)) for i in range(2)]
+        outs = [ca.MX.sym(f"o{i}", lin.sparsity_out(i)) for i in range(5)]
+        seeds = [ca.MX.sym(f"a{i}", lin.size1_out(i), nadj * lin.size2_out(i))
+                 for i in range(5)]
+        _, grad, _, _, jac = outs
+        a_f, a_grad, a_B, a_g, a_J = seeds
+        other = ca.sum1(ca.sum2(ca.fabs(a_grad))) + ca.sum1(ca.sum2(ca.fabs(a_B))) + \
+            ca.sum1(ca.sum2(ca.fabs(a_J)))
+        poison = ca.if_else(other > 0, np.nan, 0.0)
+        adj_x = ca.mtimes(grad, a_f) + ca.mtimes(jac.T, a_g) + poison
+        adj_p = ca.MX(np.full((lin.size1_in(1), nadj), np.nan))
+        return ca.Function(name, ins + outs + seeds, [adj_x, adj_p], inames, onames, opts)
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        key = np.asarray(arg[0]).tobytes()
+        if key != self._key:
+            self._out = self.lin.call(arg)
+            self._key = key
+        return self._out
+
+
 class _NlpsolBackend:
     """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after."""
 
-    def __init__(self, solver: ca.Function) -> None:
+    def __init__(self, solver: ca.Function, memo: _MemoLinearization | None = None) -> None:
         self.solver = solver
+        self._memo = memo  # kept alive with the solver that calls it
 
     def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
             p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
@@ -281,6 +375,8 @@ class _NlpsolBackend:
                                 "ubg": np.inf}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
+        if self._memo is not None:
+            self._memo.forget()  # new parameters p
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
             sol = self.solver(**args)
@@ -317,6 +413,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  cost_scale: float, max_iter: int, max_cpu_time: float, tol: float,
                  time_budget_s: float | None, warm_start: bool,
                  user_options: Mapping[str, Any] | None,
+                 max_evaluations: int | None = None,
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
                  secant: bool = True) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
@@ -338,12 +435,23 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             gauss_newton, tol=tol, max_iter=max_iter, qpsol=opts.get("qpsol", "qpoases"),
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
             secant_after=opts.get("secant_after", 1 if secant else _SECANT_AFTER_MAJORIZER),
-            step_tol=min(float(opts.get("step_tol", math.inf)), 100 * tol)))
+            step_tol=min(float(opts.get("step_tol", math.inf)), 100 * tol),
+            max_evaluations=opts.get("max_evaluations", max_evaluations)))
+    memo = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
-        f0, grad, B, g, jac = gauss_newton(x, p)
+        if compile_fn is None:  # a Python callback cannot be compiled: then one lin per call
+            memo = _MemoLinearization(gauss_newton)
+            f0, grad, B, g, jac = memo(x, p)
+            nlp = {**nlp, "f": cost_scale * f0, "g": g}
+            # Ipopt returns f, g and lam_x itself: casadi's re-evaluation of them after the solve
+            # would differentiate the callback (no derivatives) and is not needed
+            opts = _merge(opts, {"calc_lam_x": False, "calc_f": False, "calc_g": False,
+                                 "bound_consistency": False})
+        else:
+            f0, grad, B, g, jac = gauss_newton(x, p)
         hess = cost_scale * lam_f * B
         if spec.plugin == "ipopt":
             hess = ca.triu(hess)  # Ipopt takes the upper triangle, casadi's SQP the full matrix
@@ -358,4 +466,4 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
     if compile_fn is not None:
         solver = compile_fn(solver, spec.plugin, opts)
-    return _NlpsolBackend(solver)
+    return _NlpsolBackend(solver, memo)

@@ -12,15 +12,25 @@ states: first derivatives of the dynamics only, no second derivatives of f_d), a
 
 with a dense active-set solver (casadi ``conic``, qpOASES by default). The step is globalised by
 backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu above the QP's
-largest multiplier, at most 3 halvings), the trial point evaluated with ``lin`` so that an
+largest multiplier; step fractions 1, 1/2, 1/8, 1/32: on the rugged models of the first trained
+trials the merit often rises up to 1/8 of a bound-to-bound QP step and falls below 1/30 of it),
+the trial point evaluated with ``lin`` so that an
 accepted step's derivatives come for free; when no trial is accepted the QP is re-solved at the
 same point with Levenberg-Marquardt damping B + mu diag(B) (mu x10 per failure, /10 per full
-step), which turns a bad Gauss-Newton direction into a shorter, steeper one. The iterate never
+step), which turns a bad Gauss-Newton direction into a shorter, steeper one, and the step is
+held in a box |d|_inf <= r, r = 1/64 of the failed step (/8 per further failure, x4 after a
+full step at the box, dropped after a full step well inside it), so that a model trusted in no
+direction still gives a descent step (a trust region in the max norm). The iterate never
 leaves [lbx, ubx].
 
 Convergence: max violation <= tol at x and either the dual residual
 ||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) <= tol
-or the step ||d||_inf <= step_tol; then x + d is returned. grad_f and jac_g are exact, only
+or the estimated error of x + d is <= step_tol; then x + d is returned. The estimate is the
+step itself, or after a full step (no damping, no backtracking) the contraction estimate
+theta ||d||_inf with theta = min(1, ||d||_inf / ||d_prev||_inf), the error left after a
+linearly converging step (the a-posteriori estimate of Newton-type methods, Deuflhard 2004,
+Sec. 2.1; on converged closed-loop mixing problems the observed next step is below it). grad_f
+and jac_g are exact, only
 the curvature B is a model, so the fixed points are the NLP's KKT points; B decides how fast
 they are reached.
 B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
@@ -28,8 +38,11 @@ the curvature the Gauss-Newton model leaves out on problems with residuals at th
 
 Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
 from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
-that would pass ``deadline``; an answer found after it is not returned as a success either. A
-real-time iteration mode is ``max_iter=1``.
+that would pass ``deadline``; an answer found after it is not returned as a success either.
+``max_evaluations`` is the deterministic counterpart: at most that many calls of ``lin`` per solve
+(status ``"Evaluation_Limit"``). Stopped by either (or by ``max_iter``), the last accepted
+iterate is returned: with the caller's acceptance (``csmbrl.pmpc``) this is a real-time
+iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of one iteration.
 """
 
 from __future__ import annotations
@@ -49,7 +62,8 @@ _QP_OPTIONS: dict[str, dict[str, Any]] = {
              "error_on_fail": False},
 }
 _ARMIJO = 1e-4  # sufficient-decrease fraction of the merit's directional derivative
-_MAX_BACKTRACKS = 3  # step 1/8 of the QP step; beyond that the damping shortens the step
+# fractions of the QP step tried (module docstring); beyond them the damping shortens the step
+_STEP_FRACTIONS = (1.0, 0.5, 0.125, 0.03125)
 _MU_MIN, _MU_MAX = 1e-3, 1e8  # Levenberg-Marquardt damping range (relative to diag(B))
 _ROUNDOFF = 1e-14  # relative round-off of f (sums of ~1e2 terms in double precision)
 _STALLED = 3  # accepted steps in a row that change the merit by round-off only: converged
@@ -60,7 +74,11 @@ class SQPResult:
     """Outcome of :meth:`GaussNewtonSQP.solve`: ``x`` (n,), multipliers ``lam_x`` (n,),
     ``lam_g`` (m,) (casadi signs), ``f`` at the last evaluated point (on convergence the
     point before the final step of size <= tol), ``status``, ``success``, ``iterations`` (QPs
-    solved), ``evaluations`` (calls of ``lin``)."""
+    solved), ``evaluations`` (calls of ``lin``), ``steps`` (accepted steps). Stopped by the
+    iteration limit or the deadline, ``x`` is the last accepted iterate (status
+    "Maximum_Iterations_Exceeded" / "Deadline", success False; it lowered the l1 merit from the
+    clipped x0), or the clipped x0 itself when no step was accepted (the status then ends in
+    "_Without_Progress")."""
 
     x: np.ndarray
     lam_x: np.ndarray
@@ -70,12 +88,15 @@ class SQPResult:
     success: bool
     iterations: int
     evaluations: int
+    #: accepted steps (each lowered the merit function)
+    steps: int = 0
 
 
 class GaussNewtonSQP:
     """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
     docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
-    ``max_iter``: QPs per solve; ``qpsol``: casadi conic plugin; ``regularization``: rho
+    ``max_iter``: QPs per solve; ``max_evaluations``: calls of ``lin`` per solve (None: no
+    limit); ``qpsol``: casadi conic plugin; ``regularization``: rho
     relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
     x; ``secant_after``: the structured secant correction of B is updated from the step of that
     iteration on (1: always; None: never). When B is a majorizer of f's curvature on purpose
@@ -90,7 +111,7 @@ class GaussNewtonSQP:
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
                  qp_options: dict[str, Any] | None = None, secant_after: int | None = 1,
-                 step_tol: float | None = None) -> None:
+                 step_tol: float | None = None, max_evaluations: int | None = None) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
                              f"{lin.n_in()} inputs and {lin.n_out()} outputs")
@@ -98,6 +119,12 @@ class GaussNewtonSQP:
             raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+        if max_evaluations is not None and (isinstance(max_evaluations, bool) or
+                                            not isinstance(max_evaluations, int) or
+                                            max_evaluations < 1):
+            raise ValueError(f"max_evaluations must be None or an int >= 1, got "
+                             f"{max_evaluations!r}")
+        self.max_evaluations = max_evaluations
         self.lin = lin
         if secant_after is not None and (isinstance(secant_after, bool) or
                                          not isinstance(secant_after, int) or secant_after < 1):
@@ -175,17 +202,21 @@ class GaussNewtonSQP:
         if not (np.isfinite(f) and np.all(np.isfinite(grad)) and np.all(np.isfinite(g))):
             return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
         if out_of_time():  # an answer after the deadline is not used, even a converged one
-            return SQPResult(x, lam_x, lam_g, f, "Deadline", False, 0, n_eval)
+            return SQPResult(x, lam_x, lam_g, f, "Deadline_Without_Progress", False, 0, n_eval)
         S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
-        stalled = 0
+        stalled = steps = 0
+        prev_step: float | None = None  # ||d||_inf of the last step if it was a full step
         mu = 0.0  # Levenberg-Marquardt damping (module docstring)
+        radius: float | None = None  # trust box |d|_inf <= radius after a failed search
         for it in range(1, self.max_iter + 1):
             Bk = self._psd(B + S)
             if mu > 0.0:
                 Bk = Bk + mu * np.diag(np.maximum(np.diag(Bk), self.regularization
                                                   * max(1.0, float(np.abs(Bk).max()))))
-            qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g,
-                         lbx=lbx - x, ubx=ubx - x)
+            lo, hi = lbx - x, ubx - x
+            if radius is not None:
+                lo, hi = np.maximum(lo, -radius), np.minimum(hi, radius)
+            qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g, lbx=lo, ubx=hi)
             if not self.qp.stats().get("success", False):
                 return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " +
                                  str(self.qp.stats().get("return_status", "")), False, it, n_eval)
@@ -197,18 +228,29 @@ class GaussNewtonSQP:
             dual = float(np.abs(Bk @ d).max())
             # converged: that residual (as Ipopt's tol), or the step, within tol; or steps that
             # change the merit by round-off only (3 in a row: nothing can be verified any more)
-            small = dual <= self.tol or np.abs(d).max() <= self.step_tol or stalled >= _STALLED
-            if small and viol.max(initial=0.0) <= self.tol:
+            step = float(np.abs(d).max())
+            # error of x + d: the step, or after a full step the contraction estimate (module
+            # docstring)
+            err = step if prev_step is None else step * min(1.0, step / max(prev_step, 1e-300))
+            small = dual <= self.tol or err <= self.step_tol or stalled >= _STALLED
+            # a step held by the trust box says nothing about stationarity
+            boxed = radius is not None and step >= radius * (1 - 1e-9)
+            if small and not boxed and viol.max(initial=0.0) <= self.tol:
                 return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
-                                 True, it, n_eval)
+                                 True, it, n_eval, steps + 1)
             # l1 merit: nu above the multipliers makes the QP step a descent direction of phi
             nu = max(nu, 1.1 * float(np.abs(lam_g).max(initial=0.0)), 1e-12)
             phi = f + nu * viol.sum()
             dphi = float(grad @ d) - nu * viol.sum()
-            alpha, accepted = 1.0, False
-            for _ in range(_MAX_BACKTRACKS + 1):
+            accepted = False
+            for alpha in _STEP_FRACTIONS:
                 if out_of_time(slowest):  # the next evaluation would end past it
-                    return SQPResult(x, lam_x, lam_g, f, "Deadline", False, it, n_eval)
+                    return SQPResult(x, lam_x, lam_g, f, "Deadline" if steps else
+                                     "Deadline_Without_Progress", False, it, n_eval, steps)
+                if self.max_evaluations is not None and n_eval >= self.max_evaluations:
+                    return SQPResult(x, lam_x, lam_g, f, "Evaluation_Limit" if steps else
+                                     "Evaluation_Limit_Without_Progress", False, it, n_eval,
+                                     steps)
                 x_t = np.clip(x + alpha * d, lbx, ubx)
                 trial = timed_eval(x_t)
                 n_eval += 1
@@ -219,21 +261,28 @@ class GaussNewtonSQP:
                     if phi_t <= phi + _ARMIJO * alpha * min(dphi, 0.0) + slack:
                         accepted = True
                         break
-                alpha /= 2
             if not accepted:
-                # the model is not trusted this far: damp it and retry from the same point
-                mu = max(10.0 * mu, _MU_MIN)
-                if mu > _MU_MAX:
+                # the model is not trusted this far: damp it and retry from the same point within
+                # a box below the smallest fraction tried (every direction, also those of tiny
+                # curvature that the damping relative to diag(B) leaves long)
+                mu, prev_step = max(10.0 * mu, _MU_MIN), None
+                radius = (_STEP_FRACTIONS[-1] * step / 2 if radius is None else radius / 8)
+                if mu > _MU_MAX or radius <= 1e-14 * (1.0 + float(np.abs(x).max())):
                     return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
                 continue
+            prev_step = step if alpha == 1.0 and mu == 0.0 and radius is None else None
+            if radius is not None and alpha == 1.0:  # the model held: widen the box, or drop it
+                radius = None if step < radius / 2 else 4 * radius
             mu = mu / 10.0 if alpha == 1.0 and mu > _MU_MIN else (0.0 if alpha == 1.0 else mu)
             f_n, grad_n, B_n, g_n, J_n = trial
             if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
                                  n_eval)
+            steps += 1
             stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
             if self.secant_after is not None and it >= self.secant_after:
                 S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
             x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
-        return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded", False, self.max_iter,
-                         n_eval)
+        return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded" if steps else
+                         "Maximum_Iterations_Without_Progress", False, self.max_iter, n_eval,
+                         steps)

@@ -122,11 +122,12 @@ def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
     ref = PMPC.from_model(model, loss, cfg,
                           PMPCConfig(solver="ipopt", tol=1e-9, warm_start=False))
     other = PMPC.from_model(model, loss, cfg,
-                 PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=500))
+                 PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=500,
+                            max_evaluations=None))
     for s0 in states:
         a = ref.solve(s0, REFS, model.parameters())
         b = other.solve(s0, REFS, model.parameters())
-        assert a.success and b.success, (a.status, b.status)
+        assert a.success and b.success and b.converged, (a.status, b.status)
         # costs ~5e-2; solvers stopped at KKT tolerance 1e-9 agree to ~1e-9 absolute in cost
         assert b.cost == pytest.approx(a.cost, abs=1e-8)
         np.testing.assert_allclose(b.u0, a.u0, atol=1e-4)
@@ -135,7 +136,8 @@ def test_solvers_agree_with_ipopt(model, loss, solver: str) -> None:
 @pytest.mark.parametrize("solver", ["ipopt", "sqp-qrqp"])
 def test_theta_free_fd_gives_the_solution_of_the_exact_fd(model, loss, solver: str) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    opts = PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=300)
+    opts = PMPCConfig(solver=solver, tol=1e-9, warm_start=False, max_iter=300,
+                      max_evaluations=None)
     exact = PMPC(model.fd_function(), loss, cfg, opts)
     free = PMPC.from_model(model, loss, cfg, opts)
     # from_model builds on the theta-free f_d: no structural derivative in theta at all
@@ -302,7 +304,8 @@ def test_iteration_limit_and_failed_solves_fall_back_safely(model, loss) -> None
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
     pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1,
-                                                      fallback="shifted_plan"))
+                                                      fallback="shifted_plan",
+                                                      accept_iterate=False))
     s0 = _s0(v=(0.6, 0.6), var=1e-3)
     lim = control_limits(LAYOUT, cfg, s0)
     res = pm.solve(s0, REFS, theta)
@@ -459,7 +462,7 @@ def test_gauss_newton_solvers_reach_ipopts_point_on_a_reachable_reference(model,
     ref = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-10,
                                                        warm_start=False))
     gn = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, tol=1e-10,
-                                                      warm_start=False))
+                                                      warm_start=False, max_evaluations=None))
     a, b = ref.solve(s0, refs, model.parameters()), gn.solve(s0, refs, model.parameters())
     assert a.success and b.success, (a.status, b.status)
     # the references are a rollout of the model, so the optimal cost is 0 (closed form): both
@@ -471,7 +474,8 @@ def test_gauss_newton_solvers_reach_ipopts_point_on_a_reachable_reference(model,
 
 def test_failed_solve_brakes_within_the_limits_in_force(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_iter=1, tol=1e-12, brake_dt=1.0))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_iter=1, tol=1e-12, brake_dt=1.0,
+                                                      accept_iterate=False))
     s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)
     lim = control_limits(LAYOUT, cfg, s0)
     res = pm.solve(s0, REFS, model.parameters())
@@ -498,3 +502,46 @@ def test_a_solve_past_its_deadline_falls_back_and_says_so(model, loss, solver: s
         PMPCConfig(time_budget_s=0.0)
     with pytest.raises(ValueError, match="fallback"):
         PMPCConfig(fallback="coast")
+
+
+def _plan_cost(pm: PMPC, loss, s0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> float:
+    """sum_k l(s_hat_{k+1}, ref_k) of plan u (H, U) rolled out with pm.predict (Eq. 10)."""
+    s, cost = s0, 0.0
+    for k in range(u.shape[0]):
+        s = pm.predict(s, u[k], theta)
+        cost += float(loss(s, REFS[k]))
+    return cost
+
+
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt"])
+def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, solver) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)
+    lim = control_limits(LAYOUT, cfg, s0)
+    u_start = np.tile(lim.clip(np.zeros(U)), (3, 1))
+    c_start = _plan_cost(PMPC.from_model(model, loss, cfg), loss, s0, u_start, theta)
+    full = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, max_evaluations=None,
+                                                        tol=1e-9))
+    best = full.solve(s0, REFS, theta, u_init=u_start)
+    assert best.converged and best.cost < c_start - 1e-3  # the start is far from optimal
+    budget = {"max_evaluations": 2} if solver == "sqp-gn" else {"max_iter": 2}
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, **budget))
+    res = pm.solve(s0, REFS, theta, u_init=u_start)
+    assert res.success and not res.converged and res.fallback is None, res.status
+    assert res.status == ("Evaluation_Limit" if solver == "sqp-gn"
+                          else "Maximum_Iterations_Exceeded")
+    # used because it is better than where the solver started, within the limits in force
+    assert best.cost - 1e-9 <= res.cost <= c_start
+    assert res.cost == pytest.approx(_plan_cost(pm, loss, s0, res.u, theta), rel=1e-12)
+    assert lim.contains(res.u0)
+    assert np.all(res.u >= res.u_min - 1e-5) and np.all(res.u <= res.u_max + 1e-5)
+    # without accept_iterate the same solve gets the fallback
+    off = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, accept_iterate=False,
+                                                       **budget))
+    res_off = off.solve(s0, REFS, theta, u_init=u_start)
+    assert not res_off.success and res_off.fallback == "brake"
+    with pytest.raises(ValueError, match="max_evaluations"):
+        PMPCConfig(max_evaluations=0)
+    with pytest.raises(TypeError, match="accept_iterate"):
+        PMPCConfig(accept_iterate=1)

@@ -50,13 +50,27 @@ def test_sqp_stops_at_its_deadline_and_iteration_limit() -> None:
     lin, _ = _problem(1.0)
     args = (np.array([-1.2, 1.0, 0.5]), 1.5, -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2),
             np.full(2, np.inf))
+    full = GaussNewtonSQP(lin, tol=1e-10, max_iter=200).solve(*args)
+    f0 = float(lin(args[0], args[1])[0])
     sqp = GaussNewtonSQP(lin, tol=1e-10, max_iter=1)
     res = sqp.solve(*args)
     assert not res.success and res.status == "Maximum_Iterations_Exceeded" and res.iterations == 1
+    assert res.steps == 1 and float(lin(res.x, args[1])[0]) < f0  # an improved iterate
     # a deadline already passed: one evaluation (the start), no step
     res = GaussNewtonSQP(lin, tol=1e-10).solve(*args, deadline=0.0)
-    assert not res.success and res.status == "Deadline" and res.evaluations == 1
+    assert not res.success and res.status == "Deadline_Without_Progress"
+    assert res.evaluations == 1 and res.steps == 0
     np.testing.assert_array_equal(res.x, args[0])
+    # the deterministic budget: exactly that many evaluations, the last accepted iterate
+    for budget in (2, 3):
+        res = GaussNewtonSQP(lin, tol=1e-10, max_iter=200, max_evaluations=budget).solve(*args)
+        assert not res.success and res.status == "Evaluation_Limit"
+        assert res.evaluations == budget and res.steps == budget - 1
+        assert full.f <= float(lin(res.x, args[1])[0]) < f0
+    res = GaussNewtonSQP(lin, tol=1e-10, max_evaluations=1).solve(*args)
+    assert res.status == "Evaluation_Limit_Without_Progress" and res.steps == 0
+    with pytest.raises(ValueError, match="max_evaluations"):
+        GaussNewtonSQP(lin, max_evaluations=0)
 
 
 def test_sqp_rejects_bad_settings_and_reports_nan() -> None:
