@@ -8,7 +8,8 @@ lifts it, for runs on a loaded machine). It reports, per
 configuration, setting and trial, what the loop really solved: the solve time median / p99 /
 max, solver iterations, fallbacks, non-converged solves, the tracking error and the top-5% stick
 force, and pooled over the trained trials (trial >= 2; trial 1 applies random controls).
-Configurations: ``sqp-gn`` (csmbrl's Gauss-Newton SQP, the ``PMPCConfig()`` default),
+Configurations: ``sqp-gn`` (csmbrl's Gauss-Newton SQP, the ``PMPCConfig()`` default, with its
+real-time budget of 8 evaluations), ``sqp-gn-uncapped`` (the same without that budget),
 ``ipopt-gn`` (Ipopt with the same Gauss-Newton Hessian), optionally ``ipopt`` (the paper's Ipopt
 with the exact Hessian; about 0.5 s a solve at M = 65, so over the budget on most steps).
 
@@ -39,11 +40,16 @@ import numpy as np
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPCConfig
 from csmbrl.results import load_trials, top_fraction_mean
+from csmbrl.solvers import SOLVERS
 from csmbrl.tasks import make_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "closed_loop.json"
-CONFIGS = {
+#: configuration name -> PMPCConfig fields (the rest at their defaults)
+CONFIGS: dict[str, dict[str, Any]] = {
     "sqp-gn": {"solver": "sqp-gn"},
+    # the same solver without its evaluation budget (it runs to convergence unless the
+    # control-period deadline stops it): what the default's real-time budget changes
+    "sqp-gn-uncapped": {"solver": "sqp-gn", "max_evaluations": None},
     "ipopt-gn": {"solver": "ipopt-gn"},
     "ipopt": {"solver": "ipopt"},
 }
@@ -76,7 +82,11 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
     budget = task.dt if args.budget == "dt" else (None if args.budget == "none"
                                                   else float(args.budget))
     cfg = MBRLConfig(n_trials=args.trials, n_steps=args.steps, n_features=args.features,
-                     seed=seed, time_budget_s=budget, **CONFIGS[config], **SETTINGS[setting])
+                     seed=seed, time_budget_s=budget, **SETTINGS[setting])
+    cfg = cfg.override({f"pmpc.{k}": v for k, v in CONFIGS[config].items()})
+    # accepted iterates of a solve stopped by its budget (PMPCConfig.accept_iterate): used,
+    # but not converged
+    limit = SOLVERS[cfg.pmpc.solver].limit_status
     out = runs / config / setting.replace("(", "_").replace(",", "_").rstrip(")") / f"seed{seed}"
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
@@ -96,7 +106,10 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             "iterations_median": float(np.median(a["iterations"][solved])) if ms.size else None,
             "iterations_max": int(a["iterations"][solved].max()) if ms.size else None,
             "fallbacks": int(a["fallback"][solved].sum()),
-            "not_converged": int((~a["success"][solved]).sum()),
+            "not_converged": int((~a["success"][solved]).sum()
+                                 + np.isin(a["solver_status"][solved], limit).sum()),
+            "accepted_iterates": int((a["success"][solved] & ~a["fallback"][solved] &
+                                      np.isin(a["solver_status"][solved], limit)).sum()),
             "statuses": sorted({str(s) for s in a["solver_status"][solved]}),
             "error_cm": float(np.mean(a["tracking_error"]) * 100),
             "top5_force_n": top_fraction_mean(a["contact_force"], 0.05),
@@ -153,6 +166,8 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> d
             "iterations_max": int(max(t["iterations_max"] for t in trained)),
             "fallbacks_trained": int(sum(t["fallbacks"] for t in trained)),
             "not_converged_trained": int(sum(t["not_converged"] for t in trained)),
+            "accepted_iterates_trained": int(sum(t.get("accepted_iterates", 0)
+                                                 for t in trained)),
             "over_control_period": int(np.sum(ms >= 100.0)) if ms is not None else 0,
             "error_by_trial_cm": main["error_by_trial_cm"],
             "top5_force_by_trial_n": main["top5_force_by_trial_n"],

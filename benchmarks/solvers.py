@@ -227,6 +227,7 @@ def run_row(model: DynamicsModel, task: Task, probs: list[Problem], solver: str,
                                            loss_hessian=task.loss_hessian)
     build_s = time.perf_counter() - t0
     times, cpus, iters, costs, u0s, plans, fails, results = [], [], [], [], [], [], 0, []
+    accepted = 0  # plans used without convergence (PMPCConfig.accept_iterate)
     for pr in probs:
         res = _solve(pms[pr.setting], pr, cfg.warm_start)
         times.append(res.solve_time_s * 1e3)
@@ -237,7 +238,19 @@ def run_row(model: DynamicsModel, task: Task, probs: list[Problem], solver: str,
         plans.append(res.u)
         results.append(res)
         fails += int(res.fallback is not None or not res.success)
+        accepted += int(res.success and not res.converged)
     t, c = np.array(times), np.array(cpus)
+    stages = np.array([pr.stage for pr in probs])
+    by_stage = {st: {"n": int(np.sum(stages == st)),
+                     "median_ms": float(np.median(t[stages == st])),
+                     "p99_ms": float(np.percentile(t[stages == st], 99)),
+                     "max_ms": float(t[stages == st].max()),
+                     "cpu_median_ms": float(np.median(c[stages == st])),
+                     "iterations_median": float(np.median(np.array(iters)[stages == st])),
+                     "not_converged": int(sum(not r.converged for r, s_ in zip(results, stages,
+                                                                              strict=True)
+                                              if s_ == st))}
+                for st in sorted(set(stages.tolist()))}
     return {"solver": solver, "variant": variant, "options": options,
             "straightforward": straightforward,
             "f_d": "exact" if straightforward else "theta_derivatives=False",
@@ -247,6 +260,7 @@ def run_row(model: DynamicsModel, task: Task, probs: list[Problem], solver: str,
             "cpu_max_ms": float(c.max()),
             "iterations_median": float(np.median(iters)), "iterations_max": int(max(iters)),
             "first_solve_ms": float(t[0]), "failures": fails,
+            "accepted_iterates": accepted, "by_stage": by_stage,
             "n_problems": len(probs), "mean_cost": float(np.mean(costs)),
             "load_average_1min": os.getloadavg()[0],
             "_costs": np.array(costs), "_u0": np.array(u0s), "_plans": plans,
@@ -293,6 +307,9 @@ def confirm(model: DynamicsModel, task: Task, probs: list[Problem],
             moves.append(float(np.max(np.abs(res.u - u))) if ok else np.inf)
         gains_arr = np.array(gains)
         r["confirmed"] = int(np.sum(gains_arr <= COST_TOL))
+        for st, rec in r["by_stage"].items():
+            rec["confirmed"] = int(sum(g <= COST_TOL for g, pr in zip(gains, probs, strict=True)
+                                       if pr.stage == st))
         r["max_relative_gain_by_ipopt"] = float(np.max(gains_arr))
         r["max_move_by_ipopt"] = float(np.max(moves))
 
@@ -323,6 +340,8 @@ def table(title: str, rows: list[dict[str, Any]]) -> None:
             name += f" c={r['options']['cost_scale']:g}"
         if r["options"].get("warm_start") is False:
             name += " cold"
+        if "max_evaluations" in r["options"]:
+            name += f" evals={r['options']['max_evaluations']}"
         n = r["n_problems"]
         print(f"{r['solver']:12s} {name:31s} {r['build_s']:8.1f} {r['median_ms']:10.1f} "
               f"{r['p99_ms']:8.1f} {r['cpu_median_ms']:8.1f} {r['cpu_p99_ms']:8.1f} "
@@ -383,18 +402,20 @@ def main() -> None:
     # the previous recommendation: BFGS SQP at KKT tolerance 1e-4 with objective scale c = 100
     scaled = {"tol": 1e-4, "cost_scale": 100.0}
     if args.quick:
-        grid: Grid = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}),
-                      ("sqp-qpoases", "MX", scaled)]
+        grid: Grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
+                      ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}), ("sqp-qpoases", "MX", scaled)]
         grid4: Grid = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {})]
         n_train, n_corner = 50, 6
         runs2, runs4, per_stage2, per_stage4 = (3, 40), (3, 30), 4, 2
     else:
         # each row costs a KKT confirmation by Ipopt per problem: the solvers a user picks
-        grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"warm_start": False}),
-                ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}), ("ipopt-lbfgs", "MX", {}),
-                ("sqp-qpoases", "MX", scaled)]
-        grid4 = [("sqp-gn", "MX", {}), ("ipopt-gn", "MX", {}), ("ipopt", "MX", {}),
-                 ("sqp-qpoases", "MX", scaled)]
+        # sqp-gn with max_evaluations=None: run to convergence (the default stops at its
+        # real-time budget of 8 evaluations and uses the improved iterate)
+        grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
+                ("sqp-gn", "MX", {"warm_start": False}), ("ipopt-gn", "MX", {}),
+                ("ipopt", "MX", {}), ("sqp-qpoases", "MX", scaled)]
+        grid4 = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
+                 ("ipopt-gn", "MX", {}), ("ipopt", "MX", {})]
         n_train, n_corner = 200, 20
         # 2 settings x (early + middle + converged) x per_stage: >= 200 / >= 60 problems
         runs2, runs4, per_stage2, per_stage4 = (12, 100), (6, 65), 34, 10
