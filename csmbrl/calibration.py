@@ -15,6 +15,11 @@ as c(p) < p and z_rms > 1.
 
 ``predicted_next`` / ``observed_next`` of a run folder (csmbrl.results) hold exactly such
 predictions: :func:`run_reliability` reads them for ``csmbrl plot``.
+
+:func:`sample_rollout` is the Monte Carlo reference for H-step predictions of f_d (Eq. 7): it
+propagates samples through functions drawn from the LGM-FF weight posterior, with or without
+the two approximations moment matching makes (a Gaussian with diagonal covariance at every
+step; weights independent from one step to the next).
 """
 
 from __future__ import annotations
@@ -26,8 +31,10 @@ from typing import Any
 import numpy as np
 from scipy import special
 
+from .moments import MomentParams
+
 __all__ = ["LEVELS", "z_value", "nlpd", "coverage", "calibration_metrics", "reliability",
-           "run_reliability"]
+           "run_reliability", "lag_correlation", "sample_rollout"]
 
 #: nominal levels of the reliability diagram (central intervals)
 LEVELS = tuple(round(0.05 * i, 2) for i in range(1, 20))
@@ -111,3 +118,106 @@ def run_reliability(logs: Sequence[Any], positions: slice | None = None,
     m, v, y = np.concatenate(means), np.concatenate(vars_), np.concatenate(ys)
     lv, cov = reliability(m, v, y, levels)
     return lv, cov, int(m.size)
+
+
+def lag_correlation(z: Any, lag: int = 1) -> float:
+    """Mean over the columns of z (L, n) of the correlation between z_t and z_{t+lag} along
+    the rows (time). For standardised one-step errors of a trial: 0 when the errors are
+    independent from step to step (what an H-step variance built from per-step terms
+    assumes), rho for an AR(1) error e_{t+1} = rho e_t + noise. Columns without variance are
+    skipped; nan when none is left."""
+    a = np.asarray(z, dtype=float)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or not (isinstance(lag, (int, np.integer)) and 1 <= lag < a.shape[0] - 1):
+        raise ValueError(f"z must be (L, n) with L > lag + 1, lag >= 1; got {a.shape}, {lag!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("z must be finite")
+    x, y = a[:-lag] - a[:-lag].mean(axis=0), a[lag:] - a[lag:].mean(axis=0)
+    den = np.sqrt(np.sum(x * x, axis=0) * np.sum(y * y, axis=0))
+    ok = den > 0
+    return float(np.mean(np.sum(x * y, axis=0)[ok] / den[ok])) if np.any(ok) else float("nan")
+
+
+def _weight_sampler(mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean (2M,), factor (2M, 2M)) with factor factor' = cov (eigenvalues clipped at 0)."""
+    lam, V = np.linalg.eigh((cov + cov.T) / 2)
+    return mean, V * np.sqrt(np.maximum(lam, 0.0))[None, :]
+
+
+def sample_rollout(params: MomentParams, weight_mean: np.ndarray, weight_cov: np.ndarray,
+                   x0: np.ndarray, u: np.ndarray, *, targets: str = "delta",
+                   noise_var: np.ndarray | None = None, n_samples: int = 2000,
+                   weights: str = "per-step", covariance: str = "full",
+                   rng: np.random.Generator | int = 0, chunk: int = 16) -> np.ndarray:
+    """Samples (S, N, D) of x_H after H steps of the LGM-FF model from x_0 (variance 0).
+
+    Step h of sample j: z = [x_h; u_h], f_i = y_mean_i + w_i' phi_i(z) with
+    phi_i(z) = M^-1/2 [cos(W_i z + b_i); sin(W_i z + b_i)] and w_i ~ N(weight_mean_i,
+    weight_cov_i) (``LGMFF.weight_posterior``); x_{h+1} = x_h + f + e (``targets="delta"``) or
+    f + e (``"absolute"``), e ~ N(0, diag(noise_var)) (no noise when None).
+
+    - ``weights="per-step"``: w is drawn anew at every step, the assumption of moment matching
+      (Eq. 6 adds tr(A^-1 Q) at each step, as if each step's function were independent);
+      ``"per-rollout"``: one function per sample path over the H steps (the Bayesian
+      predictive of the H-step map).
+    - ``covariance="full"``: the joint sample cloud is propagated as it is; ``"diagonal"``:
+      after every step but the last it is replaced by independent Gaussians with the cloud's
+      per-entry mean and variance, the approximation f_d makes (its state holds mean and
+      per-entry variance only), so per-step + diagonal reproduces f_d's moments.
+
+    Args:
+        params: (E = D outputs, M, D + U) moment parameters, ``DynamicsModel.moment_params()``.
+        weight_mean, weight_cov: (D, 2M), (D, 2M, 2M) weight posterior in output units.
+        x0: (N, D) start states; u: (N, H, U) controls.
+        n_samples: S; rng: seed or generator; chunk: windows per batch (memory S x chunk x M).
+    """
+    if weights not in ("per-step", "per-rollout"):
+        raise ValueError(f"weights must be 'per-step' or 'per-rollout', got {weights!r}")
+    if covariance not in ("full", "diagonal"):
+        raise ValueError(f"covariance must be 'full' or 'diagonal', got {covariance!r}")
+    if targets not in ("delta", "absolute"):
+        raise ValueError(f"targets must be 'delta' or 'absolute', got {targets!r}")
+    E, M, DU = params.W.shape
+    x0, u = np.asarray(x0, dtype=float), np.asarray(u, dtype=float)
+    if x0.ndim != 2 or x0.shape[1] != E or u.ndim != 3 or u.shape[0] != x0.shape[0] \
+            or u.shape[2] != DU - E or u.shape[1] < 1:
+        raise ValueError(f"x0 must be (N, {E}) and u (N, H >= 1, {DU - E}), got {x0.shape}, "
+                         f"{u.shape}")
+    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(u))):
+        raise ValueError("x0 and u must be finite")
+    if weight_mean.shape != (E, 2 * M) or weight_cov.shape != (E, 2 * M, 2 * M):
+        raise ValueError(f"weight posterior must be ({E}, {2 * M}) and ({E}, {2 * M}, "
+                         f"{2 * M}), got {weight_mean.shape}, {weight_cov.shape}")
+    if not (isinstance(n_samples, (int, np.integer)) and n_samples >= 2):
+        raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+    nv = np.zeros(E) if noise_var is None else np.asarray(noise_var, dtype=float)
+    if nv.shape != (E,) or np.any(nv < 0) or not np.all(np.isfinite(nv)):
+        raise ValueError(f"noise_var must be None or ({E},) finite >= 0, got {nv!r}")
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    samplers = [_weight_sampler(weight_mean[i], weight_cov[i]) for i in range(E)]
+    S, N, H = int(n_samples), x0.shape[0], u.shape[1]
+
+    def draw() -> list[np.ndarray]:  # (S, 2M) weights per output
+        return [m + gen.standard_normal((S, 2 * M)) @ F.T for m, F in samplers]
+
+    fixed = draw() if weights == "per-rollout" else None
+    out = np.empty((S, N, E))
+    for lo in range(0, N, chunk):
+        sl = slice(lo, min(N, lo + chunk))
+        x = np.broadcast_to(x0[sl], (S, *x0[sl].shape)).copy()  # (S, n, E)
+        for h in range(H):
+            w = fixed if fixed is not None else draw()
+            z = np.concatenate([x, np.broadcast_to(u[sl, h], (S, *u[sl, h].shape))], axis=2)
+            f = np.empty_like(x)
+            for i in range(E):
+                arg = z @ params.W[i].T + params.b[i]  # (S, n, M)
+                f[..., i] = params.y_mean[i] + (np.einsum("snm,sm->sn", np.cos(arg),
+                                                          w[i][:, :M])
+                                                + np.einsum("snm,sm->sn", np.sin(arg),
+                                                            w[i][:, M:])) / np.sqrt(M)
+            x = (x + f if targets == "delta" else f) + gen.standard_normal(x.shape) * np.sqrt(nv)
+            if covariance == "diagonal" and h + 1 < H:
+                x = x.mean(axis=0) + x.std(axis=0) * gen.standard_normal(x.shape)
+        out[:, sl] = x
+    return out

@@ -433,6 +433,23 @@ class LGMFF:
                                            Gamma=np.stack(Gs), y_mean=np.array(self.y_mean_))
         return self._moment_params
 
+    def weight_posterior(self) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior of each output's weights in output units (Eqs. 3-4): mean (E, 2M) =
+        y_std w_bar and covariance (E, 2M, 2M) = y_std^2 sigma_n^2 Abar^-1, so that the latent
+        f_i(x) = y_mean_i + w_i' phi_i(x), w_i ~ N(mean_i, cov_i), phi_i(x) = M^-1/2
+        [cos(W_i x + b_i); sin(W_i x + b_i)] with W, b of ``moment_params()``; the outputs'
+        weights are independent. For sampling functions (Monte Carlo rollouts)."""
+        self._require_fitted()
+        D = len(self.x_mean_)
+        means, covs = [], []
+        for i, fit in enumerate(self._fits):
+            sn2 = np.exp(fit.log_hyp[D + 1])
+            C = self.y_std_[i] ** 2 * sn2 * cho_solve((fit.L, True), np.eye(fit.L.shape[0]),
+                                                      check_finite=False)
+            means.append(self.y_std_[i] * fit.w_bar)
+            covs.append((C + C.T) / 2)
+        return np.stack(means), np.stack(covs)
+
     def prior_params(self, input_dim: int, output_dim: int,
                      signal_var: float = 1.0) -> MomentParams:
         """Untrained model: zero weights, Gamma = sigma_f^2 I, unit scales (mean 0, var

@@ -12,11 +12,15 @@ from csmbrl.calibration import (
     LEVELS,
     calibration_metrics,
     coverage,
+    lag_correlation,
     nlpd,
     reliability,
     run_reliability,
+    sample_rollout,
     z_value,
 )
+from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.moments import MomentParams
 
 N = 200_000  # samples: binomial std of a coverage <= 0.5 / sqrt(N) = 0.0011
 
@@ -111,3 +115,146 @@ def test_bad_inputs_raise() -> None:
         calibration_metrics([np.nan], [1.0], [0.0])
     with pytest.raises(ValueError, match="no prediction"):
         nlpd([], [], [])
+
+
+# ------------------------------------------------------------ Monte Carlo rollouts of LGM-FF
+M_SMALL = 8  # frequencies: a small model, so its posterior is wide (30 samples)
+
+
+def _small_model(include_noise: bool = True) -> DynamicsModel:
+    """A 1-joint arm (D = 3, U = 1) fitted on 30 transitions of a damped pendulum: wide enough
+    a posterior for Monte Carlo to see every term of the moment-matched variance."""
+    rng = np.random.default_rng(7)
+    th, dth, u = rng.uniform(-1, 1, 30), rng.uniform(-1, 1, 30), rng.uniform(-0.2, 0.2, 30)
+    dth1 = 0.95 * dth + u - 0.1 * np.sin(th) + 0.01 * rng.normal(size=30)
+    th1 = th + 0.1 * dth1
+    lay = StateLayout(1)
+    S, S1 = lay.from_angles(th[:, None], dth[:, None]), lay.from_angles(th1[:, None],
+                                                                        dth1[:, None])
+    return DynamicsModel(lay, n_features=M_SMALL, seed=0,
+                         include_noise=include_noise).fit(S, u[:, None], S1)
+
+
+def _fd_rollout(dyn: DynamicsModel, theta: np.ndarray, x0: np.ndarray,
+                u: np.ndarray) -> np.ndarray:
+    f = dyn.fd_function()
+    s = np.concatenate([x0, np.zeros_like(x0)])
+    for h in range(u.shape[0]):
+        s = np.array(f(s, u[h], theta)).ravel()
+    return s
+
+
+def _assert_moments(samples: np.ndarray, s_ref: np.ndarray, n_sigma: float = 5.0) -> None:
+    """Sample mean and variance (S, D) against f_d's (2D,), within n_sigma Monte Carlo
+    standard errors: sqrt(v / S) for the mean, sqrt((m4 - v^2) / S) for the variance."""
+    S, D = samples.shape
+    mean, var = s_ref[:D], s_ref[D:]
+    c = samples - samples.mean(axis=0)
+    m4 = np.mean(c**4, axis=0)
+    np.testing.assert_array_less(np.abs(samples.mean(axis=0) - mean), n_sigma * np.sqrt(var / S))
+    np.testing.assert_array_less(np.abs(samples.var(axis=0) - var),
+                                 n_sigma * np.sqrt(np.maximum(m4 - var**2, 0) / S) + 1e-15)
+
+
+def test_weight_posterior_reproduces_predict() -> None:
+    dyn = _small_model()
+    p = dyn.moment_params()
+    wm, wc = dyn.model.weight_posterior()
+    np.testing.assert_allclose(wc, wc.transpose(0, 2, 1))
+    # Gamma (Eq. 6) = E[w w'] = cov + mean mean'
+    np.testing.assert_allclose(wc + np.einsum("ei,ej->eij", wm, wm), p.Gamma, rtol=1e-9,
+                               atol=1e-12 * np.abs(p.Gamma).max())
+    Z = np.random.default_rng(1).normal(size=(5, 4))
+    mean, var = dyn.model.predict(Z)
+    for i in range(3):
+        arg = Z @ p.W[i].T + p.b[i]
+        phi = np.hstack([np.cos(arg), np.sin(arg)]) / np.sqrt(M_SMALL)
+        np.testing.assert_allclose(p.y_mean[i] + phi @ wm[i], mean[:, i], rtol=1e-10,
+                                   atol=1e-12)
+        np.testing.assert_allclose(np.einsum("nf,fg,ng->n", phi, wc[i], phi), var[:, i],
+                                   rtol=1e-8)
+
+
+def test_one_step_samples_match_fd_in_every_mode() -> None:
+    # from a known state one step is Gaussian: mean w'phi, var phi' cov phi + sigma_n^2
+    dyn = _small_model()
+    theta = dyn.parameters()
+    wm, wc = dyn.model.weight_posterior()
+    x0, u = np.array([0.3, 0.95, 0.2]), np.array([[0.1]])
+    ref = _fd_rollout(dyn, theta, x0, u)
+    for weights in ("per-step", "per-rollout"):
+        for cov in ("full", "diagonal"):
+            x = sample_rollout(dyn.moment_params(), wm, wc, x0[None], u[None],
+                               noise_var=dyn.model.noise_var_, n_samples=100_000,
+                               weights=weights, covariance=cov, rng=3)
+            _assert_moments(x[:, 0], ref)
+
+
+def test_per_step_diagonal_samples_reproduce_the_fd_rollout() -> None:
+    # f_d (Eq. 7) is exact moment matching of one step from N(mu, diag var): a cloud re-drawn
+    # from that diagonal Gaussian after every step, with fresh weights, has f_d's moments
+    dyn = _small_model()
+    theta = dyn.parameters()
+    wm, wc = dyn.model.weight_posterior()
+    x0 = np.array([[0.3, 0.95, 0.2], [-0.5, 0.87, -0.6]])
+    u = np.array([[[0.1], [-0.2], [0.15]], [[0.0], [0.2], [0.2]]])
+    x = sample_rollout(dyn.moment_params(), wm, wc, x0, u, noise_var=dyn.model.noise_var_,
+                       n_samples=200_000, weights="per-step", covariance="diagonal", rng=4)
+    for n in range(2):
+        ref = _fd_rollout(dyn, theta, x0[n], u[n])
+        assert np.all(ref[3:] > 1e-6)  # a wide posterior: the check is not of a point mass
+        _assert_moments(x[:, n], ref)
+
+
+def test_degenerate_posterior_gives_the_mean_function_rollout() -> None:
+    # weight covariance 0 and no noise: every sample path is the posterior-mean function's
+    # rollout, which f_d gives exactly with Gamma = w w' (variance stays 0)
+    dyn = _small_model(include_noise=False)
+    p = dyn.moment_params()
+    wm, wc = dyn.model.weight_posterior()
+    point = MomentParams(W=p.W, b=p.b, w=p.w, Gamma=np.einsum("ei,ej->eij", p.w, p.w),
+                         y_mean=p.y_mean)
+    theta = np.concatenate([point.pack(), np.zeros(3)])
+    x0, u = np.array([0.3, 0.95, 0.2]), np.array([[0.1], [-0.2], [0.15]])
+    ref = _fd_rollout(dyn, theta, x0, u)
+    np.testing.assert_allclose(ref[3:], 0.0, atol=1e-12)
+    for weights in ("per-step", "per-rollout"):
+        x = sample_rollout(point, wm, np.zeros_like(wc), x0[None], u[None], n_samples=4,
+                           weights=weights)
+        np.testing.assert_allclose(x[:, 0], np.broadcast_to(ref[:3], (4, 3)), rtol=1e-10,
+                                   atol=1e-12)
+
+
+def test_sample_rollout_rejects_bad_input() -> None:
+    dyn = _small_model()
+    p = dyn.moment_params()
+    wm, wc = dyn.model.weight_posterior()
+    x0, u = np.zeros((1, 3)), np.zeros((1, 2, 1))
+    with pytest.raises(ValueError, match="weights"):
+        sample_rollout(p, wm, wc, x0, u, weights="fixed")
+    with pytest.raises(ValueError, match="covariance"):
+        sample_rollout(p, wm, wc, x0, u, covariance="block")
+    with pytest.raises(ValueError, match="x0 must be"):
+        sample_rollout(p, wm, wc, np.zeros((1, 4)), u)
+    with pytest.raises(ValueError, match="finite"):
+        sample_rollout(p, wm, wc, np.full((1, 3), np.nan), u)
+    with pytest.raises(ValueError, match="noise_var"):
+        sample_rollout(p, wm, wc, x0, u, noise_var=-np.ones(3))
+
+
+def test_lag_correlation_of_ar1_errors_is_rho() -> None:
+    # e_{t+1} = rho e_t + sqrt(1 - rho^2) n_t is stationary with unit variance and corr rho^k
+    # at lag k; the sample correlation has std ~ sqrt((1 - rho^2) / L) at lag 1
+    rng = np.random.default_rng(5)
+    L, n = 20_000, 3
+    for rho in (0.0, 0.6, -0.3):
+        e = np.empty((L, n))
+        e[0] = rng.normal(size=n)
+        for t in range(L - 1):
+            e[t + 1] = rho * e[t] + math.sqrt(1 - rho**2) * rng.normal(size=n)
+        assert lag_correlation(e) == pytest.approx(rho, abs=5 * math.sqrt(1 / (n * L)))
+        assert lag_correlation(e, lag=2) == pytest.approx(rho**2, abs=5 * math.sqrt(1 / (n * L)))
+    const = np.hstack([np.ones((50, 1)), rng.normal(size=(50, 1))])  # a constant column: skipped
+    assert lag_correlation(const) == pytest.approx(lag_correlation(const[:, 1:]), rel=1e-12)
+    with pytest.raises(ValueError):
+        lag_correlation(np.zeros((2, 1)))
