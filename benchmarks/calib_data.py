@@ -1,9 +1,10 @@
 """Closed-loop data for ``benchmarks/calibration.py``: runs of Algorithm 1, cached on disk.
 
-Each run is ``csmbrl.run_mbrl`` (contact-safe, ln alpha_s = ln alpha_t = 6, Ipopt: the solver
-the committed data were made with) on one task and seed,
-written trial by trial into ``ROOT/<task>/seed_XXX`` (resumable: a rerun continues where it
-stopped; a folder that already holds the trials asked for is read, not rerun).
+Each run is ``csmbrl.run_mbrl`` (contact-safe, ln alpha_s = ln alpha_t = 6, the pMPC's default
+solver, ||Sigma_p|| from latent + noise variance as the loop's default, or the paper's latent
+variance) on one task and seed, written trial by trial into ``ROOT/<task>[_latent]/seed_XXX``
+(resumable: a rerun continues where it stopped; a folder that already holds the trials asked
+for is read, not rerun).
 """
 
 from __future__ import annotations
@@ -78,24 +79,28 @@ def task_by_name(name: str) -> Task:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run: task name, seed, trials x steps, loop M, limits' variance."""
+    """One closed-loop run: task name, seed, trials x steps, loop M, limits' variance
+    (``MBRLConfig.variance``: "latent+noise", the loop's default, or "latent"), ln alpha."""
 
     task: str
     seed: int
     trials: int
     steps: int
     features: int = 30
-    variance: str = "latent"
+    variance: str = "latent+noise"
+    ln_alpha: float = 6.0
 
     def folder(self, root: Path) -> Path:
-        tag = "" if self.variance == "latent" else f"_{self.variance.replace('+', '_')}"
+        tag = "" if self.variance == "latent+noise" else f"_{self.variance.replace('+', '_')}"
+        if self.ln_alpha != 6.0:
+            tag += f"_ln{self.ln_alpha:g}"
         return root / f"{self.task}{tag}" / f"seed_{self.seed:03d}"
 
     def config(self) -> MBRLConfig:
         extra: dict[str, Any] = {"gamma_t": 0.25} if self.task == "pendulum" else {}
         return MBRLConfig(n_trials=self.trials, n_steps=self.steps, n_features=self.features,
-                          seed=self.seed, setting="contact-safe", ln_alpha_s=6.0,
-                          ln_alpha_t=6.0, variance=self.variance, solver="ipopt", **extra)
+                          seed=self.seed, setting="contact-safe", ln_alpha_s=self.ln_alpha,
+                          ln_alpha_t=self.ln_alpha, variance=self.variance, **extra)
 
 
 def ensure_run(spec: RunSpec, root: Path, progress: bool = True) -> list[TrialLog]:

@@ -37,11 +37,18 @@ from typing import Any
 
 import numpy as np
 from calib_data import RunSpec, ensure_run
+from scipy import stats
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from csmbrl.calibration import LEVELS, calibration_metrics, reliability
+from csmbrl.calibration import (
+    LEVELS,
+    calibration_metrics,
+    lag_correlation,
+    reliability,
+    sample_rollout,
+)
 from csmbrl.dynamics import DynamicsModel, StateLayout, build_fd_function
 from csmbrl.plots import plot_ks_band, plot_reliability
 from csmbrl.results import (
@@ -52,21 +59,34 @@ from csmbrl.results import (
     write_json,
 )
 
-#: passes over the runs, cheapest and most telling first (each rewrites the JSON when done):
-#: M values with delta / absolute targets, whether the exact GP is fitted, trials n scored
+#: runs (task, seed, trials, steps per trial), then passes over them, cheapest and most telling
+#: first (each rewrites the JSON when done): M values with delta / absolute targets, whether
+#: the exact GP is fitted, whether H-step Monte Carlo references are drawn, trials n scored
 QUICK: dict[str, Any] = {
-    "runs": [("mixing100", 0, 4)], "steps": 50, "horizons": [1, 3],
-    "passes": [{"features": [30], "absolute_features": [30], "gp": True, "n": [1, 2, 3]}],
+    "runs": [("mixing100", 0, 4, 50)], "horizons": [1, 3],
+    "passes": [{"features": [30], "absolute_features": [30], "gp": True, "mc": True,
+                "n": [1, 2, 3]}],
 }
 FULL: dict[str, Any] = {
-    "runs": [("mixing100", 0, 9), ("pendulum", 0, 9), ("pendulum", 1, 9), ("scooping", 0, 2),
-             ("mixing100", 1, 9), ("mixing100", 2, 9)],
-    "steps": 50, "horizons": [1, 3],
-    "passes": [{"features": [30], "absolute_features": [], "gp": True, "n": [1, 2, 4, 8]},
-               {"features": [65], "absolute_features": [65], "gp": False, "n": [1, 2, 4, 8]},
-               {"features": [30], "absolute_features": [], "gp": True, "n": [3, 5, 6, 7]},
-               {"features": [130], "absolute_features": [], "gp": False, "n": [1, 4, 8]}],
+    "runs": [("mixing100", 0, 9, 50), ("mixing100", 1, 9, 50), ("mixing100", 2, 9, 50),
+             ("mixing900", 0, 9, 100), ("pendulum", 0, 9, 50), ("pendulum", 1, 9, 50),
+             ("scooping", 0, 9, 50)],
+    "horizons": [1, 3],
+    "passes": [{"features": [30], "absolute_features": [30], "gp": True, "mc": True,
+                "n": list(range(1, 9))},
+               {"features": [65], "absolute_features": [65], "gp": False, "mc": True,
+                "n": list(range(1, 9))},
+               {"features": [130], "absolute_features": [130], "gp": False, "mc": False,
+                "n": list(range(1, 9))}],
 }
+#: Monte Carlo references of the H-step predictions (csmbrl.calibration.sample_rollout):
+#: (weights, covariance) -> model-name suffix; samples per window
+MC_MODES = {("per-step", "diagonal"): "mc-diag", ("per-step", "full"): "mc-full",
+            ("per-rollout", "full"): "mc-function"}
+MC_SAMPLES = 2000
+#: the exact GP costs O(N^3) per evidence evaluation: above GP_MAX_TRAIN training transitions
+#: (the 100-step runs) it is fitted for the n in GP_SPARSE_N only
+GP_MAX_TRAIN, GP_SPARSE_N = 450, (1, 2, 4, 8)
 #: ln alpha_s at which the logged ||Sigma_p|| is turned into Ks after the fact
 KS_LN_ALPHAS = (6.0, 9.0, 12.0, 15.0, 18.0)
 #: the loop's M in the data runs
@@ -107,15 +127,19 @@ def rollout(layout: StateLayout, M: int, targets: str, include_noise: bool, thet
 
 def score_rows(base: dict[str, Any], names: list[str], layout: StateLayout, mean: np.ndarray,
                var: np.ndarray, y: np.ndarray) -> list[dict[str, Any]]:
-    """One row per output entry, ``pos`` and ``pooled``; variances floored at 1e-300."""
+    """One row per output entry, ``pos`` and ``pooled``; variances floored at 1e-300. Rows
+    also hold ``z_lag1``, the lag-1 autocorrelation of the standardised errors along the
+    trial (one-step rows: whether the model's errors persist from step to step)."""
     var = np.maximum(var, 1e-300)
+    z = (y - mean) / np.sqrt(var)
     rows = []
     groups = [(n, [i]) for i, n in enumerate(names)]
     groups += [("pos", list(range(layout.pos.start, layout.pos.stop))),
                ("pooled", list(range(layout.D)))]
     for name, idx in groups:
         row = {**base, "output": name, **calibration_metrics(mean[:, idx], var[:, idx],
-                                                                y[:, idx])}
+                                                                y[:, idx]),
+               "z_lag1": lag_correlation(z[:, idx])}
         if name in ("pos", "pooled"):
             row["reliability"] = reliability(mean[:, idx], var[:, idx], y[:, idx])[1].tolist()
         rows.append(row)
@@ -144,6 +168,31 @@ def fit_gp(X: np.ndarray, Y: np.ndarray, Xs: np.ndarray, seed: int) -> dict[str,
         lat.append(s**2)
         noise.append(nv * float(np.var(Y[:, i])))
     return {"mean": np.stack(means, 1), "latent": np.stack(lat, 1), "noise": np.array(noise)}
+
+
+def mc_rows(base: dict[str, Any], name: str, dyn: DynamicsModel, names: list[str],
+            layout: StateLayout, x0: np.ndarray, u: np.ndarray, y: np.ndarray, noise: bool,
+            seed: int, done: set[tuple[Any, ...]]) -> list[dict[str, Any]]:
+    """Rows ``{name}-{mc-diag, mc-full, mc-function}``: the H-step prediction of the same
+    fitted model by Monte Carlo (``sample_rollout``, MC_SAMPLES paths per window), scored with
+    the samples' mean and variance: mc-diag makes f_d's approximations (diagonal Gaussian at
+    each step, fresh weights per step; reproduces f_d), mc-full keeps the joint cloud,
+    mc-function also keeps one sampled function per path over the horizon."""
+    params = dyn.moment_params()
+    wm, wc = dyn.model.weight_posterior()
+    nv = dyn.model.noise_var_ if noise else None
+    rows: list[dict[str, Any]] = []
+    for (weights, cov), tag in MC_MODES.items():
+        model = f"{name}-{tag}"
+        if (model, base["task"], seed, base["trial"], base["horizon"]) in done:
+            continue
+        x = sample_rollout(params, wm, wc, x0, u, targets=base["targets"], noise_var=nv,
+                           n_samples=MC_SAMPLES, weights=weights, covariance=cov,
+                           rng=np.random.default_rng([seed, base["trial"], len(rows)]))
+        rows += score_rows({**base, "model": model, "mc_weights": weights,
+                            "mc_covariance": cov, "mc_samples": MC_SAMPLES}, names, layout,
+                           x.mean(axis=0), x.var(axis=0), y)
+    return rows
 
 
 def evaluate(task: str, seed: int, logs: list[TrialLog], n: int, proto: dict[str, Any],
@@ -191,8 +240,12 @@ def evaluate(task: str, seed: int, logs: list[TrialLog], n: int, proto: dict[str
                 rows += score_rows({**base, "model": name, "horizon": H, "M": M,
                                     "targets": targets, "variance": variant,
                                     "fit_s": fit_s}, names, layout, pred[:, :D], var, y)
-    if proto["gp"] and not all((f"gp-delta-{v}", task, seed, n + 1, 1) in done
-                               for v in ("latent", "noise")):
+                if H > 1 and proto.get("mc") and targets == "delta":
+                    rows += mc_rows({**base, "horizon": H, "M": M, "targets": targets,
+                                     "variance": variant, "fit_s": fit_s}, name, dyn, names,
+                                    layout, s0[:, :D], u, y, variant == "noise", seed, done)
+    if proto["gp"] and (S.shape[0] <= GP_MAX_TRAIN or n in GP_SPARSE_N) and not all(
+            (f"gp-delta-{v}", task, seed, n + 1, 1) in done for v in ("latent", "noise")):
         t0 = time.perf_counter()
         gp = fit_gp(np.hstack([S, U]), S1 - S, np.hstack([St, Ut]), seed)
         fit_s = time.perf_counter() - t0
@@ -245,15 +298,17 @@ def markdown_table(recs: list[dict[str, Any]]) -> str:
 
 
 def compare_definitions(root: Path, task: str = "mixing100",
-                        n_trials: int = 8) -> dict[str, Any]:
+                        n_trials: int = 9) -> dict[str, Any]:
     """Ks, |Kt|, tracking error and top-5% force per trial under the two variance definitions
-    of ||Sigma_p|| ("latent": today's, "latent+noise"), on the seeds both have n_trials for:
-    per trial the mean and std over seeds of each trial's mean."""
-    folders = {"latent": root / task, "latent+noise": root / f"{task}_latent_noise"}
+    of ||Sigma_p|| ("latent+noise": the loop's default, "latent": the paper's literal Eq. 6),
+    on the seeds both have n_trials for: per trial the mean and std over seeds of each trial's
+    mean, and the per-seed differences (latent+noise - latent) of the trial means."""
+    folders = {"latent": root / f"{task}_latent", "latent+noise": root / task}
     seeds = [sorted(p.name for p in f.glob("seed_*") if len(completed_trials(p)) >= n_trials)
              for f in folders.values()]
     common = sorted(set(seeds[0]) & set(seeds[1]))
     out: dict[str, Any] = {"task": task, "seeds": common, "n_trials": n_trials}
+    per_def: dict[str, dict[str, np.ndarray]] = {}
     for variance, folder in folders.items():
         per: dict[str, list[list[float]]] = {}
         for seed in common:
@@ -277,6 +332,23 @@ def compare_definitions(root: Path, task: str = "mixing100",
         out[variance] = {key: {"mean": np.mean(v, axis=0).tolist(),
                                "std": np.std(v, axis=0, ddof=1).tolist() if len(v) > 1 else None}
                          for key, v in per.items()}
+        per_def[variance] = {key: np.asarray(v) for key, v in per.items()}
+    if len(common) > 1:
+        # paired by seed: per trial, and over the trained trials 2..n (each seed's mean over
+        # them) with a t interval over the seeds
+        diff: dict[str, Any] = {}
+        for key in ("mean_Ks", "min_Ks", "mean_abs_Kt", "tracking_error_cm", "top5_force_n",
+                    "max_force_n"):
+            d = per_def["latent+noise"][key] - per_def["latent"][key]  # (seeds, trials)
+            pooled = d[:, 1:].mean(axis=1)
+            half = float(stats.t.ppf(0.975, len(pooled) - 1) * pooled.std(ddof=1)
+                         / np.sqrt(len(pooled)))
+            diff[key] = {"per_trial_mean": d.mean(axis=0).tolist(),
+                         "per_trial_std": d.std(axis=0, ddof=1).tolist(),
+                         "trials_2_on_mean": float(pooled.mean()),
+                         "trials_2_on_ci95": [float(pooled.mean()) - half,
+                                              float(pooled.mean()) + half]}
+        out["latent+noise minus latent"] = diff
     return out
 
 
@@ -327,16 +399,16 @@ def main() -> None:
     root = Path(args.runs_dir) / ("quick" if args.quick else "")
     t_start, load0 = time.time(), os.getloadavg()[0]
     all_logs: dict[tuple[str, int], list[TrialLog]] = {}
-    for task, seed, trials in proto["runs"]:
+    for task, seed, trials, steps in proto["runs"]:
         if args.tasks and task not in args.tasks:
             continue
-        spec = RunSpec(task, seed, trials, proto["steps"], LOOP_M)
+        spec = RunSpec(task, seed, trials, steps, LOOP_M)
         if args.no_generate and len(completed_trials(spec.folder(root))) < trials:
             print(f"skipping {task} seed {seed}: fewer than {trials} trials on disk")
             continue
         all_logs[(task, seed)] = ensure_run(spec, root)
     definitions = None if args.quick else compare_definitions(root)
-    ln15 = root / "mixing100_ln15_latent_noise" / "seed_000"
+    ln15 = root / "mixing100_ln15" / "seed_000"
     if definitions is not None and completed_trials(ln15):
         definitions["latent+noise, ln alpha = 15, seed 0"] = [
             {k: r[k] for k in ("trial", "mean_Ks", "mean_sigma_p_norm", "tracking_error_cm",
@@ -377,13 +449,14 @@ def main() -> None:
                     f"{r['model']} cov95={r['coverage_95']:.2f} z={r['z_rms']:.2g}"
                     for r in pos), flush=True)
         write()
+    write()  # also when no pass ran: the JSON of the cached rows
     fig_dir = Path(args.figures) if args.figures else out.parent / "figures"
     write_figures(rows, all_logs, fig_dir)
     if not args.quick:  # item 2: Ks per trial under the two definitions (and a larger alpha)
         groups = {name: [r for r in sorted((root / sub).glob("seed_*")) if completed_trials(r)]
-                  for name, sub in (("latent, ln a = 6", "mixing100"),
-                                    ("latent+noise, ln a = 6", "mixing100_latent_noise"),
-                                    ("latent+noise, ln a = 15", "mixing100_ln15_latent_noise"))}
+                  for name, sub in (("latent, ln a = 6", "mixing100_latent"),
+                                    ("latent+noise, ln a = 6", "mixing100"),
+                                    ("latent+noise, ln a = 15", "mixing100_ln15"))}
         groups = {k: v for k, v in groups.items() if v}
         if groups:
             plot_ks_band(groups, fig_dir / "calibration_ks_band_definitions")
