@@ -89,6 +89,8 @@ MC_SAMPLES = 2000
 GP_MAX_TRAIN, GP_SPARSE_N = 450, (1, 2, 4, 8)
 #: ln alpha_s at which the logged ||Sigma_p|| is turned into Ks after the fact
 KS_LN_ALPHAS = (6.0, 9.0, 12.0, 15.0, 18.0)
+#: ln alpha_s = ln alpha_t of the closed-loop runs comparing the two definitions
+DEFINITION_LN_ALPHAS = (6.0, 18.0)
 #: the loop's M in the data runs
 LOOP_M = 30
 
@@ -297,17 +299,19 @@ def markdown_table(recs: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def compare_definitions(root: Path, task: str = "mixing100",
-                        n_trials: int = 9) -> dict[str, Any]:
+def compare_definitions(root: Path, task: str = "mixing100", n_trials: int = 9,
+                        ln_alpha: float = 6.0) -> dict[str, Any]:
     """Ks, |Kt|, tracking error and top-5% force per trial under the two variance definitions
     of ||Sigma_p|| ("latent+noise": the loop's default, "latent": the paper's literal Eq. 6),
     on the seeds both have n_trials for: per trial the mean and std over seeds of each trial's
     mean, and the per-seed differences (latent+noise - latent) of the trial means."""
-    folders = {"latent": root / f"{task}_latent", "latent+noise": root / task}
+    tag = "" if ln_alpha == 6.0 else f"_ln{ln_alpha:g}"  # calib_data.RunSpec.folder
+    folders = {"latent": root / f"{task}_latent{tag}", "latent+noise": root / f"{task}{tag}"}
     seeds = [sorted(p.name for p in f.glob("seed_*") if len(completed_trials(p)) >= n_trials)
              for f in folders.values()]
     common = sorted(set(seeds[0]) & set(seeds[1]))
-    out: dict[str, Any] = {"task": task, "seeds": common, "n_trials": n_trials}
+    out: dict[str, Any] = {"task": task, "seeds": common, "n_trials": n_trials,
+                           "ln_alpha_s": ln_alpha, "ln_alpha_t": ln_alpha}
     per_def: dict[str, dict[str, np.ndarray]] = {}
     for variance, folder in folders.items():
         per: dict[str, list[list[float]]] = {}
@@ -407,13 +411,10 @@ def main() -> None:
             print(f"skipping {task} seed {seed}: fewer than {trials} trials on disk")
             continue
         all_logs[(task, seed)] = ensure_run(spec, root)
-    definitions = None if args.quick else compare_definitions(root)
-    ln15 = root / "mixing100_ln15" / "seed_000"
-    if definitions is not None and completed_trials(ln15):
-        definitions["latent+noise, ln alpha = 15, seed 0"] = [
-            {k: r[k] for k in ("trial", "mean_Ks", "mean_sigma_p_norm", "tracking_error_cm",
-                               "top5_force_n", "max_force_n")}
-            for r in summarize_run(ln15)["trials"]]
+    # item 2 of issue 14: both definitions of ||Sigma_p|| on the same seeds, at the paper's
+    # ln alpha = 6 and at ln alpha = 18, where latent + noise puts alpha r near 1
+    definitions = None if args.quick else {
+        f"ln_alpha_{a:g}": compare_definitions(root, ln_alpha=a) for a in DEFINITION_LN_ALPHAS}
     ks_rows = [r for (task, seed), logs in all_logs.items() for r in ks_summary(task, seed, logs)]
 
     def write() -> None:
@@ -456,7 +457,8 @@ def main() -> None:
         groups = {name: [r for r in sorted((root / sub).glob("seed_*")) if completed_trials(r)]
                   for name, sub in (("latent, ln a = 6", "mixing100_latent"),
                                     ("latent+noise, ln a = 6", "mixing100"),
-                                    ("latent+noise, ln a = 15", "mixing100_ln15"))}
+                                    ("latent, ln a = 18", "mixing100_latent_ln18"),
+                                    ("latent+noise, ln a = 18", "mixing100_ln18"))}
         groups = {k: v for k, v in groups.items() if v}
         if groups:
             plot_ks_band(groups, fig_dir / "calibration_ks_band_definitions")
