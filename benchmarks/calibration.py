@@ -1,24 +1,30 @@
 """Calibration of the predicted variances on real closed-loop data (issue 14).
 
 Data: runs of Algorithm 1 (``csmbrl.run_mbrl``, contact-safe ln alpha_s = ln alpha_t = 6, M = 30,
-50 steps per trial; ``benchmarks/calib_data.py``), cached under ``--runs-dir`` and resumed when
-interrupted. For n = 1..n_max: fit each model on the transitions of trials 1..n and predict the
-transitions of trial n + 1:
+the default pMPC solver, ||Sigma_p|| from latent + noise as the loop's default; 50 steps per
+trial, 100 at 900 particles; ``benchmarks/calib_data.py``), cached under ``--runs-dir`` and
+resumed when interrupted. For n = 1..8: fit each model on the transitions of trials 1..n and
+predict the transitions of trial n + 1:
 
 - one step: x_{t+1} from the observed x_t and u_t, against the observed x_{t+1};
 - H = 3 (the pMPC's horizon): s_{t+3} by moment matching through csmbrl's f_d from the observed
-  s_t (variance 0) and the applied u_t, u_{t+1}, u_{t+2}, against the observed x_{t+3}.
+  s_t (variance 0) and the applied u_t, u_{t+1}, u_{t+2}, against the observed x_{t+3}; and the
+  same prediction of the same fitted model by Monte Carlo (``{model}-mc-diag``: f_d's
+  approximations, a check; ``-mc-full``: the joint sample cloud, no diagonal covariance;
+  ``-mc-function``: also one function per path; ``csmbrl.calibration.sample_rollout``).
 
-Models (``model`` field): ``lgmff-delta-latent-M{30,65,130}`` (LGM-FF as the loop uses it:
-delta targets, latent variance var f), ``lgmff-delta-noise-M*`` (var f + sigma_n^2),
-``lgmff-absolute-{latent,noise}-M65`` (the paper's targets x_{t+1}), ``gp-delta-{latent,noise}``
+Models (``model`` field): ``lgmff-delta-noise-M{30,65,130}`` (LGM-FF as the loop uses it:
+delta targets, var f + sigma_n^2), ``lgmff-delta-latent-M*`` (var f only, the paper's Eq. 6),
+``lgmff-absolute-{latent,noise}-M*`` (the paper's targets x_{t+1}), ``gp-delta-{latent,noise}``
 (exact GP, scikit-learn, ARD RBF + WhiteKernel per output, the same standardised inputs
 [x; u] and delta targets). Scores (``csmbrl.calibration``): NLPD (nats per entry), coverage
-of the central 50 / 68 / 95% intervals, mean predicted std, RMSE, z_rms, per output entry
+of the central 50 / 68 / 95% intervals, mean predicted std, RMSE, z_rms, the lag-1
+autocorrelation of the standardised errors along the trial (``z_lag1``), per output entry
 (``sin1``, ``cos1``, ``vel1``, ...), over the position entries (``pos``: sin/cos, what
 ||Sigma_p|| is built from) and over all entries (``pooled``; mixed units for mean_std/rmse).
 Each row also holds the reliability curve (``LEVELS`` -> observed coverage) for ``pos`` and
-``pooled``. Rows are cached in ``--out``.jsonl as they are computed (resumable).
+``pooled``. Rows are cached in ``--out``.jsonl as they are computed (resumable); the JSON keeps
+every model's ``pos`` / ``pooled`` rows and the per-entry rows of PER_OUTPUT_MODELS.
 
     nice -n 10 python benchmarks/calibration.py --quick --out /tmp/calib.json
     nice -n 10 python benchmarks/calibration.py            # benchmarks/results/calibration.json
@@ -29,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import time
 import warnings
@@ -91,6 +98,10 @@ GP_MAX_TRAIN, GP_SPARSE_N = 450, (1, 2, 4, 8)
 KS_LN_ALPHAS = (6.0, 9.0, 12.0, 15.0, 18.0)
 #: ln alpha_s = ln alpha_t of the closed-loop runs comparing the two definitions
 DEFINITION_LN_ALPHAS = (6.0, 18.0)
+#: models whose per-output-entry rows go into the JSON besides every model's ``pos`` and
+#: ``pooled`` rows (the .jsonl cache next to it keeps every row)
+PER_OUTPUT_MODELS = ("lgmff-delta-latent-M30", "lgmff-delta-noise-M30", "gp-delta-latent",
+                     "gp-delta-noise")
 #: the loop's M in the data runs
 LOOP_M = 30
 
@@ -270,6 +281,16 @@ def ks_summary(task: str, seed: int, logs: list[TrialLog]) -> list[dict[str, Any
     return out
 
 
+def compact(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows the JSON keeps (PER_OUTPUT_MODELS), floats to 5 significant digits."""
+    def rnd(v: Any) -> Any:
+        if isinstance(v, float) and math.isfinite(v):
+            return float(f"{v:.5g}")
+        return [rnd(x) for x in v] if isinstance(v, list) else v
+    return [{k: rnd(v) for k, v in r.items()} for r in rows
+            if r["output"] in ("pos", "pooled") or r["model"] in PER_OUTPUT_MODELS]
+
+
 def summary(rows: list[dict[str, Any]], output: str = "pos") -> list[dict[str, Any]]:
     """Per (task, model, horizon): means over seeds and trials of the ``output`` rows."""
     keys = sorted({(r["task"], r["model"], r["horizon"]) for r in rows if r["output"] == output})
@@ -356,21 +377,35 @@ def compare_definitions(root: Path, task: str = "mixing100", n_trials: int = 9,
     return out
 
 
+#: curves of the reliability figure: (model, horizon, label)
+FIGURE_CURVES = (("lgmff-delta-noise-M30", 1, "LGM-FF latent + noise (loop), H = 1"),
+                 ("lgmff-delta-latent-M30", 1, "LGM-FF latent, H = 1"),
+                 ("lgmff-absolute-noise-M30", 1, "LGM-FF absolute, latent + noise, H = 1"),
+                 ("gp-delta-noise", 1, "exact GP latent + noise, H = 1"),
+                 ("gp-delta-latent", 1, "exact GP latent, H = 1"),
+                 ("lgmff-delta-noise-M30", 3, "f_d latent + noise, H = 3"),
+                 ("lgmff-delta-noise-M30-mc-function", 3,
+                  "Monte Carlo, full cov., one function per path, H = 3"))
+
+
 def write_figures(rows: list[dict[str, Any]], all_logs: dict[tuple[str, int], list[TrialLog]],
                   fig_dir: Path) -> None:
-    """Reliability diagram per task (one-step position entries, every model; trial-weighted
-    mean of the per-trial curves) and the data runs' per-trial Ks band."""
+    """Reliability diagram per task (position entries, the FIGURE_CURVES models at M = 30;
+    entry-weighted mean of the per-trial curves, trials 3 on when scored) and the data runs'
+    per-trial Ks band."""
     for task in sorted({r["task"] for r in rows}):
         curves = {}
-        for model in sorted({r["model"] for r in rows if r["task"] == task}):
+        for model, H, label in FIGURE_CURVES:
             sel = [r for r in rows if r["task"] == task and r["model"] == model
-                   and r["output"] == "pos" and r["horizon"] == 1]
+                   and r["output"] == "pos" and r["horizon"] == H]
+            sel = [r for r in sel if r["trial"] >= 3] or sel  # trial 2: a shift of inputs
             if sel:
                 w = np.array([r["n"] for r in sel], float)
-                curves[model] = (np.asarray(LEVELS), np.average(
+                curves[label] = (np.asarray(LEVELS), np.average(
                     [r["reliability"] for r in sel], axis=0, weights=w))
-        plot_reliability(curves, fig_dir / f"calibration_reliability_{task}",
-                         title=f"{task}: one-step position entries, held-out trials")
+        if curves:
+            plot_reliability(curves, fig_dir / f"calibration_reliability_{task}",
+                             title=f"{task}: position entries, held-out trials 3+")
     for task in sorted({t for t, _ in all_logs}):
         runs = [lg for (t, _), lg in all_logs.items() if t == task]
         plot_ks_band({f"{task} (data runs)": runs}, fig_dir / f"calibration_ks_band_{task}")
@@ -418,11 +453,12 @@ def main() -> None:
     ks_rows = [r for (task, seed), logs in all_logs.items() for r in ks_summary(task, seed, logs)]
 
     def write() -> None:
-        write_json(out, {"protocol": {**proto, "loop": "contact-safe ln_as=ln_at=6, M=30",
+        write_json(out, {"protocol": {**proto, "loop": ("contact-safe ln_as=ln_at=6, M=30, "
+                                               "default solver, variance latent+noise"),
                                       "levels": list(LEVELS)},
                          "note": args.note, "loadavg_1min_start": load0,
                          "loadavg_1min_end": os.getloadavg()[0],
-                         "wall_s": time.time() - t_start, "rows": rows,
+                         "wall_s": time.time() - t_start, "rows": compact(rows),
                          "ks_per_trial": ks_rows, "definitions": definitions,
                          "summary": {o: summary(rows, o) for o in ("pos", "pooled")}})
 
