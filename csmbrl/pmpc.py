@@ -39,13 +39,11 @@ import logging
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from csmbrl.checks import is_int, is_real
 from csmbrl.codegen import compile_nlpsol
 from csmbrl.fingerprint import check_parameters
 from csmbrl.horizon import (
@@ -59,130 +57,18 @@ from csmbrl.horizon import (
 )
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.plan import PMPCResult
+from csmbrl.pmpc_config import PMPCConfig
 from csmbrl.solvers import SOLVERS, SolverOutcome, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
 _log = logging.getLogger(__name__)
 
-_VARIANTS = ("MX", "SX", "compiled")
-_FALLBACKS = ("brake", "shifted_plan")
-
-
-def _positive(v: Any) -> bool:
-    return is_real(v) and math.isfinite(v) and v > 0
-
-
-@dataclass(frozen=True)
-class PMPCConfig:
-    """Settings of the pMPC (paper Eq. 10, Sec. V defaults)."""
-
-    #: H, planning horizon (steps), Eq. 10
-    horizon: int = 3
-    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`. Default "sqp-gn", csmbrl's
-    #: Gauss-Newton SQP: on the closed-loop problem sets and in the loop it is the fastest
-    #: solver that converges on every step (docs/pmpc.md, benchmarks/closed_loop.py); "ipopt"
-    #: is the paper's (exact Hessian), "ipopt-gn" Ipopt with the same Gauss-Newton Hessian
-    solver: str = "sqp-gn"
-    #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
-    solver_options: Mapping[str, Any] = field(default_factory=dict)
-    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the
-    #: NLP oracles; casadi plugins only)
-    variant: str = "MX"
-    #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
-    max_iter: int = 100
-    #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
-    #: (its unit of cost: ~1.5 ms at k = 2, M = 65, H = 3), a deterministic real-time budget;
-    #: with ``accept_iterate`` the last improved iterate is then used. 10: a warm solve in the
-    #: loop converges in 2-4 (docs/pmpc.md); the large-residual problems of the first trained
-    #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
-    #: to max_iter
-    max_evaluations: int | None = 8
-    #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
-    max_cpu_time: float = 30.0
-    #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
-    #: before an evaluation that would pass it, Ipopt gets it as max_wall_time; casadi's SQP
-    #: cannot be interrupted and is only reported late. Out of time -> the fallback
-    time_budget_s: float | None = None
-    #: optimality / feasibility tolerance. "sqp-gn": step size (control units) and constraint
-    #: violation; Ipopt: tol, constr_viol_tol, compl_inf_tol; casadi SQP: tol_pr, tol_du
-    tol: float = 1e-6
-    #: c, objective scale of the casadi plugins: they minimise c * sum_k l (same minimisers);
-    #: BFGS starts at the identity, so c ~ 1 / (curvature in u) shortens cold starts. "sqp-gn"
-    #: needs none (its Hessian model has the loss's own scale)
-    cost_scale: float = 1.0
-    #: start from the shifted previous plan (and multipliers where the solver uses them)
-    warm_start: bool = True
-    #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
-    prune_last_step: bool = True
-    #: C compiler flags of the "compiled" variant (-ffast-math is avoided, it drops the NaN checks
-    #: the fallbacks rely on)
-    compile_flags: tuple[str, ...] = ("-O2",)
-    #: dt, control interval (s) of the braking control u = -v / dt (1 for the arms, whose
-    #: control is the velocity change per step)
-    brake_dt: float = 0.1
-    #: what a failed solve applies: "brake" (decelerate within the limits) or "shifted_plan"
-    fallback: str = "brake"
-    #: use the last iterate of a solve stopped by its limits (``max_evaluations``, ``max_iter``,
-    #: ``time_budget_s``) when it improved on the warm start ("sqp-gn": every accepted step
-    #: lowered its merit; Ipopt: its cost is not above the warm start's) and satisfies every
-    #: limit within 10 tol: real-time iteration, as acados' SQP-RTI (the result has success
-    #: True, converged False); False: such a solve gets the fallback
-    accept_iterate: bool = True
-
-    def __post_init__(self) -> None:
-        if not is_int(self.horizon) or self.horizon < 1:
-            raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver {self.solver!r}; choose one of {sorted(SOLVERS)}")
-        if not isinstance(self.solver_options, Mapping):
-            raise TypeError("solver_options must be a mapping")
-        if self.variant not in _VARIANTS:
-            raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
-        if self.variant == "compiled" and SOLVERS[self.solver].plugin not in ("ipopt",
-                                                                              "sqpmethod"):
-            raise ValueError(f"variant 'compiled' needs a casadi nlpsol plugin; {self.solver!r} "
-                             f"runs csmbrl's SQP on the MX functions")
-        if not is_int(self.max_iter) or self.max_iter < 1:
-            raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
-        if self.max_evaluations is not None and (not is_int(self.max_evaluations) or
-                                                 self.max_evaluations < 1):
-            raise ValueError(f"max_evaluations must be None or an int >= 1, got "
-                             f"{self.max_evaluations!r}")
-        for name in ("max_cpu_time", "brake_dt", "cost_scale"):
-            if not _positive(getattr(self, name)):
-                raise ValueError(f"{name} must be a finite number > 0, got "
-                                 f"{getattr(self, name)!r}")
-        if self.time_budget_s is not None and not _positive(self.time_budget_s):
-            raise ValueError(f"time_budget_s must be None or a finite number > 0 (s), got "
-                             f"{self.time_budget_s!r}")
-        if (not isinstance(self.compile_flags, tuple) or
-                not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
-            raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
-                             f"{self.compile_flags!r}")
-        if not is_real(self.tol) or not (0 < self.tol < 1):
-            raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
-        if not all(isinstance(getattr(self, n), bool) for n in ("warm_start", "prune_last_step",
-                                                                 "accept_iterate")):
-            raise TypeError("warm_start, prune_last_step and accept_iterate must be bools")
-        if self.fallback not in _FALLBACKS:
-            raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
-        # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
-        for name in ("horizon", "max_iter"):
-            object.__setattr__(self, name, int(getattr(self, name)))
-        if self.max_evaluations is not None:
-            object.__setattr__(self, "max_evaluations", int(self.max_evaluations))
-        for name in ("max_cpu_time", "tol", "cost_scale", "brake_dt"):
-            object.__setattr__(self, name, float(getattr(self, name)))
-        if self.time_budget_s is not None:
-            object.__setattr__(self, "time_budget_s", float(self.time_budget_s))
-
-
 class PMPC:
     """pMPC of Eq. 10 built once from ``f_d(s (2D,), u (U,), theta (P,)) -> s_next (2D,)`` and a
     stage loss ``l(s (2D,), ref (R,)) -> (1,)`` (its first output; more are ignored), the limit
-    settings ``limits`` (Eqs. 11-14; default ``LimitsConfig()``) and the solver / horizon settings
-    ``config``.
+    settings ``limits_config`` (Eqs. 11-14; default ``LimitsConfig()``) and the solver / horizon
+    settings ``config``.
 
     ``layout`` gives the position / velocity index sets (``csmbrl.dynamics.StateLayout``); by
     default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
@@ -198,7 +84,7 @@ class PMPC:
         self,
         f_d: ca.Function,
         loss: ca.Function,
-        limits: LimitsConfig | None = None,
+        limits_config: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
         layout: Any = None,
         loss_hessian: ca.Function | None = None,
@@ -206,9 +92,10 @@ class PMPC:
         f_d_mean_lin: ca.Function | None = None,
     ) -> None:
         self.config = config if config is not None else PMPCConfig()
-        self.limits_config = limits if limits is not None else LimitsConfig()
+        self.limits_config = limits_config if limits_config is not None else LimitsConfig()
         if not isinstance(self.limits_config, LimitsConfig):
-            raise TypeError(f"limits must be a LimitsConfig, got {type(limits).__name__}")
+            raise TypeError(f"limits_config must be a LimitsConfig, got "
+                            f"{type(limits_config).__name__}")
         if not isinstance(self.config, PMPCConfig):
             raise TypeError(f"config must be a PMPCConfig, got {type(config).__name__}")
         f_d = check_function(f_d, "f_d", 3, 1)
@@ -244,8 +131,8 @@ class PMPC:
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
         self.spec = SOLVERS[self.config.solver]
         self._build(f_d_lin, f_d_mean_lin)
-        self._theta_key: np.ndarray | None = None
-        self._theta_dm: ca.DM | None = None
+        self._params_key: np.ndarray | None = None
+        self._params_cached: ca.DM | None = None
         self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
         self._p_theta: ca.DM | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
@@ -257,7 +144,7 @@ class PMPC:
         cls,
         model: Any,
         loss: ca.Function,
-        limits: LimitsConfig | None = None,
+        limits_config: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
         loss_hessian: ca.Function | None = None,
     ) -> PMPC:
@@ -270,7 +157,7 @@ class PMPC:
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
                                 f"layout), got {type(model).__name__}")
-        pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits, config,
+        pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
                    f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True))
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
@@ -330,19 +217,19 @@ class PMPC:
         self._prev_lam_g: np.ndarray | None = None
         self._prev_lam_x: np.ndarray | None = None
 
-    def _theta(self, theta: np.ndarray) -> ca.DM:
+    def _params_dm(self, model_params: np.ndarray) -> ca.DM:
         # converting ~1e5 weights to a DM costs milliseconds: do it once per model
-        if self._theta_key is None or not np.array_equal(theta, self._theta_key):
-            self._theta_key = theta.copy()
-            self._theta_dm = ca.DM(theta)
-        assert self._theta_dm is not None
-        return self._theta_dm
+        if self._params_key is None or not np.array_equal(model_params, self._params_key):
+            self._params_key = model_params.copy()
+            self._params_cached = ca.DM(model_params)
+        assert self._params_cached is not None
+        return self._params_cached
 
-    def _parameters(self, theta: np.ndarray, q: np.ndarray) -> ca.DM:
-        """p = [theta; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv]. One DM kept and updated
+    def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> ca.DM:
+        """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv]. One DM kept, updated
         in place: q is written into it (~20 us), where a new 55,800-entry DM per solve cost
         2.4 ms (k = 2, M = 65), a third of a converged solve."""
-        th = self._theta(theta)
+        th = self._params_dm(model_params)
         if self._p is None or self._p_theta is not th:
             self._p = ca.vertcat(th, ca.DM.zeros(q.size))
             self._p_theta = th
@@ -359,54 +246,55 @@ class PMPC:
         """Numpy limits (Eqs. 11-14) at state ``s`` (2D,)."""
         return control_limits(self.layout, self.limits_config, s, n_inv)
 
-    def predict(self, s: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """s_next (2D,) = f_d(s, u, theta), Eq. 9."""
+    def predict(self, s: np.ndarray, u: np.ndarray, model_params: np.ndarray) -> np.ndarray:
+        """s_next (2D,) = f_d(s, u, model_params), Eq. 9."""
         s = self._vector(s, (2 * self.D,), "s")
         u = self._vector(u, (self.U,), "u")
-        theta = self._vector(theta, (self.P,), "theta")
-        return np.asarray(self.f_d(s, u, self._theta(theta))).ravel()
+        model_params = self._vector(model_params, (self.P,), "model_params (theta)")
+        return np.asarray(self.f_d(s, u, self._params_dm(model_params))).ravel()
 
     # ------------------------------------------------------------------ solving
     def solve(
-        self, s0: np.ndarray, refs: np.ndarray, theta: np.ndarray, n_inv: float = 0.0,
+        self, s0: np.ndarray, refs: np.ndarray, model_params: np.ndarray, n_inv: float = 0.0,
         u_init: np.ndarray | None = None,
     ) -> PMPCResult:
         """Plan u_1..u_H from state ``s0`` (2D,) for references ``refs`` (H, R) (row k-2 is the
-        reference of s_hat_k) with model weights ``theta`` (P,) and ``n_inv`` = 1/N (mode
+        reference of s_hat_k) with model weights ``model_params`` (P,) and ``n_inv`` = 1/N (mode
         "global"). ``u_init`` (H, U) replaces the warm start as the initial guess (its first row
         is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
         ValueError; non-finite values give the braking fallback."""
         t_start, c_start = time.perf_counter(), time.thread_time()
-        check_parameters(theta, self.model_fingerprint)  # theta of this model's configuration?
-        s0, refs, theta, n_inv = self._checked(s0, refs, theta, n_inv)
+        # weights of this model's configuration? (csmbrl.fingerprint)
+        check_parameters(model_params, self.model_fingerprint)
+        s0, refs, model_params, n_inv = self._checked(s0, refs, model_params, n_inv)
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
-                np.all(np.isfinite(theta)) and math.isfinite(n_inv)):
-            return self._brake_invalid(s0, theta, refs, n_inv)
+                np.all(np.isfinite(model_params)) and math.isfinite(n_inv)):
+            return self._brake_invalid(s0, model_params, refs, n_inv)
         lim0 = self.limits_at(s0, n_inv)
         x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
         q = np.concatenate([s0, refs.ravel(), [n_inv]])
-        p = self._parameters(theta, q)
+        p = self._parameters(model_params, q)
         out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-        success = self._accept(out, theta, q, x0)
+        success = self._accept(out, model_params, q, x0)
         u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
         u = u.copy()
         u[0] = lim0.clip(u[0])
         self._remember(u, out, fallback)
         timing = (time.perf_counter() - t_start, time.thread_time() - c_start)
-        return self._result(u, theta, q, out, success, fallback, timing)
+        return self._result(u, model_params, q, out, success, fallback, timing)
 
-    def _checked(self, s0: Any, refs: Any, theta: Any,
+    def _checked(self, s0: Any, refs: Any, model_params: Any,
                  n_inv: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Shapes checked (ValueError); values may still be non-finite."""
         s0 = self._vector(s0, (2 * self.D,), "s0")
         refs = self._vector(refs, (self.H, self.R), "refs")
-        theta = self._vector(theta, (self.P,), "theta")
+        model_params = self._vector(model_params, (self.P,), "model_params (theta)")
         if isinstance(n_inv, (np.ndarray, list, tuple)) and np.size(n_inv) != 1:
             raise ValueError(f"n_inv must be a scalar, got shape {np.shape(n_inv)}")
         n_inv = float(np.asarray(n_inv).ravel()[0])
         if n_inv < 0:
             raise ValueError(f"n_inv = 1/N must be >= 0, got {n_inv}")
-        return s0, refs, theta, n_inv
+        return s0, refs, model_params, n_inv
 
     def _warm_start(
         self, lim0: ControlLimits, u_init: np.ndarray | None
@@ -454,7 +342,7 @@ class PMPC:
         out = self._backend.run(x0, lam_x0, lam_g0, p, lbx, ubx, deadline)
         return out._replace(u=out.u.reshape(H, U))
 
-    def _accept(self, out: SolverOutcome, theta: np.ndarray, q: np.ndarray,
+    def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
                 x0: np.ndarray) -> bool:
         """The solver's answer is used when it converged, or stopped at a point it cannot improve
         (the plugin's acceptable statuses) or, with ``accept_iterate``, by its iteration / time
@@ -465,14 +353,14 @@ class PMPC:
         if out.success:
             return True
         if out.status in self.spec.acceptable_status:
-            return self._feasible(out.u, theta, q)
+            return self._feasible(out.u, model_params, q)
         if not (self.config.accept_iterate and out.status in self.spec.limit_status and
-                self._feasible(out.u, theta, q)):
+                self._feasible(out.u, model_params, q)):
             return False
         if not self.spec.limit_needs_check:
             return True
         # a solver without monotone descent: not worse than where it started (Eq. 10's cost)
-        th = self._theta(theta)
+        th = self._params_dm(model_params)
         cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
         return cost <= float(self._trajectory_split(u=x0, theta=th, q=q)["cost"])
 
@@ -499,7 +387,7 @@ class PMPC:
         self._prev_u = u.copy()
 
     def plan_ahead(
-        self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray, theta: np.ndarray,
+        self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray, model_params: np.ndarray,
         n_inv: float = 0.0,
     ) -> tuple[np.ndarray, PMPCResult]:
         """One-step-ahead planning (Algorithm 1): while ``u_t`` is applied at the measured state
@@ -508,17 +396,18 @@ class PMPC:
         ``result.u0`` at t+1."""
         s_t = self._vector(s_t, (2 * self.D,), "s_t")
         u_t = self._vector(u_t, (self.U,), "u_t")
-        theta = self._vector(theta, (self.P,), "theta")
-        if np.all(np.isfinite(s_t)) and np.all(np.isfinite(u_t)) and np.all(np.isfinite(theta)):
-            s_next = np.asarray(self.f_d(s_t, u_t, self._theta(theta))).ravel()
+        model_params = self._vector(model_params, (self.P,), "model_params (theta)")
+        if (np.all(np.isfinite(s_t)) and np.all(np.isfinite(u_t)) and
+                np.all(np.isfinite(model_params))):
+            s_next = np.asarray(self.f_d(s_t, u_t, self._params_dm(model_params))).ravel()
         else:
             s_next = np.full(2 * self.D, np.nan)
-        return s_next, self.solve(s_next, refs, theta, n_inv)
+        return s_next, self.solve(s_next, refs, model_params, n_inv)
 
     # ------------------------------------------------------------------ internals
-    def _feasible(self, u: np.ndarray, theta: np.ndarray, q: np.ndarray) -> bool:
+    def _feasible(self, u: np.ndarray, model_params: np.ndarray, q: np.ndarray) -> bool:
         """All limits of the plan hold within 10 tol (the solver's feasibility tolerance)."""
-        tr = self._trajectory_split(u=u.ravel(), theta=self._theta(theta), q=q)
+        tr = self._trajectory_split(u=u.ravel(), theta=self._params_dm(model_params), q=q)
         lo, hi = np.asarray(tr["u_min"]), np.asarray(tr["u_max"])
         slack = 10 * self.config.tol
         return bool(np.all(u >= lo - slack) and np.all(u <= hi + slack))
@@ -538,10 +427,11 @@ class PMPC:
             v = v + dt * u[k]
         return u
 
-    def _result(self, u: np.ndarray, theta: np.ndarray, q: np.ndarray, out: SolverOutcome,
-                success: bool, fallback: str | None,
+    def _result(self, u: np.ndarray, model_params: np.ndarray, q: np.ndarray,
+                out: SolverOutcome, success: bool, fallback: str | None,
                 timing: tuple[float, float]) -> PMPCResult:
-        traj, th, args = self._trajectory_split, self._theta(theta), (u.ravel(), q.copy())
+        traj, th = self._trajectory_split, self._params_dm(model_params)
+        args = (u.ravel(), q.copy())
         return PMPCResult(
             u=u, u0=u[0].copy(), status=out.status, success=success, fallback=fallback,
             iterations=out.iterations, solve_time_s=timing[0], solve_cpu_s=timing[1],
@@ -549,7 +439,7 @@ class PMPC:
             # evaluated on first access (csmbrl.plan): the cached theta DM and this solve's q
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
-    def _brake_invalid(self, s0: np.ndarray, theta: np.ndarray, refs: np.ndarray,
+    def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,
                        n_inv: float) -> PMPCResult:
         H, U = self.H, self.U
         nan_h = np.full(H, np.nan)
@@ -567,7 +457,8 @@ class PMPC:
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:
             u_min[0], u_max[0] = lo, hi
-        bad = [n for n, a in (("state", s0), ("theta", theta), ("refs", refs),
+        bad = [n for n, a in (("state", s0), ("model_params (theta)", model_params),
+                              ("refs", refs),
                               ("n_inv", np.array([n_inv]))) if not np.all(np.isfinite(a))]
         status = "invalid_input: non-finite " + ", ".join(bad)
         _log.warning("pMPC: %s; braking fallback", status)

@@ -1,0 +1,129 @@
+"""Settings of the pMPC (paper Eq. 10, Sec. V defaults): horizon, solver, budgets, fallback.
+
+:class:`PMPCConfig` is consumed by :class:`csmbrl.pmpc.PMPC` (and re-exported there); the fields
+of the solvers' budgets are explained in docs/pmpc.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from csmbrl.checks import is_int, is_real
+from csmbrl.solvers import SOLVERS
+
+__all__ = ["PMPCConfig"]
+
+_VARIANTS = ("MX", "SX", "compiled")
+_FALLBACKS = ("brake", "shifted_plan")
+
+
+def _positive(v: Any) -> bool:
+    return is_real(v) and math.isfinite(v) and v > 0
+
+
+@dataclass(frozen=True)
+class PMPCConfig:
+    """Settings of the pMPC (paper Eq. 10, Sec. V defaults)."""
+
+    #: H, planning horizon (steps), Eq. 10
+    horizon: int = 3
+    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`. Default "sqp-gn", csmbrl's
+    #: Gauss-Newton SQP: on the closed-loop problem sets and in the loop it is the fastest
+    #: solver that converges on every step (docs/pmpc.md, benchmarks/closed_loop.py); "ipopt"
+    #: is the paper's (exact Hessian), "ipopt-gn" Ipopt with the same Gauss-Newton Hessian
+    solver: str = "sqp-gn"
+    #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
+    solver_options: Mapping[str, Any] = field(default_factory=dict)
+    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the
+    #: NLP oracles; casadi plugins only)
+    variant: str = "MX"
+    #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
+    max_iter: int = 100
+    #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
+    #: (its unit of cost: ~1.5 ms at k = 2, M = 65, H = 3), a deterministic real-time budget;
+    #: with ``accept_iterate`` the last improved iterate is then used. 10: a warm solve in the
+    #: loop converges in 2-4 (docs/pmpc.md); the large-residual problems of the first trained
+    #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
+    #: to max_iter
+    max_evaluations: int | None = 8
+    #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
+    max_cpu_time: float = 30.0
+    #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
+    #: before an evaluation that would pass it, Ipopt gets it as max_wall_time; casadi's SQP
+    #: cannot be interrupted and is only reported late. Out of time -> the fallback
+    time_budget_s: float | None = None
+    #: optimality / feasibility tolerance. "sqp-gn": step size (control units) and constraint
+    #: violation; Ipopt: tol, constr_viol_tol, compl_inf_tol; casadi SQP: tol_pr, tol_du
+    tol: float = 1e-6
+    #: c, objective scale of the casadi plugins: they minimise c * sum_k l (same minimisers);
+    #: BFGS starts at the identity, so c ~ 1 / (curvature in u) shortens cold starts. "sqp-gn"
+    #: needs none (its Hessian model has the loss's own scale)
+    cost_scale: float = 1.0
+    #: start from the shifted previous plan (and multipliers where the solver uses them)
+    warm_start: bool = True
+    #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
+    prune_last_step: bool = True
+    #: C compiler flags of the "compiled" variant (-ffast-math is avoided, it drops the NaN checks
+    #: the fallbacks rely on)
+    compile_flags: tuple[str, ...] = ("-O2",)
+    #: dt, control interval (s) of the braking control u = -v / dt (1 for the arms, whose
+    #: control is the velocity change per step)
+    brake_dt: float = 0.1
+    #: what a failed solve applies: "brake" (decelerate within the limits) or "shifted_plan"
+    fallback: str = "brake"
+    #: use the last iterate of a solve stopped by its limits (``max_evaluations``, ``max_iter``,
+    #: ``time_budget_s``) when it improved on the warm start ("sqp-gn": every accepted step
+    #: lowered its merit; Ipopt: its cost is not above the warm start's) and satisfies every
+    #: limit within 10 tol: real-time iteration, as acados' SQP-RTI (the result has success
+    #: True, converged False); False: such a solve gets the fallback
+    accept_iterate: bool = True
+
+    def __post_init__(self) -> None:
+        if not is_int(self.horizon) or self.horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; choose one of {sorted(SOLVERS)}")
+        if not isinstance(self.solver_options, Mapping):
+            raise TypeError("solver_options must be a mapping")
+        if self.variant not in _VARIANTS:
+            raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
+        if self.variant == "compiled" and SOLVERS[self.solver].plugin not in ("ipopt",
+                                                                              "sqpmethod"):
+            raise ValueError(f"variant 'compiled' needs a casadi nlpsol plugin; {self.solver!r} "
+                             f"runs csmbrl's SQP on the MX functions")
+        if not is_int(self.max_iter) or self.max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
+        if self.max_evaluations is not None and (not is_int(self.max_evaluations) or
+                                                 self.max_evaluations < 1):
+            raise ValueError(f"max_evaluations must be None or an int >= 1, got "
+                             f"{self.max_evaluations!r}")
+        for name in ("max_cpu_time", "brake_dt", "cost_scale"):
+            if not _positive(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number > 0, got "
+                                 f"{getattr(self, name)!r}")
+        if self.time_budget_s is not None and not _positive(self.time_budget_s):
+            raise ValueError(f"time_budget_s must be None or a finite number > 0 (s), got "
+                             f"{self.time_budget_s!r}")
+        if (not isinstance(self.compile_flags, tuple) or
+                not all(isinstance(f, str) and f.startswith("-") for f in self.compile_flags)):
+            raise ValueError(f"compile_flags must be a tuple of '-flag' strings, got "
+                             f"{self.compile_flags!r}")
+        if not is_real(self.tol) or not (0 < self.tol < 1):
+            raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
+        if not all(isinstance(getattr(self, n), bool) for n in ("warm_start", "prune_last_step",
+                                                                 "accept_iterate")):
+            raise TypeError("warm_start, prune_last_step and accept_iterate must be bools")
+        if self.fallback not in _FALLBACKS:
+            raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
+        # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
+        for name in ("horizon", "max_iter"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        if self.max_evaluations is not None:
+            object.__setattr__(self, "max_evaluations", int(self.max_evaluations))
+        for name in ("max_cpu_time", "tol", "cost_scale", "brake_dt"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if self.time_budget_s is not None:
+            object.__setattr__(self, "time_budget_s", float(self.time_budget_s))
