@@ -44,7 +44,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.codegen import compile_nlpsol
+from csmbrl.codegen import compile_function, compile_nlpsol
 from csmbrl.fingerprint import check_parameters
 from csmbrl.horizon import (
     as_sx,
@@ -168,8 +168,10 @@ class PMPC:
         cfg, D = self.config, self.D
         # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step needs
         # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled
-        # variant (that flat SX graph takes gcc minutes and runs slower than the VM)
-        prune = (cfg.prune_last_step and cfg.variant != "compiled"
+        # variant of the casadi plugins (that flat SX graph takes gcc minutes and runs slower
+        # than the VM); "sqp-gn" compiles its MX linearisation, which keeps the pruned step
+        own_sqp = self.spec.plugin == "csmbrl-sqp"
+        prune = (cfg.prune_last_step and (cfg.variant != "compiled" or own_sqp)
                  and not reads_variance(self.loss, D))
         f_last = mean_only(self.f_d, D) if prune else None
         f = as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
@@ -190,6 +192,8 @@ class PMPC:
                 f_d_lin = generic_linearization(self.f_d)
             gn = build_gauss_newton(f_d_lin, f_d_mean_lin if prune else None, self.loss,
                                     self.loss_hessian, self.limits_fn, self.H)
+            if own_sqp and cfg.variant == "compiled":  # C code of lin, cached by its source
+                gn = compile_function(gn, flags=(*cfg.compile_flags, "-fPIC", "-shared"))
         nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
         self._backend = make_backend(
             self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,

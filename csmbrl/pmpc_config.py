@@ -37,8 +37,9 @@ class PMPCConfig:
     solver: str = "sqp-gn"
     #: extra options merged into the solver's (e.g. ``{"ipopt": {"mu_init": 1e-3}}``)
     solver_options: Mapping[str, Any] = field(default_factory=dict)
-    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code of the
-    #: NLP oracles; casadi plugins only)
+    #: build: "MX" (f_d called as given), "SX" (f_d expanded to SX), "compiled" (C code, cached
+    #: on disk: of the NLP oracles for the casadi plugins, of the linearisation ``lin`` for
+    #: "sqp-gn", 12 % faster per evaluation at M = 65; needs a C compiler, docs/pmpc.md)
     variant: str = "MX"
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
@@ -90,10 +91,6 @@ class PMPCConfig:
             raise TypeError("solver_options must be a mapping")
         if self.variant not in _VARIANTS:
             raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
-        if self.variant == "compiled" and SOLVERS[self.solver].plugin not in ("ipopt",
-                                                                              "sqpmethod"):
-            raise ValueError(f"variant 'compiled' needs a casadi nlpsol plugin; {self.solver!r} "
-                             f"runs csmbrl's SQP on the MX functions")
         if not is_int(self.max_iter) or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         if self.max_evaluations is not None and (not is_int(self.max_evaluations) or

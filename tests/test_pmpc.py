@@ -545,3 +545,19 @@ def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, sol
         PMPCConfig(max_evaluations=0)
     with pytest.raises(TypeError, match="accept_iterate"):
         PMPCConfig(accept_iterate=1)
+
+
+def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    opts = dict(warm_start=False, tol=1e-9, max_evaluations=None)
+    mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
+    cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
+    assert len(list(cache_dir().glob("*.so"))) == 1 and cc.pruned_last_step
+    theta = model.parameters()
+    for s0 in (_s0(), _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)):
+        a, b = mx.solve(s0, REFS, theta), cc.solve(s0, REFS, theta)
+        assert a.converged and b.converged, (a.status, b.status)
+        # the same linearisation in C: the same iterates up to compiler reordering (~1e-12)
+        assert b.iterations == a.iterations
+        np.testing.assert_allclose(b.u, a.u, atol=1e-9)
