@@ -96,8 +96,10 @@ MC_SAMPLES = 2000
 GP_MAX_TRAIN, GP_SPARSE_N = 450, (1, 2, 4, 8)
 #: ln alpha_s at which the logged ||Sigma_p|| is turned into Ks after the fact
 KS_LN_ALPHAS = (6.0, 9.0, 12.0, 15.0, 18.0)
-#: ln alpha_s = ln alpha_t of the closed-loop runs comparing the two definitions
-DEFINITION_LN_ALPHAS = (6.0, 18.0)
+#: (task, ln alpha_s = ln alpha_t) of the closed-loop runs comparing the two definitions:
+#: the paper's 6, and where latent + noise puts alpha r near 1 from trial 3 on (r ~ 1.5e-8 at
+#: 100 particles, ~2e-6 at 900)
+DEFINITION_RUNS = (("mixing100", 6.0), ("mixing100", 18.0), ("mixing900", 13.0))
 #: models whose per-output-entry rows go into the JSON besides every model's ``pos`` and
 #: ``pooled`` rows (the .jsonl cache next to it keeps every row)
 PER_OUTPUT_MODELS = ("lgmff-delta-latent-M30", "lgmff-delta-noise-M30", "gp-delta-latent",
@@ -447,9 +449,10 @@ def main() -> None:
             continue
         all_logs[(task, seed)] = ensure_run(spec, root)
     # item 2 of issue 14: both definitions of ||Sigma_p|| on the same seeds, at the paper's
-    # ln alpha = 6 and at ln alpha = 18, where latent + noise puts alpha r near 1
+    # ln alpha = 6 and where latent + noise puts alpha r near 1 (DEFINITION_RUNS)
     definitions = None if args.quick else {
-        f"ln_alpha_{a:g}": compare_definitions(root, ln_alpha=a) for a in DEFINITION_LN_ALPHAS}
+        f"{t}_ln_alpha_{a:g}": compare_definitions(root, t, ln_alpha=a)
+        for t, a in DEFINITION_RUNS}
     ks_rows = [r for (task, seed), logs in all_logs.items() for r in ks_summary(task, seed, logs)]
 
     def write() -> None:
@@ -494,7 +497,11 @@ def main() -> None:
                   for name, sub in (("latent, ln a = 6", "mixing100_latent"),
                                     ("latent+noise, ln a = 6", "mixing100"),
                                     ("latent, ln a = 18", "mixing100_latent_ln18"),
-                                    ("latent+noise, ln a = 18", "mixing100_ln18"))}
+                                    ("latent+noise, ln a = 18", "mixing100_ln18"),
+                                    ("900 particles, latent, ln a = 13",
+                                     "mixing900_latent_ln13"),
+                                    ("900 particles, latent+noise, ln a = 13",
+                                     "mixing900_ln13"))}
         groups = {k: v for k, v in groups.items() if v}
         if groups:
             plot_ks_band(groups, fig_dir / "calibration_ks_band_definitions")
