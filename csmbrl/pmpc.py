@@ -349,24 +349,33 @@ class PMPC:
     def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
                 x0: np.ndarray) -> bool:
         """The solver's answer is used when it converged, or stopped at a point it cannot improve
-        (the plugin's acceptable statuses) or, with ``accept_iterate``, by its iteration / time
-        limit at an improved iterate (``limit_status``), and satisfies every limit within 10
-        tol."""
+        (the plugin's acceptable statuses) and satisfies every limit within 10 tol, or, with
+        ``accept_iterate``, stopped by its iteration / time limit (``limit_status``) at an
+        iterate better than the warm start x0: its limits of steps 2..H violated by no more
+        than x0's (or 10 tol), and for a solver without monotone descent its cost not above
+        x0's. Step 1's limits always hold: u0 is projected onto them (``solve``)."""
         if not np.all(np.isfinite(out.u)):
             return False
         if out.success:
             return True
+        th = self._params_dm(model_params)
+        slack = 10 * self.config.tol
         if out.status in self.spec.acceptable_status:
-            return self._feasible(out.u, model_params, q)
-        if not (self.config.accept_iterate and out.status in self.spec.limit_status and
-                self._feasible(out.u, model_params, q)):
+            return self._violation(out.u, th, q) <= slack
+        if not (self.config.accept_iterate and out.status in self.spec.limit_status):
+            return False
+        # a stopped iterate need not be feasible yet (measured: 900-particle mixing, contact-safe
+        # (6, 6), trials 2-3: 66 of 200 budget stops left planned limits violated and braked);
+        # it is used when it is not less feasible than where the solver started
+        tr0 = self._trajectory_split(u=x0, theta=th, q=q)
+        if self._violation(out.u, th, q) > max(slack, self._violation(x0.reshape(out.u.shape),
+                                                                      th, q, tr0)):
             return False
         if not self.spec.limit_needs_check:
             return True
         # a solver without monotone descent: not worse than where it started (Eq. 10's cost)
-        th = self._params_dm(model_params)
         cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
-        return cost <= float(self._trajectory_split(u=x0, theta=th, q=q)["cost"])
+        return cost <= float(tr0["cost"])
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:
@@ -409,12 +418,13 @@ class PMPC:
         return s_next, self.solve(s_next, refs, model_params, n_inv)
 
     # ------------------------------------------------------------------ internals
-    def _feasible(self, u: np.ndarray, model_params: np.ndarray, q: np.ndarray) -> bool:
-        """All limits of the plan hold within 10 tol (the solver's feasibility tolerance)."""
-        tr = self._trajectory_split(u=u.ravel(), theta=self._params_dm(model_params), q=q)
+    def _violation(self, u: np.ndarray, th: ca.DM, q: np.ndarray,
+                   tr: Mapping[str, Any] | None = None) -> float:
+        """max_k,j of the plan's limit violation (control units) at s_hat_1..s_hat_H."""
+        tr = tr if tr is not None else self._trajectory_split(u=u.ravel(), theta=th, q=q)
         lo, hi = np.asarray(tr["u_min"]), np.asarray(tr["u_max"])
-        slack = 10 * self.config.tol
-        return bool(np.all(u >= lo - slack) and np.all(u <= hi + slack))
+        u = u.reshape(lo.shape)
+        return float(np.max(np.maximum(lo - u, 0.0) + np.maximum(u - hi, 0.0), initial=0.0))
 
     def _shifted(self, u: np.ndarray) -> np.ndarray:
         return np.vstack([u[1:], u[-1:]])

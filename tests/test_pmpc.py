@@ -561,3 +561,34 @@ def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
         # the same linearisation in C: the same iterates up to compiler reordering (~1e-12)
         assert b.iterations == a.iterations
         np.testing.assert_allclose(b.u, a.u, atol=1e-9)
+
+
+def _plan_violation(pm: PMPC, s0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> float:
+    """max violation of the limits at s_hat_1..s_hat_H along plan u (H, U) (Eqs. 11-14)."""
+    s, worst = s0, 0.0
+    for k in range(u.shape[0]):
+        lim = pm.limits_at(s)
+        worst = max(worst, float(np.max(np.maximum(lim.u_min - u[k], 0.0)
+                                        + np.maximum(u[k] - lim.u_max, 0.0))))
+        s = pm.predict(s, u[k], theta)
+    return worst
+
+
+def test_a_stopped_iterate_is_used_when_not_less_feasible_than_its_start(model, loss) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=2e-2)
+    lim = control_limits(LAYOUT, cfg, s0)
+    # a warm start whose later steps leave the limits predicted for them (high variance)
+    u_start = np.vstack([lim.clip(np.zeros(U)), [0.2, -0.2], [0.2, -0.2]])
+    # a tolerance no 2 evaluations meet: the solve stops at its budget
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_evaluations=2, tol=1e-12))
+    v_start = _plan_violation(pm, s0, u_start, theta)
+    assert v_start > 1e-3
+    res = pm.solve(s0, REFS, theta, u_init=u_start)
+    assert res.status == "Evaluation_Limit" and not res.converged
+    assert res.success and res.fallback is None
+    v_res = _plan_violation(pm, s0, res.u, theta)
+    # not yet feasible (above the 10 tol a converged plan meets), but far less violating
+    assert 10 * pm.config.tol < v_res <= v_start
+    assert lim.contains(res.u0)  # the control applied is inside the limits in force, always
