@@ -352,8 +352,9 @@ class PMPC:
         (the plugin's acceptable statuses) and satisfies every limit within 10 tol, or, with
         ``accept_iterate``, stopped by its iteration / time limit (``limit_status``) at an
         iterate better than the warm start x0: its limits of steps 2..H violated by no more
-        than x0's (or 10 tol), and for a solver without monotone descent its cost not above
-        x0's. Step 1's limits always hold: u0 is projected onto them (``solve``)."""
+        than x0's, 10 tol or ``iterate_violation_tol``, and for a solver without monotone
+        descent its cost not above x0's. Step 1's limits always hold: u0 is projected onto
+        them (``solve``)."""
         if not np.all(np.isfinite(out.u)):
             return False
         if out.success:
@@ -366,10 +367,12 @@ class PMPC:
             return False
         # a stopped iterate need not be feasible yet (measured: 900-particle mixing, contact-safe
         # (6, 6), trials 2-3: 66 of 200 budget stops left planned limits violated and braked);
-        # it is used when it is not less feasible than where the solver started
+        # it is used when it is not less feasible than where the solver started, up to
+        # iterate_violation_tol on the planned (not the applied) limits
         tr0 = self._trajectory_split(u=x0, theta=th, q=q)
-        if self._violation(out.u, th, q) > max(slack, self._violation(x0.reshape(out.u.shape),
-                                                                      th, q, tr0)):
+        allowed = max(slack, self.config.iterate_violation_tol,
+                      self._violation(x0.reshape(out.u.shape), th, q, tr0))
+        if self._violation(out.u, th, q) > allowed:
             return False
         if not self.spec.limit_needs_check:
             return True

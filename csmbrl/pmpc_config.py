@@ -81,6 +81,12 @@ class PMPCConfig:
     #: limit within 10 tol: real-time iteration, as acados' SQP-RTI (the result has success
     #: True, converged False); False: such a solve gets the fallback
     accept_iterate: bool = True
+    #: largest violation (control units) of the planned limits of steps 2..H that an accepted
+    #: stopped iterate may keep (besides its warm start's own): those limits are predictions,
+    #: re-planned at the next step, and the applied u_1 is projected onto the limits in force.
+    #: 2e-3 = 1 % of the paper's |u| <= 0.2; measured at 900 particles (mixing, contact-safe
+    #: (6, 6), trial 3): stopped iterates from feasible warm starts violated them by 5e-5-1.5e-3
+    iterate_violation_tol: float = 2e-3
 
     def __post_init__(self) -> None:
         if not is_int(self.horizon) or self.horizon < 1:
@@ -101,6 +107,11 @@ class PMPCConfig:
             if not _positive(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number > 0, got "
                                  f"{getattr(self, name)!r}")
+        if not (is_real(self.iterate_violation_tol) and math.isfinite(self.iterate_violation_tol)
+                and self.iterate_violation_tol >= 0):
+            raise ValueError(f"iterate_violation_tol must be a finite number >= 0, got "
+                             f"{self.iterate_violation_tol!r}")
+        object.__setattr__(self, "iterate_violation_tol", float(self.iterate_violation_tol))
         if self.time_budget_s is not None and not _positive(self.time_budget_s):
             raise ValueError(f"time_budget_s must be None or a finite number > 0 (s), got "
                              f"{self.time_budget_s!r}")

@@ -582,7 +582,8 @@ def test_a_stopped_iterate_is_used_when_not_less_feasible_than_its_start(model, 
     # a warm start whose later steps leave the limits predicted for them (high variance)
     u_start = np.vstack([lim.clip(np.zeros(U)), [0.2, -0.2], [0.2, -0.2]])
     # a tolerance no 2 evaluations meet: the solve stops at its budget
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_evaluations=2, tol=1e-12))
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(max_evaluations=2, tol=1e-12,
+                                                      iterate_violation_tol=0.0))
     v_start = _plan_violation(pm, s0, u_start, theta)
     assert v_start > 1e-3
     res = pm.solve(s0, REFS, theta, u_init=u_start)
@@ -592,3 +593,12 @@ def test_a_stopped_iterate_is_used_when_not_less_feasible_than_its_start(model, 
     # not yet feasible (above the 10 tol a converged plan meets), but far less violating
     assert 10 * pm.config.tol < v_res <= v_start
     assert lim.contains(res.u0)  # the control applied is inside the limits in force, always
+
+
+def test_iterate_violation_tol_is_validated() -> None:
+    assert PMPCConfig().iterate_violation_tol == pytest.approx(0.01 * 0.2)  # 1 % of |u| <= 0.2
+    assert isinstance(PMPCConfig(iterate_violation_tol=np.float32(0.0)).iterate_violation_tol,
+                      float)
+    for bad in (-1.0, math.inf, math.nan, "0.1"):
+        with pytest.raises(ValueError, match="iterate_violation_tol"):
+            PMPCConfig(iterate_violation_tol=bad)
