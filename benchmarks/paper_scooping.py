@@ -9,6 +9,13 @@ its trials are replayed (csmbrl.replay.scooping_outcomes, in the worker) for the
 a trial file does not keep: particles transferred and spilled, joint torques, and images of the
 bowls at the start and end of the last trial of seed 0.
 
+The pMPC is the default (``PMPCConfig``: "sqp-gn") but, by default here, without its
+real-time evaluation budget (``--max-evaluations none``, solved to convergence as the paper's
+Ipopt): on the 4-DoF arm the default budget of 8 linearisations stops most solves of the first
+trained trials at an iterate that violates the uncertainty-dependent limits, and the pMPC then
+brakes instead (measured: 8 of 8 trained steps of ``--step-cost 8 --max-evaluations 8``, 16 of
+30 steps of trial 3; docs/mbrl.md).
+
 A trial is a **successful scoop** when at least ``csmbrl.replay.SCOOP_MIN_PARTICLES`` (3)
 particles lie in the target bowl at its end (``particles_transferred``).
 
@@ -49,6 +56,20 @@ ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.sweep.ENGINES
 JOINTS = ("base_yaw", "shoulder", "elbow", "wrist")
 
 
+def _evaluations(text: str) -> int | None:
+    if text.lower() == "none":
+        return None
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--max-evaluations must be >= 1 or none, got {text}")
+    return n
+
+
+def pmpc_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The study's changes to the default pMPC (MBRLConfig.override keys)."""
+    return {"pmpc.max_evaluations": args.max_evaluations}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="laptop size (QUICK)")
@@ -61,6 +82,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--address", help="Dask tcp://, Ray ray:// or (with --engine ray) HOST:PORT")
+    p.add_argument("--max-evaluations", type=_evaluations, default=None, metavar="N|none",
+                   help="pmpc.max_evaluations of every run (default none: solve to "
+                        "convergence within pmpc.max_iter; the PMPCConfig default is 8)")
     p.add_argument("--step-cost", type=int, metavar="STEPS",
                    help="only measure the per-step cost at the protocol's sizes (STEPS steps) "
                         "and write <out>_step_cost.json with the study's time estimate")
@@ -189,13 +213,18 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
 
     task = make_task(task_name, n_particles=proto["particles"])
     cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=5.0,
-                     ln_alpha_t=5.0)
+                     ln_alpha_t=5.0).override(pmpc_overrides(args))
     with tempfile.TemporaryDirectory() as tmp:
         cost = measure_step_cost(task, cfg, args.step_cost, tmp)
     cores = args.workers or os.cpu_count() or 1
     est = study_time_estimate(cost, n_runs, proto["trials"], proto["steps"], cores)
+    # the after-run replay (csmbrl.replay) steps the scene once more per step
+    replay_h = n_runs * proto["trials"] * proto["steps"] * cost["sim_step_cpu_s"] / 3600.0
+    est |= {"replay_cpu_hours": replay_h, "cpu_hours_with_replay": est["cpu_hours"] + replay_h,
+            "wall_hours_with_replay": (est["cpu_hours"] + replay_h)
+            / max(1, min(cores, n_runs))}
     rec = {"protocol": proto, "n_runs": n_runs, "cores": cores, "step_cost": cost,
-           "estimate": est,
+           "estimate": est, "pmpc": pmpc_overrides(args), "solver": cfg.pmpc.solver,
            "command": "python benchmarks/paper_scooping.py " + " ".join(sys.argv[1:])}
     path = Path(str(Path(args.out).with_suffix("")) + "_step_cost.json")
     write_json(path, rec)
@@ -220,7 +249,7 @@ def main(argv: list[str] | None = None) -> None:
     from csmbrl.sweep import run_sweep, sweep_specs
 
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
-                      n_features=proto["features"])
+                      n_features=proto["features"]).override(pmpc_overrides(args))
     specs = sweep_specs("scooping", args.settings, list(range(proto["seeds"])), base,
                         args.runs_dir, n_particles=proto["particles"], resume=True,
                         after_run="csmbrl.replay:scooping_outcomes")
@@ -234,7 +263,7 @@ def main(argv: list[str] | None = None) -> None:
     steps = sum(len(r["trials"]) for r in results) * proto["steps"]
     report(args, proto, {"sweep_wall_s": wall, "load_avg_1min": os.getloadavg()[0],
                          "run_wall_s": [r["wall_time_s"] for r in results],
-                         "steps_in_sweep": steps})
+                         "steps_in_sweep": steps, "pmpc": pmpc_overrides(args)})
     print(f"wall time {wall:.1f} s for {len(specs)} runs (load {os.getloadavg()[0]:.1f})")
 
 
