@@ -16,6 +16,13 @@ trained trials at an iterate that violates the uncertainty-dependent limits, and
 brakes instead (measured: 8 of 8 trained steps of ``--step-cost 8 --max-evaluations 8``, 16 of
 30 steps of trial 3; docs/mbrl.md).
 
+A run whose scene becomes unstable (``csmbrl.envs.SimulationUnstableError``: MuJoCo's
+bad-acceleration warning, seen in baseline-1 runs when the spoon is driven into the pile at
+full range) loses only the trial in progress: with ``--retry-unstable K`` (default 3) it is
+resumed from its trial files up to K times per invocation (a resumed trial is not the lost
+one: its first plan starts cold), and every loss is recorded in the run's ``unstable.json``
+and the JSON's ``unstable_by_seed``.
+
 A trial is a **successful scoop** when at least ``csmbrl.replay.SCOOP_MIN_PARTICLES`` (3)
 particles lie in the target bowl at its end (``particles_transferred``).
 
@@ -70,6 +77,66 @@ def pmpc_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {"pmpc.max_evaluations": args.max_evaluations}
 
 
+UNSTABLE_FILE = "unstable.json"  # per run folder: the trials lost to an unstable scene
+
+
+def run_retrying(spec: Any, retries: int) -> dict[str, Any]:
+    """csmbrl.sweep.run_job, resumed from the trial files after a SimulationUnstableError (at
+    most ``retries`` times); each loss is appended to ``<run>/unstable.json``."""
+    from csmbrl.envs import SimulationUnstableError
+    from csmbrl.results import completed_trials
+    from csmbrl.sweep import run_job
+
+    path = Path(spec.out_dir) / UNSTABLE_FILE
+    for attempt in range(retries + 1):
+        try:
+            return run_job(spec)
+        except SimulationUnstableError as exc:
+            lost = {"trial": len(completed_trials(spec.out_dir)) + 1, "error": str(exc),
+                    "attempt": attempt}
+            crashes = read_json(path)["lost"] if path.exists() else []
+            write_json(path, {"lost": [*crashes, lost]})
+            print(f"{spec.out_dir}: trial {lost['trial']} lost to an unstable scene ({exc})",
+                  flush=True)
+            if attempt == retries:
+                raise
+    raise AssertionError("unreachable")
+
+
+def run_all(specs: list[Any], args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs on local processes with :func:`run_retrying`, or on a cluster (no retry)."""
+    if args.address is not None or args.engine in ("ray", "dask"):
+        from csmbrl.sweep import run_sweep
+
+        return run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
+    import concurrent.futures as cf
+    import multiprocessing
+
+    n = min(args.workers or os.cpu_count() or 1, len(specs))
+    if n == 1:
+        return [run_retrying(spec, args.retry_unstable) for spec in specs]
+    ctx = multiprocessing.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
+        futures = [pool.submit(run_retrying, spec, args.retry_unstable) for spec in specs]
+        results = []
+        for fut in cf.as_completed(futures):
+            res = fut.result()
+            print(f"finished {res['setting_name']} seed {res['seed']}", flush=True)
+            results.append(res)
+    return results
+
+
+def unstable_by_seed(runs_dir: Path) -> dict[str, dict[str, int]]:
+    """setting name -> {seed: trials lost to an unstable scene} from the runs' unstable.json."""
+    out: dict[str, dict[str, int]] = {}
+    for run in find_runs(runs_dir):
+        cfg = read_json(run / "config.json")
+        path = run / UNSTABLE_FILE
+        n = len(read_json(path)["lost"]) if path.exists() else 0
+        out.setdefault(cfg.get("setting_name", "?"), {})[str(cfg.get("seed", -1))] = n
+    return out
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="laptop size (QUICK)")
@@ -85,6 +152,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-evaluations", type=_evaluations, default=None, metavar="N|none",
                    help="pmpc.max_evaluations of every run (default none: solve to "
                         "convergence within pmpc.max_iter; the PMPCConfig default is 8)")
+    p.add_argument("--retry-unstable", type=int, default=3, metavar="K",
+                   help="resume a run whose scene became unstable up to K times (default 3)")
     p.add_argument("--step-cost", type=int, metavar="STEPS",
                    help="only measure the per-step cost at the protocol's sizes (STEPS steps) "
                         "and write <out>_step_cost.json with the study's time estimate")
@@ -95,6 +164,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         v = getattr(args, name)
         if v is not None and v < 1:
             p.error(f"--{name} must be >= 1")
+    if args.retry_unstable < 0:
+        p.error("--retry-unstable must be >= 0")
     if args.out is None:
         args.out = f"benchmarks/results/paper_scooping{'_quick' if args.quick else ''}.json"
     if args.figures_dir is None:
@@ -180,7 +251,9 @@ def report(args: argparse.Namespace, proto: dict[str, Any], extra: dict[str, Any
     stats = scooping_statistics(runs_dir, n_trials=proto["trials"])
     if not stats:
         raise SystemExit(f"no finished scooping runs with {proto['trials']} trials in {runs_dir}")
-    for rec in stats.values():
+    unstable = unstable_by_seed(runs_dir)
+    for name, rec in stats.items():
+        rec["unstable_by_seed"] = unstable.get(name, {})
         rec["protocol"] = {k: proto[k] for k in ("particles", "features", "trials", "steps",
                                                   "seeds", "quick")} | {"dt_s": DT_S}
         rec.update(extra)
@@ -246,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
         step_cost(args, proto, "scooping", len(args.settings) * proto["seeds"])
         return
     from csmbrl.mbrl import MBRLConfig
-    from csmbrl.sweep import run_sweep, sweep_specs
+    from csmbrl.sweep import sweep_specs
 
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(pmpc_overrides(args))
@@ -258,7 +331,7 @@ def main(argv: list[str] | None = None) -> None:
           f" {proto['particles']} particles, M = {proto['features']} -> {args.runs_dir}",
           flush=True)
     t0 = time.perf_counter()
-    results = run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
+    results = run_all(specs, args)
     wall = time.perf_counter() - t0
     steps = sum(len(r["trials"]) for r in results) * proto["steps"]
     report(args, proto, {"sweep_wall_s": wall, "load_avg_1min": os.getloadavg()[0],

@@ -16,6 +16,13 @@ Decisions (all parameters of :class:`ScoopingConfig`):
   weight as a passive joint force (qfrc_gravcomp, outside the servo torque limits), as the
   paper's gravity-compensated velocity control does.
 - Velocity servos kv = 50 Nm s/rad, force limit 20 Nm per joint.
+- Joint armature (reflected rotor inertia of geared actuators such as the paper's HEBI arm)
+  ``joint_armature``, default kv h / 2 = 0.125 kg m^2 at the 0.005 s physics step h. Without it
+  the wrist (0.0032 kg m^2 about its axis) falls into a period-2 limit cycle of the saturated
+  servo after a contact jolt: the clamped torque +-tau_max flips the velocity by
+  tau_max h / M = 31 rad/s per physics step, which keeps the servo saturated (|v| ~ 15 rad/s
+  at every step end, the position nearly still). Such a cycle needs tau_max h / M >= 2 tau_max
+  / kv, i.e. M <= kv h / 2; the default armature puts every joint above that.
 - Reference: a scripted joint path through task-space knots (yaw, radial distance and height of
   the spoon-bowl frame, spoon pitch phi below horizontal), solved by the closed-form planar
   3-link IK (elbow up), joined by C^2 quintic smoothsteps in joint space (see references.py), so
@@ -81,6 +88,8 @@ class ScoopingConfig(ArmTaskConfig):
     velocity_command: str = "measured"  # v_0 of each step's ramp: "measured" | "integrated"
     kv: float = 50.0  # Nm s/rad, velocity servo gain
     force_limit: float = 20.0  # Nm, servo torque limit per joint
+    #: kg m^2, armature of every arm joint; None: kv * sim.timestep / 2 (module docstring)
+    joint_armature: float | None = None
     settle_time: float = 1.0  # s of simulated time to settle the pile at reset
     sim: SimulationConfig = field(default_factory=SimulationConfig)
     urdf_path: str = ""  # URDF of the arm; "" = the shipped csmbrl/robots/scooping_arm.urdf
@@ -97,6 +106,10 @@ class ScoopingConfig(ArmTaskConfig):
                                 "dt", "max_acceleration", "max_velocity", "kv", "force_limit"))
         if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be >= 0, got {self.settle_time!r}")
+        a = self.joint_armature
+        if a is not None and not (isinstance(a, (int, float, np.floating)) and not
+                                  isinstance(a, bool) and math.isfinite(a) and a >= 0):
+            raise ValueError(f"joint_armature must be None or a finite number >= 0, got {a!r}")
         gap = 2 * self.bowl_distance * math.sin(self.bowl_yaw) - self.bowl_diameter
         if gap <= 0.02:
             raise ValueError(f"the bowls overlap or touch (gap {gap:.3f} m): increase "
@@ -123,10 +136,20 @@ class ScoopingConfig(ArmTaskConfig):
         """The scripted scoop-and-pour joint path (:func:`scoop_knots`)."""
         return JointPathReference(kin, *scoop_knots(self, kin))
 
+    @property
+    def armature(self) -> float:
+        """kg m^2, the armature of every arm joint (``joint_armature`` or kv h / 2)."""
+        if self.joint_armature is not None:
+            return float(self.joint_armature)
+        return self.kv * self.sim.timestep / 2
+
     def prepare_robot(self, spec: mujoco.MjSpec) -> None:
-        """Gravity-compensated arm (only the robot's bodies exist when this runs)."""
+        """Gravity-compensated arm with joint armature (only the robot's bodies exist when this
+        runs)."""
         for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
             body.gravcomp = 1.0
+        for joint in self.joints:
+            spec.joint(joint).armature = self.armature
 
     def camera_target(self, bowls: Mapping[str, BowlConfig]) -> np.ndarray:
         """Between the base and the two bowls."""
