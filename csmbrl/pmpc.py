@@ -177,8 +177,7 @@ class PMPC:
         f = as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
         hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
         self.pruned_last_step = hz.pruned_last_step
-        self._trajectory = hz.trajectory
-        # the same with theta and the rest of p as separate inputs: a result evaluates its
+        # the trajectory with theta and the rest of p as separate inputs: a result evaluates its
         # trajectory later from the cached theta DM and its own small q (csmbrl.plan)
         u_s, th_s = ca.MX.sym("u", self.H * self.U), ca.MX.sym("theta", self.P)
         q_s = ca.MX.sym("q", hz.p.numel() - self.P)
