@@ -81,25 +81,22 @@ def test_fd_matches_monte_carlo_through_trained_model(targets: str) -> None:
     var = np.array([0.004, 0.01, 0.006, 0.003, 0.02, 0.03])
     u = np.array([0.1, -0.15])
     s_next = model.predict(np.concatenate([mu, var]), u)
-    # x ~ N(mu, diag var); the latent next state given x is N(base + m(x), v(x)) with base = x
-    # (delta) or 0 (absolute), so its mean and variance are those of base + m + sqrt(v) eps
-    n, n_chunk = 1_000_000, 100_000
-    m1, m2, m3, m4 = (np.zeros(6) for _ in range(4))
-    for _ in range(n // n_chunk):
-        X = mu + np.sqrt(var) * rng.standard_normal((n_chunk, 6))
-        mean, lat = model.model.predict(np.hstack([X, np.tile(u, (n_chunk, 1))]))
-        y = (X if targets == "delta" else 0.0) + mean + np.sqrt(lat) * rng.standard_normal(
-            (n_chunk, 6))
-        m1 += y.sum(0)
-        m2 += (y**2).sum(0)
-        m3 += (y**3).sum(0)
-        m4 += (y**4).sum(0)
-    m1, m2, m3, m4 = m1 / n, m2 / n, m3 / n, m4 / n
-    v_mc = m2 - m1**2
-    mu4 = m4 - 4 * m1 * m3 + 6 * m1**2 * m2 - 3 * m1**4  # central 4th moment
-    assert np.all(np.abs(s_next[:6] - m1) <= N_SIGMA * np.sqrt(v_mc / n))
-    # standard error of a sample variance: sqrt((mu4 - var^2) / n)
-    assert np.all(np.abs(s_next[6:] - v_mc) <= N_SIGMA * np.sqrt((mu4 - v_mc**2) / n))
+    # x ~ N(mu, diag var); the latent next state given x is y ~ N(base + m(x), v(x)), base = x
+    # (delta) or 0 (absolute). Write y = x + r(x) + sqrt(v) eps with r = base + m - x (small in
+    # both modes); the noise eps and x's known moments are integrated out exactly (x is its own
+    # control variate), so only r(x) is sampled:
+    #   E[y]   = mu + E[r]
+    #   Var[y] = var + E[h],  h = 2 (x - mu)(r - E r) + (r - E r)^2 + v
+    # Each estimator is a sample mean; its standard error is std / sqrt(n). At n = 2e5 this is
+    # 1e-4..1.1e-3 of Var[y], below the sqrt(2 / 1e6) = 1.4e-3 of a plain 1e6-sample variance.
+    n = 200_000
+    X = mu + np.sqrt(var) * rng.standard_normal((n, 6))
+    mean, lat = model.model.predict(np.hstack([X, np.tile(u, (n, 1))]))
+    r = mean if targets == "delta" else mean - X
+    rc = r - r.mean(0)
+    h = 2.0 * (X - mu) * rc + rc**2 + lat
+    assert np.all(np.abs(s_next[:6] - (mu + r.mean(0))) <= N_SIGMA * r.std(0) / np.sqrt(n))
+    assert np.all(np.abs(s_next[6:] - (var + h.mean(0))) <= N_SIGMA * h.std(0) / np.sqrt(n))
 
 
 def test_zero_variance_limit_is_deterministic_prediction() -> None:

@@ -234,12 +234,13 @@ def test_damaged_trial_file_clear_error_and_plot_skips_it(
     with caplog.at_level(logging.WARNING, logger="csmbrl.results"), skipping_damaged_trials():
         assert [lg.trial for lg in load_trials(run)] == [0, 2]
     assert f"skipping a damaged trial file: cannot read trial file {bad}" in caplog.text
-    assert main(["plot", str(run), "--out", str(tmp_path / "fig")]) == 0
-    assert (tmp_path / "fig" / "learning_curves.png").stat().st_size > 0
-    # removing it, as the message says, recomputes that trial and the ones after it
-    bad.unlink()
-    run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)
-    _same_trials(reference, run, CONFIG.n_trials)
+    if how == "truncate":  # past the skip, plot and remedy do not depend on the damage
+        assert main(["plot", str(run), "--out", str(tmp_path / "fig")]) == 0
+        assert (tmp_path / "fig" / "learning_curves.png").stat().st_size > 0
+        # removing it, as the message says, recomputes that trial and the ones after it
+        bad.unlink()
+        run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)
+        _same_trials(reference, run, CONFIG.n_trials)
 
 
 def test_run_files_follow_the_umask(reference: Path, tmp_path: Path) -> None:

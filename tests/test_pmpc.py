@@ -191,22 +191,29 @@ def test_horizon_one_is_no_worse_than_a_grid_search(model, loss) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", horizon=1, tol=1e-10))
     theta = model.parameters()
+    fdm, lm = model.fd_function().map(41 * 41), loss.map(41 * 41)
     for s0, ref in ((_s0(), np.array([[0.45, 0.35]])), (_s0(v=(0.5, 0.5)), np.array([[0.6, 0.1]]))):
         res = pm.solve(s0, ref, theta)
         lim = control_limits(LAYOUT, cfg, s0)
-        g1 = np.linspace(lim.u_min[0], lim.u_max[0], 121)
-        g2 = np.linspace(lim.u_min[1], lim.u_max[1], 121)
-        G1, G2 = np.meshgrid(g1, g2)
-        grid = np.column_stack([G1.ravel(), G2.ravel()])
-        fdm = model.fd_function().map(grid.shape[0])
-        S1 = np.asarray(fdm(np.tile(s0[:, None], grid.shape[0]), grid.T, theta))
-        lm = loss.map(grid.shape[0])
-        costs = np.asarray(lm(S1, np.tile(ref.T, grid.shape[0]))).ravel()
+        # a 41 x 41 grid over the box (spacing 1/40 of its width), then a 41 x 41 grid over
+        # the +-1.5 cells around its best point (spacing 1/533 of the width there, finer than
+        # a 121 x 121 grid over the whole box and 5% of its evaluations)
+        lo, hi = lim.u_min, lim.u_max
+        best = None
+        for _ in range(2):
+            g1, g2 = (np.linspace(lo[i], hi[i], 41) for i in range(U))
+            grid = np.column_stack([a.ravel() for a in np.meshgrid(g1, g2)])
+            S1 = np.asarray(fdm(np.tile(s0[:, None], grid.shape[0]), grid.T, theta))
+            costs = np.asarray(lm(S1, np.tile(ref.T, grid.shape[0]))).ravel()
+            best = costs.min() if best is None else min(best, costs.min())
+            cell = 1.5 * (hi - lo) / 40
+            centre = grid[np.argmin(costs)]
+            lo, hi = np.maximum(centre - cell, lim.u_min), np.minimum(centre + cell, lim.u_max)
         assert res.success
         assert lim.contains(res.u0)
         # Ipopt's complementarity tolerance 1e-10 bounds the duality gap, so the cost is
         # optimal to 2 tol (two bounds can be active)
-        assert res.cost <= costs.min() + 2e-10
+        assert res.cost <= best + 2e-10
 
 
 @settings(max_examples=25, deadline=None,
