@@ -199,6 +199,10 @@ class PMPC:
             max_iter=cfg.max_iter, max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
             time_budget_s=cfg.time_budget_s, warm_start=cfg.warm_start,
             user_options=cfg.solver_options, max_evaluations=cfg.max_evaluations,
+            # the soft budget's bar is _accept's for a stopped iterate (without the warm start's
+            # own violation, which the SQP adds from its first evaluation)
+            extra_evaluations=cfg.extra_evaluations if cfg.accept_iterate else 0,
+            feasibility_target=max(10 * cfg.tol, cfg.iterate_violation_tol),
             compile_fn=self._compile if cfg.variant == "compiled" else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
             secant=self.loss_hessian is None)

@@ -50,6 +50,13 @@ class PMPCConfig:
     #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
     #: to max_iter
     max_evaluations: int | None = 8
+    #: "sqp-gn" with ``accept_iterate`` only: a solve at its ``max_evaluations`` that would get
+    #: the fallback (no accepted step yet, or planned limits of steps 2..H violated by more than
+    #: ``iterate_violation_tol``, 10 tol and its warm start's violation) goes on for up to this
+    #: many more evaluations and stops as soon as its iterate can be used (csmbrl.sqp, soft
+    #: budget); deterministic like the budget. 16: replayed 900-particle fallback steps of
+    #: benchmarks/results/paper_mixing_full_runs, 13 of 40 braked with 0, none with 16. 0: hard
+    extra_evaluations: int = 16
     #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
     #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
@@ -103,6 +110,9 @@ class PMPCConfig:
                                                  self.max_evaluations < 1):
             raise ValueError(f"max_evaluations must be None or an int >= 1, got "
                              f"{self.max_evaluations!r}")
+        if not is_int(self.extra_evaluations) or self.extra_evaluations < 0:
+            raise ValueError(f"extra_evaluations must be an int >= 0, got "
+                             f"{self.extra_evaluations!r}")
         for name in ("max_cpu_time", "brake_dt", "cost_scale"):
             if not _positive(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number > 0, got "
@@ -127,7 +137,7 @@ class PMPCConfig:
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
         # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
-        for name in ("horizon", "max_iter"):
+        for name in ("horizon", "max_iter", "extra_evaluations"):
             object.__setattr__(self, name, int(getattr(self, name)))
         if self.max_evaluations is not None:
             object.__setattr__(self, "max_evaluations", int(self.max_evaluations))

@@ -413,7 +413,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  cost_scale: float, max_iter: int, max_cpu_time: float, tol: float,
                  time_budget_s: float | None, warm_start: bool,
                  user_options: Mapping[str, Any] | None,
-                 max_evaluations: int | None = None,
+                 max_evaluations: int | None = None, extra_evaluations: int = 0,
+                 feasibility_target: float = 0.0,
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
                  secant: bool = True) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
@@ -423,7 +424,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
     ``secant``: False when the Hessian model is a majorizer (the loss's own curvature model):
     "sqp-gn" then adds its structured secant correction only from iteration 3 on
-    (:class:`GaussNewtonSQP`, ``secant_after``)."""
+    (:class:`GaussNewtonSQP`, ``secant_after``); ``extra_evaluations`` and
+    ``feasibility_target``: its soft evaluation budget (csmbrl.sqp)."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)
@@ -436,7 +438,9 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
             secant_after=opts.get("secant_after", 1 if secant else _SECANT_AFTER_MAJORIZER),
             step_tol=min(float(opts.get("step_tol", math.inf)), 100 * tol),
-            max_evaluations=opts.get("max_evaluations", max_evaluations)))
+            max_evaluations=opts.get("max_evaluations", max_evaluations),
+            extra_evaluations=opts.get("extra_evaluations", extra_evaluations),
+            feasibility_target=feasibility_target))
     memo = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None

@@ -40,7 +40,11 @@ Deadline (``time.perf_counter()`` seconds): before each evaluation the solver pr
 from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
 that would pass ``deadline``; an answer found after it is not returned as a success either.
 ``max_evaluations`` is the deterministic counterpart: at most that many calls of ``lin`` per solve
-(status ``"Evaluation_Limit"``). Stopped by either (or by ``max_iter``), the last accepted
+(status ``"Evaluation_Limit"``). With ``extra_evaluations`` E > 0 that budget is soft for a
+solve whose iterate the caller could not use: at the limit it goes on while no step has been
+accepted yet or max viol(x) > max(``feasibility_target``, max viol(x0)) (x0 the clipped start),
+for at most E more calls, and stops at the first limit check where neither holds (still
+deterministic). Stopped by either (or by ``max_iter``), the last accepted
 iterate is returned: with the caller's acceptance (``csmbrl.pmpc``) this is a real-time
 iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of one iteration.
 """
@@ -98,7 +102,9 @@ class GaussNewtonSQP:
     ``max_iter``: QPs per solve; ``max_evaluations``: calls of ``lin`` per solve (None: no
     limit); ``qpsol``: casadi conic plugin; ``regularization``: rho
     relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
-    x; ``secant_after``: the structured secant correction of B is updated from the step of that
+    x; ``extra_evaluations``, ``feasibility_target``: the soft evaluation budget (module
+    docstring; target in units of g); ``secant_after``: the structured secant correction of B is
+    updated from the step of that
     iteration on (1: always; None: never). When B is a majorizer of f's curvature on purpose
     (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would pull B
     back to the norm's flat radial curvature, which the majorizer is there to avoid (measured:
@@ -111,7 +117,8 @@ class GaussNewtonSQP:
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
                  qp_options: dict[str, Any] | None = None, secant_after: int | None = 1,
-                 step_tol: float | None = None, max_evaluations: int | None = None) -> None:
+                 step_tol: float | None = None, max_evaluations: int | None = None,
+                 extra_evaluations: int = 0, feasibility_target: float = 0.0) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
                              f"{lin.n_in()} inputs and {lin.n_out()} outputs")
@@ -125,6 +132,14 @@ class GaussNewtonSQP:
             raise ValueError(f"max_evaluations must be None or an int >= 1, got "
                              f"{max_evaluations!r}")
         self.max_evaluations = max_evaluations
+        if isinstance(extra_evaluations, bool) or not isinstance(extra_evaluations, int) or \
+                extra_evaluations < 0:
+            raise ValueError(f"extra_evaluations must be an int >= 0, got {extra_evaluations!r}")
+        if not (isinstance(feasibility_target, (int, float)) and feasibility_target >= 0):
+            raise ValueError(f"feasibility_target must be a number >= 0, got "
+                             f"{feasibility_target!r}")
+        self.extra_evaluations = extra_evaluations
+        self.feasibility_target = float(feasibility_target)
         self.lin = lin
         if secant_after is not None and (isinstance(secant_after, bool) or
                                          not isinstance(secant_after, int) or secant_after < 1):
@@ -203,6 +218,9 @@ class GaussNewtonSQP:
             return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
         if out_of_time():  # an answer after the deadline is not used, even a converged one
             return SQPResult(x, lam_x, lam_g, f, "Deadline_Without_Progress", False, 0, n_eval)
+        # the soft budget's feasibility bar: the target, or the start's own violation
+        feasible_enough = max(self.feasibility_target,
+                              float(self._violation(g, lbg, ubg).max(initial=0.0)))
         S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
         stalled = steps = 0
         prev_step: float | None = None  # ||d||_inf of the last step if it was a full step
@@ -247,7 +265,9 @@ class GaussNewtonSQP:
                 if out_of_time(slowest):  # the next evaluation would end past it
                     return SQPResult(x, lam_x, lam_g, f, "Deadline" if steps else
                                      "Deadline_Without_Progress", False, it, n_eval, steps)
-                if self.max_evaluations is not None and n_eval >= self.max_evaluations:
+                if self.max_evaluations is not None and n_eval >= self.max_evaluations and (
+                        n_eval >= self.max_evaluations + self.extra_evaluations
+                        or (steps > 0 and viol.max(initial=0.0) <= feasible_enough)):
                     return SQPResult(x, lam_x, lam_g, f, "Evaluation_Limit" if steps else
                                      "Evaluation_Limit_Without_Progress", False, it, n_eval,
                                      steps)

@@ -554,6 +554,33 @@ def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, sol
         PMPCConfig(accept_iterate=1)
 
 
+@pytest.mark.parametrize(("var", "angles", "vel"), [
+    (5e-4, (0.2, 0.5), (0.1, -0.2)),  # the budget's iterate leaves the planned limits
+    (5e-3, (0.2, 0.5), (0.1, -0.2)),
+    (2e-2, (1.0, -0.3), (0.3, 0.3)),  # no step accepted within the budget
+])
+def test_the_soft_budget_replaces_fallbacks_by_usable_plans(model, loss, var, angles,
+                                                            vel) -> None:
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    s0 = _s0(theta=angles, v=vel, var=var)
+    lim = control_limits(LAYOUT, cfg, s0)
+    u_start = np.tile(lim.clip(np.zeros(U)), (3, 1))  # feasible: every planned limit holds
+    opts = dict(max_evaluations=2, tol=1e-12, iterate_violation_tol=0.0)
+    hard = PMPC.from_model(model, loss, cfg, PMPCConfig(extra_evaluations=0, **opts))
+    assert _plan_violation(hard, s0, u_start, theta) == 0.0
+    res_hard = hard.solve(s0, REFS, theta, u_init=u_start)
+    assert res_hard.fallback == "brake" and res_hard.status.startswith("Evaluation_Limit")
+    soft = PMPC.from_model(model, loss, cfg, PMPCConfig(extra_evaluations=16, **opts))
+    res = soft.solve(s0, REFS, theta, u_init=u_start)
+    assert res.success and res.fallback is None, res.status
+    # within the acceptance's bar (10 tol; the start violates nothing), the limits in force kept
+    assert _plan_violation(soft, s0, res.u, theta) <= 1e-11
+    assert lim.contains(res.u0)
+    with pytest.raises(ValueError, match="extra_evaluations"):
+        PMPCConfig(extra_evaluations=-1)
+
+
 def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     cfg = LimitsConfig.from_log(6.0, 6.0)

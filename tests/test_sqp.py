@@ -73,6 +73,42 @@ def test_sqp_stops_at_its_deadline_and_iteration_limit() -> None:
         GaussNewtonSQP(lin, max_evaluations=0)
 
 
+def test_soft_budget_goes_on_until_the_iterate_is_feasible_enough() -> None:
+    # from a feasible start the iterates of this problem leave the curved constraint
+    # x0^2 + x2^2 <= 2 for a few steps; a hard budget returns such an iterate, the soft budget
+    # goes on to the first budget whose iterate violates g by <= the target, or its cap
+    lin, _ = _problem(3.0)
+    args = (np.array([0.5, 2.5, 0.9]), 2.5, -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2),
+            np.full(2, np.inf))
+    target = 1e-3
+
+    def viol(x: np.ndarray) -> float:
+        return max(0.0, -float(np.asarray(lin(x, args[1])[3]).min()))
+
+    assert viol(args[0]) == 0.0
+    hard = {b: GaussNewtonSQP(lin, tol=1e-10, max_iter=200, max_evaluations=b).solve(*args)
+            for b in range(2, 19)}
+    assert viol(hard[2].x) > target  # the hard budget's iterate is infeasible
+    first = next(b for b in range(2, 19) if viol(hard[b].x) <= target)
+    assert first > 3
+    for extra, expect in ((16, first), (first - 3, first - 1)):
+        res = GaussNewtonSQP(lin, tol=1e-10, max_iter=200, max_evaluations=2,
+                             extra_evaluations=extra, feasibility_target=target).solve(*args)
+        # deterministic: the same iterate as a hard budget of that many evaluations
+        assert res.status == "Evaluation_Limit" and res.evaluations == expect
+        np.testing.assert_array_equal(res.x, hard[expect].x)
+    assert viol(hard[first - 1].x) > target  # the capped one stopped still infeasible
+    # a feasible iterate at the budget: the soft budget changes nothing
+    res = GaussNewtonSQP(lin, tol=1e-10, max_iter=200, max_evaluations=first,
+                         extra_evaluations=16, feasibility_target=target).solve(*args)
+    assert res.evaluations == first
+    np.testing.assert_array_equal(res.x, hard[first].x)
+    with pytest.raises(ValueError, match="extra_evaluations"):
+        GaussNewtonSQP(lin, extra_evaluations=-1)
+    with pytest.raises(ValueError, match="feasibility_target"):
+        GaussNewtonSQP(lin, feasibility_target=-1.0)
+
+
 def test_sqp_rejects_bad_settings_and_reports_nan() -> None:
     lin, _ = _problem(1.0)
     with pytest.raises(ValueError, match="tol"):
