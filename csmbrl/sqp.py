@@ -21,7 +21,10 @@ step), which turns a bad Gauss-Newton direction into a shorter, steeper one, and
 held in a box |d|_inf <= r, r = 1/64 of the failed step (/8 per further failure, x4 after a
 full step at the box, dropped after a full step well inside it), so that a model trusted in no
 direction still gives a descent step (a trust region in the max norm). The iterate never
-leaves [lbx, ubx].
+leaves [lbx, ubx]. When the QP is infeasible (linearised constraints that cannot all hold, e.g.
+limits whose linearisations cross inside the bounds; only possible at an infeasible x), its
+elastic form is solved instead (S-l1-QP, Fletcher 1985): each linearised constraint relaxed by
+a slack t >= 0 charged nu_e sum(t), the step then a descent direction of the same l1 merit.
 
 Convergence: max violation <= tol at x and either the dual residual
 ||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) <= tol
@@ -155,6 +158,10 @@ class GaussNewtonSQP:
         opts.update(qp_options or {})
         self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
                                             "a": ca.Sparsity.dense(self.m, self.n)}, opts)
+        # the elastic QP (module docstring), in (d, t): rows J d + t >= lbg - g, J d - t <= ubg - g
+        self.qp_elastic = None if self.m == 0 else ca.conic(
+            "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
+                                     "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
     def _eval(self, x: np.ndarray, p: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
                                                      np.ndarray]:
@@ -191,6 +198,38 @@ class GaussNewtonSQP:
         r = y - (B_new + S) @ step
         return S + (np.outer(r, step) + np.outer(step, r)) / ss \
             - float(r @ step) * np.outer(step, step) / ss**2
+
+    def _elastic_qp(self, Bk: np.ndarray, grad: np.ndarray, J: np.ndarray, g: np.ndarray,
+                    lbg: np.ndarray, ubg: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    nu: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """(d, lam_x, lam_g, sum t) of the elastic QP, or None when it fails too:
+
+            min  1/2 d' Bk d + grad' d + nu_e sum(t)   s.t.  lbg - g - t <= J d <= ubg - g + t,
+                 lo <= d <= hi,  t >= 0,   nu_e = max(10 nu, 1e3 (1 + ||grad||_inf))
+
+        always feasible (d = 0, t = the violation at x); t carries a tiny curvature so that the
+        QP is strictly convex. lam_g of a row is the multiplier of whichever side is active."""
+        if self.qp_elastic is None:
+            return None
+        n, m = self.n, self.m
+        nu_e = max(10.0 * nu, 1e3 * (1.0 + float(np.abs(grad).max(initial=0.0))))
+        H = np.zeros((n + m, n + m))
+        H[:n, :n] = Bk
+        H[n:, n:] = np.eye(m) * self.regularization * max(1.0, float(np.abs(Bk).max()))
+        eye = np.eye(m)
+        A = np.block([[J, eye], [J, -eye]])
+        inf = np.full(m, np.inf)
+        sol = self.qp_elastic(h=H, g=np.concatenate([grad, np.full(m, nu_e)]), a=A,
+                              lba=np.concatenate([lbg - g, -inf]),
+                              uba=np.concatenate([inf, ubg - g]),
+                              lbx=np.concatenate([lo, np.zeros(m)]),
+                              ubx=np.concatenate([hi, inf]))
+        if not self.qp_elastic.stats().get("success", False):
+            return None
+        z = np.asarray(sol["x"]).ravel()
+        lam_a = np.asarray(sol["lam_a"]).ravel()
+        return (z[:n], np.asarray(sol["lam_x"]).ravel()[:n], lam_a[:m] + lam_a[m:],
+                float(np.maximum(z[n:], 0.0).sum()))
 
     def solve(self, x0: np.ndarray, p: Any, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray,
               ubg: np.ndarray, deadline: float | None = None) -> SQPResult:
@@ -235,11 +274,17 @@ class GaussNewtonSQP:
             if radius is not None:
                 lo, hi = np.maximum(lo, -radius), np.minimum(hi, radius)
             qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g, lbx=lo, ubx=hi)
-            if not self.qp.stats().get("success", False):
-                return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " +
-                                 str(self.qp.stats().get("return_status", "")), False, it, n_eval)
-            d = np.asarray(qp["x"]).ravel()
-            lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
+            slack = 0.0  # sum of the elastic QP's relaxations of the linearised constraints
+            if self.qp.stats().get("success", False):
+                d = np.asarray(qp["x"]).ravel()
+                lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
+            else:
+                status = str(self.qp.stats().get("return_status", ""))
+                elastic = self._elastic_qp(Bk, grad, J, g, lbg, ubg, lo, hi, nu)
+                if elastic is None:
+                    return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " + status, False, it,
+                                     n_eval)
+                d, lam_x, lam_g, slack = elastic
             viol = self._violation(g, lbg, ubg)
             # stationarity of the Lagrangian with the QP's multipliers: grad_f + jac_g' lam_g
             # + lam_x = -Bk d exactly (the QP's optimality), the NLP's dual residual at x
@@ -259,7 +304,8 @@ class GaussNewtonSQP:
             # l1 merit: nu above the multipliers makes the QP step a descent direction of phi
             nu = max(nu, 1.1 * float(np.abs(lam_g).max(initial=0.0)), 1e-12)
             phi = f + nu * viol.sum()
-            dphi = float(grad @ d) - nu * viol.sum()
+            # the linearised violation goes from sum(viol) to at most the elastic slack
+            dphi = float(grad @ d) - nu * (viol.sum() - slack)
             accepted = False
             for alpha in _STEP_FRACTIONS:
                 if out_of_time(slowest):  # the next evaluation would end past it

@@ -109,6 +109,25 @@ def test_soft_budget_goes_on_until_the_iterate_is_feasible_enough() -> None:
         GaussNewtonSQP(lin, feasibility_target=-1.0)
 
 
+def test_an_infeasible_qp_is_solved_in_its_elastic_form() -> None:
+    # min (x - 1/2)^2 s.t. x^2 >= 1: at x0 = 0 the linearised constraint reads 0 d >= 1, an
+    # infeasible QP; the elastic QP relaxes it, steps towards the cost's minimum, and from
+    # there the plain QPs reach the KKT point x = 1 (multiplier lam = 1/2: 2 (x - 1/2) = 2 lam x)
+    x, p = ca.SX.sym("x"), ca.SX.sym("p")
+    f, g = (x - 0.5) ** 2, x**2 - 1
+    lin = ca.Function("lin", [x, p], [f, ca.gradient(f, x), ca.SX(2.0), g, ca.jacobian(g, x)])
+    args = (np.zeros(1), 0.0, np.full(1, -2.0), np.full(1, 2.0), np.zeros(1), np.full(1, np.inf))
+    res = GaussNewtonSQP(lin, tol=1e-10, max_iter=50).solve(*args)
+    assert res.success, res.status
+    np.testing.assert_allclose(res.x, [1.0], atol=1e-9)
+    np.testing.assert_allclose(np.abs(res.lam_g), [0.5], rtol=1e-6)
+    ref = ca.nlpsol("ref", "ipopt", {"x": x, "p": p, "f": f, "g": g},
+                    {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes",
+                                                    "tol": 1e-12}})
+    sol = ref(x0=0.1, p=0.0, lbx=-2.0, ubx=2.0, lbg=0.0, ubg=np.inf)
+    np.testing.assert_allclose(res.x, np.asarray(sol["x"]).ravel(), atol=1e-7)
+
+
 def test_sqp_rejects_bad_settings_and_reports_nan() -> None:
     lin, _ = _problem(1.0)
     with pytest.raises(ValueError, match="tol"):
