@@ -414,7 +414,11 @@ def main() -> None:
         grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
                 ("sqp-gn", "MX", {"warm_start": False}), ("ipopt-gn", "MX", {}),
                 ("ipopt", "MX", {}), ("sqp-qpoases", "MX", scaled)]
-        grid4 = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
+        # the 4-DoF arm's lin costs ~5 ms: the compiled variant and the hard budget (no
+        # extra_evaluations) beside the default
+        grid4 = [("sqp-gn", "MX", {}), ("sqp-gn", "compiled", {}),
+                 ("sqp-gn", "MX", {"extra_evaluations": 0}),
+                 ("sqp-gn", "MX", {"max_evaluations": None}),
                  ("ipopt-gn", "MX", {}), ("ipopt", "MX", {})]
         n_train, n_corner = 200, 20
         # 2 settings x (early + middle + converged) x per_stage: >= 200 / >= 60 problems
