@@ -45,7 +45,7 @@ class PMPCConfig:
     max_iter: int = 100
     #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
     #: (its unit of cost: ~1.5 ms at k = 2, M = 65, H = 3), a deterministic real-time budget;
-    #: with ``accept_iterate`` the last improved iterate is then used. 10: a warm solve in the
+    #: with ``accept_iterate`` the last improved iterate is then used. 8: a warm solve in the
     #: loop converges in 2-4 (docs/pmpc.md); the large-residual problems of the first trained
     #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
     #: to max_iter
@@ -54,8 +54,8 @@ class PMPCConfig:
     #: the fallback (no accepted step yet, or planned limits of steps 2..H violated by more than
     #: ``iterate_violation_tol``, 10 tol and its warm start's violation) goes on for up to this
     #: many more evaluations and stops as soon as its iterate can be used (csmbrl.sqp, soft
-    #: budget); deterministic like the budget. 16: replayed 900-particle fallback steps of
-    #: benchmarks/results/paper_mixing_full_runs, 13 of 40 braked with 0, none with 16. 0: hard
+    #: budget); deterministic like the budget. 16: of the 40 braked steps of the first
+    #: 900-particle runs (seed 0, replayed), 13 braked again with 0 and none with 16. 0: hard
     extra_evaluations: int = 16
     #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
