@@ -50,6 +50,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # the same solver without its evaluation budget (it runs to convergence unless the
     # control-period deadline stops it): what the default's real-time budget changes
     "sqp-gn-uncapped": {"solver": "sqp-gn", "max_evaluations": None},
+    # the default before step 1 came from per-solve constants (csmbrl.first_step): the same
+    # numbers to round-off, each evaluation of step 1 linearised in full
+    "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants": False},
     "ipopt-gn": {"solver": "ipopt-gn"},
     "ipopt": {"solver": "ipopt"},
 }

@@ -41,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.fingerprint import ModelFingerprint, ModelParameters
+from csmbrl.first_step import FirstStep, build_fd_first_step
 from csmbrl.lgmff import LGMFF, LGMFFConfig
 from csmbrl.moments import (
     MomentParams,
@@ -48,6 +49,7 @@ from csmbrl.moments import (
     moment_expressions,
     moment_jacobian_expressions,
     n_params_per_output,
+    ramp_slope,
 )
 
 __all__ = ["DynamicsConfig", "DynamicsModel", "StateLayout", "build_fd_function",
@@ -291,11 +293,6 @@ def _output_step_function(layout: StateLayout, n_features: int, targets: Targets
                        ["z", "var", "theta", "sel", "noise"], ["mu_next", "var_next"])
 
 
-def _ramp_slope(x: ca.MX) -> ca.MX:
-    """d fmax(x, 0) / dx with CasADi's convention (1/2 at x = 0), as AD would give."""
-    return (x > 0) + 0.5 * (x == 0)
-
-
 def _output_su_linearization(z: ca.MX, var: ca.MX, p: ca.MX, sel: ca.MX, noise: ca.MX,
                              targets: Targets, include_noise: bool,
                              n_features: int) -> tuple[ca.MX, ca.MX, ca.MX]:
@@ -314,7 +311,7 @@ def _output_su_linearization(z: ca.MX, var: ca.MX, p: ca.MX, sel: ca.MX, noise: 
         mu_next, d_mu, pre, d_pre = mean, d_mean, out_var, d_var
     if include_noise:
         pre = pre + noise
-    jac = ca.densify(ca.vertcat(d_mu, _ramp_slope(pre) * d_pre))
+    jac = ca.densify(ca.vertcat(d_mu, ramp_slope(pre) * d_pre))
     return mu_next, ca.fmax(pre, 0), jac
 
 
@@ -610,6 +607,11 @@ class DynamicsModel:
         lay = self.layout
         return build_fd_linearization(lay.n_joints if lay.is_arm else lay, self.config.n_features,
                                       self.config.targets, self.config.include_noise, mean_only)
+
+    def fd_first_step(self) -> FirstStep:
+        """f_d's first pMPC step from per-solve constants (``csmbrl.first_step``)."""
+        return build_fd_first_step(self.layout.D, self.layout.U, self.config.n_features,
+                                   self.config.targets, self.config.include_noise)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_next (2D,) = f_d(s, u, parameters()) for s (2D,), u (U,); or (N, 2D) for (N, .)."""

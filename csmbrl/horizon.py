@@ -30,7 +30,8 @@ from typing import Any, NamedTuple
 
 import casadi as ca
 
-__all__ = ["Horizon", "as_sx", "build_horizon", "build_gauss_newton", "check_function",
+__all__ = ["Horizon", "PreparedGaussNewton", "as_sx", "build_horizon", "build_gauss_newton",
+           "build_gauss_newton_prepared", "check_function",
            "generic_linearization", "limits_linearization", "loss_linearization", "mean_only",
            "reads_variance"]
 
@@ -165,16 +166,56 @@ def limits_linearization(limits_fn: ca.Function) -> ca.Function:
                        ["s", "n_inv"], ["u_min", "u_max", "jac_min", "jac_max"])
 
 
+class PreparedGaussNewton(NamedTuple):
+    """``prepare(p) -> consts`` once per solve and ``lin(x, p, *consts) -> (f, grad_f, B, g,
+    jac_g)`` per evaluation: :func:`build_gauss_newton` with step 1 from the per-solve constants
+    of :mod:`csmbrl.first_step`."""
+
+    prepare: ca.Function
+    lin: ca.Function
+
+
 def build_gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss: ca.Function,
                        loss_hessian: ca.Function | None, limits_fn: ca.Function,
                        H: int) -> ca.Function:
     """``lin(x, p) -> (f, grad_f (n,), B (n, n), g (m,), jac_g (m, n))`` of the horizon (module
     docstring); ``f_last_lin`` (mean of s_hat_{H+1} and its Jacobian) or None for the full
     step; n = H U, m = 2 U (H - 1); f unscaled."""
+    x, p, _, outs = _gauss_newton(f_lin, f_last_lin, loss, loss_hessian, limits_fn, H, None)
+    return ca.Function("gn_lin", [x, p], outs, ["x", "p"], ["f", "grad_f", "B", "g", "jac_g"])
+
+
+def build_gauss_newton_prepared(f_lin: ca.Function, f_last_lin: ca.Function | None,
+                                loss: ca.Function, loss_hessian: ca.Function | None,
+                                limits_fn: ca.Function, H: int,
+                                first_step: Any) -> PreparedGaussNewton:
+    """:func:`build_gauss_newton` with step 1, s_hat_2 = f_d(s_1, u_1), from ``first_step``
+    (a :class:`csmbrl.first_step.FirstStep` of the same f_d): its constants depend on p only
+    (s_1 and theta) and are computed once per solve by ``prepare``."""
+    x, p, consts, outs = _gauss_newton(f_lin, f_last_lin, loss, loss_hessian, limits_fn, H,
+                                       first_step)
+    P = int(f_lin.numel_in(2))
+    D2 = int(f_lin.numel_in(0))
+    prepare = ca.Function("gn_prepare", [p], first_step.prepare(p[P:P + D2], p[:P]), ["p"],
+                          first_step.prepare.name_out())
+    lin = ca.Function("gn_lin_prepared", [x, p, *consts], outs,
+                      ["x", "p", *first_step.prepare.name_out()],
+                      ["f", "grad_f", "B", "g", "jac_g"])
+    return PreparedGaussNewton(prepare, lin)
+
+
+def _gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss: ca.Function,
+                  loss_hessian: ca.Function | None, limits_fn: ca.Function, H: int,
+                  first_step: Any) -> tuple[ca.MX, ca.MX, list[ca.MX], list[ca.MX]]:
+    """Symbols x, p, the first step's constants (none without ``first_step``) and the outputs
+    (f, grad_f, B, g, jac_g) of the Gauss-Newton linearisation (module docstring)."""
     U, D, R, P = (int(f_lin.numel_in(1)), int(f_lin.numel_in(0)) // 2,
                   int(loss.numel_in(1)), int(f_lin.numel_in(2)))
     n = H * U
     x, theta, s0, refs, n_inv, p = _symbols(H, U, D, R, P)
+    consts = [] if first_step is None else [
+        ca.MX.sym(first_step.prepare.name_out(i), first_step.prepare.sparsity_out(i))
+        for i in range(first_step.prepare.n_out())]
     l_lin = loss_linearization(loss, loss_hessian)
     g_lin = limits_linearization(limits_fn)
     s, dS = s0, ca.MX(2 * D, n)
@@ -195,6 +236,9 @@ def build_gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss:
             mu, A_s, A_u = f_last_lin(s, uk, theta)
             s = ca.vertcat(mu, ca.MX.zeros(D))
             dS = ca.vertcat(ca.mtimes(A_s, dS) + ca.mtimes(A_u, E), ca.MX(D, n))
+        elif k == 0 and first_step is not None:  # s_1 is a parameter: no jac_s
+            s, A_u = first_step.step(uk, s, theta, *consts)
+            dS = ca.mtimes(A_u, E)
         else:
             s, A_s, A_u = f_lin(s, uk, theta)
             dS = ca.mtimes(A_u, E) if k == 0 else ca.mtimes(A_s, dS) + ca.mtimes(A_u, E)
@@ -204,5 +248,4 @@ def build_gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss:
         B = B + ca.mtimes(dS.T, ca.mtimes(Hl, dS))
     G = ca.vertcat(*g) if g else ca.MX(0, 1)
     JG = ca.vertcat(*jac_g) if jac_g else ca.MX(0, n)
-    return ca.Function("gn_lin", [x, p], [f, grad, ca.densify(B), G, ca.densify(JG)],
-                       ["x", "p"], ["f", "grad_f", "B", "g", "jac_g"])
+    return x, p, consts, [f, grad, ca.densify(B), G, ca.densify(JG)]

@@ -40,6 +40,10 @@ __all__ = [
     "moment_jacobian_expressions",
     "moment_match_numpy",
     "n_params_per_output",
+    "pair_indices",
+    "pair_linear_index",
+    "param_offsets",
+    "ramp_slope",
 ]
 
 SymKind = Literal["MX", "SX"]
@@ -47,7 +51,7 @@ SymKind = Literal["MX", "SX"]
 _IO_OPTS = {"allow_duplicate_io_names": True}
 
 
-def _pairs(M: int) -> tuple[np.ndarray, np.ndarray]:
+def pair_indices(M: int) -> tuple[np.ndarray, np.ndarray]:
     """Row/column indices (i <= j) of the upper triangle of an M x M matrix, row-major order."""
     return np.triu_indices(M)
 
@@ -129,7 +133,7 @@ class MomentParams:
         and Ks, Ka = (Gcs +- Gcs')/2 are the (anti)symmetric parts of Gamma's blocks.
         """
         E, M, _ = self.shape
-        I, J = _pairs(M)
+        I, J = pair_indices(M)
         weight = np.where(I == J, 1.0, 2.0)
         parts = []
         for i in range(E):
@@ -156,10 +160,10 @@ class MomentParams:
             raise ValueError(f"theta must have shape ({P},) for E={E}, M={M}, D={D}, got "
                              f"{theta.shape}")
         cols = theta.reshape(E, n_params_per_output(M, D))
-        I, J = _pairs(M)
+        I, J = pair_indices(M)
         weight = np.where(I == J, 1.0, 2.0)
         n_pair = len(I)
-        o = _offsets(M, D)
+        o = param_offsets(M, D)
         Ws, Gs = [], []
         for c in cols:
             blocks = []
@@ -177,7 +181,7 @@ class MomentParams:
                    Gamma=np.stack(Gs), y_mean=cols[:, o["y_mean"]])
 
 
-def _offsets(M: int, D: int) -> dict[str, int]:
+def param_offsets(M: int, D: int) -> dict[str, int]:
     """Start of each block inside one output's P_1 parameters (see ``MomentParams.pack``)."""
     return {"b": M * D, "w": M * D + M, "y_mean": M * D + 3 * M, "pairs": M * D + 3 * M + 1}
 
@@ -218,8 +222,8 @@ def _pair_terms(mu: Any, spread: Any, theta1: Any, M: int, full_cov: bool) -> _P
     E+-_p = exp(+-S_ij - (s_i + s_j)/2) and the products of cos m, sin m (SX or MX alike)."""
     D = mu.shape[0]
     Dv = spread.shape[0]
-    o = _offsets(M, D)
-    I, J = (list(map(int, idx)) for idx in _pairs(M))
+    o = param_offsets(M, D)
+    I, J = (list(map(int, idx)) for idx in pair_indices(M))
     n_pair = len(I)
     W = ca.reshape(theta1[: o["b"]], M, D)
     b = theta1[o["b"] : o["w"]]
@@ -232,7 +236,7 @@ def _pair_terms(mu: Any, spread: Any, theta1: Any, M: int, full_cov: bool) -> _P
     c = ca.cos(m)
     sn = ca.sin(m)
     # Only the upper triangle of the symmetric E+- is kept (half the exponentials).
-    S = ca.mtimes(WS, Wv.T)[list(map(int, _pair_linear_index(M)))]
+    S = ca.mtimes(WS, Wv.T)[list(map(int, pair_linear_index(M)))]
     h = (s[I] + s[J]) / 2
     cI, cJ, sI, sJ = c[I], c[J], sn[I], sn[J]
     return _PairTerms(W, Wv, theta1[o["w"] : o["y_mean"]], theta1[o["y_mean"]],
@@ -289,9 +293,9 @@ def _single_output_function(
     )
 
 
-def _pair_linear_index(M: int) -> np.ndarray:
+def pair_linear_index(M: int) -> np.ndarray:
     """Column-major linear indices of the upper-triangle pairs (i, j) of an M x M matrix."""
-    I, J = _pairs(M)
+    I, J = pair_indices(M)
     return (I + M * J).astype(int)
 
 
@@ -405,7 +409,7 @@ def moment_match_numpy(
     return mean, var, cov
 
 
-def _ramp_slope(x: ca.MX) -> ca.MX:
+def ramp_slope(x: ca.MX) -> ca.MX:
     """d fmax(x, 0) / dx with CasADi's convention (1/2 at x = 0), so hand-written and AD
     derivatives agree everywhere."""
     return (x > 0) + 0.5 * (x == 0)
@@ -424,7 +428,7 @@ def moment_jacobian_expressions(
         d quad / d s_i, s_j += -tau_p / (2M),        d quad / d S_p = sigma_p / M
     (A'_p = dA_p / dm_i = -dA_p / dm_j, B'_p = dB_p / dm_i = dB_p / dm_j), then m = W mu + b,
     s = (Wv o Wv) var, S_p = sum_k var_k W_ik W_jk. The pair sums are products with the
-    lower-triangular pattern that holds the pairs in ``_pairs`` order, so there is no gather:
+    lower-triangular pattern that holds the pairs in ``pair_indices`` order, so there is no gather:
     about 20 passes over the M (M + 1) / 2 pairs against about 37 for reverse-mode AD.
     """
     Dv = var.shape[0]
@@ -459,7 +463,7 @@ def moment_jacobian_expressions(
     var_out = ca.fmax(quad - f_bar**2, 0)
     g = e * (ws * c - wc * sn) / rM  # d f_bar / d m = Stein's E[grad f] per frequency
     f_s = -e * (wc * c + ws * sn) / (2 * rM)  # d f_bar / d s
-    r = _ramp_slope(quad - f_bar**2)
+    r = ramp_slope(quad - f_bar**2)
     d_mean = ca.horzcat(ca.mtimes(W.T, g).T, ca.mtimes(W2.T, f_s).T)
     dvo_m = r * (dq_dm - 2 * f_bar * g)
     dvo_s = r * (dq_ds - 2 * f_bar * f_s)
@@ -487,7 +491,7 @@ def mean_jacobian_expressions(
     O(M D) work: the last step of the pMPC horizon, whose variance nothing reads."""
     Dv = var.shape[0]
     D = mu.shape[0]
-    o = _offsets(M, D)
+    o = param_offsets(M, D)
     W = ca.reshape(theta1[: o["b"]], M, D)
     b = theta1[o["b"] : o["w"]]
     w = theta1[o["w"] : o["y_mean"]]

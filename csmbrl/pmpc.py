@@ -47,8 +47,10 @@ import numpy as np
 from csmbrl.codegen import compile_function, compile_nlpsol
 from csmbrl.fingerprint import check_parameters
 from csmbrl.horizon import (
+    PreparedGaussNewton,
     as_sx,
     build_gauss_newton,
+    build_gauss_newton_prepared,
     build_horizon,
     check_function,
     generic_linearization,
@@ -75,7 +77,9 @@ class PMPC:
     (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
     :func:`csmbrl.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to PSD).
     ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
-    (:func:`csmbrl.dynamics.build_fd_linearization`). :meth:`from_model` supplies both from a
+    (:func:`csmbrl.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
+    step 1 from per-solve constants (:class:`csmbrl.first_step.FirstStep`, used with
+    ``PMPCConfig.first_step_constants``). :meth:`from_model` supplies all three from a
     ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
     one-step-ahead planning.
     """
@@ -90,6 +94,7 @@ class PMPC:
         loss_hessian: ca.Function | None = None,
         f_d_lin: ca.Function | None = None,
         f_d_mean_lin: ca.Function | None = None,
+        first_step: Any = None,
     ) -> None:
         self.config = config if config is not None else PMPCConfig()
         self.limits_config = limits_config if limits_config is not None else LimitsConfig()
@@ -130,7 +135,7 @@ class PMPC:
         self.limits_fn = limits_function(self.layout, self.limits_config)
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
         self.spec = SOLVERS[self.config.solver]
-        self._build(f_d_lin, f_d_mean_lin)
+        self._build(f_d_lin, f_d_mean_lin, first_step)
         self._params_key: np.ndarray | None = None
         self._params_cached: ca.DM | None = None
         self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
@@ -152,19 +157,22 @@ class PMPC:
         ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d with a
         Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
         parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
-        the Gauss-Newton solvers. Layout: ``model.layout``."""
+        the Gauss-Newton solvers, with its step 1 from per-solve constants
+        (``model.fd_first_step()``). Layout: ``model.layout``."""
         for attr in ("fd_function", "fd_linearization", "layout"):
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
                                 f"layout), got {type(model).__name__}")
         pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
-                   f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True))
+                   f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True),
+                   first_step=model.fd_first_step())
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
 
     # ------------------------------------------------------------------ construction
-    def _build(self, f_d_lin: ca.Function | None, f_d_mean_lin: ca.Function | None) -> None:
+    def _build(self, f_d_lin: ca.Function | None, f_d_mean_lin: ca.Function | None,
+               first_step: Any) -> None:
         cfg, D = self.config, self.D
         # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step needs
         # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled
@@ -185,14 +193,25 @@ class PMPC:
             "trajectory_split", [u_s, th_s, q_s],
             hz.trajectory.call([u_s, ca.vertcat(th_s, q_s)]),
             ["u", "theta", "q"], hz.trajectory.name_out())
-        gn = None
+        gn = prepared = None
         if self.spec.hessian == "gauss-newton":
             if f_d_lin is None:
                 f_d_lin = generic_linearization(self.f_d)
-            gn = build_gauss_newton(f_d_lin, f_d_mean_lin if prune else None, self.loss,
-                                    self.loss_hessian, self.limits_fn, self.H)
+            pieces = (f_d_lin, f_d_mean_lin if prune else None, self.loss, self.loss_hessian,
+                      self.limits_fn, self.H)
+            gn = build_gauss_newton(*pieces)
+            # step 1 from constants of p (csmbrl.first_step); a compiled casadi plugin takes
+            # the plain lin inside its NLP
+            if cfg.first_step_constants and first_step is not None and (
+                    own_sqp or cfg.variant != "compiled"):
+                prepared = build_gauss_newton_prepared(*pieces, first_step)
             if own_sqp and cfg.variant == "compiled":  # C code of lin, cached by its source
-                gn = compile_function(gn, flags=(*cfg.compile_flags, "-fPIC", "-shared"))
+                flags = (*cfg.compile_flags, "-fPIC", "-shared")
+                if prepared is None:
+                    gn = compile_function(gn, flags=flags)
+                else:  # the SQP then calls these two only
+                    prepared = PreparedGaussNewton(compile_function(prepared.prepare, flags=flags),
+                                                   compile_function(prepared.lin, flags=flags))
         nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
         self._backend = make_backend(
             self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,
@@ -205,7 +224,7 @@ class PMPC:
             feasibility_target=max(10 * cfg.tol, cfg.iterate_violation_tol),
             compile_fn=self._compile if cfg.variant == "compiled" else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
-            secant=self.loss_hessian is None)
+            secant=self.loss_hessian is None, prepared=prepared)
 
     @property
     def solver(self) -> Any:

@@ -41,6 +41,12 @@ class PMPCConfig:
     #: on disk: of the NLP oracles for the casadi plugins, of the linearisation ``lin`` for
     #: "sqp-gn", 12 % faster per evaluation at M = 65; needs a C compiler, docs/pmpc.md)
     variant: str = "MX"
+    #: Gauss-Newton solvers ("sqp-gn", "ipopt-gn") on a DynamicsModel's f_d
+    #: (``PMPC.from_model``): step 1, whose input s_1 is a parameter, from constants computed
+    #: once per solve (its exponentials and pair terms; csmbrl.first_step), so that an
+    #: evaluation of step 1 costs one (2M)^2 matrix-vector product per output; the same numbers
+    #: to round-off. False: step 1 linearised like the later steps at every evaluation
+    first_step_constants: bool = True
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
     #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
@@ -131,9 +137,10 @@ class PMPCConfig:
                              f"{self.compile_flags!r}")
         if not is_real(self.tol) or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
-        if not all(isinstance(getattr(self, n), bool) for n in ("warm_start", "prune_last_step",
-                                                                 "accept_iterate")):
-            raise TypeError("warm_start, prune_last_step and accept_iterate must be bools")
+        if not all(isinstance(getattr(self, n), bool) for n in (
+                "warm_start", "prune_last_step", "accept_iterate", "first_step_constants")):
+            raise TypeError("warm_start, prune_last_step, accept_iterate and "
+                            "first_step_constants must be bools")
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
         # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)

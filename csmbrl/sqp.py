@@ -39,6 +39,10 @@ they are reached.
 B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
 the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
 
+With ``prepare`` (p -> consts, once per solve) lin is ``lin(x, p, *consts)``: the pMPC's step 1
+depends on its parameters through constants that need not be recomputed at each x
+(:mod:`csmbrl.first_step`); ``evaluations`` counts the calls of lin.
+
 Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
 from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
 that would pass ``deadline``; an answer found after it is not returned as a success either.
@@ -106,7 +110,8 @@ class GaussNewtonSQP:
     limit); ``qpsol``: casadi conic plugin; ``regularization``: rho
     relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
     x; ``extra_evaluations``, ``feasibility_target``: the soft evaluation budget (module
-    docstring; target in units of g); ``secant_after``: the structured secant correction of B is
+    docstring; target in units of g); ``prepare``: constants of lin computed once per solve
+    (module docstring); ``secant_after``: the structured secant correction of B is
     updated from the step of that
     iteration on (1: always; None: never). When B is a majorizer of f's curvature on purpose
     (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would pull B
@@ -121,10 +126,18 @@ class GaussNewtonSQP:
                  qpsol: str = "qpoases", regularization: float = 1e-9,
                  qp_options: dict[str, Any] | None = None, secant_after: int | None = 1,
                  step_tol: float | None = None, max_evaluations: int | None = None,
-                 extra_evaluations: int = 0, feasibility_target: float = 0.0) -> None:
-        if lin.n_in() != 2 or lin.n_out() != 5:
-            raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
-                             f"{lin.n_in()} inputs and {lin.n_out()} outputs")
+                 extra_evaluations: int = 0, feasibility_target: float = 0.0,
+                 prepare: ca.Function | None = None) -> None:
+        n_consts = 0
+        if prepare is not None:
+            if not isinstance(prepare, ca.Function) or prepare.n_in() != 1:
+                raise ValueError("prepare must be a casadi.Function of p alone")
+            n_consts = prepare.n_out()
+        if lin.n_in() != 2 + n_consts or lin.n_out() != 5:
+            raise ValueError(f"lin must map (x, p{', *prepare(p)' if n_consts else ''}) to "
+                             f"(f, grad_f, B, g, jac_g), got {lin.n_in()} inputs and "
+                             f"{lin.n_out()} outputs")
+        self.prepare = prepare
         if not (0 < tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
@@ -163,9 +176,9 @@ class GaussNewtonSQP:
             "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
                                      "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
-    def _eval(self, x: np.ndarray, p: Any) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
-                                                     np.ndarray]:
-        f, grad, B, g, J = self.lin.call([ca.DM(x), p])
+    def _eval(self, x: np.ndarray, p: Any, consts: list[Any]) -> tuple[
+            float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        f, grad, B, g, J = self.lin.call([ca.DM(x), p, *consts])
         return (float(f), np.asarray(grad).ravel(), np.asarray(B), np.asarray(g).ravel(),
                 np.asarray(J).reshape(self.m, self.n))
 
@@ -239,12 +252,14 @@ class GaussNewtonSQP:
         ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
         lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
         slowest = 0.0
+        # constants of lin that depend on p only (NaN in them shows in the first evaluation)
+        consts: list[Any] = [] if self.prepare is None else self.prepare.call([p])
 
         def timed_eval(xx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
                                                 np.ndarray]:
             nonlocal slowest
             t = time.perf_counter()
-            out = self._eval(xx, p)
+            out = self._eval(xx, p, consts)
             slowest = max(slowest, time.perf_counter() - t)
             return out
 
