@@ -364,8 +364,9 @@ def prepare_run_dir(
     ``summary.json`` and ``config.json``. With ``resume`` the stored ``config.json``, read
     through ``upgrade`` when given (an older file format into the current one), must equal
     ``config``, except for a larger ``n_trials``: the run is then extended after its last trial.
-    The file is then rewritten in the current form. The caller holds the folder's lock
-    (csmbrl.runlock).
+    The file is then rewritten in the current form, unless the run is finished (``n_trials``
+    trials done): its file keeps recording what ran, not the defaults of later code. The caller
+    holds the folder's lock (csmbrl.runlock).
     """
     d = Path(run_dir)
     if resume and overwrite:
@@ -397,7 +398,10 @@ def prepare_run_dir(
     elif _trial_files(d):
         raise ValueError(f"{d} holds trial files but no {CONFIG_FILE}; cannot tell what run it "
                          "is (--overwrite replaces them)")
-    write_json(stored, cfg)
+    n_trials = cfg.get("n_trials")
+    finished = resume and stored.exists() and isinstance(n_trials, int) and len(done) >= n_trials
+    if not finished:
+        write_json(stored, cfg)
     if done:
         logger.info("resuming %s after %d finished trial(s)", d, len(done))
     return len(done) if resume else 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,6 +142,14 @@ def test_prepare_run_dir_resume_rules(tmp_path: os.PathLike[str]) -> None:
     with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
         prepare_run_dir(tmp_path, {**cfg, "seed": 2}, resume=True)
     assert prepare_run_dir(tmp_path, cfg, resume=True) == 1
+    # a finished run's file is left as written (it records what ran), byte for byte, also when
+    # it reads as the current config only through the upgrade (a field added since)
+    done = {**cfg, "n_trials": 1}
+    (Path(tmp_path) / "config.json").write_text(json.dumps({"seed": 1, "n_trials": 1}))
+    before = (Path(tmp_path) / "config.json").read_bytes()
+    assert prepare_run_dir(tmp_path, done, resume=True,
+                           upgrade=lambda old: {**old, "setting": "baseline-1"}) == 1
+    assert (Path(tmp_path) / "config.json").read_bytes() == before
     orphan = tmp_path / "orphan"
     save_trial(orphan, synthetic_log(0, np.random.default_rng(5), L=5))
     with pytest.raises(ValueError, match="no config.json"):
