@@ -52,7 +52,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "sqp-gn-uncapped": {"solver": "sqp-gn", "max_evaluations": None},
     # the default before step 1 came from per-solve constants (csmbrl.first_step): the same
     # numbers to round-off, each evaluation of step 1 linearised in full
-    "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants": False},
+    "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants_after": None},
     "ipopt-gn": {"solver": "ipopt-gn"},
     "ipopt": {"solver": "ipopt"},
 }

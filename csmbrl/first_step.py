@@ -43,25 +43,22 @@ from csmbrl.moments import (
 __all__ = ["FirstStep", "build_fd_first_step", "first_step_constants", "first_step_expressions"]
 
 
-def _k_index(M: int) -> tuple[np.ndarray, np.ndarray]:
-    """For each entry of K (2M, 2M), column-major: the positions in [a; b; d; e] (4 n_pair,) of
-    its one or two terms (the second -1 when there is none); module docstring, K0 + K0'."""
+def _k_index(M: int) -> np.ndarray:
+    """Index of each entry of K (2M, 2M), column-major, into [a; b; d; e; a_ii; b_ii;
+    d_ii + e_ii] (4 n_pair + 3M,) scaled as K needs (module docstring: K0 + K0', each pair's
+    term once off the diagonal, the diagonal of A + A' and Bm + Bm' twice)."""
     I, J = pair_indices(M)
     n_pair = len(I)
-    pos = -np.ones((M, M), dtype=int)
-    pos[I, J] = np.arange(n_pair)
-    pos[J, I] = pos[I, J]  # symmetric blocks: entry (i, j) and (j, i) read pair min, max
-    upper = np.triu(np.ones((M, M), dtype=bool))
-    first = np.empty((2 * M, 2 * M), dtype=int)
-    second = -np.ones((2 * M, 2 * M), dtype=int)
-    first[:M, :M] = pos  # A + A'
-    first[M:, M:] = n_pair + pos  # Bm + Bm'
-    # top-right (row i of c, column j of sn): Dm_ij (i <= j) + Em_ji (j <= i)
-    tr = np.where(upper, 2 * n_pair + pos, 3 * n_pair + pos)
-    tr2 = np.where(np.eye(M, dtype=bool), 3 * n_pair + pos, -1)
-    first[:M, M:], second[:M, M:] = tr, tr2
-    first[M:, :M], second[M:, :M] = tr.T, tr2.T
-    return first.ravel(order="F"), second.ravel(order="F")
+    pos = np.empty((M, M), dtype=int)
+    pos[I, J] = pos[J, I] = np.arange(n_pair)  # entries (i, j) and (j, i) read pair (i <= j)
+    ii = np.arange(M)
+    top_right = np.where(np.triu(np.ones((M, M), dtype=bool)), 2 * n_pair + pos,
+                         3 * n_pair + pos)  # Dm_ij (i <= j) or Em_ji (j < i)
+    top_right[ii, ii] = 4 * n_pair + 2 * M + ii  # Dm_ii + Em_ii
+    index = np.block([[pos, top_right], [top_right.T, n_pair + pos]])
+    index[ii, ii] = 4 * n_pair + ii
+    index[M + ii, M + ii] = 4 * n_pair + M + ii
+    return index.ravel(order="F")
 
 
 def first_step_constants(var: ca.MX, theta1: ca.MX, M: int, D: int) -> tuple[ca.MX, ca.MX]:
@@ -79,17 +76,12 @@ def first_step_constants(var: ca.MX, theta1: ca.MX, M: int, D: int) -> tuple[ca.
     S = ca.mtimes(WS, Wv.T)[list(map(int, pair_linear_index(M)))]
     h = (s[I] + s[J]) / 2
     E_plus, E_minus = ca.exp(S - h), ca.exp(-S - h)
-    coef = ca.vertcat(E_plus * gp + E_minus * gm, E_plus * gp - E_minus * gm,
-                      E_plus * ka + E_minus * ks, E_minus * ks - E_plus * ka)
-    first, second = _k_index(M)
-    diag = np.zeros(4 * M * M)  # 2 on the diagonals of A + A', Bm + Bm'
-    ii = np.arange(M)
-    diag[ii + 2 * M * ii] = diag[(M + ii) + 2 * M * (M + ii)] = 1.0
-    K = coef[list(map(int, first))] * ca.DM(1.0 + diag)
-    has2 = np.flatnonzero(second >= 0)
-    extra = ca.MX(4 * M * M, 1)
-    extra[list(map(int, has2))] = coef[list(map(int, second[has2]))]
-    return ca.exp(-s / 2), (K + extra) / (2 * M)
+    Ep, Em = E_plus / (2 * M), E_minus / (2 * M)  # K's scale 1 / (2M), on the pairs
+    a, b = Ep * gp + Em * gm, Ep * gp - Em * gm
+    d, e = Ep * ka + Em * ks, Em * ks - Ep * ka
+    diag = [int(p) for p in np.flatnonzero(np.asarray(I) == np.asarray(J))]  # pairs (i, i)
+    coef = ca.vertcat(a, b, d, e, 2 * a[diag], 2 * b[diag], d[diag] + e[diag])
+    return ca.exp(-s / 2), coef[[int(k) for k in _k_index(M)]]
 
 
 def first_step_expressions(

@@ -79,7 +79,7 @@ class PMPC:
     ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
     (:func:`csmbrl.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
     step 1 from per-solve constants (:class:`csmbrl.first_step.FirstStep`, used with
-    ``PMPCConfig.first_step_constants``). :meth:`from_model` supplies all three from a
+    ``PMPCConfig.first_step_constants_after``). :meth:`from_model` supplies all three from a
     ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
     one-step-ahead planning.
     """
@@ -202,14 +202,13 @@ class PMPC:
             gn = build_gauss_newton(*pieces)
             # step 1 from constants of p (csmbrl.first_step); a compiled casadi plugin takes
             # the plain lin inside its NLP
-            if cfg.first_step_constants and first_step is not None and (
+            if cfg.first_step_constants_after is not None and first_step is not None and (
                     own_sqp or cfg.variant != "compiled"):
                 prepared = build_gauss_newton_prepared(*pieces, first_step)
             if own_sqp and cfg.variant == "compiled":  # C code of lin, cached by its source
                 flags = (*cfg.compile_flags, "-fPIC", "-shared")
-                if prepared is None:
-                    gn = compile_function(gn, flags=flags)
-                else:  # the SQP then calls these two only
+                gn = compile_function(gn, flags=flags)
+                if prepared is not None:
                     prepared = PreparedGaussNewton(compile_function(prepared.prepare, flags=flags),
                                                    compile_function(prepared.lin, flags=flags))
         nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
@@ -224,7 +223,8 @@ class PMPC:
             feasibility_target=max(10 * cfg.tol, cfg.iterate_violation_tol),
             compile_fn=self._compile if cfg.variant == "compiled" else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
-            secant=self.loss_hessian is None, prepared=prepared)
+            secant=self.loss_hessian is None, prepared=prepared,
+            prepare_after=cfg.first_step_constants_after or 0)
 
     @property
     def solver(self) -> Any:

@@ -42,11 +42,14 @@ class PMPCConfig:
     #: "sqp-gn", 12 % faster per evaluation at M = 65; needs a C compiler, docs/pmpc.md)
     variant: str = "MX"
     #: Gauss-Newton solvers ("sqp-gn", "ipopt-gn") on a DynamicsModel's f_d
-    #: (``PMPC.from_model``): step 1, whose input s_1 is a parameter, from constants computed
-    #: once per solve (its exponentials and pair terms; csmbrl.first_step), so that an
-    #: evaluation of step 1 costs one (2M)^2 matrix-vector product per output; the same numbers
-    #: to round-off. False: step 1 linearised like the later steps at every evaluation
-    first_step_constants: bool = True
+    #: (``PMPC.from_model``): after this many evaluations of a solve, step 1 (whose input s_1
+    #: is a parameter) comes from constants computed once for the solve (its exponentials and
+    #: pair terms; csmbrl.first_step): each further evaluation of it is one (2M)^2
+    #: matrix-vector product per output, the same numbers to round-off. 2: a warm solve that
+    #: converges in 2 evaluations (most steps of a converged mixing loop) does not pay for the
+    #: constants (measured: 0.7-0.9 ms at k = 2 against 0.35 ms saved per evaluation; at k = 4
+    #: 1.6 ms against 1.2 ms, docs/pmpc.md); 0: from the first evaluation; None: never
+    first_step_constants_after: int | None = 2
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
     #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
@@ -137,17 +140,21 @@ class PMPCConfig:
                              f"{self.compile_flags!r}")
         if not is_real(self.tol) or not (0 < self.tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {self.tol!r}")
-        if not all(isinstance(getattr(self, n), bool) for n in (
-                "warm_start", "prune_last_step", "accept_iterate", "first_step_constants")):
-            raise TypeError("warm_start, prune_last_step, accept_iterate and "
-                            "first_step_constants must be bools")
+        if not all(isinstance(getattr(self, n), bool) for n in ("warm_start", "prune_last_step",
+                                                                 "accept_iterate")):
+            raise TypeError("warm_start, prune_last_step and accept_iterate must be bools")
+        if self.first_step_constants_after is not None and (
+                not is_int(self.first_step_constants_after) or self.first_step_constants_after < 0):
+            raise ValueError(f"first_step_constants_after must be None or an int >= 0, got "
+                             f"{self.first_step_constants_after!r}")
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
         # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
         for name in ("horizon", "max_iter", "extra_evaluations"):
             object.__setattr__(self, name, int(getattr(self, name)))
-        if self.max_evaluations is not None:
-            object.__setattr__(self, "max_evaluations", int(self.max_evaluations))
+        for name in ("max_evaluations", "first_step_constants_after"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("max_cpu_time", "tol", "cost_scale", "brake_dt"):
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.time_budget_s is not None:

@@ -301,14 +301,16 @@ class _MemoLinearization(ca.Callback):
     fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the trial points of its line
     search then also come with their derivatives, as in ``sqp-gn``. p is fixed within a solve:
     :meth:`forget` is called before each. With ``prepared`` (:class:`csmbrl.horizon.
-    PreparedGaussNewton` of the same horizon) the values come from its ``lin`` and the
-    constants its ``prepare`` computes once per solve."""
+    PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
+    solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once."""
 
-    def __init__(self, lin: ca.Function, prepared: Any = None) -> None:
+    def __init__(self, lin: ca.Function, prepared: Any = None, prepare_after: int = 0) -> None:
         ca.Callback.__init__(self)
         self.lin = lin
         self._prepared = prepared
+        self._prepare_after = prepare_after
         self._consts: list[ca.DM] | None = None
+        self._n_eval = 0
         self._key: bytes | None = None
         self._out: list[ca.DM] = []
         self.construct("gn_lin_memo", {})
@@ -334,6 +336,7 @@ class _MemoLinearization(ca.Callback):
     def forget(self) -> None:
         self._key = None
         self._consts = None
+        self._n_eval = 0
 
     def has_reverse(self, nadj: int) -> bool:
         return True
@@ -362,13 +365,14 @@ class _MemoLinearization(ca.Callback):
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
         key = np.asarray(arg[0]).tobytes()
         if key != self._key:
-            if self._prepared is None:
+            if self._prepared is None or self._n_eval < self._prepare_after:
                 self._out = self.lin.call(arg)
             else:
                 if self._consts is None:
-                    self._consts = self._prepared.prepare.call([arg[1]])
-                self._out = self._prepared.lin.call([*arg, *self._consts])
+                    self._consts = self._prepared[0].call([arg[1]])
+                self._out = self._prepared[1].call([*arg, *self._consts])
             self._key = key
+            self._n_eval += 1
         return self._out
 
 
@@ -426,7 +430,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  max_evaluations: int | None = None, extra_evaluations: int = 0,
                  feasibility_target: float = 0.0,
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
-                 secant: bool = True, prepared: Any = None) -> _NlpsolBackend | _GaussNewtonBackend:
+                 secant: bool = True, prepared: Any = None,
+                 prepare_after: int = 0) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
@@ -437,8 +442,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     (:class:`GaussNewtonSQP`, ``secant_after``); ``extra_evaluations`` and
     ``feasibility_target``: its soft evaluation budget (csmbrl.sqp); ``prepared``: a
     :class:`csmbrl.horizon.PreparedGaussNewton` of the same horizon (step 1 from per-solve
-    constants), used by "sqp-gn" and by Ipopt's Gauss-Newton callback instead of
-    ``gauss_newton``."""
+    constants), used by "sqp-gn" and by Ipopt's Gauss-Newton callback after the first
+    ``prepare_after`` evaluations of a solve (csmbrl.sqp)."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)
@@ -447,7 +452,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     if spec.plugin == "csmbrl-sqp":
         assert gauss_newton is not None
         return _GaussNewtonBackend(GaussNewtonSQP(
-            gauss_newton if prepared is None else prepared.lin, tol=tol, max_iter=max_iter,
+            gauss_newton, tol=tol, max_iter=max_iter,
             qpsol=opts.get("qpsol", "qpoases"),
             regularization=opts.get("regularization", 1e-9), qp_options=opts.get("qp_options"),
             secant_after=opts.get("secant_after", 1 if secant else _SECANT_AFTER_MAJORIZER),
@@ -455,14 +460,14 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             max_evaluations=opts.get("max_evaluations", max_evaluations),
             extra_evaluations=opts.get("extra_evaluations", extra_evaluations),
             feasibility_target=feasibility_target,
-            prepare=None if prepared is None else prepared.prepare))
+            prepared=prepared, prepare_after=prepare_after))
     memo = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
         if compile_fn is None:  # a Python callback cannot be compiled: then one lin per call
-            memo = _MemoLinearization(gauss_newton, prepared)
+            memo = _MemoLinearization(gauss_newton, prepared, prepare_after)
             f0, grad, B, g, jac = memo(x, p)
             nlp = {**nlp, "f": cost_scale * f0, "g": g}
             # Ipopt returns f, g and lam_x itself: casadi's re-evaluation of them after the solve

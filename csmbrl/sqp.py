@@ -39,9 +39,12 @@ they are reached.
 B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
 the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
 
-With ``prepare`` (p -> consts, once per solve) lin is ``lin(x, p, *consts)``: the pMPC's step 1
-depends on its parameters through constants that need not be recomputed at each x
-(:mod:`csmbrl.first_step`); ``evaluations`` counts the calls of lin.
+With ``prepared`` = (prepare, lin_p), the same linearisation in two parts: ``prepare(p) ->
+consts`` and ``lin_p(x, p, *consts)`` (the pMPC's step 1 depends on its parameters through
+constants that need not be recomputed at each x, :mod:`csmbrl.first_step`). From evaluation
+``prepare_after`` + 1 of a solve on, lin_p is called (consts computed once, then); before it
+lin: a solve that ends within ``prepare_after`` evaluations (a converged warm start) does not
+pay for the constants. ``evaluations`` counts the calls of either.
 
 Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
 from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
@@ -107,37 +110,42 @@ class GaussNewtonSQP:
     """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
     docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
     ``max_iter``: QPs per solve; ``max_evaluations``: calls of ``lin`` per solve (None: no
-    limit); ``qpsol``: casadi conic plugin; ``regularization``: rho
-    relative to max(1, ||B||); ``step_tol``: the step tolerance (default ``tol``), in units of
-    x; ``extra_evaluations``, ``feasibility_target``: the soft evaluation budget (module
-    docstring; target in units of g); ``prepare``: constants of lin computed once per solve
-    (module docstring); ``secant_after``: the structured secant correction of B is
-    updated from the step of that
-    iteration on (1: always; None: never). When B is a majorizer of f's curvature on purpose
-    (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would pull B
-    back to the norm's flat radial curvature, which the majorizer is there to avoid (measured:
-    4 instead of 32-52 iterations on closed-loop problems of the mixing task): the pMPC then
-    starts it at iteration 3, so a solve that Gauss-Newton does not finish in two steps (large
-    residuals: early, unreachable references) learns the curvature Gauss-Newton leaves out
-    (measured on first-trained-trial baseline-1 problems: 11-31 iterations to Ipopt's KKT points
-    or better, where without it 60 iterations ended far off)."""
+    limit); ``qpsol``: casadi conic plugin; ``regularization``: rho relative to max(1, ||B||);
+    ``step_tol``: the step tolerance (default ``tol``), in units of x; ``extra_evaluations``,
+    ``feasibility_target``: the soft evaluation budget (module docstring; target in units of g);
+    ``prepared``, ``prepare_after``: lin in two parts with per-solve constants (module
+    docstring); ``secant_after``: the structured secant correction of B is updated from the step
+    of that iteration on (1: always; None: never). When B is a majorizer of f's curvature on
+    purpose (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would
+    pull B back to the norm's flat radial curvature, which the majorizer is there to avoid
+    (measured: 4 instead of 32-52 iterations on closed-loop problems of the mixing task): the
+    pMPC then starts it at iteration 3, so a solve that Gauss-Newton does not finish in two
+    steps (large residuals: early, unreachable references) learns the curvature Gauss-Newton
+    leaves out (measured on first-trained-trial baseline-1 problems: 11-31 iterations to Ipopt's
+    KKT points or better, where without it 60 iterations ended far off)."""
 
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
                  qp_options: dict[str, Any] | None = None, secant_after: int | None = 1,
                  step_tol: float | None = None, max_evaluations: int | None = None,
                  extra_evaluations: int = 0, feasibility_target: float = 0.0,
-                 prepare: ca.Function | None = None) -> None:
-        n_consts = 0
-        if prepare is not None:
+                 prepared: tuple[ca.Function, ca.Function] | None = None,
+                 prepare_after: int = 0) -> None:
+        if lin.n_in() != 2 or lin.n_out() != 5:
+            raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
+                             f"{lin.n_in()} inputs and {lin.n_out()} outputs")
+        if prepared is not None:
+            prepare, lin_p = prepared
             if not isinstance(prepare, ca.Function) or prepare.n_in() != 1:
-                raise ValueError("prepare must be a casadi.Function of p alone")
-            n_consts = prepare.n_out()
-        if lin.n_in() != 2 + n_consts or lin.n_out() != 5:
-            raise ValueError(f"lin must map (x, p{', *prepare(p)' if n_consts else ''}) to "
-                             f"(f, grad_f, B, g, jac_g), got {lin.n_in()} inputs and "
-                             f"{lin.n_out()} outputs")
-        self.prepare = prepare
+                raise ValueError("prepared[0] (prepare) must be a casadi.Function of p alone")
+            if not isinstance(lin_p, ca.Function) or lin_p.n_in() != 2 + prepare.n_out() or \
+                    lin_p.n_out() != 5:
+                raise ValueError("prepared[1] must map (x, p, *prepare(p)) to (f, grad_f, B, g, "
+                                 "jac_g)")
+        if isinstance(prepare_after, bool) or not isinstance(prepare_after, int) or \
+                prepare_after < 0:
+            raise ValueError(f"prepare_after must be an int >= 0, got {prepare_after!r}")
+        self.prepared, self.prepare_after = prepared, prepare_after
         if not (0 < tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
@@ -176,9 +184,13 @@ class GaussNewtonSQP:
             "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
                                      "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
-    def _eval(self, x: np.ndarray, p: Any, consts: list[Any]) -> tuple[
+    def _eval(self, x: np.ndarray, p: Any, consts: list[Any] | None) -> tuple[
             float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        f, grad, B, g, J = self.lin.call([ca.DM(x), p, *consts])
+        if consts is None:
+            f, grad, B, g, J = self.lin.call([ca.DM(x), p])
+        else:
+            assert self.prepared is not None
+            f, grad, B, g, J = self.prepared[1].call([ca.DM(x), p, *consts])
         return (float(f), np.asarray(grad).ravel(), np.asarray(B), np.asarray(g).ravel(),
                 np.asarray(J).reshape(self.m, self.n))
 
@@ -252,13 +264,15 @@ class GaussNewtonSQP:
         ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
         lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
         slowest = 0.0
-        # constants of lin that depend on p only (NaN in them shows in the first evaluation)
-        consts: list[Any] = [] if self.prepare is None else self.prepare.call([p])
+        consts: list[Any] | None = None  # prepared's constants (NaN in them shows in lin_p)
+        n_eval = 0
 
         def timed_eval(xx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
                                                 np.ndarray]:
-            nonlocal slowest
+            nonlocal slowest, consts
             t = time.perf_counter()
+            if self.prepared is not None and consts is None and n_eval >= self.prepare_after:
+                consts = self.prepared[0].call([p])
             out = self._eval(xx, p, consts)
             slowest = max(slowest, time.perf_counter() - t)
             return out

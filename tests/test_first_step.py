@@ -117,9 +117,58 @@ def test_prepared_gauss_newton_equals_the_plain_one() -> None:
         a, b = np.array(a), np.array(b)
         np.testing.assert_allclose(b, a, rtol=0, atol=1e3 * EPS * max(1.0, np.abs(a).max()))
     with pytest.raises(ValueError, match="got 4 inputs"):
-        GaussNewtonSQP(prep.lin)  # lin of (x, p, consts) without its prepare
+        GaussNewtonSQP(prep.lin)  # lin of (x, p, consts) in place of lin (x, p)
     with pytest.raises(ValueError, match="p alone"):
-        GaussNewtonSQP(prep.lin, prepare=prep.lin)
+        GaussNewtonSQP(lin, prepared=(prep.lin, prep.lin))
+    with pytest.raises(ValueError, match="prepared"):
+        GaussNewtonSQP(lin, prepared=(prep.prepare, lin))
+    with pytest.raises(ValueError, match="prepare_after"):
+        GaussNewtonSQP(lin, prepared=prep, prepare_after=-1)
+
+
+class _Counting(ca.Callback):
+    """prepare of a PreparedGaussNewton that counts its calls."""
+
+    def __init__(self, f: ca.Function) -> None:
+        ca.Callback.__init__(self)
+        self.f, self.calls = f, 0
+        self.construct("counting_prepare", {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return self.f.n_out()
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return self.f.sparsity_in(i)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self.f.sparsity_out(i)
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        self.calls += 1
+        return self.f.call(arg)
+
+
+def test_the_constants_are_computed_once_and_only_after_prepare_after_evaluations() -> None:
+    model = trained()
+    pieces = (model.fd_linearization(), model.fd_linearization(True), _loss(), None,
+              limits_function(LAYOUT, LimitsConfig()), 3)
+    lin = build_gauss_newton(*pieces)
+    prep = build_gauss_newton_prepared(*pieces, model.fd_first_step())
+    p = np.concatenate([model.parameters(), _state(), np.tile([0.9, -0.6], 3), [0.01]])
+    lb, ub = np.full(6, -0.2), np.full(6, 0.2)
+    plain = GaussNewtonSQP(lin, tol=1e-9, max_iter=50).solve(np.zeros(6), p, lb, ub, 0, np.inf)
+    assert plain.success and plain.evaluations >= 3
+    for after in (0, 2, plain.evaluations):
+        counter = _Counting(prep.prepare)
+        res = GaussNewtonSQP(lin, tol=1e-9, max_iter=50, prepared=(counter, prep.lin),
+                             prepare_after=after).solve(np.zeros(6), p, lb, ub, 0, np.inf)
+        assert res.success
+        # once per solve, and not at all by a solve that ends within `after` evaluations
+        assert counter.calls == (0 if res.evaluations <= after else 1)
+        np.testing.assert_allclose(res.x, plain.x, rtol=0, atol=1e-8)
 
 
 @pytest.mark.parametrize("solver", ["sqp-gn", "ipopt-gn"])
@@ -129,8 +178,9 @@ def test_pmpc_plans_the_same_with_and_without_the_constants(solver: str) -> None
     model, loss = trained(), _loss()
     refs = np.tile([0.9, -0.6], (3, 1))
     plans = []
-    for on in (True, False):
-        cfg = PMPCConfig(solver=solver, first_step_constants=on, tol=1e-7, max_evaluations=None,
+    for after in (0, None):
+        cfg = PMPCConfig(solver=solver, first_step_constants_after=after, tol=1e-7,
+                         max_evaluations=None,
                          max_iter=8 if solver == "ipopt-gn" else 100)
         res = PMPC.from_model(model, loss, LimitsConfig(), cfg).solve(
             _state(0.005), refs, model.parameters(), n_inv=0.01)
@@ -151,5 +201,6 @@ def test_untrained_model_and_invalid_arguments() -> None:
         build_fd_first_step(6, 2, 12, "relative", False)
     with pytest.raises(TypeError, match="include_noise"):
         build_fd_first_step(6, 2, 12, "delta", 1)  # type: ignore[arg-type]
-    with pytest.raises(TypeError, match="first_step_constants"):
-        PMPCConfig(first_step_constants=1)  # type: ignore[arg-type]
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="first_step_constants_after"):
+            PMPCConfig(first_step_constants_after=bad)  # type: ignore[arg-type]

@@ -587,9 +587,9 @@ def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
     opts = dict(warm_start=False, tol=1e-9, max_evaluations=None)
     mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
     cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
-    # the SQP's two functions: the per-solve constants of step 1 and the linearisation
+    # the SQP's linearisation, and the same in two parts (step 1's per-solve constants)
     libs = sorted(p.name.rsplit("_", 1)[0] for p in cache_dir().glob("*.so"))
-    assert libs == ["gn_lin_prepared", "gn_prepare"] and cc.pruned_last_step
+    assert libs == ["gn_lin", "gn_lin_prepared", "gn_prepare"] and cc.pruned_last_step
     theta = model.parameters()
     for s0 in (_s0(), _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)):
         a, b = mx.solve(s0, REFS, theta), cc.solve(s0, REFS, theta)
