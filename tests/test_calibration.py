@@ -190,6 +190,7 @@ def test_one_step_samples_match_fd_in_every_mode() -> None:
             _assert_moments(x[:, 0], ref)
 
 
+@pytest.mark.slow
 def test_per_step_diagonal_samples_reproduce_the_fd_rollout() -> None:
     # f_d (Eq. 7) is exact moment matching of one step from N(mu, diag var): a cloud re-drawn
     # from that diagonal Gaussian after every step, with fresh weights, has f_d's moments

@@ -302,6 +302,7 @@ def _loads_correctly(proc: subprocess.Popen[str]) -> str:
     return err
 
 
+@pytest.mark.slow
 def test_two_processes_build_one_entry_and_a_damaged_library_is_rebuilt(tmp_path: Path) -> None:
     from csmbrl.codegen import verify_library
 

@@ -67,6 +67,7 @@ def child(pytester: pytest.Pytester) -> pytest.Pytester:
     return pytester
 
 
+@pytest.mark.slow
 def test_unmarked_imports_of_mujoco_fail_and_marked_ones_pass(child: pytest.Pytester) -> None:
     child.makepyfile(
         test_a_unmarked="def test_uses():\n    import mujoco  # noqa: F401\n",
@@ -88,6 +89,7 @@ def test_unmarked_imports_of_mujoco_fail_and_marked_ones_pass(child: pytest.Pyte
     ])
 
 
+@pytest.mark.slow
 def test_modules_deselected_by_their_pytestmark_are_not_imported(child: pytest.Pytester) -> None:
     child.makepyfile(
         test_scene=("import pytest\n\npytestmark = pytest.mark.mujoco\n"

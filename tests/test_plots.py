@@ -66,6 +66,7 @@ def test_mean_ci95_is_student_t_interval() -> None:
         mean_ci95(np.full((2, 2), np.nan))
 
 
+@pytest.mark.slow
 def test_make_figures_writes_png_and_pdf(tmp_path: os.PathLike[str]) -> None:
     _make_sweep(tmp_path)
     paths = make_figures(tmp_path)

@@ -356,6 +356,7 @@ def test_bad_input_raises(model, loss) -> None:
         PMPC(model.fd_function(), loss, PMPCConfig())  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 def test_compiled_variant_matches_mx_and_is_cached(model, loss, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     cfg = LimitsConfig.from_log(6.0, 6.0)
@@ -581,6 +582,7 @@ def test_the_soft_budget_replaces_fallbacks_by_usable_plans(model, loss, var, an
         PMPCConfig(extra_evaluations=-1)
 
 
+@pytest.mark.slow
 def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     cfg = LimitsConfig.from_log(6.0, 6.0)

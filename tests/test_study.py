@@ -146,6 +146,7 @@ def test_records_and_findings_table(study: tuple[Path, dict]) -> None:
     assert "settings missing" in mixing_findings_table({})
 
 
+@pytest.mark.slow
 def test_script_rebuilds_the_table_from_json(study: tuple[Path, dict], tmp_path: Path) -> None:
     st = mixing_statistics(study[0])
     for rec in st.values():
