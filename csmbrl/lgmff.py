@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import LinAlgError, cho_solve, cholesky, solve_triangular
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from csmbrl.features import FastfoodFeatures
 from csmbrl.moments import MomentParams, build_moment_function, moment_match_numpy
@@ -262,7 +263,16 @@ class LGMFF:
 
     # ----------------------------------------------------------------- fitting
     def fit(self, X: np.ndarray, Y: np.ndarray) -> LGMFF:
-        """Fit E outputs on X (N, D), Y (N, E) with hyperparameter learning; returns self."""
+        """Fit E outputs on X (N, D), Y (N, E) with hyperparameter learning; returns self.
+
+        BLAS runs on one thread meanwhile: the matrices are (2M, 2M) and (N, 2M), too small
+        for threads to pay, and on a busy machine OpenBLAS's threads spin-wait for each other
+        (measured: `csmbrl demo` beside two other jobs on 2 cores took 71.6 s with the default
+        threads, 14.5 s with one, the refits making the difference)."""
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._fit(X, Y)
+
+    def _fit(self, X: np.ndarray, Y: np.ndarray) -> LGMFF:
         X = np.asarray(X, dtype=float)
         Y = np.asarray(Y, dtype=float)
         if X.ndim != 2:

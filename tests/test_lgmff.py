@@ -228,3 +228,30 @@ def test_bad_inputs_raise() -> None:
         m.predict(np.zeros((3, 5)))
     with pytest.raises(ValueError, match="variances must be >= 0"):
         m.moment_match(np.zeros(2), np.array([-1.0, 0.0]))
+
+
+def test_fit_runs_blas_on_one_thread_and_restores_the_callers_setting(monkeypatch) -> None:
+    """The hyperparameter search sees one BLAS thread whatever the caller set (csmbrl.lgmff:
+    on a busy machine OpenBLAS's threads spin-wait), and the caller's setting is back after."""
+    import csmbrl.lgmff as lgmff_module
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> list[int]:
+        return [int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
+
+    seen: list[list[int]] = []
+    real = lgmff_module.minimize
+
+    def spy(*args, **kwargs):
+        seen.append(blas_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lgmff_module, "minimize", spy)
+    rng = np.random.default_rng(2)
+    X = arm_inputs(rng, 60)
+    with threadpool_limits(limits=2, user_api="blas"):
+        outer = blas_threads()
+        assert outer, "numpy's BLAS is not visible to threadpoolctl"
+        LGMFF(n_features=8, seed=0, max_iter=5).fit(X, arm_delta(X))
+        assert blas_threads() == outer
+    assert seen and all(n == 1 for threads in seen for n in threads)
