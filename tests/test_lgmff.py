@@ -233,8 +233,9 @@ def test_bad_inputs_raise() -> None:
 def test_fit_runs_blas_on_one_thread_and_restores_the_callers_setting(monkeypatch) -> None:
     """The hyperparameter search sees one BLAS thread whatever the caller set (csmbrl.lgmff:
     on a busy machine OpenBLAS's threads spin-wait), and the caller's setting is back after."""
-    import csmbrl.lgmff as lgmff_module
     from threadpoolctl import threadpool_info, threadpool_limits
+
+    import csmbrl.lgmff as lgmff_module
 
     def blas_threads() -> list[int]:
         return [int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]
