@@ -30,6 +30,8 @@ from typing import Any, NamedTuple
 
 import casadi as ca
 
+from csmbrl.first_step import FirstStep
+
 __all__ = ["Horizon", "PreparedGaussNewton", "as_sx", "build_horizon", "build_gauss_newton",
            "build_gauss_newton_prepared", "check_function",
            "generic_linearization", "limits_linearization", "loss_linearization", "mean_only",
@@ -188,7 +190,7 @@ def build_gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss:
 def build_gauss_newton_prepared(f_lin: ca.Function, f_last_lin: ca.Function | None,
                                 loss: ca.Function, loss_hessian: ca.Function | None,
                                 limits_fn: ca.Function, H: int,
-                                first_step: Any) -> PreparedGaussNewton:
+                                first_step: FirstStep) -> PreparedGaussNewton:
     """:func:`build_gauss_newton` with step 1, s_hat_2 = f_d(s_1, u_1), from ``first_step``
     (a :class:`csmbrl.first_step.FirstStep` of the same f_d): its constants depend on p only
     (s_1 and theta) and are computed once per solve by ``prepare``."""
@@ -206,7 +208,7 @@ def build_gauss_newton_prepared(f_lin: ca.Function, f_last_lin: ca.Function | No
 
 def _gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss: ca.Function,
                   loss_hessian: ca.Function | None, limits_fn: ca.Function, H: int,
-                  first_step: Any) -> tuple[ca.MX, ca.MX, list[ca.MX], list[ca.MX]]:
+                  first_step: FirstStep | None) -> tuple[ca.MX, ca.MX, list[ca.MX], list[ca.MX]]:
     """Symbols x, p, the first step's constants (none without ``first_step``) and the outputs
     (f, grad_f, B, g, jac_g) of the Gauss-Newton linearisation (module docstring)."""
     U, D, R, P = (int(f_lin.numel_in(1)), int(f_lin.numel_in(0)) // 2,

@@ -46,6 +46,7 @@ import numpy as np
 
 from csmbrl.codegen import compile_function, compile_nlpsol
 from csmbrl.fingerprint import check_parameters
+from csmbrl.first_step import FirstStep
 from csmbrl.horizon import (
     PreparedGaussNewton,
     as_sx,
@@ -94,7 +95,7 @@ class PMPC:
         loss_hessian: ca.Function | None = None,
         f_d_lin: ca.Function | None = None,
         f_d_mean_lin: ca.Function | None = None,
-        first_step: Any = None,
+        first_step: FirstStep | None = None,
     ) -> None:
         self.config = config if config is not None else PMPCConfig()
         self.limits_config = limits_config if limits_config is not None else LimitsConfig()
@@ -172,7 +173,7 @@ class PMPC:
 
     # ------------------------------------------------------------------ construction
     def _build(self, f_d_lin: ca.Function | None, f_d_mean_lin: ca.Function | None,
-               first_step: Any) -> None:
+               first_step: FirstStep | None) -> None:
         cfg, D = self.config, self.D
         # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step needs
         # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled

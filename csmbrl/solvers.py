@@ -304,7 +304,9 @@ class _MemoLinearization(ca.Callback):
     PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
     solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once."""
 
-    def __init__(self, lin: ca.Function, prepared: Any = None, prepare_after: int = 0) -> None:
+    def __init__(self, lin: ca.Function,
+                 prepared: tuple[ca.Function, ca.Function] | None = None,
+                 prepare_after: int = 0) -> None:
         ca.Callback.__init__(self)
         self.lin = lin
         self._prepared = prepared
@@ -430,7 +432,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  max_evaluations: int | None = None, extra_evaluations: int = 0,
                  feasibility_target: float = 0.0,
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
-                 secant: bool = True, prepared: Any = None,
+                 secant: bool = True,
+                 prepared: tuple[ca.Function, ca.Function] | None = None,
                  prepare_after: int = 0) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
