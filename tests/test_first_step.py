@@ -11,7 +11,7 @@ import pytest
 
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.first_step import build_fd_first_step, first_step_constants
-from csmbrl.horizon import build_gauss_newton, build_gauss_newton_prepared
+from csmbrl.horizon import PreparedGaussNewton, build_gauss_newton, build_gauss_newton_prepared
 from csmbrl.limits import LimitsConfig, limits_function
 from csmbrl.moments import MomentParams, feature_moments_numpy, n_params_per_output
 from csmbrl.pmpc import PMPC, PMPCConfig
@@ -104,13 +104,18 @@ def _loss() -> ca.Function:
                                        + ca.sumsqr(s[2:4] - ca.cos(ref))], ["s", "ref"], ["l"])
 
 
-def test_prepared_gauss_newton_equals_the_plain_one() -> None:
+def _horizon_lins(refs: list[float]) -> tuple[ca.Function, PreparedGaussNewton, np.ndarray]:
+    """The plain and the prepared Gauss-Newton linearisation of one horizon (H = 3), and p."""
     model = trained()
     pieces = (model.fd_linearization(), model.fd_linearization(True), _loss(), None,
               limits_function(LAYOUT, LimitsConfig()), 3)
-    lin = build_gauss_newton(*pieces)
-    prep = build_gauss_newton_prepared(*pieces, model.fd_first_step())
-    p = np.concatenate([model.parameters(), _state(), np.tile([0.5, -1.0], 3), [0.01]])
+    p = np.concatenate([model.parameters(), _state(), np.tile(refs, 3), [0.01]])
+    return (build_gauss_newton(*pieces),
+            build_gauss_newton_prepared(*pieces, model.fd_first_step()), p)
+
+
+def test_prepared_gauss_newton_equals_the_plain_one() -> None:
+    lin, prep, p = _horizon_lins([0.5, -1.0])
     x = np.array([0.1, -0.05, 0.2, 0.0, -0.1, 0.15])
     consts = prep.prepare(p)
     for a, b in zip(lin(x, p), prep.lin(x, p, *consts), strict=True):
@@ -152,12 +157,7 @@ class _Counting(ca.Callback):
 
 
 def test_the_constants_are_computed_once_and_only_after_prepare_after_evaluations() -> None:
-    model = trained()
-    pieces = (model.fd_linearization(), model.fd_linearization(True), _loss(), None,
-              limits_function(LAYOUT, LimitsConfig()), 3)
-    lin = build_gauss_newton(*pieces)
-    prep = build_gauss_newton_prepared(*pieces, model.fd_first_step())
-    p = np.concatenate([model.parameters(), _state(), np.tile([0.9, -0.6], 3), [0.01]])
+    lin, prep, p = _horizon_lins([0.9, -0.6])
     lb, ub = np.full(6, -0.2), np.full(6, 0.2)
     plain = GaussNewtonSQP(lin, tol=1e-9, max_iter=50).solve(np.zeros(6), p, lb, ub, 0, np.inf)
     assert plain.success and plain.evaluations >= 3
