@@ -23,7 +23,11 @@ pytestmark = pytest.mark.mujoco
 def test_joint_torque_is_the_step_mean_of_mujocos_qfrc_actuator() -> None:
     """Replay one stirring step on a copy of MjData with the documented ramp
     v_cmd = v_0 + u dt j / n and average MuJoCo's qfrc_actuator (the servo force in joint space)
-    over the n physics steps: same simulation, so agreement to rounding."""
+    over the n physics steps: same simulation, so agreement to rounding of the contact solver.
+    With MuJoCo 4.2.0 the replay on a copied MjData ends 6e-11 relative off the env's own step
+    (the test passed at 1e-12 with the MuJoCo that CI installed before): the tolerance is 1e-8
+    relative, where a wrong formula (the last substep's force instead of the mean over the
+    ramp) is 3-13 % off here."""
     env = MixingEnv(n_particles=60, wall_height=0.2, settle_time=0.5)
     obs, _ = env.reset(seed=2)
     u = np.array([2.0, -1.5])
@@ -45,7 +49,7 @@ def test_joint_torque_is_the_step_mean_of_mujocos_qfrc_actuator() -> None:
     _, _, _, _, info = env.step(u)
     assert info["joint_torque"].shape == (2,)
     assert np.max(np.abs(expected)) > 0.1  # a real load, not two zeros
-    np.testing.assert_allclose(info["joint_torque"], expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(info["joint_torque"], expected, rtol=1e-8, atol=1e-12)
 
 
 @pytest.mark.parametrize(("make", "force"), [
