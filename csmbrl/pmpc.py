@@ -302,7 +302,7 @@ class PMPC:
         q = np.concatenate([s0, refs.ravel(), [n_inv]])
         p = self._parameters(model_params, q)
         out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-        success = self._accept(out, model_params, q, x0)
+        success = self._accept(out, model_params, q, x0, lim0)
         u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
         u = u.copy()
         u[0] = lim0.clip(u[0])
@@ -370,14 +370,16 @@ class PMPC:
         return out._replace(u=out.u.reshape(H, U))
 
     def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
-                x0: np.ndarray) -> bool:
+                x0: np.ndarray, lim0: ControlLimits) -> bool:
         """The solver's answer is used when it converged, or stopped at a point it cannot improve
         (the plugin's acceptable statuses) and satisfies every limit within 10 tol, or, with
         ``accept_iterate``, stopped by its iteration / time limit (``limit_status``) at an
         iterate better than the warm start x0: its limits of steps 2..H violated by no more
         than x0's, 10 tol or ``iterate_violation_tol``, and for a solver without monotone
         descent its cost not above x0's. Step 1's limits always hold: u0 is projected onto
-        them (``solve``)."""
+        them (``solve``). The violations are the backend's own evaluations of the limits of steps
+        2..H where it reports them (``SolverOutcome.violation``; sqp-gn: saves two roll-outs of
+        the horizon per stopped solve), else recomputed from the trajectory."""
         if not np.all(np.isfinite(out.u)):
             return False
         if out.success:
@@ -385,21 +387,24 @@ class PMPC:
         th = self._params_dm(model_params)
         slack = 10 * self.config.tol
         if out.status in self.spec.acceptable_status:
-            return self._violation(out.u, th, q) <= slack
+            return self._planned_violation(out.u, out.violation, lim0, th, q) <= slack
         if not (self.config.accept_iterate and out.status in self.spec.limit_status):
             return False
         # a stopped iterate need not be feasible yet (measured: 900-particle mixing, contact-safe
         # (6, 6), trials 2-3: 66 of 200 budget stops left planned limits violated and braked);
         # it is used when it is not less feasible than where the solver started, up to
         # iterate_violation_tol on the planned (not the applied) limits
-        tr0 = self._trajectory_split(u=x0, theta=th, q=q)
+        u_start = x0.reshape(out.u.shape)
+        tr0 = None if math.isfinite(out.start_violation) and not self.spec.limit_needs_check \
+            else self._trajectory_split(u=x0, theta=th, q=q)
         allowed = max(slack, self.config.iterate_violation_tol,
-                      self._violation(x0.reshape(out.u.shape), th, q, tr0))
-        if self._violation(out.u, th, q) > allowed:
+                      self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0))
+        if self._planned_violation(out.u, out.violation, lim0, th, q) > allowed:
             return False
         if not self.spec.limit_needs_check:
             return True
         # a solver without monotone descent: not worse than where it started (Eq. 10's cost)
+        assert tr0 is not None
         cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
         return cost <= float(tr0["cost"])
 
@@ -451,6 +456,16 @@ class PMPC:
         lo, hi = np.asarray(tr["u_min"]), np.asarray(tr["u_max"])
         u = u.reshape(lo.shape)
         return float(np.max(np.maximum(lo - u, 0.0) + np.maximum(u - hi, 0.0), initial=0.0))
+
+    def _planned_violation(self, u: np.ndarray, known: float, lim0: ControlLimits, th: ca.DM,
+                           q: np.ndarray, tr: Mapping[str, Any] | None = None) -> float:
+        """``_violation``, with the backend's violation ``known`` of steps 2..H where finite
+        (step 1's then from lim0, the limits at s_hat_1 = s0 in force)."""
+        if not math.isfinite(known):
+            return self._violation(u, th, q, tr)
+        u1 = u.reshape(self.H, self.U)[0]
+        v1 = np.maximum(lim0.u_min - u1, 0.0) + np.maximum(u1 - lim0.u_max, 0.0)
+        return max(float(known), float(v1.max(initial=0.0)))
 
     def _shifted(self, u: np.ndarray) -> np.ndarray:
         return np.vstack([u[1:], u[-1:]])

@@ -293,6 +293,10 @@ class SolverOutcome(NamedTuple):
     iterations: int
     time_s: float
     cpu_s: float
+    #: max violation of the NLP's g >= 0 (the limits of steps 2..H) at ``u`` and at x0, where
+    #: the backend evaluated them (NaN where it did not: the limits are then recomputed)
+    violation: float = math.nan
+    start_violation: float = math.nan
 
 
 class _MemoLinearization(ca.Callback):
@@ -422,7 +426,8 @@ class _GaussNewtonBackend:
         t0, c0 = time.perf_counter(), time.thread_time()
         r = self.solver.solve(x0, p, lbx, ubx, 0.0, np.inf, deadline)
         return SolverOutcome(r.x, r.lam_x, r.lam_g, r.status, r.success, r.iterations,
-                             time.perf_counter() - t0, time.thread_time() - c0)
+                             time.perf_counter() - t0, time.thread_time() - c0,
+                             r.violation, r.start_violation)
 
 
 def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Function | None,

@@ -61,6 +61,7 @@ iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of o
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -104,6 +105,11 @@ class SQPResult:
     evaluations: int
     #: accepted steps (each lowered the merit function)
     steps: int = 0
+    #: max_i of the constraint violation (lbg - g)+ + (g - ubg)+ at the returned ``x`` where it
+    #: was evaluated (NaN where it was not: after the converged final step, a non-finite point)
+    violation: float = math.nan
+    #: the same at the clipped x0 (NaN before the first evaluation)
+    start_violation: float = math.nan
 
 
 class GaussNewtonSQP:
@@ -282,10 +288,18 @@ class GaussNewtonSQP:
 
         f, grad, B, g, J = timed_eval(x)
         n_eval, nu = 1, 0.0
+        v0 = v_x = float(self._violation(g, lbg, ubg).max(initial=0.0))
+
+        def result(x_r: np.ndarray, status: str, success: bool, it: int,
+                   steps_r: int = 0, at_x: bool = True) -> SQPResult:
+            # at_x: x_r is the current iterate, whose g was evaluated (v_x)
+            return SQPResult(x_r, lam_x, lam_g, f, status, success, it, n_eval, steps_r,
+                             v_x if at_x else math.nan, v0)
+
         if not (np.isfinite(f) and np.all(np.isfinite(grad)) and np.all(np.isfinite(g))):
-            return SQPResult(x, lam_x, lam_g, f, "Non_Finite_Evaluation", False, 0, n_eval)
+            return result(x, "Non_Finite_Evaluation", False, 0, at_x=False)
         if out_of_time():  # an answer after the deadline is not used, even a converged one
-            return SQPResult(x, lam_x, lam_g, f, "Deadline_Without_Progress", False, 0, n_eval)
+            return result(x, "Deadline_Without_Progress", False, 0)
         # the soft budget's feasibility bar: the target, or the start's own violation
         feasible_enough = max(self.feasibility_target,
                               float(self._violation(g, lbg, ubg).max(initial=0.0)))
@@ -311,8 +325,7 @@ class GaussNewtonSQP:
                 status = str(self.qp.stats().get("return_status", ""))
                 elastic = self._elastic_qp(Bk, grad, J, g, lbg, ubg, lo, hi, nu)
                 if elastic is None:
-                    return SQPResult(x, lam_x, lam_g, f, "QP_Failed: " + status, False, it,
-                                     n_eval)
+                    return result(x, "QP_Failed: " + status, False, it)
                 d, lam_x, lam_g, slack = elastic
             viol = self._violation(g, lbg, ubg)
             # stationarity of the Lagrangian with the QP's multipliers: grad_f + jac_g' lam_g
@@ -328,8 +341,8 @@ class GaussNewtonSQP:
             # a step held by the trust box says nothing about stationarity
             boxed = radius is not None and step >= radius * (1 - 1e-9)
             if small and not boxed and viol.max(initial=0.0) <= self.tol:
-                return SQPResult(np.clip(x + d, lbx, ubx), lam_x, lam_g, f, "Solve_Succeeded",
-                                 True, it, n_eval, steps + 1)
+                return result(np.clip(x + d, lbx, ubx), "Solve_Succeeded", True, it,
+                              steps + 1, at_x=False)
             # l1 merit: nu above the multipliers makes the QP step a descent direction of phi
             nu = max(nu, 1.1 * float(np.abs(lam_g).max(initial=0.0)), 1e-12)
             phi = f + nu * viol.sum()
@@ -338,14 +351,13 @@ class GaussNewtonSQP:
             accepted = False
             for alpha in _STEP_FRACTIONS:
                 if out_of_time(slowest):  # the next evaluation would end past it
-                    return SQPResult(x, lam_x, lam_g, f, "Deadline" if steps else
-                                     "Deadline_Without_Progress", False, it, n_eval, steps)
+                    return result(x, "Deadline" if steps else "Deadline_Without_Progress",
+                                  False, it, steps)
                 if self.max_evaluations is not None and n_eval >= self.max_evaluations and (
                         n_eval >= self.max_evaluations + self.extra_evaluations
                         or (steps > 0 and viol.max(initial=0.0) <= feasible_enough)):
-                    return SQPResult(x, lam_x, lam_g, f, "Evaluation_Limit" if steps else
-                                     "Evaluation_Limit_Without_Progress", False, it, n_eval,
-                                     steps)
+                    return result(x, "Evaluation_Limit" if steps else
+                                  "Evaluation_Limit_Without_Progress", False, it, steps)
                 x_t = np.clip(x + alpha * d, lbx, ubx)
                 trial = timed_eval(x_t)
                 n_eval += 1
@@ -363,7 +375,7 @@ class GaussNewtonSQP:
                 mu, prev_step = max(10.0 * mu, _MU_MIN), None
                 radius = (_STEP_FRACTIONS[-1] * step / 2 if radius is None else radius / 8)
                 if mu > _MU_MAX or radius <= 1e-14 * (1.0 + float(np.abs(x).max())):
-                    return SQPResult(x, lam_x, lam_g, f, "Line_Search_Failed", False, it, n_eval)
+                    return result(x, "Line_Search_Failed", False, it)
                 continue
             prev_step = step if alpha == 1.0 and mu == 0.0 and radius is None else None
             if radius is not None and alpha == 1.0:  # the model held: widen the box, or drop it
@@ -372,12 +384,12 @@ class GaussNewtonSQP:
             f_n, grad_n, B_n, g_n, J_n = trial
             if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,
-                                 n_eval)
+                                 n_eval, start_violation=v0)
             steps += 1
             stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
             if self.secant_after is not None and it >= self.secant_after:
                 S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
             x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
-        return SQPResult(x, lam_x, lam_g, f, "Maximum_Iterations_Exceeded" if steps else
-                         "Maximum_Iterations_Without_Progress", False, self.max_iter, n_eval,
-                         steps)
+            v_x = float(self._violation(g, lbg, ubg).max(initial=0.0))
+        return result(x, "Maximum_Iterations_Exceeded" if steps else
+                      "Maximum_Iterations_Without_Progress", False, self.max_iter, steps)

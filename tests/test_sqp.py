@@ -109,6 +109,37 @@ def test_soft_budget_goes_on_until_the_iterate_is_feasible_enough() -> None:
         GaussNewtonSQP(lin, feasibility_target=-1.0)
 
 
+def test_the_reported_violations_are_those_of_g_at_the_returned_point_and_the_start() -> None:
+    # csmbrl.pmpc accepts a stopped iterate by these numbers instead of rolling the horizon out
+    # twice more: they must be g's violation where lin evaluated it, NaN where it did not
+    lin, _ = _problem(3.0)
+    lbx, ubx, lbg, ubg = -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2), np.full(2, np.inf)
+
+    def viol(x: np.ndarray, c: float) -> float:
+        return max(0.0, -float(np.asarray(lin(x, c)[3]).min()))
+
+    # a feasible start, and one outside the bounds whose clipped point violates g (3.96)
+    for x0, c in ((np.array([0.5, 2.5, 0.9]), 2.5), (np.array([-2.5, 1.0, 1.4]), 2.5)):
+        x_start = np.clip(x0, lbx, ubx)
+        assert (viol(x_start, c) > 1.0) == (x0[0] < -2)
+        seen = set()
+        for budget in range(1, 12):
+            res = GaussNewtonSQP(lin, tol=1e-10, max_iter=200, max_evaluations=budget).solve(
+                x0, c, lbx, ubx, lbg, ubg)
+            assert res.start_violation == viol(x_start, c)
+            if res.success:
+                assert np.isnan(res.violation)  # x + d, the final step, is not evaluated
+                continue
+            assert res.violation == pytest.approx(viol(res.x, c), rel=1e-12, abs=1e-15)
+            seen.add(res.violation > 0)
+        # the feasible start's iterates leave g >= 0 and come back; the other's stay outside
+        assert seen == ({True} if x0[0] < -2 else {True, False})
+    res = GaussNewtonSQP(lin, tol=1e-10, max_iter=1).solve(
+        np.array([0.5, 2.5, 0.9]), 2.5, lbx, ubx, lbg, ubg)
+    assert res.status == "Maximum_Iterations_Exceeded"
+    assert res.violation == pytest.approx(viol(res.x, 2.5), rel=1e-12, abs=1e-15)
+
+
 def test_an_infeasible_qp_is_solved_in_its_elastic_form() -> None:
     # min (x - 1/2)^2 s.t. x^2 >= 1: at x0 = 0 the linearised constraint reads 0 d >= 1, an
     # infeasible QP; the elastic QP relaxes it, steps towards the cost's minimum, and from
