@@ -19,9 +19,14 @@ pairs). Runs are resumable (each run folder under ``--runs``), the JSON is rewri
 run, and the 1-minute load average is recorded beside every run (the machine is shared: absolute
 times inflate with load; the configurations of one seed run back to back).
 
-Usage: ``python benchmarks/closed_loop.py [--quick] [--out PATH] [--seeds N] [--configs ...]``
-(``--quick``: 100 particles, 4 trials x 50 steps, 1 seed; full: 12 trials x 100 steps, 2 seeds,
-100 particles: the solver's cost does not depend on the particle count).
+``--task scooping`` runs the same on the 4-DoF scooping task (65 steps of 0.2 s, 300 particles,
+its control period as the budget; `closed_loop_4dof.json`, with the top-5% joint torque beside
+the force).
+
+Usage: ``python benchmarks/closed_loop.py [--quick] [--task mixing|scooping] [--out PATH]
+[--seeds N] [--configs ...]`` (``--quick``: 4 trials x 50 (scooping 30) steps, 1 seed; full:
+12 trials x 100 (scooping 65) steps, 2 seeds; mixing 100 particles: the solver's cost does not
+depend on the particle count).
 """
 
 from __future__ import annotations
@@ -55,6 +60,19 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants_after": None},
     "ipopt-gn": {"solver": "ipopt-gn"},
     "ipopt": {"solver": "ipopt"},
+    # real-time iteration with a smaller budget: at most 4 evaluations per control step (the
+    # next step goes on from the shifted plan)
+    "sqp-gn-budget4": {"solver": "sqp-gn", "max_evaluations": 4},
+}
+#: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
+#: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with
+#: 300 particles as benchmarks/paper_scooping.py (the pMPC's cost does not depend on them)
+TASKS: dict[str, dict[str, Any]] = {
+    "mixing": {"particles": 100, "trials": (12, 4), "steps": (100, 50), "out": DEFAULT_OUT,
+               "runs": Path("runs/closed_loop")},
+    "scooping": {"particles": 300, "trials": (12, 4), "steps": (65, 30),
+                 "out": DEFAULT_OUT.with_name("closed_loop_4dof.json"),
+                 "runs": Path("runs/closed_loop_scooping")},
 }
 SETTINGS = {"contact-safe(6,6)": {"setting": "contact-safe", "ln_alpha_s": 6.0,
                                   "ln_alpha_t": 6.0},
@@ -81,7 +99,7 @@ def _ci95(x: np.ndarray) -> list[float]:
 def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             runs: Path) -> dict[str, Any]:
     """One MBRL run (resumed if its folder holds finished trials); per-trial statistics."""
-    task = make_task("mixing", n_particles=args.particles)
+    task = make_task(args.task, n_particles=args.particles)
     budget = task.dt if args.budget == "dt" else (None if args.budget == "none"
                                                   else float(args.budget))
     cfg = MBRLConfig(n_trials=args.trials, n_steps=args.steps, n_features=args.features,
@@ -116,6 +134,10 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             "statuses": sorted({str(s) for s in a["solver_status"][solved]}),
             "error_cm": float(np.mean(a["tracking_error"]) * 100),
             "top5_force_n": top_fraction_mean(a["contact_force"], 0.05),
+            # scooping: the largest |joint torque| over the joints (N m, net of gravity
+            # compensation), as benchmarks/paper_scooping.py
+            **({"top5_torque_nm": top_fraction_mean(np.abs(a["joint_torque"]).max(axis=1),
+                                                     0.05)} if "joint_torque" in a else {}),
             "solve_cpu_ms_median": float(np.median(cpu)) if ms.size else None,
             "solve_cpu_ms_p99": float(np.percentile(cpu, 99)) if ms.size else None,
             "_solve_ms": ms.tolist(), "_solve_cpu_ms": cpu.tolist(),
@@ -125,7 +147,10 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             "trials": trials}
 
 
-def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> dict[str, Any]:
+def summarize(runs: list[dict[str, Any]], configs: list[str], default: str,
+              period_ms: float = 100.0) -> dict[str, Any]:
+    """Per configuration: pooled solve statistics of the trained trials, per-setting series,
+    and paired differences against ``default``; ``period_ms``: the control period."""
     out: dict[str, Any] = {}
     for c in configs:
         mine = [r for r in runs if r["config"] == c]
@@ -154,6 +179,10 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> d
                 "fallbacks_by_trial": [int(sum(r["trials"][k]["fallbacks"] for r in rs))
                                        for k in range(n)],
             }
+            if all("top5_torque_nm" in t for r in rs for t in r["trials"]):
+                by_setting[s]["top5_torque_by_trial_nm"] = [
+                    float(np.mean([r["trials"][k]["top5_torque_nm"] for r in rs]))
+                    for k in range(n)]
         main = by_setting.get("contact-safe(6,6)") or next(iter(by_setting.values()))
         out[c] = {
             "solver": CONFIGS[c]["solver"],
@@ -171,7 +200,7 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> d
             "not_converged_trained": int(sum(t["not_converged"] for t in trained)),
             "accepted_iterates_trained": int(sum(t.get("accepted_iterates", 0)
                                                  for t in trained)),
-            "over_control_period": int(np.sum(ms >= 100.0)) if ms is not None else 0,
+            "over_control_period": int(np.sum(ms >= period_ms)) if ms is not None else 0,
             "error_by_trial_cm": main["error_by_trial_cm"],
             "top5_force_by_trial_n": main["top5_force_by_trial_n"],
             "by_setting": by_setting,
@@ -193,6 +222,9 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> d
                 if a["trial"] >= 2:
                     for key in diffs:
                         diffs[key].append(a[key] - b[key])
+                    if "top5_torque_nm" in a and "top5_torque_nm" in b:
+                        diffs.setdefault("top5_torque_nm", []).append(
+                            a["top5_torque_nm"] - b["top5_torque_nm"])
         out[c]["default_minus_this"] = {
             key: {"mean": float(np.mean(v)) if v else None, "ci95": _ci95(np.array(v)),
                   "n_pairs": len(v)} for key, v in diffs.items()}
@@ -202,13 +234,19 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str) -> d
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
-    ap.add_argument("--runs", type=Path, default=Path("runs/closed_loop"))
+    ap.add_argument("--task", choices=list(TASKS), default="mixing",
+                    help="mixing (2-DoF, the default) or scooping (4-DoF)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="JSON (default benchmarks/results/closed_loop.json; scooping: "
+                         "closed_loop_4dof.json)")
+    ap.add_argument("--runs", type=Path, default=None,
+                    help="run folders (default runs/closed_loop[_scooping])")
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--configs", nargs="+", default=["sqp-gn", "ipopt-gn"],
                     choices=sorted(CONFIGS))
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--particles", type=int, default=None,
+                    help="particles (default mixing 100, scooping 300)")
     ap.add_argument("--features", type=int, default=65)
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
@@ -216,13 +254,18 @@ def main() -> None:
                     help="wall-clock budget per solve: 'dt' (the control period, default), "
                          "seconds, or 'none' (no deadline: bit-reproducible on a loaded machine)")
     args = ap.parse_args()
-    args.trials = args.trials or (4 if args.quick else 12)
-    args.steps = args.steps or (50 if args.quick else 100)
+    task_defaults = TASKS[args.task]
+    args.trials = args.trials or task_defaults["trials"][bool(args.quick)]
+    args.steps = args.steps or task_defaults["steps"][bool(args.quick)]
+    args.particles = args.particles or task_defaults["particles"]
+    args.out = args.out or task_defaults["out"]
+    args.runs = args.runs or task_defaults["runs"]
     seeds = range(args.seeds or (1 if args.quick else 2))
     logging.basicConfig(level=logging.WARNING)
     default = next(c for c, v in CONFIGS.items() if v["solver"] == PMPCConfig().solver)
     runs: list[dict[str, Any]] = []
-    protocol = {"task": "mixing", "particles": args.particles, "features": args.features,
+    period_ms = make_task(args.task, n_particles=1).dt * 1e3
+    protocol = {"task": args.task, "particles": args.particles, "features": args.features,
                 "trials": args.trials, "steps": args.steps, "seeds": len(seeds),
                 "horizon": 3, "u_max": 0.2, "time_budget": args.budget,
                 "settings": args.settings}
@@ -239,7 +282,7 @@ def main() -> None:
                       f"{last['error_cm']:.2f} cm, top-5% force {last['top5_force_n']:.2f} N "
                       f"({r['wall_s']:.0f} s, load {r['load_avg_1min_end']:.1f})", flush=True)
                 result = {"benchmark": "closed_loop", "protocol": protocol, "default": default,
-                          "configs": summarize(runs, args.configs, default),
+                          "configs": summarize(runs, args.configs, default, period_ms),
                           "runs": [{k: v for k, v in r.items() if k != "trials"} |
                                    {"trials": [{k: v for k, v in t.items()
                                                 if not k.startswith("_")}
@@ -251,8 +294,8 @@ def main() -> None:
                 tmp.write_text(json.dumps(result, indent=1))
                 os.replace(tmp, args.out)
     print(f"\n{'config':10s} {'median ms':>9s} {'p99 ms':>8s} {'max ms':>8s} {'cpu med':>8s} "
-          f"{'cpu p99':>8s} {'iters':>6s} {'fallbacks':>9s} {'>=0.1 s':>8s}  error by trial (cm)")
-    for c, v in summarize(runs, args.configs, default).items():
+          f"{'cpu p99':>8s} {'iters':>6s} {'fallbacks':>9s} {'>=period':>8s}  error by trial (cm)")
+    for c, v in summarize(runs, args.configs, default, period_ms).items():
         print(f"{c:10s} {v['solve_ms_median']:9.2f} {v['solve_ms_p99']:8.2f} "
               f"{v['solve_ms_max']:8.2f} {v['solve_cpu_ms_median']:8.2f} "
               f"{v['solve_cpu_ms_p99']:8.2f} {v['iterations_median']:6.1f} "
