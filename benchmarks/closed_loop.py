@@ -63,6 +63,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # real-time iteration with a smaller budget: at most 4 evaluations per control step (the
     # next step goes on from the shifted plan)
     "sqp-gn-budget4": {"solver": "sqp-gn", "max_evaluations": 4},
+    # acados' SQP-RTI: one QP and its full step per control step (2 evaluations: the warm
+    # start and the stepped point; the soft budget goes on only where that plan is unusable)
+    "sqp-gn-rti2": {"solver": "sqp-gn", "max_evaluations": 2},
 }
 #: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
 #: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with
