@@ -130,7 +130,8 @@ def mixing_statistics(root: str | os.PathLike[str], error_trial: int = 8,
     of Ks within a trial, mean over seeds); scalars ``error_trial8_cm`` (trial ``error_trial``,
     1-based, or the last when runs are shorter), ``top{3,5,10}_force_n`` (per seed the mean over
     trials, then over seeds), ``mean_Ks``, ``max_force_n`` (largest over all), ``n_seeds``,
-    ``seeds``, ``n_trials`` and ``per_seed`` (the per-seed arrays behind the numbers). Only
+    ``seeds``, ``n_trials``, ``per_seed`` (the per-seed arrays behind the numbers) and
+    ``solver`` (:func:`solve_statistics` of those runs). Only
     runs with at least ``n_trials`` finished trials count (default: the shortest run's count).
     """
     if error_trial < 1:
@@ -161,8 +162,42 @@ def mixing_statistics(root: str | os.PathLike[str], error_trial: int = 8,
         rec["mean_solve_time_s"] = float(np.mean([[tr["mean_solve_time_s"] for tr in
                                                    r["trials"][:t]] for r in runs]))
         rec["per_seed"] = {m: v.tolist() for m, v in per_seed.items()}
+        rec["solver"] = solve_statistics([r["run_dir"] for r in runs], t)
         out[name] = rec
     return out
+
+
+def solve_statistics(run_dirs: Sequence[str | os.PathLike[str]], n_trials: int) -> dict[str, Any]:
+    """The pMPC as the loop ran it: pooled over the planned steps (``solver_status`` other than
+    "random", the untrained trial) of trials 1..``n_trials`` of the runs in ``run_dirs``:
+    ``n_solves``, ``solve_ms_*`` (wall clock) and ``solve_cpu_ms_*`` (the solve's thread)
+    ``median`` / ``p99`` / ``max``, ``iterations_median``, ``fallbacks``, ``over_period`` (wall
+    time >= the run's control period ``dt`` of config.json), ``statuses`` (counts; e.g.
+    ``Evaluation_Limit``: stopped by ``PMPCConfig.max_evaluations``, its iterate used)."""
+    wall, cpu, iters, over, fallbacks = [], [], [], 0, 0
+    statuses: dict[str, int] = {}
+    for run in run_dirs:
+        dt = read_json(os.path.join(run, "config.json")).get("dt")
+        for log in load_trials(run, range(n_trials)):
+            planned = np.asarray(log["solver_status"]) != "random"
+            w = np.asarray(log["solve_time"], float)[planned]
+            wall.append(w)
+            cpu.append(np.asarray(log["solve_cpu_time"], float)[planned])
+            iters.append(np.asarray(log["iterations"], float)[planned])
+            fallbacks += int(np.sum(np.asarray(log["fallback"], bool)[planned]))
+            over += int(np.sum(w >= dt)) if dt is not None else 0
+            for st in np.asarray(log["solver_status"])[planned]:
+                statuses[str(st)] = statuses.get(str(st), 0) + 1
+    rec: dict[str, Any] = {"n_solves": int(sum(x.size for x in wall)), "fallbacks": fallbacks,
+                           "over_period": over, "statuses": dict(sorted(statuses.items()))}
+    if rec["n_solves"] == 0:
+        return rec
+    for key, parts in (("solve_ms", wall), ("solve_cpu_ms", cpu)):
+        x = 1e3 * np.concatenate(parts)
+        rec.update({f"{key}_median": float(np.median(x)), f"{key}_p99":
+                    float(np.percentile(x, 99)), f"{key}_max": float(x.max())})
+    rec["iterations_median"] = float(np.median(np.concatenate(iters)))
+    return rec
 
 
 def _fmt(v: float, digits: int = 2) -> str:
@@ -295,7 +330,8 @@ def scooping_statistics(root: str | os.PathLike[str], n_trials: int | None = Non
     over seeds ``n_scoops`` (successful scoops in the run), ``spilled_total`` (over the run's
     trials), ``top5_torque_nm`` and ``top5_force_n`` (mean over trials), each with ``_ci95``;
     ``max_torque_nm`` / ``max_force_n`` (largest over all), ``n_seeds``, ``seeds``, ``n_trials``
-    and ``per_seed`` (incl. ``top5_torque_by_joint_nm`` (S, T, k)). Runs with fewer than
+    ``per_seed`` (incl. ``top5_torque_by_joint_nm`` (S, T, k)) and ``solver``
+    (:func:`solve_statistics`). Runs with fewer than
     ``n_trials`` replayed trials are left out (default: the shortest run's count).
     """
     out: dict[str, Any] = {}
@@ -328,6 +364,7 @@ def scooping_statistics(root: str | os.PathLike[str], n_trials: int | None = Non
         rec["per_seed"] = {m: v.tolist() for m, v in per_seed.items()}
         rec["per_seed"]["top5_torque_by_joint_nm"] = [[x["top5_torque_by_joint_nm"] for x in o]
                                                       for _, o in outcomes]
+        rec["solver"] = solve_statistics([r["run_dir"] for r, _ in outcomes], t)
         out[name] = rec
     return out
 

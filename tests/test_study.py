@@ -23,6 +23,7 @@ from csmbrl.study import (
     scalar_record,
     sd_ci95,
     series_record,
+    solve_statistics,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -126,8 +127,47 @@ def test_mixing_statistics_equal_the_trial_files(study: tuple[Path, dict]) -> No
                                    np.mean([[lg["Ks"].std() for lg in run] for run in runs],
                                            axis=0), rtol=1e-12)
         assert len(r["top5_force_n_ci95"]) == 2 and np.shape(r["mean_Ks_by_trial_ci95"]) == (4, 2)
+        assert r["solver"]["n_solves"] == 3 * 4 * 20  # every step of the synthetic logs planned
     # runs shorter than asked are left out
     assert mixing_statistics(root, n_trials=5) == {}
+
+
+def test_solve_statistics_pool_the_planned_steps(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    falls, wall, cpu, iters, status = [], [], [], [], []
+    for seed in range(2):
+        run = tmp_path / f"seed_{seed}"
+        write_json(run / "config.json", {"setting_name": "x", "seed": seed, "dt": 0.1})
+        for t in range(3):
+            lg = _log(t, rng, L=30)
+            a = lg.arrays
+            st = np.array(["random"] * 30 if t == 0 else
+                          rng.choice(["Solve_Succeeded", "Evaluation_Limit"], 30))
+            a["solver_status"] = st
+            a["solve_time"] = rng.exponential(0.03, 30)
+            a["solve_cpu_time"] = 0.8 * a["solve_time"]
+            a["iterations"] = rng.integers(1, 9, 30)
+            a["fallback"] = rng.random(30) < 0.1
+            save_trial(run, lg)
+            if t < 2:  # n_trials = 2 below: trial 3 is left out
+                keep = st != "random"
+                wall.append(a["solve_time"][keep])
+                cpu.append(a["solve_cpu_time"][keep])
+                iters.append(a["iterations"][keep])
+                status.append(st[keep])
+                falls.append(a["fallback"][keep].sum())
+    rec = solve_statistics([tmp_path / "seed_0", tmp_path / "seed_1"], n_trials=2)
+    w, c = 1e3 * np.concatenate(wall), 1e3 * np.concatenate(cpu)
+    assert rec["n_solves"] == w.size == 60  # trial 1 of each run is random: not a solve
+    assert rec["solve_ms_median"] == pytest.approx(np.median(w), rel=1e-12)
+    assert rec["solve_ms_p99"] == pytest.approx(np.percentile(w, 99), rel=1e-12)
+    assert rec["solve_cpu_ms_max"] == pytest.approx(c.max(), rel=1e-12)
+    assert rec["iterations_median"] == float(np.median(np.concatenate(iters)))
+    assert rec["fallbacks"] == int(sum(falls))
+    assert rec["over_period"] == int(np.sum(w >= 100.0)) > 0
+    st = np.concatenate(status)
+    assert rec["statuses"] == {k: int(np.sum(st == k)) for k in sorted(set(st.tolist()))}
+    assert solve_statistics([tmp_path / "seed_0"], n_trials=1)["n_solves"] == 0
 
 
 def test_records_and_findings_table(study: tuple[Path, dict]) -> None:
