@@ -223,11 +223,9 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str,
                 continue
             for a, b in zip(twin[0]["trials"], r["trials"], strict=False):
                 if a["trial"] >= 2:
-                    for key in diffs:
-                        diffs[key].append(a[key] - b[key])
-                    if "top5_torque_nm" in a and "top5_torque_nm" in b:
-                        diffs.setdefault("top5_torque_nm", []).append(
-                            a["top5_torque_nm"] - b["top5_torque_nm"])
+                    for key in ("error_cm", "top5_force_n", "top5_torque_nm"):
+                        if key in a and key in b:
+                            diffs.setdefault(key, []).append(a[key] - b[key])
         out[c]["default_minus_this"] = {
             key: {"mean": float(np.mean(v)) if v else None, "ci95": _ci95(np.array(v)),
                   "n_pairs": len(v)} for key, v in diffs.items()}
