@@ -25,8 +25,9 @@ the force).
 
 Usage: ``python benchmarks/closed_loop.py [--quick] [--task mixing|scooping] [--out PATH]
 [--seeds N] [--configs ...]`` (``--quick``: 4 trials x 50 (scooping 30) steps, 1 seed; full:
-12 trials x 100 (scooping 65) steps, 2 seeds; mixing 100 particles: the solver's cost does not
-depend on the particle count).
+12 trials x 100 (scooping 65) steps, 2 seeds; mixing 100 particles by default, where the stick
+tracks to 0.02 cm and warm solves converge in 2 evaluations: the paper's 900 particles
+(``--particles 900``) hold it 0.5-1 cm off and its solves need 3-5 iterations, docs/pmpc.md).
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 #: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
 #: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with
-#: 300 particles as benchmarks/paper_scooping.py (the pMPC's cost does not depend on them)
+#: 300 particles as benchmarks/paper_scooping.py
 TASKS: dict[str, dict[str, Any]] = {
     "mixing": {"particles": 100, "trials": (12, 4), "steps": (100, 50), "out": DEFAULT_OUT,
                "runs": Path("runs/closed_loop")},
