@@ -301,8 +301,7 @@ class GaussNewtonSQP:
         if out_of_time():  # an answer after the deadline is not used, even a converged one
             return result(x, "Deadline_Without_Progress", False, 0)
         # the soft budget's feasibility bar: the target, or the start's own violation
-        feasible_enough = max(self.feasibility_target,
-                              float(self._violation(g, lbg, ubg).max(initial=0.0)))
+        feasible_enough = max(self.feasibility_target, v0)
         S = np.zeros((self.n, self.n))  # secant correction of B (module docstring)
         stalled = steps = 0
         prev_step: float | None = None  # ||d||_inf of the last step if it was a full step
