@@ -141,6 +141,7 @@ class PMPC:
         self._params_cached: ca.DM | None = None
         self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
         self._p_theta: ca.DM | None = None
+        self._p_np: np.ndarray | None = None  # the same for the buffered sqp-gn
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
         self.reset()
@@ -212,6 +213,13 @@ class PMPC:
                 if prepared is not None:
                     prepared = PreparedGaussNewton(compile_function(prepared.prepare, flags=flags),
                                                    compile_function(prepared.lin, flags=flags))
+        # the SQP's last trial of a budget needs f and g only (csmbrl.sqp): ~60 % of lin's cost
+        merit = None
+        if own_sqp and cfg.max_evaluations is not None:
+            merit = ca.Function("gn_merit", [hz.x, hz.p], [hz.cost, hz.g], ["x", "p"],
+                                ["f", "g"])
+            if cfg.variant == "compiled":
+                merit = compile_function(merit, flags=(*cfg.compile_flags, "-fPIC", "-shared"))
         nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
         self._backend = make_backend(
             self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,
@@ -225,7 +233,7 @@ class PMPC:
             compile_fn=self._compile if cfg.variant == "compiled" else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
             secant=self.loss_hessian is None, prepared=prepared,
-            prepare_after=cfg.first_step_constants_after or 0)
+            prepare_after=cfg.first_step_constants_after or 0, merit=merit)
 
     @property
     def solver(self) -> Any:
@@ -252,10 +260,17 @@ class PMPC:
         assert self._params_cached is not None
         return self._params_cached
 
-    def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> ca.DM:
+    def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> ca.DM | np.ndarray:
         """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv]. One DM kept, updated
         in place: q is written into it (~20 us), where a new 55,800-entry DM per solve cost
-        2.4 ms (k = 2, M = 65), a third of a converged solve."""
+        2.4 ms (k = 2, M = 65), a third of a converged solve. A backend that calls its
+        functions through buffers (``numpy_parameters``: sqp-gn) gets a numpy array instead,
+        kept and updated the same way (converting the DM to numpy costs 4 ms)."""
+        if getattr(self._backend, "numpy_parameters", False):
+            if self._p_np is None or not np.array_equal(self._p_np[:self.P], model_params):
+                self._p_np = np.concatenate([model_params, np.zeros(q.size)])
+            self._p_np[self.P:] = q
+            return self._p_np
         th = self._params_dm(model_params)
         if self._p is None or self._p_theta is not th:
             self._p = ca.vertcat(th, ca.DM.zeros(q.size))
@@ -358,7 +373,7 @@ class PMPC:
         return lam_x0, np.vstack([lg[1:], lg[-1:]]).ravel()
 
     def _run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
-             p: ca.DM, lim0: ControlLimits, t_start: float) -> SolverOutcome:
+             p: ca.DM | np.ndarray, lim0: ControlLimits, t_start: float) -> SolverOutcome:
         """The solver on the NLP: step 1's limits as bounds, steps 2..H's as g >= 0."""
         H, U = self.H, self.U
         lbx = np.full(H * U, -np.inf)

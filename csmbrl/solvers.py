@@ -417,6 +417,9 @@ class _NlpsolBackend:
 class _GaussNewtonBackend:
     """:class:`csmbrl.sqp.GaussNewtonSQP` on the horizon's ``lin`` function."""
 
+    #: takes p as a numpy array (its buffered calls read it in place, csmbrl.fastcall)
+    numpy_parameters = True
+
     def __init__(self, sqp: GaussNewtonSQP) -> None:
         self.solver = sqp
 
@@ -439,7 +442,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                  compile_fn: Callable[[ca.Function, str, Mapping[str, Any]], ca.Function] | None,
                  secant: bool = True,
                  prepared: tuple[ca.Function, ca.Function] | None = None,
-                 prepare_after: int = 0) -> _NlpsolBackend | _GaussNewtonBackend:
+                 prepare_after: int = 0,
+                 merit: ca.Function | None = None) -> _NlpsolBackend | _GaussNewtonBackend:
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
@@ -451,7 +455,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     ``feasibility_target``: its soft evaluation budget (csmbrl.sqp); ``prepared``: a
     :class:`csmbrl.horizon.PreparedGaussNewton` of the same horizon (step 1 from per-solve
     constants), used by "sqp-gn" and by Ipopt's Gauss-Newton callback after the first
-    ``prepare_after`` evaluations of a solve (csmbrl.sqp)."""
+    ``prepare_after`` evaluations of a solve (csmbrl.sqp); ``merit``: (x, p) -> (f, g) of the
+    same NLP, "sqp-gn"'s evaluation of the last trial point of its budget."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)
@@ -468,7 +473,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             max_evaluations=opts.get("max_evaluations", max_evaluations),
             extra_evaluations=opts.get("extra_evaluations", extra_evaluations),
             feasibility_target=feasibility_target,
-            prepared=prepared, prepare_after=prepare_after))
+            prepared=prepared, prepare_after=prepare_after, merit=merit))
     memo = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None

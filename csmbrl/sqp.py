@@ -57,6 +57,16 @@ for at most E more calls, and stops at the first limit check where neither holds
 deterministic). Stopped by either (or by ``max_iter``), the last accepted
 iterate is returned: with the caller's acceptance (``csmbrl.pmpc``) this is a real-time
 iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of one iteration.
+With ``merit`` = (x, p) -> (f, g), the trial point that reaches the budget (or its soft cap)
+is evaluated by f and g alone: the solve ends there when the trial is accepted, and nothing
+would use lin's derivatives at it (the pMPC's merit costs ~60 % of lin; 2 evaluations at
+M = 65: 1 lin + 1 merit). Accepted while the soft budget goes on, the trial is evaluated by
+lin too, counted as the same evaluation: the iterates, statuses and evaluation counts are
+those without ``merit``, only the QP at the final point (whose step is never taken) is not
+solved, so a budget's last iterate is no longer reported as converged.
+
+All functions are called through casadi's zero-copy buffers (:mod:`csmbrl.fastcall`), p
+bound by reference for the whole solve.
 """
 
 from __future__ import annotations
@@ -68,6 +78,8 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+
+from csmbrl.fastcall import BufferedFunction
 
 __all__ = ["GaussNewtonSQP", "SQPResult"]
 
@@ -120,7 +132,8 @@ class GaussNewtonSQP:
     ``step_tol``: the step tolerance (default ``tol``), in units of x; ``extra_evaluations``,
     ``feasibility_target``: the soft evaluation budget (module docstring; target in units of g);
     ``prepared``, ``prepare_after``: lin in two parts with per-solve constants (module
-    docstring); ``secant_after``: the structured secant correction of B is updated from the step
+    docstring); ``merit``: (x, p) -> (f, g), the budget's last trial (module docstring);
+    ``secant_after``: the structured secant correction of B is updated from the step
     of that iteration on (1: always; None: never). When B is a majorizer of f's curvature on
     purpose (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would
     pull B back to the norm's flat radial curvature, which the majorizer is there to avoid
@@ -136,7 +149,7 @@ class GaussNewtonSQP:
                  step_tol: float | None = None, max_evaluations: int | None = None,
                  extra_evaluations: int = 0, feasibility_target: float = 0.0,
                  prepared: tuple[ca.Function, ca.Function] | None = None,
-                 prepare_after: int = 0) -> None:
+                 prepare_after: int = 0, merit: ca.Function | None = None) -> None:
         if lin.n_in() != 2 or lin.n_out() != 5:
             raise ValueError(f"lin must map (x, p) to (f, grad_f, B, g, jac_g), got "
                              f"{lin.n_in()} inputs and {lin.n_out()} outputs")
@@ -152,6 +165,10 @@ class GaussNewtonSQP:
                 prepare_after < 0:
             raise ValueError(f"prepare_after must be an int >= 0, got {prepare_after!r}")
         self.prepared, self.prepare_after = prepared, prepare_after
+        if merit is not None and (not isinstance(merit, ca.Function) or merit.n_in() != 2 or
+                                  merit.n_out() != 2):
+            raise ValueError("merit must be a casadi.Function mapping (x, p) to (f, g)")
+        self.merit = merit
         if not (0 < tol < 1):
             raise ValueError(f"tol must lie in (0, 1), got {tol!r}")
         if not isinstance(max_iter, int) or max_iter < 1:
@@ -185,20 +202,47 @@ class GaussNewtonSQP:
         opts.update(qp_options or {})
         self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
                                             "a": ca.Sparsity.dense(self.m, self.n)}, opts)
+        # zero-copy calls (csmbrl.fastcall): the plain ones spent ~1.5 ms of a 2-evaluation
+        # solve converting numpy to DM and back; prepare's outputs are lin_p's inputs in place
+        self._lin_b = BufferedFunction(lin)
+        self._qp_b = BufferedFunction(self.qp)
+        self._qp_out = [self.qp.index_out(k) for k in ("x", "lam_x", "lam_a")]
+        self._merit_b = None if merit is None else BufferedFunction(merit)
+        self._prep_b = self._lin_p_b = None
+        if prepared is not None:
+            self._prep_b, self._lin_p_b = BufferedFunction(prepared[0]), \
+                BufferedFunction(prepared[1])
+            for k, arr in enumerate(self._prep_b.out):
+                self._lin_p_b.bind(2 + k, arr)
         # the elastic QP (module docstring), in (d, t): rows J d + t >= lbg - g, J d - t <= ubg - g
         self.qp_elastic = None if self.m == 0 else ca.conic(
             "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
                                      "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
-    def _eval(self, x: np.ndarray, p: Any, consts: list[Any] | None) -> tuple[
+    def _eval(self, x: np.ndarray, p: np.ndarray, prepared: bool) -> tuple[
             float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        if consts is None:
-            f, grad, B, g, J = self.lin.call([ca.DM(x), p])
-        else:
-            assert self.prepared is not None
-            f, grad, B, g, J = self.prepared[1].call([ca.DM(x), p, *consts])
-        return (float(f), np.asarray(grad).ravel(), np.asarray(B), np.asarray(g).ravel(),
-                np.asarray(J).reshape(self.m, self.n))
+        """(f, grad_f, B, g, jac_g) at x, by lin (or lin_p on the solve's constants); p is
+        bound to the buffers by :meth:`solve`."""
+        fn = self._lin_p_b if prepared else self._lin_b
+        assert fn is not None
+        if fn(x) != 0:  # as casadi's plain call does when an evaluation fails
+            raise RuntimeError(f"evaluation of {fn.f.name()} failed")
+        return (float(fn.dense(0)[0, 0]), fn.dense(1).ravel(), fn.dense(2), fn.dense(3).ravel(),
+                fn.dense(4))
+
+    def _qp_solve(self, Bk: np.ndarray, grad: np.ndarray, J: np.ndarray, lba: np.ndarray,
+                  uba: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[
+            np.ndarray, np.ndarray, np.ndarray] | str:
+        """(d, lam_x, lam_a) of the QP, or its solver's status when it failed (the failure is
+        re-solved by the plain call, whose stats name it)."""
+        if self._qp_b(Bk, grad, J, lba, uba, lo, hi) == 0:
+            ix, ilx, ila = self._qp_out
+            out = self._qp_b.out
+            return out[ix].copy(), out[ilx].copy(), out[ila].copy()
+        qp = self.qp(h=Bk, g=grad, a=J, lba=lba, uba=uba, lbx=lo, ubx=hi)
+        if self.qp.stats().get("success", False):
+            return tuple(np.asarray(qp[k]).ravel() for k in ("x", "lam_x", "lam_a"))
+        return str(self.qp.stats().get("return_status", ""))
 
     @staticmethod
     def _violation(g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
@@ -209,6 +253,14 @@ class GaussNewtonSQP:
         definite, and a direction of negative curvature keeps its curvature's size, so the step
         along it is as long as the model is trustworthy (not the whole bound box)."""
         B = (B + B.T) / 2
+        # fast path: B - reg max(1, ||B||_inf) I positive definite (Cholesky) implies
+        # lambda_min(B) >= the floor below, as max |lambda| <= ||B||_inf
+        bound = self.regularization * max(1.0, float(np.abs(B).sum(axis=1).max(initial=0.0)))
+        try:
+            np.linalg.cholesky(B - bound * np.eye(self.n))
+            return B
+        except np.linalg.LinAlgError:
+            pass
         lam, V = np.linalg.eigh(B)
         floor = self.regularization * max(1.0, float(np.abs(lam).max(initial=0.0)))
         if lam[0] >= floor:
@@ -266,22 +318,43 @@ class GaussNewtonSQP:
               ubg: np.ndarray, deadline: float | None = None) -> SQPResult:
         """Solve from ``x0`` (clipped into the bounds) for parameters ``p`` (DM or array)."""
         x = np.clip(np.asarray(x0, dtype=float), lbx, ubx)
+        # p bound to the buffers by reference (a DM is converted here: slow for large p)
+        p = np.ascontiguousarray(np.asarray(p, dtype=float).ravel(order="F"))
+        self._lin_b.bind(1, p)
+        if self._merit_b is not None:
+            self._merit_b.bind(1, p)
+        if self._prep_b is not None and self._lin_p_b is not None:
+            self._prep_b.bind(0, p)
+            self._lin_p_b.bind(1, p)
         lbg = np.broadcast_to(np.asarray(lbg, float), (self.m,))
         ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
         lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
         slowest = 0.0
-        consts: list[Any] | None = None  # prepared's constants (NaN in them shows in lin_p)
+        prepared = False  # prepare's constants computed (NaN in them shows in lin_p)
         n_eval = 0
 
         def timed_eval(xx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray,
                                                 np.ndarray]:
-            nonlocal slowest, consts
+            nonlocal slowest, prepared
             t = time.perf_counter()
-            if self.prepared is not None and consts is None and n_eval >= self.prepare_after:
-                consts = self.prepared[0].call([p])
-            out = self._eval(xx, p, consts)
+            if self._prep_b is not None and not prepared and n_eval >= self.prepare_after:
+                if self._prep_b() != 0:
+                    raise RuntimeError(f"evaluation of {self._prep_b.f.name()} failed")
+                prepared = True
+            out = self._eval(xx, p, prepared)
             slowest = max(slowest, time.perf_counter() - t)
             return out
+
+        def timed_merit(xx: np.ndarray) -> tuple[float, None, None, np.ndarray, None]:
+            # the budget's last trial: f and g only (no derivatives: nothing would use them)
+            nonlocal slowest
+            t = time.perf_counter()
+            assert self._merit_b is not None
+            if self._merit_b(xx) != 0:
+                raise RuntimeError(f"evaluation of {self._merit_b.f.name()} failed")
+            slowest = max(slowest, time.perf_counter() - t)
+            return (float(self._merit_b.dense(0)[0, 0]), None, None,
+                    self._merit_b.dense(1).ravel(), None)
 
         def out_of_time(ahead: float = 0.0) -> bool:
             return deadline is not None and time.perf_counter() + ahead > deadline
@@ -315,13 +388,12 @@ class GaussNewtonSQP:
             lo, hi = lbx - x, ubx - x
             if radius is not None:
                 lo, hi = np.maximum(lo, -radius), np.minimum(hi, radius)
-            qp = self.qp(h=Bk, g=grad, a=J, lba=lbg - g, uba=ubg - g, lbx=lo, ubx=hi)
+            qp = self._qp_solve(Bk, grad, J, lbg - g, ubg - g, lo, hi)
             slack = 0.0  # sum of the elastic QP's relaxations of the linearised constraints
-            if self.qp.stats().get("success", False):
-                d = np.asarray(qp["x"]).ravel()
-                lam_x, lam_g = np.asarray(qp["lam_x"]).ravel(), np.asarray(qp["lam_a"]).ravel()
+            if not isinstance(qp, str):
+                d, lam_x, lam_g = qp
             else:
-                status = str(self.qp.stats().get("return_status", ""))
+                status = qp
                 elastic = self._elastic_qp(Bk, grad, J, g, lbg, ubg, lo, hi, nu)
                 if elastic is None:
                     return result(x, "QP_Failed: " + status, False, it)
@@ -358,7 +430,12 @@ class GaussNewtonSQP:
                     return result(x, "Evaluation_Limit" if steps else
                                   "Evaluation_Limit_Without_Progress", False, it, steps)
                 x_t = np.clip(x + alpha * d, lbx, ubx)
-                trial = timed_eval(x_t)
+                # the trial that reaches the budget (or its soft extension) is evaluated
+                # without derivatives: the solve ends there unless the soft budget goes on
+                last = self._merit_b is not None and self.max_evaluations is not None and (
+                    n_eval + 1 == self.max_evaluations or
+                    n_eval + 1 >= self.max_evaluations + self.extra_evaluations)
+                trial: tuple[Any, ...] = timed_merit(x_t) if last else timed_eval(x_t)
                 n_eval += 1
                 f_t, g_t = trial[0], trial[3]
                 if np.isfinite(f_t) and np.all(np.isfinite(g_t)):
@@ -380,6 +457,19 @@ class GaussNewtonSQP:
             if radius is not None and alpha == 1.0:  # the model held: widen the box, or drop it
                 radius = None if step < radius / 2 else 4 * radius
             mu = mu / 10.0 if alpha == 1.0 and mu > _MU_MIN else (0.0 if alpha == 1.0 else mu)
+            if trial[1] is None:  # a last trial without derivatives, accepted
+                v_t = float(self._violation(trial[3], lbg, ubg).max(initial=0.0))
+                assert self.max_evaluations is not None
+                if n_eval >= self.max_evaluations + self.extra_evaluations or \
+                        v_t <= feasible_enough:  # the budget stops here (the check above)
+                    x, f, g, v_x = x_t, trial[0], trial[3], v_t
+                    return result(x, "Evaluation_Limit", False, it, steps + 1)
+                if out_of_time(slowest):
+                    x, f, g, v_x = x_t, trial[0], trial[3], v_t
+                    return result(x, "Deadline", False, it, steps + 1)
+                # the soft budget goes on: derivatives at x_t, counted as the same evaluation
+                # (the budget counts points evaluated, as without the merit function)
+                trial = timed_eval(x_t)
             f_n, grad_n, B_n, g_n, J_n = trial
             if not (np.all(np.isfinite(grad_n)) and np.all(np.isfinite(J_n))):
                 return SQPResult(x_t, lam_x, lam_g, f_n, "Non_Finite_Evaluation", False, it,

@@ -170,3 +170,28 @@ def test_sqp_rejects_bad_settings_and_reports_nan() -> None:
     res = GaussNewtonSQP(bad).solve(np.zeros(1), 0.0, -np.ones(1), np.ones(1), np.zeros(1),
                                     np.ones(1))
     assert not res.success and res.status == "Non_Finite_Evaluation"
+
+
+def test_the_budgets_last_trial_without_derivatives_changes_no_iterate() -> None:
+    # with ``merit`` the trial that reaches the budget is evaluated by f and g alone: the same
+    # iterates, statuses and evaluation counts as with lin, one QP fewer (none is solved at a
+    # point the budget ends at); the soft budget goes on from such a trial as before
+    lin, nlp = _problem(3.0)
+    merit = ca.Function("merit", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+    lbx, ubx, lbg, ubg = -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2), np.full(2, np.inf)
+    for x0, c in ((np.array([-1.2, 1.0, 0.5]), 1.5), (np.array([0.5, 2.5, 0.9]), 2.5)):
+        for budget, extra in ((2, 0), (3, 0), (5, 0), (2, 16), (4, 3)):
+            opts = dict(tol=1e-10, max_iter=200, max_evaluations=budget,
+                        extra_evaluations=extra, feasibility_target=1e-3)
+            ref = GaussNewtonSQP(lin, **opts).solve(x0, c, lbx, ubx, lbg, ubg)
+            res = GaussNewtonSQP(lin, merit=merit, **opts).solve(x0, c, lbx, ubx, lbg, ubg)
+            assert res.status == ref.status == "Evaluation_Limit"
+            assert (res.evaluations, res.steps) == (ref.evaluations, ref.steps)
+            np.testing.assert_array_equal(res.x, ref.x)
+            assert res.f == ref.f and res.violation == ref.violation
+            # the merit evaluates the trials at the budget and at its soft cap only; a soft
+            # budget that went on and stopped between them ended at a full evaluation
+            merit_last = res.evaluations in (budget, budget + extra)
+            assert res.iterations == ref.iterations - (1 if merit_last else 0)
+    with pytest.raises(ValueError, match="merit"):
+        GaussNewtonSQP(lin, merit=lin)

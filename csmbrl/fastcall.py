@@ -1,0 +1,85 @@
+"""Zero-copy calls of a casadi Function from numpy, through ``casadi.Function.buffer``.
+
+A plain call ``f.call([x, p])`` converts each numpy input to a DM and each DM output back
+(measured, casadi 3.8: ~25 us per small input, 4 ms for the pMPC's 55,800 model weights, and
+~200 us for one call of a 6-variable QP against ~13 us through the buffer). A
+:class:`BufferedFunction` binds numpy arrays once: inputs are copied into its own arrays, or
+bound by reference (:meth:`BufferedFunction.bind`, no copy at all), and outputs are written
+into arrays it owns. Data are the nonzeros in casadi's column-major order.
+
+The buffer evaluates with its own memory of ``f``: ``f.stats()`` does not describe a buffered
+call (a conic's success shows in the return flag of :meth:`BufferedFunction.__call__`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["BufferedFunction"]
+
+
+class BufferedFunction:
+    """``f`` evaluated on numpy arrays without conversions (module docstring).
+
+    ``self(*args)`` copies each arg that is not None into input i (a dense value of input i's
+    shape, or of its numel as a flat array; its structural nonzeros are taken), evaluates, and
+    returns the return flag (0: success); the outputs are then in :attr:`out` (flat arrays of
+    nnz_out(i) in column-major order, overwritten by the next call: copy what is kept), or as
+    dense matrices by :meth:`dense`."""
+
+    def __init__(self, f: ca.Function) -> None:
+        self.f = f
+        self._buf, self._eval = f.buffer()
+        self._in = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self.out = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        # column-major positions of the structural nonzeros of the sparse inputs and outputs
+        self._nz_in = [self._positions(f.sparsity_in(i)) for i in range(f.n_in())]
+        self._nz_out = [self._positions(f.sparsity_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.out):
+            self._buf.set_res(i, memoryview(a))
+
+    @staticmethod
+    def _positions(sp: ca.Sparsity) -> np.ndarray | None:
+        if sp.is_dense():
+            return None
+        return np.asarray(sp.find(), dtype=int)
+
+    def dense(self, i: int) -> np.ndarray:
+        """Output i as a new dense (rows, cols) array."""
+        sp = self.f.sparsity_out(i)
+        shape = (sp.size1(), sp.size2())
+        pos = self._nz_out[i]
+        if pos is None:
+            return self.out[i].reshape(shape, order="F").copy()
+        full = np.zeros(shape[0] * shape[1])
+        full[pos] = self.out[i]
+        return full.reshape(shape, order="F")
+
+    def bind(self, i: int, array: np.ndarray) -> None:
+        """Input i reads ``array`` itself from now on (no copy per call). ``array``: float64,
+        C-contiguous, nnz_in(i) entries; it is kept referenced here, so it stays alive, and
+        changes to it show in the next call. None of ``self(...)``'s args may then be given
+        for input i."""
+        if not (isinstance(array, np.ndarray) and array.dtype == np.float64 and
+                array.flags.c_contiguous and array.size == self.f.nnz_in(i)):
+            raise ValueError(f"input {i} of {self.f.name()} needs a C-contiguous float64 array "
+                             f"of {self.f.nnz_in(i)} entries")
+        self._in[i] = array
+        self._buf.set_arg(i, memoryview(array))
+
+    def __call__(self, *args: Any) -> int:
+        if len(args) > len(self._in):
+            raise ValueError(f"{self.f.name()} takes {len(self._in)} inputs, got {len(args)}")
+        for i, (dst, value) in enumerate(zip(self._in, args, strict=False)):
+            if value is not None:
+                v = np.asarray(value, dtype=float)
+                v = v.ravel(order="F") if v.ndim > 1 else v
+                pos = self._nz_in[i]
+                dst[:] = v if pos is None else v[pos]
+        self._eval()
+        return int(self._buf.ret())
