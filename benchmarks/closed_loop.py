@@ -61,12 +61,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants_after": None},
     "ipopt-gn": {"solver": "ipopt-gn"},
     "ipopt": {"solver": "ipopt"},
-    # real-time iteration with a smaller budget: at most 4 evaluations per control step (the
-    # next step goes on from the shifted plan)
+    # larger real-time budgets than the default's 2 (the default before it, 8): at most that
+    # many evaluations per control step (the next step goes on from the shifted plan)
     "sqp-gn-budget4": {"solver": "sqp-gn", "max_evaluations": 4},
-    # acados' SQP-RTI: one QP and its full step per control step (2 evaluations: the warm
-    # start and the stepped point; the soft budget goes on only where that plan is unusable)
-    "sqp-gn-rti2": {"solver": "sqp-gn", "max_evaluations": 2},
+    "sqp-gn-budget8": {"solver": "sqp-gn", "max_evaluations": 8},
 }
 #: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
 #: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with

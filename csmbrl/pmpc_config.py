@@ -52,13 +52,15 @@ class PMPCConfig:
     first_step_constants_after: int | None = 2
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
-    #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve
-    #: (its unit of cost: ~1.5 ms at k = 2, M = 65, H = 3), a deterministic real-time budget;
-    #: with ``accept_iterate`` the last improved iterate is then used. 8: a warm solve in the
-    #: loop converges in 2-4 (docs/pmpc.md); the large-residual problems of the first trained
-    #: trials, which need 10-100 and have several local minima, stop at p99 <= 20 ms. None: up
-    #: to max_iter
-    max_evaluations: int | None = 8
+    #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve,
+    #: a deterministic real-time budget; with ``accept_iterate`` the last improved iterate is
+    #: then used. 2: real-time iteration (acados' SQP-RTI): one QP step per control step from
+    #: the shifted plan, its trial point evaluated by f and g alone (csmbrl.sqp); the next
+    #: step goes on from it. Measured in the closed loop at the paper's 900 particles (mixing)
+    #: and on the 4-DoF arm with the same tracking and force as 8 (docs/pmpc.md,
+    #: benchmarks/closed_loop.py); a task whose optimum moves far between steps may need more
+    #: (the Reacher example uses 8). None: up to max_iter
+    max_evaluations: int | None = 2
     #: "sqp-gn" with ``accept_iterate`` only: a solve at its ``max_evaluations`` that would get
     #: the fallback (no accepted step yet, or planned limits of steps 2..H violated by more than
     #: ``iterate_violation_tol``, 10 tol and its warm start's violation) goes on for up to this
