@@ -55,6 +55,16 @@ QUICK: dict[str, Any] = {
     "seeds": 2, "trials": 8, "steps": 50, "particles": 100, "features": 30,
 }
 DT_S = 0.1  # mixing step interval (paper Sec. V-A)
+# pmpc.max_evaluations of the committed study (benchmarks/results/paper_mixing_full_runs): the
+# default until 20 Dec 2026, when real-time iteration (2) became it; a run resumes only with
+# the configuration it started with
+STUDY_BUDGET = 8
+
+
+def _max_evaluations(text: str) -> int | None:
+    from csmbrl.sweep import parse_max_evaluations
+
+    return parse_max_evaluations(text)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -70,6 +80,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--address", help="Dask tcp://, Ray ray:// or (with --engine ray) HOST:PORT")
     p.add_argument("--u-max", type=float, default=0.2, help="base limit |u| (rad/s per step)")
+    p.add_argument("--max-evaluations", type=_max_evaluations, default=STUDY_BUDGET,
+                   metavar="N|none",
+                   help=f"pmpc.max_evaluations of every run (default {STUDY_BUDGET}: the budget "
+                        f"the committed study ran with, so its runs resume; not the "
+                        f"PMPCConfig default)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
     p.add_argument("--step-cost", type=int, metavar="STEPS",
                    help="only measure the per-step cost at the protocol's sizes (STEPS steps) "
@@ -107,6 +122,16 @@ def protocol(args: argparse.Namespace) -> dict[str, Any]:
     proto["u_max"] = args.u_max
     proto["quick"] = bool(args.quick)
     return proto
+
+
+def base_config(proto: dict[str, Any], args: argparse.Namespace) -> Any:
+    """The MBRLConfig every run of the study starts from (its setting and seed added by
+    csmbrl.sweep.sweep_specs)."""
+    from csmbrl.mbrl import MBRLConfig
+
+    return MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
+                      n_features=proto["features"]).override(
+                          {"pmpc.max_evaluations": args.max_evaluations})
 
 
 def write_table(out: Path, stats: dict[str, Any]) -> Path:
@@ -153,7 +178,6 @@ def main(argv: list[str] | None = None) -> None:
     if args.table_only:
         print(write_table(out, read_json(out)).read_text())
         return
-    from csmbrl.mbrl import MBRLConfig
     from csmbrl.sweep import ENGINES as SWEEP_ENGINES
     from csmbrl.sweep import run_sweep, sweep_specs
 
@@ -164,8 +188,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
         Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
-    base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
-                      n_features=proto["features"])
+    base = base_config(proto, args)
     specs = sweep_specs("mixing", proto["settings"], list(range(proto["seeds"])), base, runs_dir,
                         n_particles=proto["particles"], resume=True, u_max=args.u_max)
     print(f"paper_mixing{' --quick' if args.quick else ''}: {len(proto['settings'])} settings x "

@@ -65,13 +65,10 @@ ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.sweep.ENGINES
 JOINTS = ("base_yaw", "shoulder", "elbow", "wrist")
 
 
-def _evaluations(text: str) -> int | None:
-    if text.lower() == "none":
-        return None
-    n = int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--max-evaluations must be >= 1 or none, got {text}")
-    return n
+def _max_evaluations(text: str) -> int | None:
+    from csmbrl.sweep import parse_max_evaluations  # the run path's imports, when used
+
+    return parse_max_evaluations(text)
 
 
 def pmpc_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -151,7 +148,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--address", help="Dask tcp://, Ray ray:// or (with --engine ray) HOST:PORT")
-    p.add_argument("--max-evaluations", type=_evaluations, default=None, metavar="N|none",
+    p.add_argument("--max-evaluations", type=_max_evaluations, default=None, metavar="N|none",
                    help="pmpc.max_evaluations of every run (default none: solve to "
                         "convergence within pmpc.max_iter; the PMPCConfig default is 8)")
     p.add_argument("--retry-unstable", type=int, default=3, metavar="K",

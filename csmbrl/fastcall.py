@@ -83,3 +83,46 @@ class BufferedFunction:
                 dst[:] = v if pos is None else v[pos]
         self._eval()
         return int(self._buf.ret())
+
+
+class BufferedLinearization:
+    """``lin(x, p)`` and, optionally, the same in two parts, ``prepare(p) -> consts`` and
+    ``lin_p(x, p, *consts)`` (:class:`csmbrl.horizon.PreparedGaussNewton`), through buffers:
+    :meth:`bind` p once per solve (by reference), :meth:`prepare` computes the constants into
+    arrays that lin_p reads in place, :meth:`__call__` returns the dense outputs at x (new
+    arrays). Used by csmbrl.sqp and by Ipopt's Gauss-Newton callback (csmbrl.solvers)."""
+
+    def __init__(self, lin: ca.Function,
+                 prepared: tuple[ca.Function, ca.Function] | None = None) -> None:
+        self.lin = BufferedFunction(lin)
+        self._prep = self._lin_p = None
+        if prepared is not None:
+            self._prep, self._lin_p = BufferedFunction(prepared[0]), BufferedFunction(prepared[1])
+            for k, arr in enumerate(self._prep.out):
+                self._lin_p.bind(2 + k, arr)
+
+    @property
+    def has_prepared(self) -> bool:
+        return self._prep is not None
+
+    def bind(self, p: np.ndarray) -> None:
+        """The parameters of the next calls (a C-contiguous float64 array, read in place)."""
+        self.lin.bind(1, p)
+        if self._prep is not None and self._lin_p is not None:
+            self._prep.bind(0, p)
+            self._lin_p.bind(1, p)
+
+    def prepare(self) -> None:
+        """The per-solve constants of the bound p (raises on a failed evaluation)."""
+        assert self._prep is not None
+        if self._prep() != 0:
+            raise RuntimeError(f"evaluation of {self._prep.f.name()} failed")
+
+    def __call__(self, x: np.ndarray, prepared: bool = False) -> list[np.ndarray]:
+        """lin's outputs at x as dense arrays; ``prepared``: by lin_p on the constants of the
+        last :meth:`prepare` (raises, as casadi's plain call, on a failed evaluation)."""
+        fn = self._lin_p if prepared else self.lin
+        assert fn is not None
+        if fn(x) != 0:
+            raise RuntimeError(f"evaluation of {fn.f.name()} failed")
+        return [fn.dense(i) for i in range(fn.f.n_out())]

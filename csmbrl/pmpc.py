@@ -61,7 +61,7 @@ from csmbrl.horizon import (
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.plan import PMPCResult
 from csmbrl.pmpc_config import PMPCConfig
-from csmbrl.solvers import SOLVERS, SolverOutcome, make_backend
+from csmbrl.solvers import SOLVERS, NLPParameters, SolverOutcome, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
@@ -260,23 +260,26 @@ class PMPC:
         assert self._params_cached is not None
         return self._params_cached
 
-    def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> ca.DM | np.ndarray:
-        """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv]. One DM kept, updated
-        in place: q is written into it (~20 us), where a new 55,800-entry DM per solve cost
-        2.4 ms (k = 2, M = 65), a third of a converged solve. A backend that calls its
-        functions through buffers (``numpy_parameters``: sqp-gn) gets a numpy array instead,
-        kept and updated the same way (converting the DM to numpy costs 4 ms)."""
-        if getattr(self._backend, "numpy_parameters", False):
+    def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> NLPParameters:
+        """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv], in the forms the
+        backend reads (``NLPParameters``). Each is kept and updated in place: q is written into
+        it (~20 us), where a new 55,800-entry DM per solve cost 2.4 ms (k = 2, M = 65), a third
+        of a converged solve, and a DM read back into numpy 4 ms."""
+        forms = self._backend.parameter_forms
+        dm = arr = None
+        if "numpy" in forms:
             if self._p_np is None or not np.array_equal(self._p_np[:self.P], model_params):
                 self._p_np = np.concatenate([model_params, np.zeros(q.size)])
             self._p_np[self.P:] = q
-            return self._p_np
-        th = self._params_dm(model_params)
-        if self._p is None or self._p_theta is not th:
-            self._p = ca.vertcat(th, ca.DM.zeros(q.size))
-            self._p_theta = th
-        self._p[self.P:] = q
-        return self._p
+            arr = self._p_np
+        if "dm" in forms:
+            th = self._params_dm(model_params)
+            if self._p is None or self._p_theta is not th:
+                self._p = ca.vertcat(th, ca.DM.zeros(q.size))
+                self._p_theta = th
+            self._p[self.P:] = q
+            dm = self._p
+        return NLPParameters(dm, arr)
 
     def _vector(self, value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
@@ -373,7 +376,7 @@ class PMPC:
         return lam_x0, np.vstack([lg[1:], lg[-1:]]).ravel()
 
     def _run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
-             p: ca.DM | np.ndarray, lim0: ControlLimits, t_start: float) -> SolverOutcome:
+             p: NLPParameters, lim0: ControlLimits, t_start: float) -> SolverOutcome:
         """The solver on the NLP: step 1's limits as bounds, steps 2..H's as g >= 0."""
         H, U = self.H, self.U
         lbx = np.full(H * U, -np.inf)

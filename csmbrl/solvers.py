@@ -37,6 +37,7 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
+from csmbrl.fastcall import BufferedLinearization
 from csmbrl.sqp import GaussNewtonSQP
 
 __all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "make_backend",
@@ -299,12 +300,23 @@ class SolverOutcome(NamedTuple):
     start_violation: float = math.nan
 
 
+class NLPParameters(NamedTuple):
+    """The NLP's parameters p in the forms a backend reads (``parameter_forms``): a DM for the
+    casadi plugins, a C-contiguous numpy array for the buffered calls (csmbrl.fastcall); None
+    where not read."""
+
+    dm: ca.DM | None
+    array: np.ndarray | None
+
+
 class _MemoLinearization(ca.Callback):
-    """``lin(x, p)`` evaluated once per point x: Ipopt asks for f, g, grad_f, jac_g and the
-    Hessian at one point in separate calls, and each would roll the horizon out again (one
-    fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the trial points of its line
-    search then also come with their derivatives, as in ``sqp-gn``. p is fixed within a solve:
-    :meth:`forget` is called before each. With ``prepared`` (:class:`csmbrl.horizon.
+    """``lin(x, p)`` evaluated once per point x, as a callback of x alone: Ipopt asks for f, g,
+    grad_f, jac_g and the Hessian at one point in separate calls, and each would roll the
+    horizon out again (one fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the
+    trial points of its line search then also come with their derivatives, as in ``sqp-gn``.
+    p is fixed within a solve and bound by :meth:`forget` before each (by reference, through
+    casadi's buffers: a callback input p would be copied into a new 55,800-entry DM at each of
+    Ipopt's ~9 oracle calls per iteration). With ``prepared`` (:class:`csmbrl.horizon.
     PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
     solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once."""
 
@@ -313,35 +325,37 @@ class _MemoLinearization(ca.Callback):
                  prepare_after: int = 0) -> None:
         ca.Callback.__init__(self)
         self.lin = lin
-        self._prepared = prepared
+        self._buffered = BufferedLinearization(lin, prepared)
         self._prepare_after = prepare_after
-        self._consts: list[ca.DM] | None = None
+        self._prepared = False
         self._n_eval = 0
         self._key: bytes | None = None
         self._out: list[ca.DM] = []
         self.construct("gn_lin_memo", {})
 
     def get_n_in(self) -> int:
-        return 2
+        return 1
 
     def get_n_out(self) -> int:
         return 5
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return self.lin.sparsity_in(i)
+        return self.lin.sparsity_in(0)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
         return self.lin.sparsity_out(i)
 
     def get_name_in(self, i: int) -> str:
-        return self.lin.name_in(i)
+        return self.lin.name_in(0)
 
     def get_name_out(self, i: int) -> str:
         return self.lin.name_out(i)
 
-    def forget(self) -> None:
+    def forget(self, p: np.ndarray) -> None:
+        """A new solve, with parameters ``p`` (read in place until the next forget)."""
+        self._buffered.bind(p)
         self._key = None
-        self._consts = None
+        self._prepared = False
         self._n_eval = 0
 
     def has_reverse(self, nadj: int) -> bool:
@@ -351,11 +365,11 @@ class _MemoLinearization(ca.Callback):
                     opts: dict[str, Any]) -> ca.Function:
         """Adjoints of f and g in x from the outputs themselves (grad_f' a_f + jac_g' a_g);
         casadi builds Ipopt's nlp_grad (f, g and their adjoints) from it. Adjoints of the
-        derivative outputs (second derivatives) and in p (the model weights: no theta
-        derivatives, as ``fd_function(theta_derivatives=False)``) are not available: NaN,
-        never a silent 0. The pMPC's Ipopt never asks for them (no lam_p)."""
+        derivative outputs (second derivatives) are not available: NaN, never a silent 0; p is
+        no input (no theta derivatives, as ``fd_function(theta_derivatives=False)``). The
+        pMPC's Ipopt never asks for them (no lam_p)."""
         lin = self.lin
-        ins = [ca.MX.sym(f"i{i}", lin.sparsity_in(i)) for i in range(2)]
+        ins = [ca.MX.sym("i0", lin.sparsity_in(0))]
         outs = [ca.MX.sym(f"o{i}", lin.sparsity_out(i)) for i in range(5)]
         seeds = [ca.MX.sym(f"a{i}", lin.size1_out(i), nadj * lin.size2_out(i))
                  for i in range(5)]
@@ -365,18 +379,17 @@ class _MemoLinearization(ca.Callback):
             ca.sum1(ca.sum2(ca.fabs(a_J)))
         poison = ca.if_else(other > 0, np.nan, 0.0)
         adj_x = ca.mtimes(grad, a_f) + ca.mtimes(jac.T, a_g) + poison
-        adj_p = ca.MX(np.full((lin.size1_in(1), nadj), np.nan))
-        return ca.Function(name, ins + outs + seeds, [adj_x, adj_p], inames, onames, opts)
+        return ca.Function(name, ins + outs + seeds, [adj_x], inames, onames, opts)
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        key = np.asarray(arg[0]).tobytes()
+        x = np.asarray(arg[0], dtype=float).ravel()
+        key = x.tobytes()
         if key != self._key:
-            if self._prepared is None or self._n_eval < self._prepare_after:
-                self._out = self.lin.call(arg)
-            else:
-                if self._consts is None:
-                    self._consts = self._prepared[0].call([arg[1]])
-                self._out = self._prepared[1].call([*arg, *self._consts])
+            use_prepared = self._buffered.has_prepared and self._n_eval >= self._prepare_after
+            if use_prepared and not self._prepared:
+                self._buffered.prepare()
+                self._prepared = True
+            self._out = [ca.DM(v) for v in self._buffered(x, use_prepared)]
             self._key = key
             self._n_eval += 1
         return self._out
@@ -388,15 +401,19 @@ class _NlpsolBackend:
     def __init__(self, solver: ca.Function, memo: _MemoLinearization | None = None) -> None:
         self.solver = solver
         self._memo = memo  # kept alive with the solver that calls it
+        #: the forms of p that run reads (NLPParameters)
+        self.parameter_forms = ("dm",) if memo is None else ("dm", "numpy")
 
     def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
-            p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
-        args: dict[str, Any] = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": 0.0,
+            p: NLPParameters, lbx: np.ndarray, ubx: np.ndarray,
+            deadline: float | None) -> SolverOutcome:
+        args: dict[str, Any] = {"x0": x0, "p": p.dm, "lbx": lbx, "ubx": ubx, "lbg": 0.0,
                                 "ubg": np.inf}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
         if self._memo is not None:
-            self._memo.forget()  # new parameters p
+            assert p.array is not None
+            self._memo.forget(p.array)  # new parameters p
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
             sol = self.solver(**args)
@@ -417,17 +434,18 @@ class _NlpsolBackend:
 class _GaussNewtonBackend:
     """:class:`csmbrl.sqp.GaussNewtonSQP` on the horizon's ``lin`` function."""
 
-    #: takes p as a numpy array (its buffered calls read it in place, csmbrl.fastcall)
-    numpy_parameters = True
+    #: the forms of p that run reads (NLPParameters): its buffered calls read p in place
+    parameter_forms = ("numpy",)
 
     def __init__(self, sqp: GaussNewtonSQP) -> None:
         self.solver = sqp
 
     def run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None,
-            p: Any, lbx: np.ndarray, ubx: np.ndarray, deadline: float | None) -> SolverOutcome:
+            p: NLPParameters, lbx: np.ndarray, ubx: np.ndarray,
+            deadline: float | None) -> SolverOutcome:
         del lam_x0, lam_g0  # the Gauss-Newton Hessian needs no multipliers
         t0, c0 = time.perf_counter(), time.thread_time()
-        r = self.solver.solve(x0, p, lbx, ubx, 0.0, np.inf, deadline)
+        r = self.solver.solve(x0, p.array, lbx, ubx, 0.0, np.inf, deadline)
         return SolverOutcome(r.x, r.lam_x, r.lam_g, r.status, r.success, r.iterations,
                              time.perf_counter() - t0, time.thread_time() - c0,
                              r.violation, r.start_violation)
@@ -481,7 +499,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
         if compile_fn is None:  # a Python callback cannot be compiled: then one lin per call
             memo = _MemoLinearization(gauss_newton, prepared, prepare_after)
-            f0, grad, B, g, jac = memo(x, p)
+            f0, grad, B, g, jac = memo(x)
             nlp = {**nlp, "f": cost_scale * f0, "g": g}
             # Ipopt returns f, g and lam_x itself: casadi's re-evaluation of them after the solve
             # would differentiate the callback (no derivatives) and is not needed

@@ -79,7 +79,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.fastcall import BufferedFunction
+from csmbrl.fastcall import BufferedFunction, BufferedLinearization
 
 __all__ = ["GaussNewtonSQP", "SQPResult"]
 
@@ -204,16 +204,10 @@ class GaussNewtonSQP:
                                             "a": ca.Sparsity.dense(self.m, self.n)}, opts)
         # zero-copy calls (csmbrl.fastcall): the plain ones spent ~1.5 ms of a 2-evaluation
         # solve converting numpy to DM and back; prepare's outputs are lin_p's inputs in place
-        self._lin_b = BufferedFunction(lin)
+        self._lin_b = BufferedLinearization(lin, prepared)
         self._qp_b = BufferedFunction(self.qp)
         self._qp_out = [self.qp.index_out(k) for k in ("x", "lam_x", "lam_a")]
         self._merit_b = None if merit is None else BufferedFunction(merit)
-        self._prep_b = self._lin_p_b = None
-        if prepared is not None:
-            self._prep_b, self._lin_p_b = BufferedFunction(prepared[0]), \
-                BufferedFunction(prepared[1])
-            for k, arr in enumerate(self._prep_b.out):
-                self._lin_p_b.bind(2 + k, arr)
         # the elastic QP (module docstring), in (d, t): rows J d + t >= lbg - g, J d - t <= ubg - g
         self.qp_elastic = None if self.m == 0 else ca.conic(
             "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
@@ -223,12 +217,8 @@ class GaussNewtonSQP:
             float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(f, grad_f, B, g, jac_g) at x, by lin (or lin_p on the solve's constants); p is
         bound to the buffers by :meth:`solve`."""
-        fn = self._lin_p_b if prepared else self._lin_b
-        assert fn is not None
-        if fn(x) != 0:  # as casadi's plain call does when an evaluation fails
-            raise RuntimeError(f"evaluation of {fn.f.name()} failed")
-        return (float(fn.dense(0)[0, 0]), fn.dense(1).ravel(), fn.dense(2), fn.dense(3).ravel(),
-                fn.dense(4))
+        f, grad, B, g, J = self._lin_b(x, prepared)
+        return float(f[0, 0]), grad.ravel(), B, g.ravel(), J
 
     def _qp_solve(self, Bk: np.ndarray, grad: np.ndarray, J: np.ndarray, lba: np.ndarray,
                   uba: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[
@@ -320,12 +310,9 @@ class GaussNewtonSQP:
         x = np.clip(np.asarray(x0, dtype=float), lbx, ubx)
         # p bound to the buffers by reference (a DM is converted here: slow for large p)
         p = np.ascontiguousarray(np.asarray(p, dtype=float).ravel(order="F"))
-        self._lin_b.bind(1, p)
+        self._lin_b.bind(p)
         if self._merit_b is not None:
             self._merit_b.bind(1, p)
-        if self._prep_b is not None and self._lin_p_b is not None:
-            self._prep_b.bind(0, p)
-            self._lin_p_b.bind(1, p)
         lbg = np.broadcast_to(np.asarray(lbg, float), (self.m,))
         ubg = np.broadcast_to(np.asarray(ubg, float), (self.m,))
         lam_x, lam_g = np.zeros(self.n), np.zeros(self.m)
@@ -337,9 +324,8 @@ class GaussNewtonSQP:
                                                 np.ndarray]:
             nonlocal slowest, prepared
             t = time.perf_counter()
-            if self._prep_b is not None and not prepared and n_eval >= self.prepare_after:
-                if self._prep_b() != 0:
-                    raise RuntimeError(f"evaluation of {self._prep_b.f.name()} failed")
+            if self._lin_b.has_prepared and not prepared and n_eval >= self.prepare_after:
+                self._lin_b.prepare()
                 prepared = True
             out = self._eval(xx, p, prepared)
             slowest = max(slowest, time.perf_counter() - t)

@@ -21,6 +21,7 @@ mid-run restarts from the trials that reached this machine).
 
 from __future__ import annotations
 
+import argparse
 import concurrent.futures as cf
 import importlib
 import logging
@@ -88,6 +89,19 @@ def parse_ln_alpha(text: str) -> float | None:
     if not math.isfinite(x):
         raise ValueError(f"ln alpha must be finite or 'off', got {text!r}")
     return x
+
+
+def parse_max_evaluations(text: str) -> int | None:
+    """``--max-evaluations`` of the study scripts: an int >= 1 or "none" (no budget)."""
+    if text.lower() == "none":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--max-evaluations must be >= 1 or none, got {text}")
+    return n
 
 
 def parse_setting(text: str) -> tuple[str, float | None, float | None]:

@@ -24,13 +24,13 @@ def test_closed_loop_script_writes_the_configs_side_by_side(task: str, tmp_path:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "closed_loop.py"), "--quick",
                     "--task", task, "--particles", "20", "--trials", "2", "--steps", "6",
-                    "--settings", "baseline-1", "--configs", "sqp-gn", "sqp-gn-rti2",
+                    "--settings", "baseline-1", "--configs", "sqp-gn", "sqp-gn-budget8",
                     "--budget", "none", "--out", str(out), "--runs", str(runs)],
                    capture_output=True, text=True, env=env, cwd=tmp_path, check=True)
     res = json.loads(out.read_text())
     assert res["default"] == "sqp-gn"  # the configuration PMPCConfig() is
     assert res["protocol"]["task"] == task and res["protocol"]["particles"] == 20
-    for name in ("sqp-gn", "sqp-gn-rti2"):
+    for name in ("sqp-gn", "sqp-gn-budget8"):
         c = res["configs"][name]
         for key in ("solve_ms_median", "solve_ms_p99", "solve_ms_max", "fallbacks_trained",
                     "error_by_trial_cm", "top5_force_by_trial_n"):
@@ -49,11 +49,11 @@ def test_closed_loop_script_writes_the_configs_side_by_side(task: str, tmp_path:
             np.abs(lg["joint_torque"]).max(axis=1), 0.05) for lg in logs])
     # the same seed: the random first trial is the same run, the budgets differ from trial 2
     a = load_trials(runs / "sqp-gn" / "baseline-1" / "seed0", range(2))
-    b = load_trials(runs / "sqp-gn-rti2" / "baseline-1" / "seed0", range(2))
+    b = load_trials(runs / "sqp-gn-budget8" / "baseline-1" / "seed0", range(2))
     np.testing.assert_array_equal(a[0]["control"], b[0]["control"])
-    pairs = res["configs"]["sqp-gn-rti2"]["default_minus_this"]
+    pairs = res["configs"]["sqp-gn-budget8"]["default_minus_this"]
     assert {k: v["n_pairs"] for k, v in pairs.items()} == {
         "error_cm": 1, "top5_force_n": 1, "top5_torque_nm": 1}
     assert pairs["error_cm"]["mean"] == pytest.approx(
         res["configs"]["sqp-gn"]["error_by_trial_cm"][1]
-        - res["configs"]["sqp-gn-rti2"]["error_by_trial_cm"][1])
+        - res["configs"]["sqp-gn-budget8"]["error_by_trial_cm"][1])

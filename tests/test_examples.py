@@ -48,7 +48,8 @@ def test_reacher_learns_to_reach(tmp_path: Path) -> None:
     assert task.gamma_t == pytest.approx(0.1) and task.brake_dt == pytest.approx(10.0)
     # M = 20: with M = 10 the third trial's final distance varied from 0.5 to 33 cm between
     # the variance options (measured); M = 20 ended at 0.7 cm with both
-    cfg = MBRLConfig(n_trials=3, n_steps=30, n_features=20, seed=0)
+    cfg = ex.reacher_config(n_trials=3, n_steps=30, n_features=20, seed=0)
+    assert cfg.pmpc.max_evaluations == 8
     result = run_mbrl(task, cfg, out_dir=tmp_path)
     final = [float(lg["tracking_error"][-1]) for lg in result.logs]
     rand = random_actions(task, cfg.n_steps, 4, seed=1)

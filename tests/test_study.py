@@ -221,3 +221,32 @@ def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
     assert m["n_steps"] == 3 and m["sim_step_cpu_s"] > 0 and m["random_trial_cpu_s"] > 0
     assert m["solve_wall_s_median"] > 0 and m["fallbacks"] >= 0  # trial 2 was planned
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trials1", "trials2"]
+
+
+@pytest.mark.mujoco  # the task facts of a run's config come from the mixing scene
+def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
+    # paper_mixing.py pins the budget its committed runs were made with (PMPCConfig's default
+    # changed since): with its default arguments every run's configuration is the stored one,
+    # so rerunning the study resumes (csmbrl.results refuses a differing configuration)
+    import importlib.util
+
+    from csmbrl.mbrl import run_config_dict, upgrade_run_config
+    from csmbrl.sweep import sweep_specs
+    from csmbrl.tasks import make_task
+
+    spec_ = importlib.util.spec_from_file_location("paper_mixing",
+                                                   ROOT / "benchmarks" / "paper_mixing.py")
+    assert spec_ is not None and spec_.loader is not None
+    pm = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(pm)
+    args = pm.parse_args([])
+    proto = pm.protocol(args)
+    runs = ROOT / "benchmarks" / "results" / "paper_mixing_full_runs"
+    settings = ["baseline-1", "contact-safe:6:6", "baseline-2:6:6"]
+    specs = sweep_specs("mixing", settings, [0], pm.base_config(proto, args), runs,
+                        n_particles=proto["particles"], resume=True, u_max=args.u_max)
+    task = make_task("mixing", n_particles=proto["particles"], u_max=args.u_max)
+    for spec in specs:
+        stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
+        asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
+        assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
