@@ -252,6 +252,8 @@ def run_row(model: DynamicsModel, task: Task, probs: list[Problem], solver: str,
                                               if s_ == st))}
                 for st in sorted(set(stages.tolist()))}
     return {"solver": solver, "variant": variant, "options": options,
+            # the budget in force (options {} means PMPCConfig's default of the day)
+            "max_evaluations": cfg.max_evaluations,
             "straightforward": straightforward,
             "f_d": "exact" if straightforward else "theta_derivatives=False",
             "build_s": build_s, "median_ms": float(np.median(t)),
@@ -410,13 +412,16 @@ def main() -> None:
     else:
         # each row costs a KKT confirmation by Ipopt per problem: the solvers a user picks
         # sqp-gn with max_evaluations=None: run to convergence (the default stops at its
-        # real-time budget of 8 evaluations and uses the improved iterate)
-        grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": None}),
+        # real-time budget of 2 evaluations and uses the improved iterate; 8: the default
+        # before 20 Dec 2026)
+        grid = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": 8}),
+                ("sqp-gn", "MX", {"max_evaluations": None}),
                 ("sqp-gn", "MX", {"warm_start": False}), ("ipopt-gn", "MX", {}),
                 ("ipopt", "MX", {}), ("sqp-qpoases", "MX", scaled)]
         # the 4-DoF arm's lin costs ~5 ms: the compiled variant and the hard budget (no
         # extra_evaluations) beside the default
-        grid4 = [("sqp-gn", "MX", {}), ("sqp-gn", "compiled", {}),
+        grid4 = [("sqp-gn", "MX", {}), ("sqp-gn", "MX", {"max_evaluations": 8}),
+                 ("sqp-gn", "compiled", {}),
                  ("sqp-gn", "MX", {"extra_evaluations": 0}),
                  ("sqp-gn", "MX", {"max_evaluations": None}),
                  ("ipopt-gn", "MX", {}), ("ipopt", "MX", {})]
