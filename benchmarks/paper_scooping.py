@@ -11,12 +11,12 @@ bowls at the start and end of the last trial of seed 0.
 
 The pMPC is the default (``PMPCConfig``: "sqp-gn") but, by default here, without its
 real-time evaluation budget (``--max-evaluations none``, solved to convergence as the paper's
-Ipopt): on the 4-DoF arm the default budget of 8 linearisations stops most solves of the first
-trained trials at an iterate that violates the uncertainty-dependent limits, and the pMPC then
-brakes instead (measured before PMPCConfig.iterate_violation_tol existed: 8 of 8 trained steps
-of ``--step-cost 8 --max-evaluations 8``, 16 of 30 steps of trial 3; with it, 0 of 8, so the
-budget may do now, untested over a whole study; docs/mbrl.md). The committed study ran with
-none.
+Ipopt): on the 4-DoF arm the budget of 8 linearisations (the default then) stopped most
+solves of the first trained trials at an iterate that violates the uncertainty-dependent
+limits, and the pMPC then braked instead (measured before PMPCConfig.iterate_violation_tol
+existed: 8 of 8 trained steps of ``--step-cost 8 --max-evaluations 8``, 16 of 30 steps of trial
+3; with it, 0 of 8, so the budget may do now, untested over a whole study; docs/mbrl.md).
+The committed study ran with none.
 
 A run whose scene becomes unstable (``csmbrl.envs.SimulationUnstableError``: MuJoCo's
 bad-acceleration warning, seen in baseline-1 runs when the spoon is driven into the pile at
