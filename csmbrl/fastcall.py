@@ -18,7 +18,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["BufferedFunction"]
+__all__ = ["BufferedFunction", "BufferedLinearization"]
 
 
 class BufferedFunction:

@@ -213,10 +213,10 @@ class GaussNewtonSQP:
             "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
                                      "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
-    def _eval(self, x: np.ndarray, p: np.ndarray, prepared: bool) -> tuple[
+    def _eval(self, x: np.ndarray, prepared: bool) -> tuple[
             float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(f, grad_f, B, g, jac_g) at x, by lin (or lin_p on the solve's constants); p is
-        bound to the buffers by :meth:`solve`."""
+        """(f, grad_f, B, g, jac_g) at x, by lin (or lin_p on the solve's constants), on the
+        p that :meth:`solve` bound to the buffers."""
         f, grad, B, g, J = self._lin_b(x, prepared)
         return float(f[0, 0]), grad.ravel(), B, g.ravel(), J
 
@@ -327,7 +327,7 @@ class GaussNewtonSQP:
             if self._lin_b.has_prepared and not prepared and n_eval >= self.prepare_after:
                 self._lin_b.prepare()
                 prepared = True
-            out = self._eval(xx, p, prepared)
+            out = self._eval(xx, prepared)
             slowest = max(slowest, time.perf_counter() - t)
             return out
 
