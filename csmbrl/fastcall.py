@@ -60,6 +60,13 @@ class BufferedFunction:
         full[pos] = self.out[i]
         return full.reshape(shape, order="F")
 
+    def output_nonzeros(self, i: int, dense: np.ndarray) -> np.ndarray:
+        """The entries of a dense (rows, cols) ``dense`` at output i's structural nonzeros, in
+        their column-major order (the layout of :attr:`out`)."""
+        flat = np.asarray(dense, dtype=float).ravel(order="F")
+        pos = self._nz_out[i]
+        return flat.copy() if pos is None else flat[pos]
+
     def bind(self, i: int, array: np.ndarray) -> None:
         """Input i reads ``array`` itself from now on (no copy per call). ``array``: float64,
         C-contiguous, nnz_in(i) entries; it is kept referenced here, so it stays alive, and
@@ -96,10 +103,13 @@ class BufferedLinearization:
                  prepared: tuple[ca.Function, ca.Function] | None = None) -> None:
         self.lin = BufferedFunction(lin)
         self._prep = self._lin_p = None
+        self._same_sparsity: list[bool] = []
         if prepared is not None:
             self._prep, self._lin_p = BufferedFunction(prepared[0]), BufferedFunction(prepared[1])
             for k, arr in enumerate(self._prep.out):
                 self._lin_p.bind(2 + k, arr)
+            self._same_sparsity = [prepared[1].sparsity_out(i) == lin.sparsity_out(i)
+                                   for i in range(lin.n_out())]
 
     @property
     def has_prepared(self) -> bool:
@@ -117,6 +127,19 @@ class BufferedLinearization:
         assert self._prep is not None
         if self._prep() != 0:
             raise RuntimeError(f"evaluation of {self._prep.f.name()} failed")
+
+    def nonzeros(self, x: np.ndarray, prepared: bool = False) -> list[np.ndarray]:
+        """lin's outputs at x as their nonzeros in the sparsity of ``lin`` (column-major; the
+        arrays are the buffers themselves, overwritten by the next call: copy what is kept).
+        ``prepared`` as in :meth:`__call__`; raises on a failed evaluation."""
+        fn = self._lin_p if prepared else self.lin
+        assert fn is not None
+        if fn(x) != 0:
+            raise RuntimeError(f"evaluation of {fn.f.name()} failed")
+        if fn is self.lin:
+            return fn.out
+        return [out if same else self.lin.output_nonzeros(i, fn.dense(i))
+                for i, (out, same) in enumerate(zip(fn.out, self._same_sparsity, strict=True))]
 
     def __call__(self, x: np.ndarray, prepared: bool = False) -> list[np.ndarray]:
         """lin's outputs at x as dense arrays; ``prepared``: by lin_p on the constants of the

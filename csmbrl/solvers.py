@@ -40,8 +40,8 @@ import numpy as np
 from csmbrl.fastcall import BufferedLinearization
 from csmbrl.sqp import GaussNewtonSQP
 
-__all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "make_backend",
-           "solver_options", "solver_report"]
+__all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "filter_acceptable",
+           "make_backend", "solver_options", "solver_report"]
 
 
 @dataclass(frozen=True)
@@ -282,6 +282,28 @@ def solver_report(solver: ca.Function) -> tuple[str, bool, int]:
     return status, success, iterations
 
 
+#: the filter's margins (Waechter & Biegler 2006, Eq. 18; Ipopt's gamma_theta, gamma_phi)
+FILTER_GAMMA_THETA = 1e-5
+FILTER_GAMMA_PHI = 1e-8
+
+
+def filter_acceptable(violation: float, cost: float, start_violation: float,
+                      start_cost: float) -> bool:
+    """An iterate (theta, phi) = (violation, cost) not dominated by the start (theta_0, phi_0):
+
+        theta < (1 - gamma_theta) theta_0   or   phi <= phi_0 - gamma_phi theta_0,
+
+    the filter test of Ipopt's own line search against the one filter entry x0 (strict in
+    theta: from a feasible start only the cost can improve). A stopped
+    iterate of a solver without monotone descent (Ipopt's barrier iterates) is used when it
+    is more feasible than its warm start or not more costly: measured at 900 particles
+    (mixing, trials 2-4), Ipopt's wall-time stops from warm starts violating the planned
+    limits by 3e-3-2e-2 had reached violation 0 at a cost 0.03-2 % above the start, and a
+    cost-only test braked on them."""
+    return (violation < (1.0 - FILTER_GAMMA_THETA) * start_violation
+            or cost <= start_cost - FILTER_GAMMA_PHI * start_violation)
+
+
 class SolverOutcome(NamedTuple):
     """What a backend's solve returns: the plan ``u`` (n,) (NaN if none), multipliers,
     status, success, iterations, wall time (s) and the calling thread's CPU time (s)."""
@@ -330,7 +352,7 @@ class _MemoLinearization(ca.Callback):
         self._prepared = False
         self._n_eval = 0
         self._key: bytes | None = None
-        self._out: list[ca.DM] = []
+        self._out: list[np.ndarray] = []
         self.construct("gn_lin_memo", {})
 
     def get_n_in(self) -> int:
@@ -381,18 +403,30 @@ class _MemoLinearization(ca.Callback):
         adj_x = ca.mtimes(grad, a_f) + ca.mtimes(jac.T, a_g) + poison
         return ca.Function(name, ins + outs + seeds, [adj_x], inames, onames, opts)
 
-    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        x = np.asarray(arg[0], dtype=float).ravel()
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: list[memoryview], res: list[memoryview | None]) -> int:
+        """Copy-free evaluation (casadi's buffers hold x and the outputs' nonzeros in lin's
+        sparsity): a DM per output and call would cost ~40 us each, ~0.5 ms per Ipopt
+        iteration. Outputs casadi does not ask for come as None."""
+        # a null input is casadi's encoding of x = 0
+        x = np.zeros(self.lin.nnz_in(0)) if arg[0] is None else np.frombuffer(arg[0],
+                                                                              dtype=np.float64)
         key = x.tobytes()
         if key != self._key:
+            self._key = None  # the buffers change below: a failed evaluation leaves no cache
             use_prepared = self._buffered.has_prepared and self._n_eval >= self._prepare_after
             if use_prepared and not self._prepared:
                 self._buffered.prepare()
                 self._prepared = True
-            self._out = [ca.DM(v) for v in self._buffered(x, use_prepared)]
+            self._out = self._buffered.nonzeros(x, use_prepared)
             self._key = key
             self._n_eval += 1
-        return self._out
+        for r, value in zip(res, self._out, strict=True):
+            if r is not None:
+                np.frombuffer(r, dtype=np.float64)[:] = value
+        return 0
 
 
 class _NlpsolBackend:
