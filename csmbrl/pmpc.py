@@ -61,7 +61,7 @@ from csmbrl.horizon import (
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.plan import PMPCResult
 from csmbrl.pmpc_config import PMPCConfig
-from csmbrl.solvers import SOLVERS, NLPParameters, SolverOutcome, make_backend
+from csmbrl.solvers import SOLVERS, NLPParameters, SolverOutcome, filter_acceptable, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
@@ -394,7 +394,8 @@ class PMPC:
         ``accept_iterate``, stopped by its iteration / time limit (``limit_status``) at an
         iterate better than the warm start x0: its limits of steps 2..H violated by no more
         than x0's, 10 tol or ``iterate_violation_tol``, and for a solver without monotone
-        descent its cost not above x0's. Step 1's limits always hold: u0 is projected onto
+        descent not dominated by x0 in (violation, cost) (``solvers.filter_acceptable``).
+        Step 1's limits always hold: u0 is projected onto
         them (``solve``). The violations are the backend's own evaluations of the limits of steps
         2..H where it reports them (``SolverOutcome.violation``; sqp-gn: saves two roll-outs of
         the horizon per stopped solve), else recomputed from the trajectory."""
@@ -415,16 +416,17 @@ class PMPC:
         u_start = x0.reshape(out.u.shape)
         tr0 = None if math.isfinite(out.start_violation) and not self.spec.limit_needs_check \
             else self._trajectory_split(u=x0, theta=th, q=q)
-        allowed = max(slack, self.config.iterate_violation_tol,
-                      self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0))
-        if self._planned_violation(out.u, out.violation, lim0, th, q) > allowed:
+        start_violation = self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0)
+        allowed = max(slack, self.config.iterate_violation_tol, start_violation)
+        violation = self._planned_violation(out.u, out.violation, lim0, th, q)
+        if violation > allowed:
             return False
         if not self.spec.limit_needs_check:
             return True
-        # a solver without monotone descent: not worse than where it started (Eq. 10's cost)
+        # a solver without monotone descent: not dominated by where it started
         assert tr0 is not None
         cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
-        return cost <= float(tr0["cost"])
+        return filter_acceptable(violation, cost, start_violation, float(tr0["cost"]))
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:

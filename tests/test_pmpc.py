@@ -14,7 +14,7 @@ from csmbrl.codegen import cache_dir
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.solvers import available_solvers, solver_options
+from csmbrl.solvers import available_solvers, filter_acceptable, solver_options
 
 LAYOUT = StateLayout(2)
 D, U = LAYOUT.D, LAYOUT.U
@@ -553,6 +553,57 @@ def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, sol
         PMPCConfig(max_evaluations=0)
     with pytest.raises(TypeError, match="accept_iterate"):
         PMPCConfig(accept_iterate=1)
+
+
+def test_filter_acceptance_of_a_stopped_iterate() -> None:
+    """(violation, cost) against the start's, the filter test with Ipopt's margins."""
+    # Ipopt's wall-time stops at 900 particles: violation 0 reached from an infeasible warm
+    # start at a slightly higher cost (from benchmarks/closed_loop.py problems)
+    assert filter_acceptable(0.0, 0.32992, 2.82e-3, 0.32978)
+    assert filter_acceptable(0.0, 0.22865, 1.68e-2, 0.22408)
+    # neither more feasible nor cheaper: dominated
+    assert not filter_acceptable(2.82e-3, 0.32992, 2.82e-3, 0.32978)
+    # from a feasible start only the cost counts (no margin to gain on violation 0)
+    assert filter_acceptable(0.0, 0.3, 0.0, 0.3)
+    assert not filter_acceptable(0.0, 0.3 + 1e-12, 0.0, 0.3)
+    # the margins: gamma_theta of the start's violation, gamma_phi of it in cost
+    v0, c0 = 1e-2, 1.0
+    assert filter_acceptable(v0 * (1 - 1.5e-5), 2.0, v0, c0)
+    assert not filter_acceptable(v0 * (1 - 0.5e-5), 2.0, v0, c0)
+    assert filter_acceptable(v0, c0 - 1e-8 * v0, v0, c0)
+    assert not filter_acceptable(v0, c0 - 0.5e-8 * v0, v0, c0)
+
+
+@pytest.mark.skipif("ipopt" not in available_solvers(), reason="needs casadi's Ipopt")
+def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss) -> None:
+    """A warm start that violates the planned limits of steps 2..H (the optimum's plan scaled
+    by 1.2, step 1 projected): Ipopt stopped after 3 iterations is more feasible but costlier
+    than it, and is used; after 1 iteration it is less feasible, and the solve brakes."""
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
+    lim = control_limits(LAYOUT, cfg, s0)
+    best = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
+        s0, REFS, theta)
+    assert best.converged
+    u_start = np.clip(1.2 * best.u, -0.2, 0.2)
+    u_start[0] = lim.clip(u_start[0])
+
+    def planned_violation(u: np.ndarray) -> float:
+        return float(np.max(np.maximum(u[1:] - best.u_max[1:], best.u_min[1:] - u[1:])))
+
+    assert planned_violation(u_start) > 1e-2
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=3))
+    c_start = _plan_cost(pm, loss, s0, u_start, theta)
+    res = pm.solve(s0, REFS, theta, u_init=u_start)
+    assert res.status == "Maximum_Iterations_Exceeded" and res.fallback is None
+    # a cost test alone would brake here: the iterate costs more than the start
+    assert res.cost > c_start
+    assert planned_violation(res.u) < 0.5 * planned_violation(u_start)
+    assert lim.contains(res.u0)
+    one = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1)).solve(
+        s0, REFS, theta, u_init=u_start)
+    assert one.fallback == "brake"
 
 
 @pytest.mark.parametrize(("var", "angles", "vel"), [
