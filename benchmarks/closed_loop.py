@@ -78,6 +78,7 @@ TASKS: dict[str, dict[str, Any]] = {
                  "out": DEFAULT_OUT.with_name("closed_loop_4dof.json"),
                  "runs": Path("runs/closed_loop_scooping")},
 }
+KEPT_START = "(start kept)"  # the status suffix of a solve that kept its warm start
 SETTINGS = {"contact-safe(6,6)": {"setting": "contact-safe", "ln_alpha_s": 6.0,
                                   "ln_alpha_t": 6.0},
             "baseline-1": {"setting": "baseline-1", "ln_alpha_s": None, "ln_alpha_t": None}}
@@ -123,6 +124,7 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
         solved = a["solver_status"] != "random"
         ms = a["solve_time"][solved] * 1e3
         cpu = a["solve_cpu_time"][solved] * 1e3
+        kept = np.char.endswith(a["solver_status"][solved].astype(str), KEPT_START)
         trials.append({
             "trial": log.trial + 1, "solved_steps": int(solved.sum()),
             "solve_ms_median": float(np.median(ms)) if ms.size else None,
@@ -132,9 +134,12 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             "iterations_max": int(a["iterations"][solved].max()) if ms.size else None,
             "fallbacks": int(a["fallback"][solved].sum()),
             "not_converged": int((~a["success"][solved]).sum()
-                                 + np.isin(a["solver_status"][solved], limit).sum()),
+                                 + np.isin(a["solver_status"][solved], limit).sum()
+                                 + kept.sum()),
             "accepted_iterates": int((a["success"][solved] & ~a["fallback"][solved] &
                                       np.isin(a["solver_status"][solved], limit)).sum()),
+            # a stopped Ipopt whose iterate lost to its start used the start (csmbrl.pmpc)
+            "kept_starts": int(kept.sum()),
             "statuses": sorted({str(s) for s in a["solver_status"][solved]}),
             "error_cm": float(np.mean(a["tracking_error"]) * 100),
             "top5_force_n": top_fraction_mean(a["contact_force"], 0.05),
@@ -202,6 +207,7 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str,
             "iterations_max": int(max(t["iterations_max"] for t in trained)),
             "fallbacks_trained": int(sum(t["fallbacks"] for t in trained)),
             "not_converged_trained": int(sum(t["not_converged"] for t in trained)),
+            "kept_starts_trained": int(sum(t.get("kept_starts", 0) for t in trained)),
             "accepted_iterates_trained": int(sum(t.get("accepted_iterates", 0)
                                                  for t in trained)),
             "over_control_period": int(np.sum(ms >= period_ms)) if ms is not None else 0,

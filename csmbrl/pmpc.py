@@ -320,7 +320,9 @@ class PMPC:
         q = np.concatenate([s0, refs.ravel(), [n_inv]])
         p = self._parameters(model_params, q)
         out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-        success = self._accept(out, model_params, q, x0, lim0)
+        used = self._accept(out, model_params, q, x0, lim0)
+        success = used is not None
+        out = out if used is None else used
         u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
         u = u.copy()
         u[0] = lim0.clip(u[0])
@@ -388,27 +390,31 @@ class PMPC:
         return out._replace(u=out.u.reshape(H, U))
 
     def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
-                x0: np.ndarray, lim0: ControlLimits) -> bool:
-        """The solver's answer is used when it converged, or stopped at a point it cannot improve
-        (the plugin's acceptable statuses) and satisfies every limit within 10 tol, or, with
-        ``accept_iterate``, stopped by its iteration / time limit (``limit_status``) at an
-        iterate better than the warm start x0: its limits of steps 2..H violated by no more
-        than x0's, 10 tol or ``iterate_violation_tol``, and for a solver without monotone
-        descent not dominated by x0 in (violation, cost) (``solvers.filter_acceptable``).
-        Step 1's limits always hold: u0 is projected onto
-        them (``solve``). The violations are the backend's own evaluations of the limits of steps
-        2..H where it reports them (``SolverOutcome.violation``; sqp-gn: saves two roll-outs of
-        the horizon per stopped solve), else recomputed from the trajectory."""
+                x0: np.ndarray, lim0: ControlLimits) -> SolverOutcome | None:
+        """The outcome used (None: the fallback). The solver's answer is used when it converged,
+        or stopped at a point it cannot improve (the plugin's acceptable statuses) and
+        satisfies every limit within 10 tol, or, with ``accept_iterate``, stopped by its
+        iteration / time limit (``limit_status``) at an iterate better than the warm start x0:
+        its limits of steps 2..H violated by no more than x0's, 10 tol or
+        ``iterate_violation_tol``, and for a solver without monotone descent not dominated by
+        x0 in (violation, cost) (``solvers.filter_acceptable``). Where such a solver's iterate
+        fails that and x0 itself meets the limits within max(10 tol, iterate_violation_tol),
+        x0 is kept: it is the solve's iterate 0 (status "... (start kept)", no multipliers).
+        Step 1's limits always hold: u0 is projected onto them (``solve``). The violations are
+        the backend's own evaluations of the limits of steps 2..H where it reports them
+        (``SolverOutcome.violation``; sqp-gn: saves two roll-outs of the horizon per stopped
+        solve), else recomputed from the trajectory."""
         if not np.all(np.isfinite(out.u)):
-            return False
+            return None
         if out.success:
-            return True
+            return out
         th = self._params_dm(model_params)
         slack = 10 * self.config.tol
         if out.status in self.spec.acceptable_status:
-            return self._planned_violation(out.u, out.violation, lim0, th, q) <= slack
+            ok = self._planned_violation(out.u, out.violation, lim0, th, q) <= slack
+            return out if ok else None
         if not (self.config.accept_iterate and out.status in self.spec.limit_status):
-            return False
+            return None
         # a stopped iterate need not be feasible yet (measured: 900-particle mixing, contact-safe
         # (6, 6), trials 2-3: 66 of 200 budget stops left planned limits violated and braked);
         # it is used when it is not less feasible than where the solver started, up to
@@ -417,16 +423,23 @@ class PMPC:
         tr0 = None if math.isfinite(out.start_violation) and not self.spec.limit_needs_check \
             else self._trajectory_split(u=x0, theta=th, q=q)
         start_violation = self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0)
-        allowed = max(slack, self.config.iterate_violation_tol, start_violation)
+        bar = max(slack, self.config.iterate_violation_tol)
         violation = self._planned_violation(out.u, out.violation, lim0, th, q)
-        if violation > allowed:
-            return False
         if not self.spec.limit_needs_check:
-            return True
+            return out if violation <= max(bar, start_violation) else None
         # a solver without monotone descent: not dominated by where it started
         assert tr0 is not None
-        cost = float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"])
-        return filter_acceptable(violation, cost, start_violation, float(tr0["cost"]))
+        if violation <= max(bar, start_violation) and filter_acceptable(
+                violation, float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"]),
+                start_violation, float(tr0["cost"])):
+            return out
+        # measured at 900 particles (mixing, Ipopt's wall-time stops in trials 2-4): 12 of 12
+        # rejected iterates came from starts within the limits, 8 of them feasible but 0.1-7 %
+        # costlier than the start, 4 lower in cost but over iterate_violation_tol
+        if start_violation <= bar:
+            return out._replace(u=u_start.copy(), lam_x=None, lam_g=None,
+                                status=f"{out.status} (start kept)", violation=start_violation)
+        return None
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:

@@ -606,6 +606,31 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss)
     assert one.fallback == "brake"
 
 
+@pytest.mark.skipif("ipopt" not in available_solvers(), reason="needs casadi's Ipopt")
+def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:
+    """From the converged plan without its multipliers, Ipopt's first barrier iterate is no
+    better: the solve keeps its start (iterate 0), within the limits, instead of braking."""
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = model.parameters()
+    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
+    lim = control_limits(LAYOUT, cfg, s0)
+    best = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
+        s0, REFS, theta)
+    assert best.converged
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1))
+    res = pm.solve(s0, REFS, theta, u_init=best.u)
+    assert res.status == "Maximum_Iterations_Exceeded (start kept)", res.status
+    assert res.success and not res.converged and res.fallback is None
+    np.testing.assert_array_equal(res.u, best.u)
+    assert res.cost == pytest.approx(best.cost, rel=1e-12) and lim.contains(res.u0)
+    # the next solve warm-starts from the kept plan, without multipliers
+    again = pm.solve(s0, REFS, theta)
+    assert again.success and lim.contains(again.u0)
+    off = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1,
+                                                       accept_iterate=False))
+    assert off.solve(s0, REFS, theta, u_init=best.u).fallback == "brake"
+
+
 @pytest.mark.parametrize(("var", "angles", "vel"), [
     (5e-4, (0.2, 0.5), (0.1, -0.2)),  # the budget's iterate leaves the planned limits
     (5e-3, (0.2, 0.5), (0.1, -0.2)),

@@ -203,6 +203,34 @@ def test_script_rebuilds_the_table_from_json(study: tuple[Path, dict], tmp_path:
     assert "| (a)" in res.stdout
 
 
+@pytest.mark.slow
+def test_script_collects_a_study_run_in_pieces(study: tuple[Path, dict], tmp_path: Path) -> None:
+    """--collect runs nothing: the JSON is mixing_statistics of the finished runs of the
+    settings asked (each with the seeds it has), the timing kept from the previous JSON."""
+    root, _ = study
+    out = tmp_path / "mix.json"
+    out.write_text(json.dumps({"baseline-1": {"sweep_wall_s": 123.0, "load_avg_1min": 1.5}}))
+    before = sorted(p.relative_to(root) for p in root.rglob("*") if "figures" not in p.parts)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_mixing.py"), "--collect",
+                    "--quick", "--settings", "baseline-1", "contact-safe:6:6", "--seeds", "20",
+                    "--trials", "4", "--runs-dir", str(root), "--out", str(out)],
+                   capture_output=True, text=True, env=env, cwd=tmp_path, check=True)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")
+                  if "figures" not in p.parts) == before  # no run started or resumed
+    got = json.loads(out.read_text())
+    st = mixing_statistics(root, n_trials=4)
+    assert sorted(got) == ["baseline-1", "contact-safe(ln_as=6,ln_at=6)"]
+    for name, rec in got.items():
+        assert rec["n_seeds"] == 3 and rec["protocol"]["seeds"] == 20
+        np.testing.assert_allclose(rec["error_by_trial_cm"], st[name]["error_by_trial_cm"],
+                                   rtol=1e-12)
+        assert rec["top5_force_n"] == pytest.approx(st[name]["top5_force_n"], rel=1e-12)
+    assert got["baseline-1"]["sweep_wall_s"] == 123.0 and got["baseline-1"]["load_avg_1min"] == 1.5
+    assert got["contact-safe(ln_as=6,ln_at=6)"]["sweep_wall_s"] is None
+    assert (tmp_path / "mix.md").read_text().count("| (") == 5
+
+
 @pytest.mark.mujoco  # the step cost is measured on the mixing scene
 def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
     from csmbrl.mbrl import MBRLConfig
