@@ -19,7 +19,9 @@ the record of :func:`csmbrl.study.mixing_statistics` (``error_by_trial_cm``,
 95% intervals ``*_ci95``, spreads ``*_sd``, ``per_seed``) plus ``protocol`` (particles,
 features, trials, steps, seeds, u_max, quick) and the timing with the load average; next to it
 ``<out>.md``, the findings table (a)-(e) (docs/mbrl.md); figures in ``--runs-dir``/figures.
-``--table-only`` rebuilds the table from an existing ``--out``.
+``--table-only`` rebuilds the table from an existing ``--out``; ``--collect`` rebuilds
+``--out``, the table and the figures from the runs finished so far, running nothing (a study
+run in pieces: each setting reports the seeds it has, ``n_seeds``).
 
     python benchmarks/paper_mixing.py --quick --seeds 3 --workers 2
     python benchmarks/paper_mixing.py --address tcp://scheduler:8786
@@ -86,6 +88,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         f"the committed study ran with, so its runs resume; not the "
                         f"PMPCConfig default)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
+    p.add_argument("--collect", action="store_true",
+                   help="run nothing: rebuild --out, its table and the figures from the runs "
+                        "finished in --runs-dir (a study run in pieces; each setting counts "
+                        "the seeds it has)")
     p.add_argument("--step-cost", type=int, metavar="STEPS",
                    help="only measure the per-step cost at the protocol's sizes (STEPS steps) "
                         "and write <out>_step_cost.json with the study's time estimate")
@@ -195,8 +201,10 @@ def main(argv: list[str] | None = None) -> None:
           f"{proto['seeds']} seeds, {proto['trials']} trials x {proto['steps']} steps x {DT_S} s, "
           f"{proto['particles']} particles, M = {proto['features']}, "
           f"|u| <= {args.u_max} rad/s/step -> {runs_dir}", flush=True)
+    previous = read_json(out) if args.collect and out.exists() else {}
     t0 = time.perf_counter()
-    results = run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
+    results = [] if args.collect else run_sweep(specs, engine=args.engine,
+                                                address=args.address, workers=args.workers)
     wall = time.perf_counter() - t0
     load = os.getloadavg()[0]
     stats = mixing_statistics(runs_dir, n_trials=proto["trials"])
@@ -213,6 +221,9 @@ def main(argv: list[str] | None = None) -> None:
         rec["wall_over_sim_time"] = float(np.mean(walls) / sim_s) if walls else None
         rec["sweep_wall_s"] = wall
         rec["load_avg_1min"] = load
+        if args.collect:  # the timing of the sweep that ran them, where --out has it
+            for key in ("wall_over_sim_time", "sweep_wall_s", "load_avg_1min"):
+                rec[key] = previous.get(name, {}).get(key)
     write_json(out, stats)
     for name, r in stats.items():
         print(f"{name:<34} seeds {r['n_seeds']:>2}  error@{r['error_trial']} "
@@ -220,7 +231,7 @@ def main(argv: list[str] | None = None) -> None:
               f"  top-5% {r['top5_force_n']:.3g} N {np.round(r['top5_force_n_ci95'], 2).tolist()}"
               f"  mean Ks {r['mean_Ks']:.3f}")
     print(write_table(out, stats).read_text())
-    print(f"wall time {wall:.1f} s for {len(specs)} runs (load {load:.1f}); wrote {out}")
+    print(f"wall time {wall:.1f} s for {len(results)} runs (load {load:.1f}); wrote {out}")
     from csmbrl.plots import make_figures
 
     for path in make_figures(runs_dir):
