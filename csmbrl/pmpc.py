@@ -181,7 +181,10 @@ class PMPC:
         # variant of the casadi plugins (that flat SX graph takes gcc minutes and runs slower
         # than the VM); "sqp-gn" compiles its MX linearisation, which keeps the pruned step
         own_sqp = self.spec.plugin == "csmbrl-sqp"
-        prune = (cfg.prune_last_step and (cfg.variant != "compiled" or own_sqp)
+        # the Gauss-Newton solvers evaluate lin through a buffered call or callback: their
+        # compiled variant compiles lin (and its first-step parts), not the whole NLP
+        lin_compiled = cfg.variant == "compiled" and self.spec.hessian == "gauss-newton"
+        prune = (cfg.prune_last_step and (cfg.variant != "compiled" or lin_compiled)
                  and not reads_variance(self.loss, D))
         f_last = mean_only(self.f_d, D) if prune else None
         f = as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
@@ -202,12 +205,10 @@ class PMPC:
             pieces = (f_d_lin, f_d_mean_lin if prune else None, self.loss, self.loss_hessian,
                       self.limits_fn, self.H)
             gn = build_gauss_newton(*pieces)
-            # step 1 from constants of p (csmbrl.first_step); a compiled casadi plugin takes
-            # the plain lin inside its NLP
-            if cfg.first_step_constants_after is not None and first_step is not None and (
-                    own_sqp or cfg.variant != "compiled"):
+            # step 1 from constants of p (csmbrl.first_step)
+            if cfg.first_step_constants_after is not None and first_step is not None:
                 prepared = build_gauss_newton_prepared(*pieces, first_step)
-            if own_sqp and cfg.variant == "compiled":  # C code of lin, cached by its source
+            if lin_compiled:  # C code of lin, cached by its source
                 flags = (*cfg.compile_flags, "-fPIC", "-shared")
                 gn = compile_function(gn, flags=flags)
                 if prepared is not None:
@@ -230,7 +231,7 @@ class PMPC:
             # own violation, which the SQP adds from its first evaluation)
             extra_evaluations=cfg.extra_evaluations if cfg.accept_iterate else 0,
             feasibility_target=max(10 * cfg.tol, cfg.iterate_violation_tol),
-            compile_fn=self._compile if cfg.variant == "compiled" else None,
+            compile_fn=self._compile if cfg.variant == "compiled" and not lin_compiled else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
             secant=self.loss_hessian is None, prepared=prepared,
             prepare_after=cfg.first_step_constants_after or 0, merit=merit)

@@ -95,9 +95,10 @@ class PMPCConfig:
     fallback: str = "brake"
     #: use the last iterate of a solve stopped by its limits (``max_evaluations``, ``max_iter``,
     #: ``time_budget_s``) when it improved on the warm start ("sqp-gn": every accepted step
-    #: lowered its merit; Ipopt: its cost is not above the warm start's) and satisfies every
-    #: limit within 10 tol: real-time iteration, as acados' SQP-RTI (the result has success
-    #: True, converged False); False: such a solve gets the fallback
+    #: lowered its merit; Ipopt: not dominated by it in (violation, cost), else the warm start
+    #: itself where it meets the limits) and satisfies the planned limits (within
+    #: ``iterate_violation_tol``): real-time iteration, as acados' SQP-RTI (the result has
+    #: success True, converged False); False: such a solve gets the fallback
     accept_iterate: bool = True
     #: largest violation (control units) of the planned limits of steps 2..H that an accepted
     #: stopped iterate may keep (besides its warm start's own): those limits are predictions,

@@ -98,8 +98,8 @@ _SECANT_AFTER_MAJORIZER = 3
 _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
                          "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                          "mu_strategy": "adaptive"}}
-# Ipopt stopped by its own limits: its last iterate, used when feasible and not worse than the
-# warm start (PMPCConfig.accept_iterate; the pMPC compares the costs)
+# Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
+# not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
                  "Maximum_CpuTime_Exceeded")
 # share of time_budget_s given to Ipopt as max_wall_time: Ipopt looks at the clock once per

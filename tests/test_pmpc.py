@@ -574,7 +574,6 @@ def test_filter_acceptance_of_a_stopped_iterate() -> None:
     assert not filter_acceptable(v0, c0 - 0.5e-8 * v0, v0, c0)
 
 
-@pytest.mark.skipif("ipopt" not in available_solvers(), reason="needs casadi's Ipopt")
 def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss) -> None:
     """A warm start that violates the planned limits of steps 2..H (the optimum's plan scaled
     by 1.2, step 1 projected): Ipopt stopped after 3 iterations is more feasible but costlier
@@ -606,7 +605,6 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss)
     assert one.fallback == "brake"
 
 
-@pytest.mark.skipif("ipopt" not in available_solvers(), reason="needs casadi's Ipopt")
 def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:
     """From the converged plan without its multipliers, Ipopt's first barrier iterate is no
     better: the solve keeps its start (iterate 0), within the limits, instead of braking."""
@@ -659,13 +657,15 @@ def test_the_soft_budget_replaces_fallbacks_by_usable_plans(model, loss, var, an
 
 
 @pytest.mark.slow
-def test_compiled_sqp_gn_matches_mx(model, loss, tmp_path, monkeypatch) -> None:
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt-gn"])
+def test_compiled_gauss_newton_matches_mx(model, loss, solver, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    opts = dict(warm_start=False, tol=1e-9, max_evaluations=None)
+    opts = dict(solver=solver, warm_start=False, tol=1e-9, max_evaluations=None)
     mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
     cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
-    # the SQP's linearisation, and the same in two parts (step 1's per-solve constants)
+    # the linearisation, and the same in two parts (step 1's per-solve constants); Ipopt keeps
+    # its caching callback around them (no compiled NLP)
     libs = sorted(p.name.rsplit("_", 1)[0] for p in cache_dir().glob("*.so"))
     assert libs == ["gn_lin", "gn_lin_prepared", "gn_prepare"] and cc.pruned_last_step
     theta = model.parameters()
