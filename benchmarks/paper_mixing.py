@@ -88,6 +88,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         f"the committed study ran with, so its runs resume; not the "
                         f"PMPCConfig default)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
+    p.add_argument("--no-figures", action="store_true",
+                   help="do not redraw the figures of --runs-dir at the end")
     p.add_argument("--collect", action="store_true",
                    help="run nothing: rebuild --out, its table and the figures from the runs "
                         "finished in --runs-dir (a study run in pieces; each setting counts "
@@ -232,6 +234,8 @@ def main(argv: list[str] | None = None) -> None:
               f"  mean Ks {r['mean_Ks']:.3f}")
     print(write_table(out, stats).read_text())
     print(f"wall time {wall:.1f} s for {len(results)} runs (load {load:.1f}); wrote {out}")
+    if args.no_figures:
+        return
     from csmbrl.plots import make_figures
 
     for path in make_figures(runs_dir):

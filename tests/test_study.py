@@ -210,14 +210,14 @@ def test_script_collects_a_study_run_in_pieces(study: tuple[Path, dict], tmp_pat
     root, _ = study
     out = tmp_path / "mix.json"
     out.write_text(json.dumps({"baseline-1": {"sweep_wall_s": 123.0, "load_avg_1min": 1.5}}))
-    before = sorted(p.relative_to(root) for p in root.rglob("*") if "figures" not in p.parts)
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_mixing.py"), "--collect",
-                    "--quick", "--settings", "baseline-1", "contact-safe:6:6", "--seeds", "20",
-                    "--trials", "4", "--runs-dir", str(root), "--out", str(out)],
+                    "--no-figures", "--quick", "--settings", "baseline-1", "contact-safe:6:6",
+                    "--seeds", "20", "--trials", "4", "--runs-dir", str(root), "--out", str(out)],
                    capture_output=True, text=True, env=env, cwd=tmp_path, check=True)
-    assert sorted(p.relative_to(root) for p in root.rglob("*")
-                  if "figures" not in p.parts) == before  # no run started or resumed
+    # no run started or resumed, no figure drawn
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
     got = json.loads(out.read_text())
     st = mixing_statistics(root, n_trials=4)
     assert sorted(got) == ["baseline-1", "contact-safe(ln_as=6,ln_at=6)"]
