@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -574,10 +575,9 @@ def test_filter_acceptance_of_a_stopped_iterate() -> None:
     assert not filter_acceptable(v0, c0 - 0.5e-8 * v0, v0, c0)
 
 
-def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss) -> None:
-    """A warm start that violates the planned limits of steps 2..H (the optimum's plan scaled
-    by 1.2, step 1 projected): Ipopt stopped after 3 iterations is more feasible but costlier
-    than it, and is used; after 1 iteration it is less feasible, and the solve brakes."""
+def _ipopt_optimum(model, loss) -> tuple[LimitsConfig, np.ndarray, np.ndarray, Any, Any]:
+    """(limits config, theta, s0, limits at s0, Ipopt's converged plan) of a tight-limit state
+    (var 5e-3) of the test arm: the problem the stopped-Ipopt tests start from."""
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
     s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
@@ -585,6 +585,14 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss)
     best = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
         s0, REFS, theta)
     assert best.converged
+    return cfg, theta, s0, lim, best
+
+
+def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss) -> None:
+    """A warm start that violates the planned limits of steps 2..H (the optimum's plan scaled
+    by 1.2, step 1 projected): Ipopt stopped after 3 iterations is more feasible but costlier
+    than it, and is used; after 1 iteration it is less feasible, and the solve brakes."""
+    cfg, theta, s0, lim, best = _ipopt_optimum(model, loss)
     u_start = np.clip(1.2 * best.u, -0.2, 0.2)
     u_start[0] = lim.clip(u_start[0])
 
@@ -608,13 +616,7 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss)
 def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:
     """From the converged plan without its multipliers, Ipopt's first barrier iterate is no
     better: the solve keeps its start (iterate 0), within the limits, instead of braking."""
-    cfg = LimitsConfig.from_log(6.0, 6.0)
-    theta = model.parameters()
-    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
-    lim = control_limits(LAYOUT, cfg, s0)
-    best = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
-        s0, REFS, theta)
-    assert best.converged
+    cfg, theta, s0, lim, best = _ipopt_optimum(model, loss)
     pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1))
     res = pm.solve(s0, REFS, theta, u_init=best.u)
     assert res.status == "Maximum_Iterations_Exceeded (start kept)", res.status
