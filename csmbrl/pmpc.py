@@ -18,7 +18,9 @@ plugins (Ipopt with its exact or the same Gauss-Newton Hessian, casadi's SQP) re
 Safety of the output: ``PMPCResult.u0`` always lies in the limits at the state it is planned
 from (evaluated in numpy). A solve stopped by its budget (``max_evaluations``, ``max_iter``,
 ``time_budget_s``) at an iterate better than its warm start that satisfies every limit is used
-(``PMPCConfig.accept_iterate``: real-time iteration; ``result.converged`` is then False). When
+(``PMPCConfig.accept_iterate``: real-time iteration; ``result.converged`` is then False); a
+stopped Ipopt whose iterate loses to a warm start within the limits keeps that start (status
+``"... (start kept)"``). When
 the solver fails otherwise (no progress, infeasible, NaN) ``PMPCConfig.fallback`` chooses the
 control (``result.fallback`` names it):
 
