@@ -132,10 +132,7 @@ class BufferedLinearization:
         """lin's outputs at x as their nonzeros in the sparsity of ``lin`` (column-major; the
         arrays are the buffers themselves, overwritten by the next call: copy what is kept).
         ``prepared`` as in :meth:`__call__`; raises on a failed evaluation."""
-        fn = self._lin_p if prepared else self.lin
-        assert fn is not None
-        if fn(x) != 0:
-            raise RuntimeError(f"evaluation of {fn.f.name()} failed")
+        fn = self._evaluate(x, prepared)
         if fn is self.lin:
             return fn.out
         return [out if same else self.lin.output_nonzeros(i, fn.dense(i))
@@ -144,8 +141,13 @@ class BufferedLinearization:
     def __call__(self, x: np.ndarray, prepared: bool = False) -> list[np.ndarray]:
         """lin's outputs at x as dense arrays; ``prepared``: by lin_p on the constants of the
         last :meth:`prepare` (raises, as casadi's plain call, on a failed evaluation)."""
+        fn = self._evaluate(x, prepared)
+        return [fn.dense(i) for i in range(fn.f.n_out())]
+
+    def _evaluate(self, x: np.ndarray, prepared: bool) -> BufferedFunction:
+        """lin (or lin_p) evaluated at x into its buffers; raises on a failed evaluation."""
         fn = self._lin_p if prepared else self.lin
         assert fn is not None
         if fn(x) != 0:
             raise RuntimeError(f"evaluation of {fn.f.name()} failed")
-        return [fn.dense(i) for i in range(fn.f.n_out())]
+        return fn
