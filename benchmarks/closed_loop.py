@@ -25,6 +25,12 @@ times inflate with load; the configurations of one seed run back to back).
 its control period as the budget; `closed_loop_4dof.json`, with the top-5% joint torque beside
 the force).
 
+Machine speed: the shared machine's speed varies by up to ~50 % over hours (the default's median
+at 100 particles was 3.4 ms in one evening run and 5.3 ms in another of the same code, both
+alone). Each run records ``probe_ms`` beside its load: the median wall time of one fixed solve
+(:func:`machine_probe`), so solve times of files measured at different times can be compared
+through their ratio to it.
+
 Usage: ``python benchmarks/closed_loop.py [--quick] [--task mixing|scooping] [--out PATH]
 [--seeds N] [--configs ...]`` (``--quick``: 4 trials x 50 (scooping 30) steps, 1 seed; full:
 12 trials x 100 (scooping 65) steps, 2 seeds; mixing 100 particles by default, where the stick
@@ -40,13 +46,15 @@ import logging
 import os
 import platform
 import time
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.pmpc import PMPCConfig
+from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import load_trials, top_fraction_mean
 from csmbrl.solvers import SOLVERS
 from csmbrl.tasks import make_task
@@ -103,6 +111,56 @@ def _ci95(x: np.ndarray) -> list[float]:
     return [float(x.mean() - h), float(x.mean() + h)]
 
 
+# solves not timed before each probe: the first after a run or a build is 1.5-2x slower (cold
+# caches; measured 9.1 ms against 5.2-5.3 ms for the next ones)
+_PROBE_WARMUP = 5
+
+
+@lru_cache(maxsize=1)
+def _probe_problem() -> tuple[PMPC, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The probe's fixed problem: the mixing arm (2-DoF, M = 65, H = 3, contact-safe (6, 6)),
+    a model fitted on 200 transitions of a fixed synthetic system (seed 0), the planning state
+    at mid-range with a small variance, and the references of the task's first steps."""
+    task = make_task("mixing", n_particles=1)
+    layout = StateLayout(task.n_joints)
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.0, 1.0, (200, 2))
+    dq = rng.uniform(-0.5, 0.5, (200, 2))
+    u = rng.uniform(-0.2, 0.2, (200, 2))
+    # a damped double integrator with a weak coupling: smooth, so the fit is well posed
+    dq1 = 0.9 * dq + u + 0.05 * np.sin(q[:, ::-1])
+    q1 = q + task.dt * dq1
+    model = DynamicsModel(layout, n_features=65, seed=0).fit(
+        layout.from_angles(q, dq), u, layout.from_angles(q1, dq1))
+    limits = MBRLConfig(**SETTINGS["contact-safe(6,6)"]).limits_config(task.u_min, task.u_max)
+    pm = PMPC.from_model(model, task.loss, limits, PMPCConfig(),
+                         loss_hessian=task.loss_hessian)
+    mu = layout.from_angles(np.array([0.3, -0.4]), np.array([0.1, 0.05]))
+    s0 = np.concatenate([mu, np.full(layout.D, 1e-4)])
+    env = task.make_env(10)
+    try:
+        refs = np.vstack([task.reference(env, (k + 2) * task.dt) for k in range(3)])
+    finally:
+        env.close()
+    return pm, s0, refs, model.parameters(), 1.0 / 200
+
+
+def machine_probe(repeats: int = 40) -> float:
+    """Median wall time (ms) of one fixed solve, the ``PMPCConfig()`` default from a cold start
+    on :func:`_probe_problem` (built once per process), over ``repeats`` solves: the speed of
+    the machine at that moment, in the units of the solve times."""
+    pm, s0, refs, theta, n_inv = _probe_problem()
+    times = []
+    for k in range(_PROBE_WARMUP + repeats):
+        pm.reset()
+        res = pm.solve(s0, refs, theta, n_inv=n_inv)
+        if res.fallback is not None:  # it would time the fallback, not a solve
+            raise RuntimeError(f"the machine probe's solve failed: {res.status}")
+        if k >= _PROBE_WARMUP:
+            times.append(res.solve_time_s * 1e3)
+    return float(np.median(times))
+
+
 def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
             runs: Path) -> dict[str, Any]:
     """One MBRL run (resumed if its folder holds finished trials); per-trial statistics."""
@@ -116,6 +174,7 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
     # but not converged
     limit = SOLVERS[cfg.pmpc.solver].limit_status
     out = runs / config / setting.replace("(", "_").replace(",", "_").rstrip(")") / f"seed{seed}"
+    probe0 = machine_probe()
     t0 = time.perf_counter()
     load0 = os.getloadavg()[0]
     run_mbrl(task, cfg, out_dir=out, resume=(out / "config.json").exists())
@@ -155,7 +214,8 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
         })
     return {"config": config, "setting": setting, "seed": seed, "wall_s": wall,
             "load_avg_1min_start": load0, "load_avg_1min_end": os.getloadavg()[0],
-            "trials": trials}
+            # the machine's speed before and after the run (machine_probe)
+            "probe_ms_start": probe0, "probe_ms_end": machine_probe(), "trials": trials}
 
 
 def summarize(runs: list[dict[str, Any]], configs: list[str], default: str,
@@ -195,12 +255,19 @@ def summarize(runs: list[dict[str, Any]], configs: list[str], default: str,
                     float(np.mean([r["trials"][k]["top5_torque_nm"] for r in rs]))
                     for k in range(n)]
         main = by_setting.get("contact-safe(6,6)") or next(iter(by_setting.values()))
+        probes = [r[k] for r in mine for k in ("probe_ms_start", "probe_ms_end") if k in r]
+        probe = float(np.median(probes)) if probes else None
         out[c] = {
             "solver": CONFIGS[c]["solver"],
             "solve_ms_median": float(np.median(ms)) if ms is not None and ms.size else None,
             "solve_ms_p99": float(np.percentile(ms, 99)) if ms is not None and ms.size else None,
             "solve_ms_max": float(ms.max()) if ms is not None and ms.size else None,
             "n_solves_trained": int(ms.size) if ms is not None else 0,
+            # the machine's speed during this configuration's runs (machine_probe), and the
+            # median in its units: comparable across files measured at other times
+            "probe_ms_median": probe,
+            "solve_median_over_probe": (float(np.median(ms)) / probe
+                                        if probe and ms is not None and ms.size else None),
             # the solve's own work on its thread: what the wall time would be on a quiet core
             "solve_cpu_ms_median": float(np.median(cpu)) if cpu.size else None,
             "solve_cpu_ms_p99": float(np.percentile(cpu, 99)) if cpu.size else None,
@@ -297,6 +364,8 @@ def main() -> None:
                                    {"trials": [{k: v for k, v in t.items()
                                                 if not k.startswith("_")}
                                                for t in r["trials"]]} for r in runs],
+                          "probe": machine_probe.__doc__.split(":")[0].strip() + " "
+                                   "(closed_loop.machine_probe)",
                           "machine": platform.platform(), "cpu_count": os.cpu_count(),
                           "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
                 args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,13 @@ def test_closed_loop_script_writes_the_configs_side_by_side(task: str, tmp_path:
         torque = c["by_setting"]["baseline-1"]["top5_torque_by_trial_nm"]
         np.testing.assert_allclose(torque, [top_fraction_mean(
             np.abs(lg["joint_torque"]).max(axis=1), 0.05) for lg in logs])
+        # the machine's speed beside the run: a solve's time, in the files' units
+        (run,) = [r for r in res["runs"] if r["config"] == name]
+        probes = [run["probe_ms_start"], run["probe_ms_end"]]
+        assert all(np.isfinite(probes)) and min(probes) > 0
+        assert c["probe_ms_median"] == pytest.approx(np.median(probes))
+        assert c["solve_median_over_probe"] == pytest.approx(c["solve_ms_median"]
+                                                             / c["probe_ms_median"])
     # the same seed: the random first trial is the same run, the budgets differ from trial 2
     a = load_trials(runs / "sqp-gn" / "baseline-1" / "seed0", range(2))
     b = load_trials(runs / "sqp-gn-budget8" / "baseline-1" / "seed0", range(2))
