@@ -38,6 +38,7 @@ class BufferedFunction:
         # column-major positions of the structural nonzeros of the sparse inputs and outputs
         self._nz_in = [self._positions(f.sparsity_in(i)) for i in range(f.n_in())]
         self._nz_out = [self._positions(f.sparsity_out(i)) for i in range(f.n_out())]
+        self._shape_out = [(f.size1_out(i), f.size2_out(i)) for i in range(f.n_out())]
         for i, a in enumerate(self._in):
             self._buf.set_arg(i, memoryview(a))
         for i, a in enumerate(self.out):
@@ -51,8 +52,7 @@ class BufferedFunction:
 
     def dense(self, i: int) -> np.ndarray:
         """Output i as a new dense (rows, cols) array."""
-        sp = self.f.sparsity_out(i)
-        shape = (sp.size1(), sp.size2())
+        shape = self._shape_out[i]
         pos = self._nz_out[i]
         if pos is None:
             return self.out[i].reshape(shape, order="F").copy()

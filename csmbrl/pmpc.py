@@ -144,6 +144,10 @@ class PMPC:
         self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
         self._p_theta: ca.DM | None = None
         self._p_np: np.ndarray | None = None  # the same for the buffered sqp-gn
+        self._p_np_key: np.ndarray | None = None  # the _params_key that _p_np holds
+        # the model_params array of the solve in progress, compared once (in _params_dm): a
+        # 55,800-entry comparison per use would cost ~40 us each, four times a solve
+        self._params_checked: np.ndarray | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
         self.reset()
@@ -255,12 +259,19 @@ class PMPC:
         self._prev_lam_g: np.ndarray | None = None
         self._prev_lam_x: np.ndarray | None = None
 
-    def _params_dm(self, model_params: np.ndarray) -> ca.DM:
-        # converting ~1e5 weights to a DM costs milliseconds: do it once per model
+    def _sync_params(self, model_params: np.ndarray) -> None:
+        """_params_key := a copy of model_params where they differ (the DM is then rebuilt)."""
+        if model_params is self._params_checked:
+            return  # the solve's own array, compared when it began
         if self._params_key is None or not np.array_equal(model_params, self._params_key):
             self._params_key = model_params.copy()
-            self._params_cached = ca.DM(model_params)
-        assert self._params_cached is not None
+            self._params_cached = None
+
+    def _params_dm(self, model_params: np.ndarray) -> ca.DM:
+        # converting ~1e5 weights to a DM costs milliseconds: do it once per model
+        self._sync_params(model_params)
+        if self._params_cached is None:
+            self._params_cached = ca.DM(self._params_key)
         return self._params_cached
 
     def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> NLPParameters:
@@ -271,8 +282,10 @@ class PMPC:
         forms = self._backend.parameter_forms
         dm = arr = None
         if "numpy" in forms:
-            if self._p_np is None or not np.array_equal(self._p_np[:self.P], model_params):
+            self._sync_params(model_params)  # _params_key: model_params' copy
+            if self._p_np is None or self._p_np_key is not self._params_key:
                 self._p_np = np.concatenate([model_params, np.zeros(q.size)])
+                self._p_np_key = self._params_key
             self._p_np[self.P:] = q
             arr = self._p_np
         if "dm" in forms:
@@ -318,20 +331,25 @@ class PMPC:
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
                 np.all(np.isfinite(model_params)) and math.isfinite(n_inv)):
             return self._brake_invalid(s0, model_params, refs, n_inv)
-        lim0 = self.limits_at(s0, n_inv)
-        x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
-        q = np.concatenate([s0, refs.ravel(), [n_inv]])
-        p = self._parameters(model_params, q)
-        out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-        used = self._accept(out, model_params, q, x0, lim0)
-        success = used is not None
-        out = out if used is None else used
-        u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
-        u = u.copy()
-        u[0] = lim0.clip(u[0])
-        self._remember(u, out, fallback)
-        timing = (time.perf_counter() - t_start, time.thread_time() - c_start)
-        return self._result(u, model_params, q, out, success, fallback, timing)
+        self._sync_params(model_params)
+        self._params_checked = model_params  # unchanged until the solve returns
+        try:
+            lim0 = self.limits_at(s0, n_inv)
+            x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
+            q = np.concatenate([s0, refs.ravel(), [n_inv]])
+            p = self._parameters(model_params, q)
+            out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
+            used = self._accept(out, model_params, q, x0, lim0)
+            success = used is not None
+            out = out if used is None else used
+            u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
+            u = u.copy()
+            u[0] = lim0.clip(u[0])
+            self._remember(u, out, fallback)
+            timing = (time.perf_counter() - t_start, time.thread_time() - c_start)
+            return self._result(u, model_params, q, out, success, fallback, timing)
+        finally:
+            self._params_checked = None
 
     def _checked(self, s0: Any, refs: Any, model_params: Any,
                  n_inv: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

@@ -267,6 +267,32 @@ def test_retraining_changes_values_not_the_graph(models, loss) -> None:
     np.testing.assert_allclose(b.u, c.u, atol=1e-12)
 
 
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt-gn"])
+def test_weights_changed_in_place_are_seen_by_the_next_call(models, loss, solver) -> None:
+    # the pMPC compares the weights once per solve and keeps a copy: an array the caller
+    # overwrites between calls is a new model, for solve and for predict alike
+    cfg = LimitsConfig()
+    opts = PMPCConfig(solver=solver, warm_start=False)
+    pm = PMPC.from_model(models[0], loss, cfg, opts)
+    theta = np.array(models[1].parameters())
+    s0, u = _s0(), np.array([0.1, -0.05])
+    pm.solve(s0, REFS, theta)
+    theta[:] = models[2].parameters()
+    fresh = PMPC.from_model(models[0], loss, cfg, opts)
+    np.testing.assert_array_equal(pm.predict(s0, u, theta),
+                                  fresh.predict(s0, u, models[2].parameters()))
+    assert np.abs(pm.predict(s0, u, theta) - pm.predict(s0, u, models[1].parameters())).max() \
+        > 1e-6
+    theta[:] = models[1].parameters()
+    a = pm.solve(s0, REFS, theta)
+    b = fresh.solve(s0, REFS, models[1].parameters())
+    assert a.status == b.status and a.iterations == b.iterations
+    np.testing.assert_array_equal(a.u, b.u)
+    theta[:] = models[2].parameters()  # after the solve: its trajectory is still its own
+    np.testing.assert_array_equal(a.states, b.states)
+    assert a.cost == b.cost
+
+
 def test_warm_start_and_plan_ahead(model, loss) -> None:
     theta = model.parameters()
     pm = PMPC.from_model(model, loss, LimitsConfig(), PMPCConfig(solver="sqp-qrqp"))
