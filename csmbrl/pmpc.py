@@ -145,7 +145,7 @@ class PMPC:
         self._p_theta: ca.DM | None = None
         self._p_np: np.ndarray | None = None  # the same for the buffered sqp-gn
         self._p_np_key: np.ndarray | None = None  # the _params_key that _p_np holds
-        # the model_params array of the solve in progress, compared once (in _params_dm): a
+        # the model_params array of the solve in progress, compared once (_sync_params): a
         # 55,800-entry comparison per use would cost ~40 us each, four times a solve
         self._params_checked: np.ndarray | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
