@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.fastcall import BufferedLinearization
-from csmbrl.sqp import GaussNewtonSQP
+from csmbrl.sqp import GaussNewtonSQP, structured_secant
 
 __all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "filter_acceptable",
            "make_backend", "solver_options", "solver_report"]
@@ -75,6 +75,10 @@ class SolverSpec:
     #: False when every iterate of the solver is better than its start (a monotone merit
     #: descent): the limit iterate is then used without comparing its cost with the start's
     limit_needs_check: bool = True
+    #: Gauss-Newton Ipopt: its Hessian gets the structured secant correction from this point
+    #: of a solve on (``_SecantHessian``); None: the Gauss-Newton model alone. The user option
+    #: ``"secant_after"`` (an int >= 1 or None) overrides it
+    secant_after: int | None = None
 
 
 _QRQP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -102,6 +106,13 @@ _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
 # not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
                  "Maximum_CpuTime_Exceeded")
+# "ipopt-gn": the structured secant correction of its Hessian from the 5th point of a solve on
+# (_SecantHessian). Measured on 120 problems of 900-particle mixing runs (probs of
+# benchmarks/solvers.py, warm): Gauss-Newton alone converged on 98 (22 at max_iter, lin
+# evaluations mean 73, median 12); from the 4th, 5th or 6th point 120 of 120 (mean 20, 18, 18,
+# median 13.5, 13, 12); from the 1st or 3rd, more iterations on the problems Gauss-Newton alone
+# solves fast (median 20 and 13.5 iterations against 11)
+_IPOPT_SECANT_AFTER = 5
 # share of time_budget_s given to Ipopt as max_wall_time: Ipopt looks at the clock once per
 # iteration (3-6 ms here with its line search) and the pMPC then checks a limit iterate (two
 # trajectory evaluations, ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
@@ -143,6 +154,7 @@ SOLVERS: dict[str, SolverSpec] = {
         hessian="gauss-newton",
         warm_start_options=_IPOPT_WARM,
         limit_status=_IPOPT_LIMITS,
+        secant_after=_IPOPT_SECANT_AFTER,
     ),
     "ipopt-lbfgs": SolverSpec(
         "ipopt-lbfgs",
@@ -234,7 +246,9 @@ def solver_options(
     (Ipopt); casadi's SQP is bounded by ``max_iter`` only; ``warm_start`` adds the spec's
     ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.sqp.
     GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``, ``step_tol``,
-    ``secant_after``).
+    ``secant_after``). For the Gauss-Newton Ipopt a user's ``"secant_after"`` stays in the
+    options (csmbrl's key, not Ipopt's): :func:`make_backend` takes it out
+    (``SolverSpec.secant_after``).
     Raises ValueError for an unknown or unavailable name or bad limits.
     """
     if name not in SOLVERS:
@@ -353,6 +367,8 @@ class _MemoLinearization(ca.Callback):
         self._n_eval = 0
         self._key: bytes | None = None
         self._out: list[np.ndarray] = []
+        #: solves begun (forget calls): _SecantHessian restarts its correction at each
+        self.solves = 0
         self.construct("gn_lin_memo", {})
 
     def get_n_in(self) -> int:
@@ -379,6 +395,7 @@ class _MemoLinearization(ca.Callback):
         self._key = None
         self._prepared = False
         self._n_eval = 0
+        self.solves += 1
 
     def has_reverse(self, nadj: int) -> bool:
         return True
@@ -413,6 +430,14 @@ class _MemoLinearization(ca.Callback):
         # a null input is casadi's encoding of x = 0
         x = np.zeros(self.lin.nnz_in(0)) if arg[0] is None else np.frombuffer(arg[0],
                                                                               dtype=np.float64)
+        self._evaluate(x)
+        for r, value in zip(res, self._out, strict=True):
+            if r is not None:
+                np.frombuffer(r, dtype=np.float64)[:] = value
+        return 0
+
+    def _evaluate(self, x: np.ndarray) -> None:
+        """lin's nonzeros at x into ``_out`` (kept for the next call at the same x)."""
         key = x.tobytes()
         if key != self._key:
             self._key = None  # the buffers change below: a failed evaluation leaves no cache
@@ -423,18 +448,99 @@ class _MemoLinearization(ca.Callback):
             self._out = self._buffered.nonzeros(x, use_prepared)
             self._key = key
             self._n_eval += 1
-        for r, value in zip(res, self._out, strict=True):
-            if r is not None:
-                np.frombuffer(r, dtype=np.float64)[:] = value
-        return 0
+
+    def dense(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense (the cached point's when
+        Ipopt asked for it already, as it does before its Hessian)."""
+        self._evaluate(np.ascontiguousarray(x, dtype=np.float64))
+        out = []
+        for i in (1, 2, 4):
+            sp = self.lin.sparsity_out(i)
+            a = np.zeros(sp.shape)
+            rows, cols = sp.get_triplet()
+            a[rows, cols] = self._out[i]
+            out.append(a)
+        return out[0].ravel(), out[1], out[2]
+
+
+class _SecantHessian(ca.Callback):
+    """Ipopt's Hessian of the Lagrangian for the Gauss-Newton model ("ipopt-gn"), upper
+    triangle (n, n):
+
+        W_k = lam_f c B(x_k) + S_k,   S_k = structured_secant(S_{k-1}, lam_f c B(x_k), s, y)
+        s = x_k - x_{k-1},   y = lam_f c (grad_f(x_k) - grad_f(x_{k-1})) + (J_k - J_{k-1})' lam_g
+
+    (``csmbrl.sqp.structured_secant``, the correction of "sqp-gn"): the Gauss-Newton model
+    alone leaves out the dynamics' second derivatives times the pose loss's gradient, which does
+    not vanish at the optimum of a norm; Ipopt's line search then backtracks and its iterations
+    stall (measured on 900-particle mixing problems, docs/pmpc.md). x_k are the points Ipopt
+    asks the Hessian at (its accepted iterates); S restarts at each solve, and is updated from
+    the ``secant_after``-th point of a solve on. lam_f = 0 (Ipopt's restoration phase): 0."""
+
+    def __init__(self, memo: _MemoLinearization, cost_scale: float, secant_after: int) -> None:
+        ca.Callback.__init__(self)
+        self._memo = memo
+        self._c = float(cost_scale)
+        self._after = secant_after
+        self._n = memo.lin.size1_in(0)
+        self._m = memo.lin.size1_out(3)
+        self._solve = -1
+        self._S = np.zeros((self._n, self._n))
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._points = 0
+        self._sparsity = ca.Sparsity.upper(self._n)
+        self._upper = self._sparsity.get_triplet()  # (rows, cols) of its nonzeros, in order
+        self.construct("gn_secant_hessian", {})
+
+    def get_n_in(self) -> int:
+        return 3
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense((self._n, 1, self._m)[i], 1)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        return self._sparsity
+
+    def get_name_in(self, i: int) -> str:
+        return ("x", "lam_f", "lam_g")[i]
+
+    def get_name_out(self, i: int) -> str:
+        return "hess_gamma_x_x"
+
+    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
+        x = np.asarray(arg[0], dtype=float).ravel()
+        lam_f = float(arg[1])
+        lam_g = np.asarray(arg[2], dtype=float).ravel()
+        if self._memo.solves != self._solve:  # a new solve: the correction starts again
+            self._solve = self._memo.solves
+            self._S[:] = 0.0
+            self._prev = None
+            self._points = 0
+        grad, B, J = self._memo.dense(x)
+        W = lam_f * self._c * B
+        if lam_f > 0:
+            if self._prev is not None and self._points >= self._after:
+                xp, gp, Jp = self._prev
+                y = lam_f * self._c * (grad - gp) + (J - Jp).T @ lam_g
+                self._S = structured_secant(self._S, W, x - xp, y)
+            W = W + self._S
+            self._prev = (x, grad, J)
+            self._points += 1
+        return [ca.DM(self._sparsity, W[self._upper])]
 
 
 class _NlpsolBackend:
     """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after."""
 
-    def __init__(self, solver: ca.Function, memo: _MemoLinearization | None = None) -> None:
+    def __init__(self, solver: ca.Function,
+                 callbacks: tuple[_MemoLinearization | None, _SecantHessian | None] = (None, None)
+                 ) -> None:
         self.solver = solver
-        self._memo = memo  # kept alive with the solver that calls it
+        self._memo, self._hessian = callbacks  # kept alive with the solver that calls them
+        memo = self._memo
         #: the forms of p that run reads (NLPParameters)
         self.parameter_forms = ("dm",) if memo is None else ("dm", "numpy")
 
@@ -499,8 +605,10 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     """The solver of the pMPC's NLP ``nlp`` (x, p, f = cost_scale * cost, g >= 0) for
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
-    gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian (constraint curvature
-    dropped). ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
+    gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian, plus the structured
+    secant correction from point ``secant_after`` of a solve on (``_SecantHessian``; with
+    the callback of the MX and lin-compiled builds, not with ``compile_fn``).
+    ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
     ``secant``: False when the Hessian model is a majorizer (the loss's own curvature model):
     "sqp-gn" then adds its structured secant correction only from iteration 3 on
     (:class:`GaussNewtonSQP`, ``secant_after``); ``extra_evaluations`` and
@@ -514,6 +622,13 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
                              warm_start=warm_start)
     if spec.hessian == "gauss-newton" and gauss_newton is None:
         raise ValueError(f"solver {spec.name!r} needs the Gauss-Newton function of the horizon")
+    secant_after = None
+    if spec.plugin != "csmbrl-sqp":  # csmbrl's own option, not the plugin's
+        secant_after = opts.pop("secant_after", spec.secant_after)
+        if secant_after is not None and (spec.hessian != "gauss-newton" or isinstance(
+                secant_after, bool) or not isinstance(secant_after, int) or secant_after < 1):
+            raise ValueError(f"secant_after must be None or an int >= 1 (Gauss-Newton Ipopt "
+                             f"only), got {secant_after!r} for {spec.name!r}")
     if spec.plugin == "csmbrl-sqp":
         assert gauss_newton is not None
         return _GaussNewtonBackend(GaussNewtonSQP(
@@ -526,7 +641,7 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             extra_evaluations=opts.get("extra_evaluations", extra_evaluations),
             feasibility_target=feasibility_target,
             prepared=prepared, prepare_after=prepare_after, merit=merit))
-    memo = None
+    memo = secant_hess = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
@@ -544,6 +659,9 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         hess = cost_scale * lam_f * B
         if spec.plugin == "ipopt":
             hess = ca.triu(hess)  # Ipopt takes the upper triangle, casadi's SQP the full matrix
+            if memo is not None and secant_after is not None:
+                secant_hess = _SecantHessian(memo, cost_scale, secant_after)
+                hess = secant_hess(x, lam_f, lam_g)
         opts = _merge(opts, {
             "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess],
                                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]),
@@ -555,4 +673,4 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
     if compile_fn is not None:
         solver = compile_fn(solver, spec.plugin, opts)
-    return _NlpsolBackend(solver, memo)
+    return _NlpsolBackend(solver, (memo, secant_hess))

@@ -36,8 +36,9 @@ Sec. 2.1; on converged closed-loop mixing problems the observed next step is bel
 and jac_g are exact, only
 the curvature B is a model, so the fixed points are the NLP's KKT points; B decides how fast
 they are reached.
-B is the Gauss-Newton matrix plus a structured secant correction (:meth:`_secant`), which learns
-the curvature the Gauss-Newton model leaves out on problems with residuals at the optimum.
+B is the Gauss-Newton matrix plus a structured secant correction (:func:`structured_secant`),
+which learns the curvature the Gauss-Newton model leaves out on problems with residuals at the
+optimum.
 
 With ``prepared`` = (prepare, lin_p), the same linearisation in two parts: ``prepare(p) ->
 consts`` and ``lin_p(x, p, *consts)`` (the pMPC's step 1 depends on its parameters through
@@ -81,7 +82,27 @@ import numpy as np
 
 from csmbrl.fastcall import BufferedFunction, BufferedLinearization
 
-__all__ = ["GaussNewtonSQP", "SQPResult"]
+__all__ = ["GaussNewtonSQP", "SQPResult", "structured_secant"]
+
+
+def structured_secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
+                      y: np.ndarray) -> np.ndarray:
+    """Structured PSB update (n, n): the smallest symmetric change of S such that
+    (B_new + S_new) step = y, y the change of the Lagrangian's gradient along the step,
+
+        r = y - (B_new + S) s,   S_new = S + (r s' + s r') / s's - (r's) s s' / (s's)^2.
+
+    It learns what the Gauss-Newton model B leaves out (second derivatives of the dynamics
+    times the loss gradient, constraint curvature), which decides the convergence on problems
+    whose optimum keeps a residual (an unreachable reference, active limits). Used by
+    :class:`GaussNewtonSQP` and by Ipopt's Gauss-Newton Hessian (``csmbrl.solvers``)."""
+    ss = float(step @ step)
+    if ss <= 1e-30:
+        return S
+    r = y - (B_new + S) @ step
+    return S + (np.outer(r, step) + np.outer(step, r)) / ss \
+        - float(r @ step) * np.outer(step, step) / ss**2
+
 
 _QP_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none", "error_on_fail": False, "sparse": False},
@@ -256,21 +277,6 @@ class GaussNewtonSQP:
         if lam[0] >= floor:
             return B
         return (V * np.maximum(np.abs(lam), floor)) @ V.T
-
-    @staticmethod
-    def _secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
-                y: np.ndarray) -> np.ndarray:
-        """Structured PSB update: the smallest symmetric change of S such that
-        (B_new + S_new) step = y, y the change of the Lagrangian's gradient along the step. It
-        learns what the Gauss-Newton model leaves out (second derivatives of the dynamics times
-        the loss gradient, constraint curvature), which decides the convergence on problems
-        whose optimum keeps a residual (an unreachable reference, active limits)."""
-        ss = float(step @ step)
-        if ss <= 1e-30:
-            return S
-        r = y - (B_new + S) @ step
-        return S + (np.outer(r, step) + np.outer(step, r)) / ss \
-            - float(r @ step) * np.outer(step, step) / ss**2
 
     def _elastic_qp(self, Bk: np.ndarray, grad: np.ndarray, J: np.ndarray, g: np.ndarray,
                     lbg: np.ndarray, ubg: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -463,7 +469,7 @@ class GaussNewtonSQP:
             steps += 1
             stalled = stalled + 1 if abs(phi_t - phi) <= slack else 0
             if self.secant_after is not None and it >= self.secant_after:
-                S = self._secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
+                S = structured_secant(S, B_n, x_t - x, grad_n + J_n.T @ lam_g - grad - J.T @ lam_g)
             x, f, grad, B, g, J = x_t, f_n, grad_n, B_n, g_n, J_n
             v_x = float(self._violation(g, lbg, ubg).max(initial=0.0))
         return result(x, "Maximum_Iterations_Exceeded" if steps else
