@@ -1,12 +1,16 @@
-"""csmbrl's Gauss-Newton SQP (csmbrl.sqp) against Ipopt on small constrained problems."""
+"""csmbrl's Gauss-Newton SQP (csmbrl.sqp) and Ipopt on its Gauss-Newton model against Ipopt on small
+constrained problems."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.sqp import GaussNewtonSQP
+from csmbrl.solvers import SOLVERS, NLPParameters, make_backend
+from csmbrl.sqp import GaussNewtonSQP, structured_secant
 
 
 def _problem(a: float) -> tuple[ca.Function, dict]:
@@ -195,3 +199,80 @@ def test_the_budgets_last_trial_without_derivatives_changes_no_iterate() -> None
             assert res.iterations == ref.iterations - (1 if merit_last else 0)
     with pytest.raises(ValueError, match="merit"):
         GaussNewtonSQP(lin, merit=lin)
+
+
+def test_structured_secant_meets_the_secant_equation_and_stays_symmetric() -> None:
+    rng = np.random.default_rng(3)
+    n = 5
+    A = rng.normal(size=(n, n))
+    B, S = A @ A.T, np.zeros((n, n))
+    for _ in range(4):
+        s, y = rng.normal(size=n), rng.normal(size=n)
+        S = structured_secant(S, B, s, y)
+        np.testing.assert_allclose((B + S) @ s, y, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(S, S.T, atol=1e-13)
+    # the smallest change: directions orthogonal to the step keep their curvature
+    s, y = np.eye(n)[0], rng.normal(size=n)
+    S1 = structured_secant(S, B, s, y)
+    w = np.eye(n)[1:]
+    np.testing.assert_allclose(w @ (S1 - S) @ w.T, 0.0, atol=1e-13)
+    assert structured_secant(S, B, np.zeros(n), y) is S  # no step, no change
+
+
+def _ipopt_gn(lin: ca.Function, secant_after: int | None) -> Any:
+    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 1)
+    nlp = {"x": x, "p": p, "f": lin(x, p)[0], "g": lin(x, p)[3]}
+    return make_backend(SOLVERS["ipopt-gn"], nlp=nlp, gauss_newton=lin, cost_scale=1.0,
+                        max_iter=3000, max_cpu_time=30.0, tol=1e-9, time_budget_s=None,
+                        warm_start=False, user_options={"secant_after": secant_after},
+                        compile_fn=None)
+
+
+@pytest.mark.parametrize(("a", "c", "faster"), [(3.0, 2.5, True), (1.0, 1.5, True),
+                                                (0.5, -5.0, False)])
+def test_ipopts_gauss_newton_hessian_with_the_secant_reaches_the_kkt_point(
+        a: float, c: float, faster: bool) -> None:
+    # Ipopt on the Gauss-Newton model alone stalls (a = 3: 3000 iterations without meeting its
+    # tolerance) or converges linearly (a = 1: 25 iterations) on these residual problems; with
+    # the structured secant correction it reaches the exact-Hessian Ipopt's KKT point in 15 and
+    # 17 (the same fixed points: only the curvature model differs). At the zero-residual
+    # optimum (a = 0.5, c = -5: x = (1, 1, 0)) Gauss-Newton alone is exact and faster (16
+    # against 44 from the 5th point): the reason the pMPC starts the correction late
+    lin, nlp = _problem(a)
+    ref = ca.nlpsol("ref", "ipopt", nlp, {"print_time": False,
+                                          "ipopt": {"print_level": 0, "sb": "yes",
+                                                    "tol": 1e-12}})
+    lbx, ubx = np.array([-2.0, -1.0, -1.0]), np.array([2.0, 3.0, 1.0])
+    x0 = np.array([-1.2, 1.0, 0.5])
+    sol = ref(x0=x0, p=c, lbx=lbx, ubx=ubx, lbg=0, ubg=np.inf)
+    assert ref.stats()["success"]
+    params = NLPParameters(ca.DM(c), np.array([c]))
+    after = 1 if faster else 5
+    plain = _ipopt_gn(lin, None).run(x0, None, None, params, lbx, ubx, None)
+    secant = _ipopt_gn(lin, after).run(x0, None, None, params, lbx, ubx, None)
+    assert secant.success, secant.status
+    np.testing.assert_allclose(secant.u, np.asarray(sol["x"]).ravel(), atol=1e-6)
+    if faster:
+        assert secant.iterations < plain.iterations or not plain.success
+    else:  # both reach it
+        assert plain.success
+        np.testing.assert_allclose(plain.u, secant.u, atol=1e-6)
+    # a second solve starts its correction again: the same iterates
+    again = _ipopt_gn(lin, after)
+    first = again.run(x0, None, None, params, lbx, ubx, None)
+    second = again.run(x0, None, None, params, lbx, ubx, None)
+    assert first.iterations == second.iterations == secant.iterations
+    np.testing.assert_array_equal(first.u, second.u)
+
+
+def test_the_secant_option_is_checked() -> None:
+    lin, _ = _problem(1.0)
+    for bad in (0, True, 2.5, "5"):
+        with pytest.raises(ValueError, match="secant_after"):
+            _ipopt_gn(lin, bad)  # type: ignore[arg-type]
+    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 1)
+    nlp = {"x": x, "p": p, "f": lin(x, p)[0], "g": lin(x, p)[3]}
+    with pytest.raises(ValueError, match="secant_after"):  # exact-Hessian Ipopt has no model
+        make_backend(SOLVERS["ipopt"], nlp=nlp, gauss_newton=None, cost_scale=1.0, max_iter=10,
+                     max_cpu_time=1.0, tol=1e-6, time_budget_s=None, warm_start=False,
+                     user_options={"secant_after": 3}, compile_fn=None)
