@@ -106,13 +106,14 @@ _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
 # not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
                  "Maximum_CpuTime_Exceeded")
-# "ipopt-gn": the structured secant correction of its Hessian from the 5th point of a solve on
-# (_SecantHessian). Measured on 120 problems of 900-particle mixing runs (probs of
-# benchmarks/solvers.py, warm): Gauss-Newton alone converged on 98 (22 at max_iter, lin
-# evaluations mean 73, median 12); from the 4th, 5th or 6th point 120 of 120 (mean 20, 18, 18,
-# median 13.5, 13, 12); from the 1st or 3rd, more iterations on the problems Gauss-Newton alone
-# solves fast (median 20 and 13.5 iterations against 11)
-_IPOPT_SECANT_AFTER = 5
+# "ipopt-gn": the structured secant correction of its Hessian from the 8th point of a solve on
+# (_SecantHessian). Measured on the 120 2-DoF problems of the 900-particle runs (warm, no
+# deadline): Gauss-Newton alone converged on 98 (22 at max_iter 100; lin evaluations median 12,
+# mean 73, max 507); from the 5th, 6th, 7th, 8th or 10th point on 120 of 120 (median 13, 12,
+# 12, 12, 12; mean 18.2, 17.6, 16.5, 16.3, 16.7; max 86, 109, 75, 66, 102); from the 1st or
+# 3rd, more iterations on the problems Gauss-Newton alone solves fast (median 20 and 13.5
+# against 11): late enough for a warm solve that converges, soon enough for one that stalls
+_IPOPT_SECANT_AFTER = 8
 # share of time_budget_s given to Ipopt as max_wall_time: Ipopt looks at the clock once per
 # iteration (3-6 ms here with its line search) and the pMPC then checks a limit iterate (two
 # trajectory evaluations, ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
@@ -510,10 +511,26 @@ class _SecantHessian(ca.Callback):
     def get_name_out(self, i: int) -> str:
         return "hess_gamma_x_x"
 
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg: list[memoryview | None], res: list[memoryview | None]) -> int:
+        """Through casadi's buffers, as the linearisation's callback (no DM per call)."""
+        sizes = (self._n, 1, self._m)
+        x, lam_f, lam_g = (np.zeros(k) if a is None else np.frombuffer(a, dtype=np.float64)
+                           for a, k in zip(arg, sizes, strict=True))  # None: casadi's 0
+        if res[0] is not None:
+            np.frombuffer(res[0], dtype=np.float64)[:] = self._hessian(
+                x.copy(), float(lam_f[0]), lam_g.copy())[self._upper]
+        return 0
+
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        x = np.asarray(arg[0], dtype=float).ravel()
-        lam_f = float(arg[1])
-        lam_g = np.asarray(arg[2], dtype=float).ravel()
+        W = self._hessian(np.asarray(arg[0], dtype=float).ravel(), float(arg[1]),
+                          np.asarray(arg[2], dtype=float).ravel())
+        return [ca.DM(self._sparsity, W[self._upper])]
+
+    def _hessian(self, x: np.ndarray, lam_f: float, lam_g: np.ndarray) -> np.ndarray:
+        """W (n, n) at x (class docstring); updates the correction."""
         if self._memo.solves != self._solve:  # a new solve: the correction starts again
             self._solve = self._memo.solves
             self._S[:] = 0.0
@@ -529,7 +546,7 @@ class _SecantHessian(ca.Callback):
             W = W + self._S
             self._prev = (x, grad, J)
             self._points += 1
-        return [ca.DM(self._sparsity, W[self._upper])]
+        return W
 
 
 class _NlpsolBackend:
