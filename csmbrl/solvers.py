@@ -11,7 +11,8 @@ Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``
 ``sqp-gn``         csmbrl's Gauss-Newton SQP (:mod:`csmbrl.sqp`) on the fused f_d linearisation,
                    qpOASES for its QPs, with a wall-clock deadline (the default)
 ``ipopt``          interior point, exact Hessian of the Lagrangian (the paper's solver)
-``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``)
+``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``), and its
+                   structured secant correction from the 8th point of a solve
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
 ``sqp-qpoases``    sqpmethod with a BFGS Hessian and qpOASES
