@@ -27,8 +27,9 @@ def _problem(a: float) -> tuple[ca.Function, dict]:
     return lin, {"x": x, "p": p, "f": f, "g": g}
 
 
-@pytest.mark.parametrize(("a", "c"), [(1.0, 1.5), (3.0, 2.5), (0.5, -5.0)])
-def test_sqp_reaches_ipopts_kkt_point(a: float, c: float) -> None:
+def _reference(a: float, c: float) -> tuple[ca.Function, dict, np.ndarray, np.ndarray,
+                                            np.ndarray]:
+    """(lin, Ipopt's exact-Hessian solution at tol 1e-12, lbx, ubx, x0) of ``_problem(a)``."""
     lin, nlp = _problem(a)
     ref = ca.nlpsol("ref", "ipopt", nlp, {"print_time": False,
                                           "ipopt": {"print_level": 0, "sb": "yes",
@@ -37,6 +38,12 @@ def test_sqp_reaches_ipopts_kkt_point(a: float, c: float) -> None:
     x0 = np.array([-1.2, 1.0, 0.5])
     sol = ref(x0=x0, p=c, lbx=lbx, ubx=ubx, lbg=0, ubg=np.inf)
     assert ref.stats()["success"]
+    return lin, sol, lbx, ubx, x0
+
+
+@pytest.mark.parametrize(("a", "c"), [(1.0, 1.5), (3.0, 2.5), (0.5, -5.0)])
+def test_sqp_reaches_ipopts_kkt_point(a: float, c: float) -> None:
+    lin, sol, lbx, ubx, x0 = _reference(a, c)
     sqp = GaussNewtonSQP(lin, tol=1e-10, max_iter=200)
     res = sqp.solve(x0, c, lbx, ubx, np.zeros(2), np.full(2, np.inf))
     assert res.success, res.status
@@ -238,14 +245,7 @@ def test_ipopts_gauss_newton_hessian_with_the_secant_reaches_the_kkt_point(
     # 17 (the same fixed points: only the curvature model differs). At the zero-residual
     # optimum (a = 0.5, c = -5: x = (1, 1, 0)) Gauss-Newton alone is exact and faster (16
     # against 44 from the 5th point): the reason the pMPC starts the correction late
-    lin, nlp = _problem(a)
-    ref = ca.nlpsol("ref", "ipopt", nlp, {"print_time": False,
-                                          "ipopt": {"print_level": 0, "sb": "yes",
-                                                    "tol": 1e-12}})
-    lbx, ubx = np.array([-2.0, -1.0, -1.0]), np.array([2.0, 3.0, 1.0])
-    x0 = np.array([-1.2, 1.0, 0.5])
-    sol = ref(x0=x0, p=c, lbx=lbx, ubx=ubx, lbg=0, ubg=np.inf)
-    assert ref.stats()["success"]
+    lin, sol, lbx, ubx, x0 = _reference(a, c)
     params = NLPParameters(ca.DM(c), np.array([c]))
     after = 1 if faster else 5
     plain = _ipopt_gn(lin, None).run(x0, None, None, params, lbx, ubx, None)
