@@ -103,6 +103,16 @@ _SECANT_AFTER_MAJORIZER = 3
 _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
                          "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                          "mu_strategy": "adaptive"}}
+# "ipopt-gn" from a warm start also stops at Ipopt's "acceptable" level once an iteration changes
+# the cost by < 1e-8 (10 nm of the pose loss) with complementarity and violation still <= 1e-6
+# and the scaled KKT error <= 1e-2: the final linearly converging iterations of the Gauss-Newton
+# model buy nothing (as sqp-gn's step_tol). Measured on the 120 2-DoF problems of the
+# 900-particle runs (the secant from the 8th point): lin evaluations median 11 against 12, mean
+# 14.6 against 16.3, costs within 2e-10 of the converged ones at the 90th percentile (docs/pmpc.md)
+_IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acceptable_iter": 1,
+                            "acceptable_obj_change_tol": 1e-8,
+                            "acceptable_constr_viol_tol": 1e-6,
+                            "acceptable_compl_inf_tol": 1e-6}}
 # Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
 # not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
@@ -154,7 +164,7 @@ SOLVERS: dict[str, SolverSpec] = {
         dual_warm_start=True,
         has_time_limit=True,
         hessian="gauss-newton",
-        warm_start_options=_IPOPT_WARM,
+        warm_start_options=_IPOPT_GN_WARM,
         limit_status=_IPOPT_LIMITS,
         secant_after=_IPOPT_SECANT_AFTER,
     ),
