@@ -12,7 +12,8 @@ Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``
                    qpOASES for its QPs, with a wall-clock deadline (the default)
 ``ipopt``          interior point, exact Hessian of the Lagrangian (the paper's solver)
 ``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``), and its
-                   structured secant correction from the 8th point of a solve
+                   structured secant correction from the 8th point of a solve; from a warm
+                   start it also stops at Ipopt's acceptable level on a cost change < 1e-8
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
 ``sqp-qpoases``    sqpmethod with a BFGS Hessian and qpOASES
