@@ -382,6 +382,8 @@ class _MemoLinearization(ca.Callback):
         self._out: list[np.ndarray] = []
         #: solves begun (forget calls): _SecantHessian restarts its correction at each
         self.solves = 0
+        # (rows, cols) of each output's nonzeros, for dense()
+        self._triplets = [lin.sparsity_out(i).get_triplet() for i in range(5)]
         self.construct("gn_lin_memo", {})
 
     def get_n_in(self) -> int:
@@ -468,10 +470,8 @@ class _MemoLinearization(ca.Callback):
         self._evaluate(np.ascontiguousarray(x, dtype=np.float64))
         out = []
         for i in (1, 2, 4):
-            sp = self.lin.sparsity_out(i)
-            a = np.zeros(sp.shape)
-            rows, cols = sp.get_triplet()
-            a[rows, cols] = self._out[i]
+            a = np.zeros(self.lin.sparsity_out(i).shape)
+            a[self._triplets[i]] = self._out[i]
             out.append(a)
         return out[0].ravel(), out[1], out[2]
 
