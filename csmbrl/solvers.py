@@ -12,8 +12,10 @@ Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``
                    qpOASES for its QPs, with a wall-clock deadline (the default)
 ``ipopt``          interior point, exact Hessian of the Lagrangian (the paper's solver)
 ``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``), and its
-                   structured secant correction from the 8th point of a solve; from a warm
-                   start it also stops at Ipopt's acceptable level on a cost change < 1e-8
+                   structured secant correction from the 8th point of a solve, made positive
+                   definite; from a warm start it also stops at Ipopt's acceptable level on a
+                   cost change < 1e-8; a hard deadline inside its iterations
+                   (:mod:`csmbrl.gn_callbacks`)
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
 ``sqp-qpoases``    sqpmethod with a BFGS Hessian and qpOASES
@@ -39,8 +41,8 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from csmbrl.fastcall import BufferedLinearization
-from csmbrl.sqp import GaussNewtonSQP, structured_secant
+from csmbrl.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLinearization
+from csmbrl.sqp import GaussNewtonSQP
 
 __all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "filter_acceptable",
            "make_backend", "solver_options", "solver_report"]
@@ -78,8 +80,8 @@ class SolverSpec:
     #: descent): the limit iterate is then used without comparing its cost with the start's
     limit_needs_check: bool = True
     #: Gauss-Newton Ipopt: its Hessian gets the structured secant correction from this point
-    #: of a solve on (``_SecantHessian``); None: the Gauss-Newton model alone. The user option
-    #: ``"secant_after"`` (an int >= 1 or None) overrides it
+    #: of a solve on (``csmbrl.gn_callbacks.GaussNewtonHessian``); None: the Gauss-Newton model
+    #: alone. The user option ``"secant_after"`` (an int >= 1 or None) overrides it
     secant_after: int | None = None
 
 
@@ -116,10 +118,12 @@ _IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acc
                             "acceptable_compl_inf_tol": 1e-6}}
 # Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
 # not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
+#: "ipopt-gn" stopped by its hard deadline inside an iteration (csmbrl.gn_callbacks)
+IPOPT_HARD_DEADLINE = "Maximum_WallTime_Exceeded_In_Iteration"
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
-                 "Maximum_CpuTime_Exceeded")
+                 "Maximum_CpuTime_Exceeded", IPOPT_HARD_DEADLINE)
 # "ipopt-gn": the structured secant correction of its Hessian from the 8th point of a solve on
-# (_SecantHessian). Measured on the 120 2-DoF problems of the 900-particle runs (warm, no
+# (csmbrl.gn_callbacks). Measured on the 120 2-DoF problems of the 900-particle runs (warm, no
 # deadline): Gauss-Newton alone converged on 98 (22 at max_iter 100; lin evaluations median 12,
 # mean 73, max 507); from the 5th, 6th, 7th, 8th or 10th point on 120 of 120 (median 13, 12,
 # 12, 12, 12; mean 18.2, 17.6, 16.5, 16.3, 16.7; max 86, 109, 75, 66, 102); from the 1st or
@@ -131,6 +135,13 @@ _IPOPT_SECANT_AFTER = 8
 # trajectory evaluations, ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
 # 0.1 s budget in the closed loop (mixing, baseline-1, load ~2)
 _IPOPT_WALL_SHARE = 0.6
+# "ipopt-gn": share of the time left at the start of a solve after which its callbacks refuse
+# new points (csmbrl.gn_callbacks). What can follow: the evaluation under way (~1-3 ms at
+# M = 65), Ipopt giving up on refused points (~2 ms) and the pMPC's check of the iterate (two
+# roll-outs, ~1.5 ms each): about 0.9 of the budget at 0.1 s
+_IPOPT_HARD_SHARE = 0.8
+# "ipopt-gn": eigenvalue floor of its Hessian model relative to max(1, |lambda|_max), as sqp-gn's
+_IPOPT_GN_REGULARIZATION = 1e-9
 
 SOLVERS: dict[str, SolverSpec] = {
     "sqp-gn": SolverSpec(
@@ -358,217 +369,19 @@ class NLPParameters(NamedTuple):
     array: np.ndarray | None
 
 
-class _MemoLinearization(ca.Callback):
-    """``lin(x, p)`` evaluated once per point x, as a callback of x alone: Ipopt asks for f, g,
-    grad_f, jac_g and the Hessian at one point in separate calls, and each would roll the
-    horizon out again (one fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the
-    trial points of its line search then also come with their derivatives, as in ``sqp-gn``.
-    p is fixed within a solve and bound by :meth:`forget` before each (by reference, through
-    casadi's buffers: a callback input p would be copied into a new 55,800-entry DM at each of
-    Ipopt's ~9 oracle calls per iteration). With ``prepared`` (:class:`csmbrl.horizon.
-    PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
-    solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once."""
-
-    def __init__(self, lin: ca.Function,
-                 prepared: tuple[ca.Function, ca.Function] | None = None,
-                 prepare_after: int = 0) -> None:
-        ca.Callback.__init__(self)
-        self.lin = lin
-        self._buffered = BufferedLinearization(lin, prepared)
-        self._prepare_after = prepare_after
-        self._prepared = False
-        self._n_eval = 0
-        self._key: bytes | None = None
-        self._out: list[np.ndarray] = []
-        #: solves begun (forget calls): _SecantHessian restarts its correction at each
-        self.solves = 0
-        # (rows, cols) of each output's nonzeros, for dense()
-        self._triplets = [lin.sparsity_out(i).get_triplet() for i in range(5)]
-        self.construct("gn_lin_memo", {})
-
-    def get_n_in(self) -> int:
-        return 1
-
-    def get_n_out(self) -> int:
-        return 5
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return self.lin.sparsity_in(0)
-
-    def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return self.lin.sparsity_out(i)
-
-    def get_name_in(self, i: int) -> str:
-        return self.lin.name_in(0)
-
-    def get_name_out(self, i: int) -> str:
-        return self.lin.name_out(i)
-
-    def forget(self, p: np.ndarray) -> None:
-        """A new solve, with parameters ``p`` (read in place until the next forget)."""
-        self._buffered.bind(p)
-        self._key = None
-        self._prepared = False
-        self._n_eval = 0
-        self.solves += 1
-
-    def has_reverse(self, nadj: int) -> bool:
-        return True
-
-    def get_reverse(self, nadj: int, name: str, inames: list[str], onames: list[str],
-                    opts: dict[str, Any]) -> ca.Function:
-        """Adjoints of f and g in x from the outputs themselves (grad_f' a_f + jac_g' a_g);
-        casadi builds Ipopt's nlp_grad (f, g and their adjoints) from it. Adjoints of the
-        derivative outputs (second derivatives) are not available: NaN, never a silent 0; p is
-        no input (no theta derivatives, as ``fd_function(theta_derivatives=False)``). The
-        pMPC's Ipopt never asks for them (no lam_p)."""
-        lin = self.lin
-        ins = [ca.MX.sym("i0", lin.sparsity_in(0))]
-        outs = [ca.MX.sym(f"o{i}", lin.sparsity_out(i)) for i in range(5)]
-        seeds = [ca.MX.sym(f"a{i}", lin.size1_out(i), nadj * lin.size2_out(i))
-                 for i in range(5)]
-        _, grad, _, _, jac = outs
-        a_f, a_grad, a_B, a_g, a_J = seeds
-        other = ca.sum1(ca.sum2(ca.fabs(a_grad))) + ca.sum1(ca.sum2(ca.fabs(a_B))) + \
-            ca.sum1(ca.sum2(ca.fabs(a_J)))
-        poison = ca.if_else(other > 0, np.nan, 0.0)
-        adj_x = ca.mtimes(grad, a_f) + ca.mtimes(jac.T, a_g) + poison
-        return ca.Function(name, ins + outs + seeds, [adj_x], inames, onames, opts)
-
-    def has_eval_buffer(self) -> bool:
-        return True
-
-    def eval_buffer(self, arg: list[memoryview], res: list[memoryview | None]) -> int:
-        """Copy-free evaluation (casadi's buffers hold x and the outputs' nonzeros in lin's
-        sparsity): a DM per output and call would cost ~40 us each, ~0.5 ms per Ipopt
-        iteration. Outputs casadi does not ask for come as None."""
-        # a null input is casadi's encoding of x = 0
-        x = np.zeros(self.lin.nnz_in(0)) if arg[0] is None else np.frombuffer(arg[0],
-                                                                              dtype=np.float64)
-        self._evaluate(x)
-        for r, value in zip(res, self._out, strict=True):
-            if r is not None:
-                np.frombuffer(r, dtype=np.float64)[:] = value
-        return 0
-
-    def _evaluate(self, x: np.ndarray) -> None:
-        """lin's nonzeros at x into ``_out`` (kept for the next call at the same x)."""
-        key = x.tobytes()
-        if key != self._key:
-            self._key = None  # the buffers change below: a failed evaluation leaves no cache
-            use_prepared = self._buffered.has_prepared and self._n_eval >= self._prepare_after
-            if use_prepared and not self._prepared:
-                self._buffered.prepare()
-                self._prepared = True
-            self._out = self._buffered.nonzeros(x, use_prepared)
-            self._key = key
-            self._n_eval += 1
-
-    def dense(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense (the cached point's when
-        Ipopt asked for it already, as it does before its Hessian)."""
-        self._evaluate(np.ascontiguousarray(x, dtype=np.float64))
-        out = []
-        for i in (1, 2, 4):
-            a = np.zeros(self.lin.sparsity_out(i).shape)
-            a[self._triplets[i]] = self._out[i]
-            out.append(a)
-        return out[0].ravel(), out[1], out[2]
-
-
-class _SecantHessian(ca.Callback):
-    """Ipopt's Hessian of the Lagrangian for the Gauss-Newton model ("ipopt-gn"), upper
-    triangle (n, n):
-
-        W_k = lam_f c B(x_k) + S_k,   S_k = structured_secant(S_{k-1}, lam_f c B(x_k), s, y)
-        s = x_k - x_{k-1},   y = lam_f c (grad_f(x_k) - grad_f(x_{k-1})) + (J_k - J_{k-1})' lam_g
-
-    (``csmbrl.sqp.structured_secant``, the correction of "sqp-gn"): the Gauss-Newton model
-    alone leaves out the dynamics' second derivatives times the pose loss's gradient, which does
-    not vanish at the optimum of a norm; Ipopt's line search then backtracks and its iterations
-    stall (measured on 900-particle mixing problems, docs/pmpc.md). x_k are the points Ipopt
-    asks the Hessian at (its accepted iterates); S restarts at each solve, and is updated from
-    the ``secant_after``-th point of a solve on. lam_f = 0 (Ipopt's restoration phase): 0."""
-
-    def __init__(self, memo: _MemoLinearization, cost_scale: float, secant_after: int) -> None:
-        ca.Callback.__init__(self)
-        self._memo = memo
-        self._c = float(cost_scale)
-        self._after = secant_after
-        self._n = memo.lin.size1_in(0)
-        self._m = memo.lin.size1_out(3)
-        self._solve = -1
-        self._S = np.zeros((self._n, self._n))
-        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._points = 0
-        self._sparsity = ca.Sparsity.upper(self._n)
-        self._upper = self._sparsity.get_triplet()  # (rows, cols) of its nonzeros, in order
-        self.construct("gn_secant_hessian", {})
-
-    def get_n_in(self) -> int:
-        return 3
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense((self._n, 1, self._m)[i], 1)
-
-    def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return self._sparsity
-
-    def get_name_in(self, i: int) -> str:
-        return ("x", "lam_f", "lam_g")[i]
-
-    def get_name_out(self, i: int) -> str:
-        return "hess_gamma_x_x"
-
-    def has_eval_buffer(self) -> bool:
-        return True
-
-    def eval_buffer(self, arg: list[memoryview | None], res: list[memoryview | None]) -> int:
-        """Through casadi's buffers, as the linearisation's callback (no DM per call)."""
-        sizes = (self._n, 1, self._m)
-        x, lam_f, lam_g = (np.zeros(k) if a is None else np.frombuffer(a, dtype=np.float64)
-                           for a, k in zip(arg, sizes, strict=True))  # None: casadi's 0
-        if res[0] is not None:
-            np.frombuffer(res[0], dtype=np.float64)[:] = self._hessian(
-                x.copy(), float(lam_f[0]), lam_g.copy())[self._upper]
-        return 0
-
-    def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
-        W = self._hessian(np.asarray(arg[0], dtype=float).ravel(), float(arg[1]),
-                          np.asarray(arg[2], dtype=float).ravel())
-        return [ca.DM(self._sparsity, W[self._upper])]
-
-    def _hessian(self, x: np.ndarray, lam_f: float, lam_g: np.ndarray) -> np.ndarray:
-        """W (n, n) at x (class docstring); updates the correction."""
-        if self._memo.solves != self._solve:  # a new solve: the correction starts again
-            self._solve = self._memo.solves
-            self._S[:] = 0.0
-            self._prev = None
-            self._points = 0
-        grad, B, J = self._memo.dense(x)
-        W = lam_f * self._c * B
-        if lam_f > 0:
-            if self._prev is not None and self._points >= self._after:
-                xp, gp, Jp = self._prev
-                y = lam_f * self._c * (grad - gp) + (J - Jp).T @ lam_g
-                self._S = structured_secant(self._S, W, x - xp, y)
-            W = W + self._S
-            self._prev = (x, grad, J)
-            self._points += 1
-        return W
-
-
 class _NlpsolBackend:
-    """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after."""
+    """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after.
+    With the Gauss-Newton callbacks (csmbrl.gn_callbacks) a solve also gets a hard deadline at
+    ``_IPOPT_HARD_SHARE`` of its time: met, the solve returns the last accepted iterate
+    (status ``IPOPT_HARD_DEADLINE``; NaN before the first), which the pMPC checks as any
+    limit iterate."""
 
     def __init__(self, solver: ca.Function,
-                 callbacks: tuple[_MemoLinearization | None, _SecantHessian | None] = (None, None)
-                 ) -> None:
+                 callbacks: tuple[MemoLinearization | None, GaussNewtonHessian | None,
+                                  DeadlineStop | None] = (None, None, None)) -> None:
         self.solver = solver
-        self._memo, self._hessian = callbacks  # kept alive with the solver that calls them
+        # kept alive with the solver that calls them
+        self._memo, self._hessian, self._stop = callbacks
         memo = self._memo
         #: the forms of p that run reads (NLPParameters)
         self.parameter_forms = ("dm",) if memo is None else ("dm", "numpy")
@@ -580,10 +393,13 @@ class _NlpsolBackend:
                                 "ubg": np.inf}
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
+        t0, c0 = time.perf_counter(), time.thread_time()
+        hard = None
         if self._memo is not None:
             assert p.array is not None
-            self._memo.forget(p.array)  # new parameters p
-        t0, c0 = time.perf_counter(), time.thread_time()
+            if deadline is not None and self._hessian is not None and self._stop is not None:
+                hard = t0 + _IPOPT_HARD_SHARE * max(deadline - t0, 0.0)
+            self._memo.forget(p.array, hard)  # new parameters p
         try:
             sol = self.solver(**args)
             status, success, iters = solver_report(self.solver)
@@ -593,6 +409,18 @@ class _NlpsolBackend:
         except RuntimeError as err:  # plugins that raise instead of reporting
             status, success, iters = f"exception: {err}".splitlines()[0], False, -1
             u, lam_x, lam_g = np.full(x0.shape, np.nan), None, None
+        if hard is not None and self._memo is not None and (
+                self._memo.expired or status == "User_Requested_Stop"):
+            assert self._hessian is not None
+            # stopped between iterations: Ipopt returns its current iterate; else (it ended
+            # otherwise on refused points) the last one the Hessian was asked at
+            if status != "User_Requested_Stop":
+                it = self._hessian.iterate
+                if it is None:
+                    u, lam_x, lam_g = np.full(x0.shape, np.nan), None, None
+                else:
+                    u, lam_x, lam_g = it.copy(), None, None
+            status, success = IPOPT_HARD_DEADLINE, False
         t1 = time.perf_counter()
         if deadline is not None and t1 > deadline:
             status, success = f"Deadline (after {status})", False
@@ -635,8 +463,9 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     ``spec``. ``gauss_newton``: the horizon's ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
     gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian, plus the structured
-    secant correction from point ``secant_after`` of a solve on (``_SecantHessian``; with
-    the callback of the MX and lin-compiled builds, not with ``compile_fn``).
+    secant correction from point ``secant_after`` of a solve on, made positive definite, and a
+    hard deadline (csmbrl.gn_callbacks; with the callbacks of the MX and lin-compiled builds,
+    not with ``compile_fn``).
     ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
     ``secant``: False when the Hessian model is a majorizer (the loss's own curvature model):
     "sqp-gn" then adds its structured secant correction only from iteration 3 on
@@ -670,13 +499,15 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             extra_evaluations=opts.get("extra_evaluations", extra_evaluations),
             feasibility_target=feasibility_target,
             prepared=prepared, prepare_after=prepare_after, merit=merit))
-    memo = secant_hess = None
+    memo = hessian_cb = stop = None
     if spec.hessian == "gauss-newton":
         assert gauss_newton is not None
         x, p = nlp["x"], nlp["p"]
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nlp["g"].shape[0])
         if compile_fn is None:  # a Python callback cannot be compiled: then one lin per call
-            memo = _MemoLinearization(gauss_newton, prepared, prepare_after)
+            memo = MemoLinearization(gauss_newton, prepared, prepare_after)
+            if spec.plugin == "ipopt":
+                stop = DeadlineStop(memo, x.numel(), nlp["g"].numel(), nlp["p"].numel())
             f0, grad, B, g, jac = memo(x)
             nlp = {**nlp, "f": cost_scale * f0, "g": g}
             # Ipopt returns f, g and lam_x itself: casadi's re-evaluation of them after the solve
@@ -688,9 +519,10 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
         hess = cost_scale * lam_f * B
         if spec.plugin == "ipopt":
             hess = ca.triu(hess)  # Ipopt takes the upper triangle, casadi's SQP the full matrix
-            if memo is not None and secant_after is not None:
-                secant_hess = _SecantHessian(memo, cost_scale, secant_after)
-                hess = secant_hess(x, lam_f, lam_g)
+            if memo is not None:
+                hessian_cb = GaussNewtonHessian(memo, cost_scale, secant_after,
+                                                _IPOPT_GN_REGULARIZATION)
+                hess = hessian_cb(x, lam_f, lam_g)
         opts = _merge(opts, {
             "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess],
                                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]),
@@ -699,7 +531,9 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             "grad_f": ca.Function("nlp_grad_f", [x, p], [cost_scale * f0, cost_scale * grad],
                                   ["x", "p"], ["f", "grad"]),
             "jac_g": ca.Function("nlp_jac_g", [x, p], [g, jac], ["x", "p"], ["g", "jac"])})
+    if stop is not None:  # set last, not merged: a Callback cannot be deep-copied
+        opts["iteration_callback"] = stop
     solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
     if compile_fn is not None:
         solver = compile_fn(solver, spec.plugin, opts)
-    return _NlpsolBackend(solver, (memo, secant_hess))
+    return _NlpsolBackend(solver, (memo, hessian_cb, stop))

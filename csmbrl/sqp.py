@@ -82,7 +82,7 @@ import numpy as np
 
 from csmbrl.fastcall import BufferedFunction, BufferedLinearization
 
-__all__ = ["GaussNewtonSQP", "SQPResult", "structured_secant"]
+__all__ = ["GaussNewtonSQP", "SQPResult", "positive_definite", "structured_secant"]
 
 
 def structured_secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
@@ -102,6 +102,20 @@ def structured_secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
     r = y - (B_new + S) @ step
     return S + (np.outer(r, step) + np.outer(step, r)) / ss \
         - float(r @ step) * np.outer(step, step) / ss**2
+
+
+def positive_definite(B: np.ndarray, regularization: float) -> np.ndarray:
+    """B (n, n) symmetrised, each eigenvalue replaced by max(|lambda|, rho max(1, |lambda|_max)),
+    rho = ``regularization``: positive definite, and a direction of negative curvature keeps
+    its curvature's size, so the step along it is as long as the model is trustworthy (not the
+    whole bound box). B itself (symmetrised) when its eigenvalues are all above that floor.
+    Used by :class:`GaussNewtonSQP` for its QP and by Ipopt's Gauss-Newton Hessian."""
+    B = (B + B.T) / 2
+    lam, V = np.linalg.eigh(B)
+    floor = regularization * max(1.0, float(np.abs(lam).max(initial=0.0)))
+    if lam[0] >= floor:
+        return B
+    return (V * np.maximum(np.abs(lam), floor)) @ V.T
 
 
 _QP_OPTIONS: dict[str, dict[str, Any]] = {
@@ -260,23 +274,7 @@ class GaussNewtonSQP:
         return np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
 
     def _psd(self, B: np.ndarray) -> np.ndarray:
-        """B symmetrised with each eigenvalue replaced by max(|lambda|, rho ||B||): positive
-        definite, and a direction of negative curvature keeps its curvature's size, so the step
-        along it is as long as the model is trustworthy (not the whole bound box)."""
-        B = (B + B.T) / 2
-        # fast path: B - reg max(1, ||B||_inf) I positive definite (Cholesky) implies
-        # lambda_min(B) >= the floor below, as max |lambda| <= ||B||_inf
-        bound = self.regularization * max(1.0, float(np.abs(B).sum(axis=1).max(initial=0.0)))
-        try:
-            np.linalg.cholesky(B - bound * np.eye(self.n))
-            return B
-        except np.linalg.LinAlgError:
-            pass
-        lam, V = np.linalg.eigh(B)
-        floor = self.regularization * max(1.0, float(np.abs(lam).max(initial=0.0)))
-        if lam[0] >= floor:
-            return B
-        return (V * np.maximum(np.abs(lam), floor)) @ V.T
+        return positive_definite(B, self.regularization)
 
     def _elastic_qp(self, Bk: np.ndarray, grad: np.ndarray, J: np.ndarray, g: np.ndarray,
                     lbg: np.ndarray, ubg: np.ndarray, lo: np.ndarray, hi: np.ndarray,

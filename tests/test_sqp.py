@@ -3,14 +3,15 @@ constrained problems."""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.solvers import SOLVERS, NLPParameters, make_backend
-from csmbrl.sqp import GaussNewtonSQP, structured_secant
+from csmbrl.solvers import IPOPT_HARD_DEADLINE, SOLVERS, NLPParameters, make_backend
+from csmbrl.sqp import GaussNewtonSQP, positive_definite, structured_secant
 
 
 def _problem(a: float) -> tuple[ca.Function, dict]:
@@ -226,13 +227,60 @@ def test_structured_secant_meets_the_secant_equation_and_stays_symmetric() -> No
     assert structured_secant(S, B, np.zeros(n), y) is S  # no step, no change
 
 
-def _ipopt_gn(lin: ca.Function, secant_after: int | None) -> Any:
+def test_positive_definite_flips_and_floors_the_eigenvalues() -> None:
+    rng = np.random.default_rng(5)
+    Q = np.linalg.qr(rng.normal(size=(4, 4)))[0]
+    lam = np.array([-2.0, -1e-14, 0.5, 3.0])
+    B = (Q * lam) @ Q.T
+    P = positive_definite(B + 1e-3 * np.triu(B, 1), 1e-9)  # an asymmetric part is dropped
+    sym = (Q * lam) @ Q.T + 1e-3 * (np.triu(B, 1) + np.triu(B, 1).T) / 2
+    w, V = np.linalg.eigh(sym)
+    expected = (V * np.maximum(np.abs(w), 1e-9 * np.abs(w).max())) @ V.T
+    np.testing.assert_allclose(P, expected, atol=1e-13)
+    np.testing.assert_allclose(P, P.T, atol=0)
+    assert np.linalg.eigvalsh(P)[0] >= 1e-9 * 3.0 * (1 - 1e-6)
+    # a matrix above the floor comes back as it is (symmetrised)
+    A = (Q * np.array([0.1, 0.5, 1.0, 2.0])) @ Q.T
+    np.testing.assert_array_equal(positive_definite(A, 1e-9), (A + A.T) / 2)
+
+
+def _ipopt_gn(lin: ca.Function, secant_after: int | None, time_budget_s: float | None = None,
+              ipopt: dict[str, Any] | None = None) -> Any:
     x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 1)
     nlp = {"x": x, "p": p, "f": lin(x, p)[0], "g": lin(x, p)[3]}
     return make_backend(SOLVERS["ipopt-gn"], nlp=nlp, gauss_newton=lin, cost_scale=1.0,
-                        max_iter=3000, max_cpu_time=30.0, tol=1e-9, time_budget_s=None,
-                        warm_start=False, user_options={"secant_after": secant_after},
+                        max_iter=3000, max_cpu_time=30.0, tol=1e-9, time_budget_s=time_budget_s,
+                        warm_start=False,
+                        user_options={"secant_after": secant_after, "ipopt": ipopt or {}},
                         compile_fn=None)
+
+
+def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> None:
+    # the Gauss-Newton model alone stalls on this problem (3000 iterations, ~1 s), and Ipopt's
+    # own max_wall_time is put out of reach: only the callbacks' hard deadline (0.8 of the
+    # budget, csmbrl.solvers) can stop the solve
+    lin, _, lbx, ubx, x0 = _reference(3.0, 2.5)
+    params = NLPParameters(ca.DM(2.5), np.array([2.5]))
+    budget = 0.15
+    t0 = time.perf_counter()
+    free = _ipopt_gn(lin, None).run(x0, None, None, params, lbx, ubx, None)
+    assert free.iterations == 3000 and time.perf_counter() - t0 > 2 * budget, free.status
+    backend = _ipopt_gn(lin, None, budget, {"max_wall_time": 1e3})
+    for _ in range(2):  # a second solve starts with a fresh deadline
+        t0 = time.perf_counter()
+        out = backend.run(x0, None, None, params, lbx, ubx, t0 + budget)
+        took = time.perf_counter() - t0
+        assert out.status == IPOPT_HARD_DEADLINE and not out.success, out.status
+        assert 0.8 * budget <= took < budget, took
+        # the iterate returned is the one Ipopt stopped at: its iterate out.iterations - 1, as
+        # a run limited to that many iterations returns it (Ipopt is deterministic)
+        ref = _ipopt_gn(lin, None, None, {"max_iter": out.iterations - 1}).run(
+            x0, None, None, params, lbx, ubx, None)
+        np.testing.assert_array_equal(out.u, ref.u)
+        assert np.all(out.u >= lbx) and np.all(out.u <= ubx)
+        assert out.lam_x is not None and np.all(np.isfinite(out.lam_x))
+    # without a deadline the same backend runs on to its iteration limit
+    assert backend.run(x0, None, None, params, lbx, ubx, None).iterations == 3000
 
 
 @pytest.mark.parametrize(("a", "c", "faster"), [(3.0, 2.5, True), (1.0, 1.5, True),
