@@ -65,6 +65,8 @@ class MemoLinearization(ca.Callback):
         #: the current solve met its hard deadline (a point was refused)
         self.expired = False
         self._deadline: float | None = None
+        # (f, max violation of g >= 0) at each point of the current solve, by x's bytes
+        self._seen: dict[bytes, tuple[float, float]] = {}
         # (rows, cols) of each output's nonzeros, for dense()
         self._triplets = [lin.sparsity_out(i).get_triplet() for i in range(5)]
         self._shapes = [lin.sparsity_out(i).shape for i in range(5)]
@@ -104,6 +106,7 @@ class MemoLinearization(ca.Callback):
         self._buffered.bind(p)
         self._deadline = deadline
         self.expired = False
+        self._seen = {}
         self._key = None
         self._prepared = False
         self._n_eval = 0
@@ -166,7 +169,14 @@ class MemoLinearization(ca.Callback):
             self._out = self._buffered.nonzeros(x, use_prepared)
             self._key = key
             self._n_eval += 1
+            self._seen[key] = (float(self._out[0][0]), float(np.max(-self._out[3], initial=0.0)))
         return True
+
+    def evaluated(self, x: np.ndarray) -> tuple[float, float] | None:
+        """(f, max violation of g >= 0) at x where the current solve evaluated lin there
+        (bit-identical x), else None: the pMPC's check of a stopped iterate then needs no
+        roll-out of its own (~1.5 ms each at M = 65)."""
+        return self._seen.get(np.ascontiguousarray(x, dtype=np.float64).tobytes())
 
     def dense(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
         """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense (the cached point's when

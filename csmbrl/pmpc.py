@@ -441,18 +441,24 @@ class PMPC:
         # it is used when it is not less feasible than where the solver started, up to
         # iterate_violation_tol on the planned (not the applied) limits
         u_start = x0.reshape(out.u.shape)
-        tr0 = None if math.isfinite(out.start_violation) and not self.spec.limit_needs_check \
-            else self._trajectory_split(u=x0, theta=th, q=q)
+        check = self.spec.limit_needs_check
+        # roll-outs only where the backend did not evaluate the point (~1.5 ms each, M = 65)
+        tr0 = None if math.isfinite(out.start_violation) and (
+            not check or math.isfinite(out.start_cost)) else \
+            self._trajectory_split(u=x0, theta=th, q=q)
         start_violation = self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0)
         bar = max(slack, self.config.iterate_violation_tol)
-        violation = self._planned_violation(out.u, out.violation, lim0, th, q)
-        if not self.spec.limit_needs_check:
+        tr_u = None if math.isfinite(out.violation) and (
+            not check or math.isfinite(out.cost)) else \
+            self._trajectory_split(u=out.u.ravel(), theta=th, q=q)
+        violation = self._planned_violation(out.u, out.violation, lim0, th, q, tr_u)
+        if not check:
             return out if violation <= max(bar, start_violation) else None
         # a solver without monotone descent: not dominated by where it started
-        assert tr0 is not None
+        cost = out.cost if tr_u is None else float(tr_u["cost"])
+        start_cost = out.start_cost if tr0 is None else float(tr0["cost"])
         if violation <= max(bar, start_violation) and filter_acceptable(
-                violation, float(self._trajectory_split(u=out.u.ravel(), theta=th, q=q)["cost"]),
-                start_violation, float(tr0["cost"])):
+                violation, cost, start_violation, start_cost):
             return out
         # measured at 900 particles (mixing, Ipopt's wall-time stops in trials 2-4): 12 of 12
         # rejected iterates came from starts within the limits, 8 of them feasible but 0.1-7 %

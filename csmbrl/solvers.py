@@ -137,8 +137,8 @@ _IPOPT_SECANT_AFTER = 8
 _IPOPT_WALL_SHARE = 0.6
 # "ipopt-gn": share of the time left at the start of a solve after which its callbacks refuse
 # new points (csmbrl.gn_callbacks). What can follow: the evaluation under way (~1-3 ms at
-# M = 65), Ipopt giving up on refused points (~2 ms) and the pMPC's check of the iterate (two
-# roll-outs, ~1.5 ms each): about 0.9 of the budget at 0.1 s
+# M = 65), Ipopt's end at its next iteration and the pMPC's check of the iterate (from the
+# callback's values at the points it evaluated, else a roll-out of ~1.5 ms)
 _IPOPT_HARD_SHARE = 0.8
 # "ipopt-gn": eigenvalue floor of its Hessian model relative to max(1, |lambda|_max), as sqp-gn's
 _IPOPT_GN_REGULARIZATION = 1e-9
@@ -358,6 +358,10 @@ class SolverOutcome(NamedTuple):
     #: the backend evaluated them (NaN where it did not: the limits are then recomputed)
     violation: float = math.nan
     start_violation: float = math.nan
+    #: the cost sum_k l (unscaled) at ``u`` and at x0, where the backend evaluated them (NaN:
+    #: recomputed where needed)
+    cost: float = math.nan
+    start_cost: float = math.nan
 
 
 class NLPParameters(NamedTuple):
@@ -421,11 +425,18 @@ class _NlpsolBackend:
                 else:
                     u, lam_x, lam_g = it.copy(), None, None
             status, success = IPOPT_HARD_DEADLINE, False
+        nan = math.nan
+        at_u = at_0 = None
+        if self._memo is not None and not success:  # for the pMPC's check of the iterate
+            at_u, at_0 = self._memo.evaluated(u), self._memo.evaluated(x0)
+        cost, violation = at_u or (nan, nan)
+        start_cost, start_violation = at_0 or (nan, nan)
         t1 = time.perf_counter()
         if deadline is not None and t1 > deadline:
             status, success = f"Deadline (after {status})", False
         return SolverOutcome(u, lam_x, lam_g, status, success, iters, t1 - t0,
-                             time.thread_time() - c0)
+                             time.thread_time() - c0, violation, start_violation, cost,
+                             start_cost)
 
 
 class _GaussNewtonBackend:

@@ -255,6 +255,22 @@ def _ipopt_gn(lin: ca.Function, secant_after: int | None, time_budget_s: float |
                         compile_fn=None)
 
 
+def test_a_stopped_ipopt_gn_solve_reports_cost_and_violation_at_its_iterate_and_start() -> None:
+    # the pMPC's check of a stopped iterate reads them instead of rolling the horizon out twice
+    lin, _, lbx, ubx, x0 = _reference(3.0, 2.5)
+    params = NLPParameters(ca.DM(2.5), np.array([2.5]))
+    out = _ipopt_gn(lin, None, None, {"max_iter": 3}).run(x0, None, None, params, lbx, ubx, None)
+    assert out.status == "Maximum_Iterations_Exceeded" and not out.success
+    for x, cost, violation in ((out.u, out.cost, out.violation),
+                               (x0, out.start_cost, out.start_violation)):
+        f, _, _, g, _ = lin(x, 2.5)
+        assert cost == float(f)
+        assert violation == float(np.max(-np.asarray(g).ravel(), initial=0.0))
+    assert out.start_violation > 0  # x0 violates x0 + x1 + x2 >= 2.5: the value is not trivial
+    converged = _ipopt_gn(lin, 1).run(x0, None, None, params, lbx, ubx, None)
+    assert converged.success and np.isnan(converged.cost)  # not needed, not reported
+
+
 def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> None:
     # the Gauss-Newton model alone stalls on this problem (3000 iterations, ~1 s), and Ipopt's
     # own max_wall_time is put out of reach: only the callbacks' hard deadline (0.8 of the
@@ -272,11 +288,13 @@ def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> 
         took = time.perf_counter() - t0
         assert out.status == IPOPT_HARD_DEADLINE and not out.success, out.status
         assert 0.8 * budget <= took < budget, took
-        # the iterate returned is the one Ipopt stopped at: its iterate out.iterations - 1, as
-        # a run limited to that many iterations returns it (Ipopt is deterministic)
-        ref = _ipopt_gn(lin, None, None, {"max_iter": out.iterations - 1}).run(
-            x0, None, None, params, lbx, ubx, None)
-        np.testing.assert_array_equal(out.u, ref.u)
+        # the point returned is an iterate of Ipopt's own path (Ipopt is deterministic): the
+        # one a run limited to out.iterations iterations returns (stopped between iterations)
+        # or to one less (stopped inside an iteration, on a refused point)
+        refs = [_ipopt_gn(lin, None, None, {"max_iter": k}).run(
+            x0, None, None, params, lbx, ubx, None).u for k in (out.iterations - 1,
+                                                                out.iterations)]
+        assert any(np.array_equal(out.u, r) for r in refs), (out.u, refs)
         assert np.all(out.u >= lbx) and np.all(out.u <= ubx)
         assert out.lam_x is not None and np.all(np.isfinite(out.lam_x))
     # without a deadline the same backend runs on to its iteration limit
