@@ -14,7 +14,7 @@ Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``
 ``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``), and its
                    structured secant correction from the 8th point of a solve, made positive
                    definite; from a warm start it also stops at Ipopt's acceptable level on a
-                   cost change < 1e-8; a hard deadline inside its iterations
+                   cost change < 1e-6; a hard deadline inside its iterations
                    (:mod:`csmbrl.gn_callbacks`)
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
@@ -107,13 +107,17 @@ _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
                          "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                          "mu_strategy": "adaptive"}}
 # "ipopt-gn" from a warm start also stops at Ipopt's "acceptable" level once an iteration changes
-# the cost by < 1e-8 (10 nm of the pose loss) with complementarity and violation still <= 1e-6
-# and the scaled KKT error <= 1e-2: the final linearly converging iterations of the Gauss-Newton
-# model buy nothing (as sqp-gn's step_tol). Measured on the 120 2-DoF problems of the
-# 900-particle runs (the secant from the 8th point): lin evaluations median 11 against 12, mean
-# 14.6 against 16.3, costs within 2e-10 of the converged ones at the 90th percentile (docs/pmpc.md)
+# the cost by < 1e-6 (1 um of the pose loss, below sqp-gn's step tolerance of ~7 um at the tool)
+# with complementarity and violation still <= 1e-6 and the scaled KKT error <= 1e-2: the final
+# linearly converging iterations of the Gauss-Newton model buy nothing (as sqp-gn's step_tol).
+# Measured on the 120 2-DoF problems of the 900-particle runs (the positive definite model with
+# the secant from the 8th point): lin evaluations median 9 / mean 12.85 against 11 / 14.10 at
+# 1e-8 and 10 / 13.44 at 1e-7 (1e-5: 8 / 11.31), cost above the exact-Hessian reference at the
+# 90th percentile 4.8e-7 against < 0 at 1e-8 (1e-5: 4.9e-6); on the 98 problems of a first
+# trained baseline-1 trial at 100 particles, 98 instead of 93 converged, mean 34.5 against
+# 41.2 (docs/pmpc.md)
 _IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acceptable_iter": 1,
-                            "acceptable_obj_change_tol": 1e-8,
+                            "acceptable_obj_change_tol": 1e-6,
                             "acceptable_constr_viol_tol": 1e-6,
                             "acceptable_compl_inf_tol": 1e-6}}
 # Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
