@@ -71,8 +71,10 @@ class PMPCConfig:
     #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
     #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
-    #: before an evaluation that would pass it, Ipopt gets it as max_wall_time; casadi's SQP
-    #: cannot be interrupted and is only reported late. Out of time -> the fallback
+    #: before an evaluation that would pass it, Ipopt gets 0.6 of it as max_wall_time
+    #: ("ipopt-gn" also a hard deadline at 0.8 inside its iterations, csmbrl.gn_callbacks);
+    #: casadi's SQP cannot be interrupted and is only reported late. Out of time -> the
+    #: fallback
     time_budget_s: float | None = None
     #: optimality / feasibility tolerance. "sqp-gn": step size (control units) and constraint
     #: violation; Ipopt: tol, constr_viol_tol, compl_inf_tol; casadi SQP: tol_pr, tol_du
