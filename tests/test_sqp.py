@@ -271,6 +271,7 @@ def test_a_stopped_ipopt_gn_solve_reports_cost_and_violation_at_its_iterate_and_
     assert converged.success and np.isnan(converged.cost)  # not needed, not reported
 
 
+@pytest.mark.slow  # a 1 s solve without the deadline, and two reference runs per stop
 def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> None:
     # the Gauss-Newton model alone stalls on this problem (3000 iterations, ~1 s), and Ipopt's
     # own max_wall_time is put out of reach: only the callbacks' hard deadline (0.8 of the
@@ -296,7 +297,9 @@ def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> 
                                                                 out.iterations)]
         assert any(np.array_equal(out.u, r) for r in refs), (out.u, refs)
         assert np.all(out.u >= lbx) and np.all(out.u <= ubx)
-        assert out.lam_x is not None and np.all(np.isfinite(out.lam_x))
+        # Ipopt's multipliers where it stopped at the iterate itself, none otherwise (the next
+        # warm start then has no duals, as after a kept start)
+        assert out.lam_x is None or np.all(np.isfinite(out.lam_x))
     # without a deadline the same backend runs on to its iteration limit
     assert backend.run(x0, None, None, params, lbx, ubx, None).iterations == 3000
 
