@@ -240,7 +240,8 @@ class PMPC:
             compile_fn=self._compile if cfg.variant == "compiled" and not lin_compiled else None,
             # a loss's own curvature model is a majorizer: no secant correction on top of it
             secant=self.loss_hessian is None, prepared=prepared,
-            prepare_after=cfg.first_step_constants_after or 0, merit=merit)
+            prepare_after=0 if self.spec.first_step_constants_at_once else
+            cfg.first_step_constants_after or 0, merit=merit)
 
     @property
     def solver(self) -> Any:

@@ -48,7 +48,10 @@ class PMPCConfig:
     #: matrix-vector product per output, the same numbers to round-off. 2: a warm solve that
     #: converges in 2 evaluations (most steps of a converged mixing loop) does not pay for the
     #: constants (measured: 0.7-0.9 ms at k = 2 against 0.35 ms saved per evaluation; at k = 4
-    #: 1.6 ms against 1.2 ms, docs/pmpc.md); 0: from the first evaluation; None: never
+    #: 1.6 ms against 1.2 ms, docs/pmpc.md); 0: from the first evaluation; None: never. A
+    #: solver whose warm solves never end that soon ("ipopt-gn": 4 evaluations or more;
+    #: ``SolverSpec.first_step_constants_at_once``) uses them from its first evaluation
+    #: whenever this is not None
     first_step_constants_after: int | None = 2
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100

@@ -83,6 +83,11 @@ class SolverSpec:
     #: of a solve on (``csmbrl.gn_callbacks.GaussNewtonHessian``); None: the Gauss-Newton model
     #: alone. The user option ``"secant_after"`` (an int >= 1 or None) overrides it
     secant_after: int | None = None
+    #: True when a warm solve takes several evaluations anyway: step 1's per-solve constants
+    #: (``PMPCConfig.first_step_constants_after`` not None) are then used from the first one
+    #: ("ipopt-gn": warm solves take 4 or more evaluations; on the 120 2-DoF problems of the
+    #: 900-particle runs, interleaved with the constants after 2: CPU median -8 %)
+    first_step_constants_at_once: bool = False
 
 
 _QRQP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -115,7 +120,8 @@ _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
 # 1e-8 and 10 / 13.44 at 1e-7 (1e-5: 8 / 11.31), cost above the exact-Hessian reference at the
 # 90th percentile 4.8e-7 against < 0 at 1e-8 (1e-5: 4.9e-6); on the 98 problems of a first
 # trained baseline-1 trial at 100 particles, 98 instead of 93 converged, mean 34.5 against
-# 41.2 (docs/pmpc.md)
+# 41.2 (docs/pmpc.md). The bar is absolute for costs below 1 (Ipopt scales it by max(1, |f|)):
+# at 1e-5 a small planar test loss (tests/test_first_step.py) stopped after one iteration
 _IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acceptable_iter": 1,
                             "acceptable_obj_change_tol": 1e-6,
                             "acceptable_constr_viol_tol": 1e-6,
@@ -183,6 +189,7 @@ SOLVERS: dict[str, SolverSpec] = {
         warm_start_options=_IPOPT_GN_WARM,
         limit_status=_IPOPT_LIMITS,
         secant_after=_IPOPT_SECANT_AFTER,
+        first_step_constants_at_once=True,
     ),
     "ipopt-lbfgs": SolverSpec(
         "ipopt-lbfgs",
