@@ -44,8 +44,8 @@ import numpy as np
 from csmbrl.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLinearization
 from csmbrl.sqp import GaussNewtonSQP
 
-__all__ = ["SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers", "filter_acceptable",
-           "make_backend", "solver_options", "solver_report"]
+__all__ = ["IPOPT_HARD_DEADLINE", "SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers",
+           "filter_acceptable", "make_backend", "solver_options", "solver_report"]
 
 
 @dataclass(frozen=True)
@@ -126,10 +126,10 @@ _IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acc
                             "acceptable_obj_change_tol": 1e-6,
                             "acceptable_constr_viol_tol": 1e-6,
                             "acceptable_compl_inf_tol": 1e-6}}
-# Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
-# not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 #: "ipopt-gn" stopped by its hard deadline inside an iteration (csmbrl.gn_callbacks)
 IPOPT_HARD_DEADLINE = "Maximum_WallTime_Exceeded_In_Iteration"
+# Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
+# not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
                  "Maximum_CpuTime_Exceeded", IPOPT_HARD_DEADLINE)
 # "ipopt-gn": the structured secant correction of its Hessian from the 8th point of a solve on
@@ -141,8 +141,8 @@ _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
 # against 11): late enough for a warm solve that converges, soon enough for one that stalls
 _IPOPT_SECANT_AFTER = 8
 # share of time_budget_s given to Ipopt as max_wall_time: Ipopt looks at the clock once per
-# iteration (3-6 ms here with its line search) and the pMPC then checks a limit iterate (two
-# trajectory evaluations, ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
+# iteration (3-6 ms here with its line search) and the pMPC then checks a limit iterate (then
+# with three roll-outs of ~1.5 ms each at M = 65); at 0.85 solves ended at 92-122 ms for a
 # 0.1 s budget in the closed loop (mixing, baseline-1, load ~2)
 _IPOPT_WALL_SHARE = 0.6
 # "ipopt-gn": share of the time left at the start of a solve after which its callbacks refuse
