@@ -91,8 +91,13 @@ class PMPCConfig:
     #: compute only the mean of s_hat_{H+1} in the NLP when the loss reads no variance
     prune_last_step: bool = True
     #: C compiler flags of the "compiled" variant (-ffast-math is avoided, it drops the NaN checks
-    #: the fallbacks rely on)
-    compile_flags: tuple[str, ...] = ("-O2",)
+    #: the fallbacks rely on; so is -march=native, whose fused multiply-adds change round-off
+    #: and whose libraries only load on the CPU that built them). -O3 rather than -O2: on the
+    #: 120 2-DoF problems of the 900-particle runs, "ipopt-gn" with lin compiled took a CPU
+    #: median of 12.8 ms instead of 14.3 ms (interleaved in one process) with the same
+    #: evaluations and costs, and lin built in 4.0 s instead of 2.7 s (M = 65, cached after
+    #: the first build; docs/pmpc.md)
+    compile_flags: tuple[str, ...] = ("-O3",)
     #: dt, control interval (s) of the braking control u = -v / dt (1 for the arms, whose
     #: control is the velocity change per step)
     brake_dt: float = 0.1
