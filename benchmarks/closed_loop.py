@@ -70,8 +70,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # numbers to round-off, each evaluation of step 1 linearised in full
     "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants_after": None},
     "ipopt-gn": {"solver": "ipopt-gn"},
-    # the same with lin (and its first-step parts) in C, behind the same caching callback
-    "ipopt-gn-compiled": {"solver": "ipopt-gn", "variant": "compiled"},
+    # the same with lin (and its first-step parts) in C, behind the same caching callback,
+    # built with -O3 (the same iterates as -O2, ~10 % less CPU; PMPCConfig.compile_flags)
+    "ipopt-gn-compiled": {"solver": "ipopt-gn", "variant": "compiled", "compile_flags": ("-O3",)},
     "ipopt": {"solver": "ipopt"},
     # larger real-time budgets than the default's 2 (the default before it, 8): at most that
     # many evaluations per control step (the next step goes on from the shifted plan)

@@ -92,12 +92,13 @@ class PMPCConfig:
     prune_last_step: bool = True
     #: C compiler flags of the "compiled" variant (-ffast-math is avoided, it drops the NaN checks
     #: the fallbacks rely on; so is -march=native, whose fused multiply-adds change round-off
-    #: and whose libraries only load on the CPU that built them). -O3 rather than -O2: on the
+    #: and whose libraries only load on the CPU that built them). ("-O3",) is faster: on the
     #: 120 2-DoF problems of the 900-particle runs, "ipopt-gn" with lin compiled took a CPU
-    #: median of 12.8 ms instead of 14.3 ms (interleaved in one process) with the same
+    #: median of 11.3 ms instead of 12.3 ms (interleaved in one process) with the same
     #: evaluations and costs, and lin built in 4.0 s instead of 2.7 s (M = 65, cached after
-    #: the first build; docs/pmpc.md)
-    compile_flags: tuple[str, ...] = ("-O3",)
+    #: the first build; docs/pmpc.md). The default stays -O2: every run's config.json records
+    #: these flags and a run resumes only under an equal config
+    compile_flags: tuple[str, ...] = ("-O2",)
     #: dt, control interval (s) of the braking control u = -v / dt (1 for the arms, whose
     #: control is the velocity change per step)
     brake_dt: float = 0.1
