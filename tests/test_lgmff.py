@@ -6,8 +6,6 @@ import casadi as ca
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
-from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from csmbrl.features import FastfoodFeatures
 from csmbrl.lgmff import LGMFF, LGMFFConfig, log_marginal_likelihood
@@ -168,7 +166,13 @@ def test_warm_started_refit_starts_from_the_previous_optimum() -> None:
 def test_paper_size_held_out_error_within_1_5x_of_exact_gp() -> None:
     # N = 1200, D = 8, 6 outputs of a known smooth function; the exact GP uses the same ARD
     # squared-exponential family, learns its hyperparameters by maximising its own evidence
-    # (on 400 of the samples, to keep the O(N^3) search short), then conditions on all 1200.
+    # (on 200 of the samples, to keep the O(N^3) search short: 2.2 s against 8.4 s on 400, with
+    # the same held-out errors to +-10 %, LGMFF / GP 0.95-1.10 against 0.98-1.07), then
+    # conditions on all 1200.
+    # sklearn imported here: the quick tests of this module do not pay for its import
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
     rng = np.random.default_rng(6)
     N, E = 1200, 6
     X = arm_inputs(rng, N)
@@ -182,7 +186,7 @@ def test_paper_size_held_out_error_within_1_5x_of_exact_gp() -> None:
     err_lgmff = np.sqrt(np.mean((mean - Ft) ** 2, axis=0))
     Z = (X - model.x_mean_) / model.x_std_
     Zt = (Xt - model.x_mean_) / model.x_std_
-    sub = rng.choice(N, 400, replace=False)
+    sub = rng.choice(N, 200, replace=False)
     err_gp = np.empty(E)
     for i in range(E):
         y = (Y[:, i] - model.y_mean_[i]) / model.y_std_[i]

@@ -46,6 +46,7 @@ def mc_samples(rng: np.random.Generator, mu: np.ndarray, Sigma: np.ndarray, n: i
     return rng.multivariate_normal(mu, Sigma, size=n, method="cholesky")
 
 
+@pytest.mark.slow  # 1e6-sample Monte Carlo reference
 @pytest.mark.parametrize("full_cov", [False, True])
 def test_feature_moments_match_monte_carlo(full_cov: bool) -> None:
     rng = np.random.default_rng(11)
@@ -79,6 +80,7 @@ def test_feature_moments_match_monte_carlo(full_cov: bool) -> None:
     assert np.all(np.abs(Q - Q_mc) <= N_SIGMA * Q_se + 10 * EPS)
 
 
+@pytest.mark.slow  # 1e6-sample Monte Carlo reference
 @pytest.mark.parametrize("full_cov", [False, True])
 def test_mean_var_cov_match_monte_carlo(full_cov: bool) -> None:
     rng = np.random.default_rng(12)

@@ -279,9 +279,6 @@ def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> 
     lin, _, lbx, ubx, x0 = _reference(3.0, 2.5)
     params = NLPParameters(ca.DM(2.5), np.array([2.5]))
     budget = 0.15
-    t0 = time.perf_counter()
-    free = _ipopt_gn(lin, None).run(x0, None, None, params, lbx, ubx, None)
-    assert free.iterations == 3000 and time.perf_counter() - t0 > 2 * budget, free.status
     backend = _ipopt_gn(lin, None, budget, {"max_wall_time": 1e3})
     for _ in range(2):  # a second solve starts with a fresh deadline
         t0 = time.perf_counter()
@@ -300,8 +297,10 @@ def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> 
         # Ipopt's multipliers where it stopped at the iterate itself, none otherwise (the next
         # warm start then has no duals, as after a kept start)
         assert out.lam_x is None or np.all(np.isfinite(out.lam_x))
-    # without a deadline the same backend runs on to its iteration limit
-    assert backend.run(x0, None, None, params, lbx, ubx, None).iterations == 3000
+    # without a deadline the same backend runs on to its iteration limit, far past the budget
+    t0 = time.perf_counter()
+    free = backend.run(x0, None, None, params, lbx, ubx, None)
+    assert free.iterations == 3000 and time.perf_counter() - t0 > 2 * budget, free.status
 
 
 @pytest.mark.parametrize(("a", "c", "faster"), [(3.0, 2.5, True), (1.0, 1.5, True),
@@ -309,15 +308,17 @@ def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> 
 def test_ipopts_gauss_newton_hessian_with_the_secant_reaches_the_kkt_point(
         a: float, c: float, faster: bool) -> None:
     # Ipopt on the Gauss-Newton model alone stalls (a = 3: 3000 iterations without meeting its
-    # tolerance) or converges linearly (a = 1: 25 iterations) on these residual problems; with
-    # the structured secant correction it reaches the exact-Hessian Ipopt's KKT point in 15 and
-    # 17 (the same fixed points: only the curvature model differs). At the zero-residual
+    # tolerance, here cut at 200) or converges linearly (a = 1: 25 iterations) on these
+    # residual problems; with the structured secant correction it reaches the exact-Hessian
+    # Ipopt's KKT point in 15 and 17 (the same fixed points: only the curvature model
+    # differs). At the zero-residual
     # optimum (a = 0.5, c = -5: x = (1, 1, 0)) Gauss-Newton alone is exact and faster (16
     # against 44 from the 5th point): the reason the pMPC starts the correction late
     lin, sol, lbx, ubx, x0 = _reference(a, c)
     params = NLPParameters(ca.DM(c), np.array([c]))
     after = 1 if faster else 5
-    plain = _ipopt_gn(lin, None).run(x0, None, None, params, lbx, ubx, None)
+    plain = _ipopt_gn(lin, None, None, {"max_iter": 200}).run(x0, None, None, params, lbx, ubx,
+                                                              None)
     secant = _ipopt_gn(lin, after).run(x0, None, None, params, lbx, ubx, None)
     assert secant.success, secant.status
     np.testing.assert_allclose(secant.u, np.asarray(sol["x"]).ravel(), atol=1e-6)
