@@ -12,8 +12,9 @@ Configurations: ``sqp-gn`` (csmbrl's Gauss-Newton SQP, the ``PMPCConfig()`` defa
 real-time budget of 2 evaluations: real-time iteration), ``sqp-gn-budget4`` /
 ``sqp-gn-budget8`` (budgets of 4 and 8; 8 was the default before 20 Dec 2026),
 ``sqp-gn-uncapped`` (no budget), ``ipopt-gn`` (Ipopt with the same Gauss-Newton Hessian),
-optionally ``ipopt`` (the paper's Ipopt with the exact Hessian; about 0.5 s a solve at M = 65,
-so over the budget on most steps).
+``ipopt-gn-compiled`` (the same with its linearisation compiled by gcc -O3: Ipopt's real-time
+configuration, docs/pmpc.md; needs a C compiler), optionally ``ipopt`` (the paper's Ipopt
+with the exact Hessian; about 0.5 s a solve at M = 65, so over the budget on most steps).
 
 Same seeds, same scene: the configurations differ only by the solver, so tracking error and force
 are compared per (setting, seed, trial) pair: mean difference and its 95% interval (t over the
