@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -684,10 +685,18 @@ def test_the_soft_budget_replaces_fallbacks_by_usable_plans(model, loss, var, an
         PMPCConfig(extra_evaluations=-1)
 
 
+@pytest.fixture(scope="module")
+def gn_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One compile cache for both Gauss-Newton solvers: they compile the same lin, so the
+    second parametrisation loads the first one's libraries (the cache path, and one gcc run
+    fewer)."""
+    return tmp_path_factory.mktemp("gn_cache")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("solver", ["sqp-gn", "ipopt-gn"])
-def test_compiled_gauss_newton_matches_mx(model, loss, solver, tmp_path, monkeypatch) -> None:
-    monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
+def test_compiled_gauss_newton_matches_mx(model, loss, solver, gn_cache, monkeypatch) -> None:
+    monkeypatch.setenv("CSMBRL_CACHE", str(gn_cache))
     cfg = LimitsConfig.from_log(6.0, 6.0)
     opts = dict(solver=solver, warm_start=False, tol=1e-9, max_evaluations=None)
     mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
