@@ -121,8 +121,17 @@ _IPOPT_WARM = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-4,
 # 90th percentile 4.8e-7 against < 0 at 1e-8 (1e-5: 4.9e-6); on the 98 problems of a first
 # trained baseline-1 trial at 100 particles, 98 instead of 93 converged, mean 34.5 against
 # 41.2 (docs/pmpc.md). The bar is absolute for costs below 1 (Ipopt scales it by max(1, |f|)):
-# at 1e-5 a small planar test loss (tests/test_first_step.py) stopped after one iteration
-_IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "acceptable_tol": 1e-2, "acceptable_iter": 1,
+# at 1e-5 a small planar test loss (tests/test_first_step.py) stopped after one iteration.
+# Its warm start is pushed 1e-3 off the bounds (Ipopt's defaults) instead of 1e-9: from an
+# iterate on a bound its first Gauss-Newton direction was cut to ~2 % by the fraction-to-the-
+# boundary rule (||d|| 1.7, alpha_pr 0.017 on a 900-particle problem). On the 120 problems,
+# two interleaved rounds, compiled lin (-O3), CPU median / mean per solve 12.88 / 15.89 ms
+# against 13.58 / 17.30 (a second run: 13.81 / 17.17 against 14.12 / 18.28), Ipopt iterations
+# mean 8.99 against 10.28, cost above the 1e-9 push's at the 90th percentile 2.2e-7, at most
+# 1.8e-5; 1e-2 and 1e-5 gained less (docs/pmpc.md)
+_IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "warm_start_bound_push": 1e-3,
+                            "warm_start_mult_bound_push": 1e-3,
+                            "acceptable_tol": 1e-2, "acceptable_iter": 1,
                             "acceptable_obj_change_tol": 1e-6,
                             "acceptable_constr_viol_tol": 1e-6,
                             "acceptable_compl_inf_tol": 1e-6}}
