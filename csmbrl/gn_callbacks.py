@@ -67,9 +67,11 @@ class MemoLinearization(ca.Callback):
         self._deadline: float | None = None
         # (f, max violation of g >= 0) at each point of the current solve, by x's bytes
         self._seen: dict[bytes, tuple[float, float]] = {}
-        # (rows, cols) of each output's nonzeros, for dense()
-        self._triplets = [lin.sparsity_out(i).get_triplet() for i in range(5)]
+        # row-major flat positions of each output's nonzeros, for dense() (index arrays made
+        # once: a (rows, cols) pair of lists is converted at every call)
         self._shapes = [lin.sparsity_out(i).shape for i in range(5)]
+        self._flat = [np.ravel_multi_index(lin.sparsity_out(i).get_triplet(), self._shapes[i])
+                      for i in range(5)]
         self.construct("gn_lin_memo", {})
 
     def get_n_in(self) -> int:
@@ -186,7 +188,7 @@ class MemoLinearization(ca.Callback):
         out = []
         for i in (1, 2, 4):
             a = np.zeros(self._shapes[i])
-            a[self._triplets[i]] = self._out[i]
+            a.ravel()[self._flat[i]] = self._out[i]
             out.append(a)
         return out[0].ravel(), out[1], out[2]
 
@@ -228,7 +230,8 @@ class GaussNewtonHessian(ca.Callback):
         #: the last point of the current solve W was asked at with lam_f > 0 (None: none yet)
         self.iterate: np.ndarray | None = None
         self._sparsity = ca.Sparsity.upper(self._n)
-        self._upper = self._sparsity.get_triplet()  # (rows, cols) of its nonzeros, in order
+        # row-major flat positions of its nonzeros, in casadi's order
+        self._upper = np.ravel_multi_index(self._sparsity.get_triplet(), (self._n, self._n))
         self.construct("gn_hessian", {})
 
     def get_n_in(self) -> int:
@@ -259,13 +262,13 @@ class GaussNewtonHessian(ca.Callback):
                            for a, k in zip(arg, sizes, strict=True))  # None: casadi's 0
         if res[0] is not None:
             np.frombuffer(res[0], dtype=np.float64)[:] = self._hessian(
-                x.copy(), float(lam_f[0]), lam_g.copy())[self._upper]
+                x.copy(), float(lam_f[0]), lam_g.copy()).ravel()[self._upper]
         return 0
 
     def eval(self, arg: list[ca.DM]) -> list[ca.DM]:
         W = self._hessian(np.asarray(arg[0], dtype=float).ravel(), float(arg[1]),
                           np.asarray(arg[2], dtype=float).ravel())
-        return [ca.DM(self._sparsity, W[self._upper])]
+        return [ca.DM(self._sparsity, W.ravel()[self._upper])]
 
     def _hessian(self, x: np.ndarray, lam_f: float, lam_g: np.ndarray) -> np.ndarray:
         """W (n, n) at x (class docstring); updates the correction."""
