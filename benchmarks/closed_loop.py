@@ -74,6 +74,13 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # the same with lin (and its first-step parts) in C, behind the same caching callback,
     # built with -O3 (the same iterates as -O2, ~10 % less CPU; PMPCConfig.compile_flags)
     "ipopt-gn-compiled": {"solver": "ipopt-gn", "variant": "compiled", "compile_flags": ("-O3",)},
+    # the same as a real-time iteration, as the default: at most 4 Ipopt iterations per control
+    # step from the shifted plan, the iterate then used under PMPCConfig.accept_iterate. On the
+    # 120 2-DoF problems of the 900-particle runs, interleaved: CPU median 0.61 of the converged
+    # build's, cost above its optimum 2.2e-3 at the 90th percentile (3 iterations: 0.50, 6.0e-3;
+    # 5: 0.72, 8.5e-4), where the default's one Gauss-Newton step is 1.1e-2 above (docs/pmpc.md)
+    "ipopt-gn-rti": {"solver": "ipopt-gn", "variant": "compiled", "compile_flags": ("-O3",),
+                     "max_iter": 4},
     "ipopt": {"solver": "ipopt"},
     # larger real-time budgets than the default's 2 (the default before it, 8): at most that
     # many evaluations per control step (the next step goes on from the shifted plan)
