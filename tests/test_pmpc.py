@@ -549,7 +549,9 @@ def _plan_cost(pm: PMPC, loss, s0: np.ndarray, u: np.ndarray, theta: np.ndarray)
     return cost
 
 
-@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt"])
+# "ipopt-gn" with an iteration cap: the real-time iteration of benchmarks/closed_loop.py's
+# ipopt-gn-rti, its iterate checked from the callback's own evaluations
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt", "ipopt-gn"])
 def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, solver) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     theta = model.parameters()
