@@ -21,14 +21,14 @@ from scipy.linalg import hadamard
 __all__ = ["FastfoodFeatures"]
 
 
-def _fastfood_block(d: int, rng: np.random.Generator) -> np.ndarray:
-    """One block V = d^-1/2 S H G Pi H B  (d, d), each row marginally ~ N(0, I_d).
+def _fastfood_block(h: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One block V = d^-1/2 S H G Pi H B  (d, d), each row marginally ~ N(0, I_d), from the
+    unnormalised Walsh-Hadamard matrix h = H (d, d) (H H' = d I; built once per map).
 
-    H is the unnormalised Walsh-Hadamard matrix (H H' = d I), so d^-1/2 H G Pi H B has rows of
-    norm ||g||_2; S = diag(s)/||g||_2 with s_i ~ chi_d then gives rows of chi_d-distributed
-    length, as the rows of a Gaussian matrix have.
+    d^-1/2 H G Pi H B has rows of norm ||g||_2; S = diag(s)/||g||_2 with s_i ~ chi_d then gives
+    rows of chi_d-distributed length, as the rows of a Gaussian matrix have.
     """
-    h = hadamard(d).astype(float)
+    d = h.shape[0]
     b = rng.choice([-1.0, 1.0], size=d)
     perm = rng.permutation(d)
     g = rng.standard_normal(d)
@@ -74,7 +74,8 @@ class FastfoodFeatures:
         self.n_features = int(n_features)
         d = 1 << max(0, (self.input_dim - 1).bit_length())
         n_blocks = -(-self.n_features // d)
-        blocks = [_fastfood_block(d, rng) for _ in range(n_blocks)]
+        h = hadamard(d).astype(float)
+        blocks = [_fastfood_block(h, rng) for _ in range(n_blocks)]
         omega = np.vstack(blocks)[: self.n_features, : self.input_dim]
         omega.setflags(write=False)
         self._omega = omega
@@ -103,7 +104,14 @@ class FastfoodFeatures:
         if not np.all(np.isfinite(X)):
             raise ValueError("X contains NaN or inf")
         arg = X @ self.frequencies(lengthscales).T
-        return np.hstack([np.cos(arg), np.sin(arg)]) / np.sqrt(self.n_features)
+        M = self.n_features
+        # written in place: no (N, 2M) temporaries beside the result (the same numbers as
+        # hstack([cos, sin]) / sqrt(M))
+        phi = np.empty((X.shape[0], 2 * M))
+        np.cos(arg, out=phi[:, :M])
+        np.sin(arg, out=phi[:, M:])
+        phi /= np.sqrt(M)
+        return phi
 
     def kernel(
         self, X1: np.ndarray, X2: np.ndarray, lengthscales: np.ndarray | float = 1.0
