@@ -23,9 +23,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats as sps
+from scipy import special
 
-from csmbrl.plots import mean_ci95 as plots_mean_ci95
 from csmbrl.results import find_runs, load_trials, read_json, summarize_run
 
 #: per-trial metrics of a run summary (csmbrl.results.trial_summary) -> study series name
@@ -40,15 +39,38 @@ MIXING_SERIES: dict[str, str] = {
 N_BOOT = 2000  # bootstrap resamples of the sd interval (seeded: the JSON is reproducible)
 
 
+def student_t_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and the 95% Student-t interval: values (n_seeds, T) -> 3 x (T,).
+
+    mean +- t_{0.975, n-1} * std / sqrt(n); with one seed the interval collapses to the mean.
+    NaN entries (a seed with fewer trials) are left out per trial. The figures' interval
+    (``csmbrl.plots.mean_ci95`` is this function). The quantile is ``scipy.special.stdtrit``,
+    what ``scipy.stats.t.ppf`` evaluates, without importing scipy.stats (0.65 s).
+    """
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 2:
+        raise ValueError(f"mean_ci95 expects (n_seeds, T), got shape {v.shape}")
+    n = np.sum(np.isfinite(v), axis=0)
+    if np.any(n == 0):
+        raise ValueError("mean_ci95: a column has no finite value")
+    mean = np.nanmean(v, axis=0)
+    half = np.zeros_like(mean)
+    many = n > 1
+    if np.any(many):
+        sd = np.nanstd(v[:, many], axis=0, ddof=1)
+        half[many] = special.stdtrit(n[many] - 1, 0.975) * sd / np.sqrt(n[many])
+    return mean, mean - half, mean + half
+
+
 def mean_ci95(x: Any) -> tuple[np.ndarray, np.ndarray]:
     """Mean over seeds (axis 0) of x (S,) or (S, T) and its Student-t 95% interval ((2,) or
-    (T, 2)), the interval of the figures (csmbrl.plots.mean_ci95), NaN for S = 1."""
+    (T, 2)), the interval of the figures (:func:`student_t_interval`), NaN for S = 1."""
     a = np.asarray(x, dtype=float)
     if a.ndim not in (1, 2) or a.shape[0] == 0:
         raise ValueError(f"mean_ci95 needs (S,) or (S, T) with S >= 1, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError("mean_ci95 got non-finite values")
-    mean, lo, hi = plots_mean_ci95(a.reshape(a.shape[0], -1))
+    mean, lo, hi = student_t_interval(a.reshape(a.shape[0], -1))
     ci = np.stack([lo, hi], axis=-1)
     if a.shape[0] < 2:
         ci[:] = np.nan  # one seed gives no interval (the figures draw none)
@@ -83,7 +105,7 @@ def diff_ci95(a: Any, b: Any) -> tuple[float, list[float]]:
     if se == 0.0:
         return d, [d, d]
     dof = (vx + vy) ** 2 / (vx**2 / (x.size - 1) + vy**2 / (y.size - 1))
-    half = float(sps.t.ppf(0.975, dof)) * se
+    half = float(special.stdtrit(dof, 0.975)) * se
     return d, [d - half, d + half]
 
 
