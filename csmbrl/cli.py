@@ -160,11 +160,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from csmbrl.plots import make_figures
+    from csmbrl.plots import FORMATS, make_figures
     from csmbrl.results import skipping_damaged_trials
 
     with skipping_damaged_trials():  # a damaged trial file: a warning, the rest is drawn
-        paths = make_figures(args.dir, args.out, trial=args.trial - 1)
+        paths = make_figures(args.dir, args.out, trial=args.trial - 1,
+                             formats=args.formats or FORMATS)
     for path in paths:
         print(f"wrote {path}")
     return 0
@@ -250,10 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--address", help="existing Ray (ray://...) or Dask (tcp://...) cluster")
     sw.set_defaults(func=_cmd_sweep)
 
-    pl = sub.add_parser("plot", help="figures of a results folder (PNG + PDF)")
+    pl = sub.add_parser("plot", help="figures of a results folder (PNG + PDF, or --format)")
     pl.add_argument("dir")
     pl.add_argument("--out", help="figure folder (default DIR/figures)")
     pl.add_argument("--trial", type=_positive_int, default=1, help="trial for the limits figure")
+    pl.add_argument("--format", dest="formats", action="append", metavar="EXT",
+                    help="file format of every figure, repeatable (default: png and pdf)")
     pl.set_defaults(func=_cmd_plot)
 
     demo = sub.add_parser("demo", help="short simulated mixing run: results table and figures")

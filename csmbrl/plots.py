@@ -1,4 +1,4 @@
-"""The paper's figures from a results folder (PNG and PDF, matplotlib's Agg canvas).
+"""The paper's figures from a results folder (PNG and PDF by default, matplotlib's Agg canvas).
 
 - :func:`plot_learning_curves`: per-trial tracking error and top-3/5/10% contact force, mean over
   seeds with a 95% Student-t interval (paper Figs. 7-8);
@@ -14,7 +14,8 @@
 - :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
 
 Figures are drawn on ``matplotlib.figure.Figure`` with an Agg canvas, so no global pyplot state
-or display is touched.
+or display is touched. Each is written as PNG (150 dpi) and PDF unless ``formats`` (every plot
+function, ``csmbrl plot --format``) names others: PNG alone takes about half the time.
 """
 
 from __future__ import annotations
@@ -28,10 +29,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from scipy import stats
 
 from csmbrl.calibration import run_reliability
 from csmbrl.results import TrialLog, find_runs, load_trials, read_json, summarize_run
+from csmbrl.study import student_t_interval
 
 logger = logging.getLogger(__name__)
 
@@ -43,32 +44,30 @@ CURVE_METRICS: dict[str, str] = {
 }
 
 
-def mean_ci95(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over seeds and the 95% Student-t interval: values (n_seeds, T) -> 3 x (T,).
-
-    mean +- t_{0.975, n-1} * std / sqrt(n); with one seed the interval collapses to the mean.
-    NaN entries (a seed with fewer trials) are left out per trial.
-    """
-    v = np.asarray(values, dtype=float)
-    if v.ndim != 2:
-        raise ValueError(f"mean_ci95 expects (n_seeds, T), got shape {v.shape}")
-    n = np.sum(np.isfinite(v), axis=0)
-    if np.any(n == 0):
-        raise ValueError("mean_ci95: a column has no finite value")
-    mean = np.nanmean(v, axis=0)
-    half = np.zeros_like(mean)
-    many = n > 1
-    if np.any(many):
-        sd = np.nanstd(v[:, many], axis=0, ddof=1)
-        half[many] = stats.t.ppf(0.975, n[many] - 1) * sd / np.sqrt(n[many])
-    return mean, mean - half, mean + half
+#: the figures' interval over seeds: mean and Student-t 95% interval, (n_seeds, T) -> 3 x (T,)
+#: (csmbrl.study.student_t_interval)
+mean_ci95 = student_t_interval
 
 
-def _save(fig: Figure, stem: Path) -> list[Path]:
-    """Write ``fig`` as ``stem.png`` and ``stem.pdf``."""
+#: the file formats every figure is written in unless ``formats`` says otherwise
+FORMATS: tuple[str, ...] = ("png", "pdf")
+
+
+def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
+    """``formats`` as a tuple of distinct formats matplotlib writes (e.g. "png", "pdf", "svg")."""
+    fmts = (formats,) if isinstance(formats, str) else tuple(formats)
+    known = FigureCanvasAgg(Figure()).get_supported_filetypes()
+    bad = [f for f in fmts if f not in known]
+    if not fmts or bad or len(set(fmts)) != len(fmts):
+        raise ValueError(f"formats must be distinct names of {sorted(known)}, got {formats!r}")
+    return fmts
+
+
+def _save(fig: Figure, stem: Path, formats: Sequence[str] = FORMATS) -> list[Path]:
+    """Write ``fig`` as ``stem.<format>`` for each of ``formats`` (PNG at 150 dpi)."""
     FigureCanvasAgg(fig)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    paths = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
+    paths = [stem.with_suffix(f".{f}") for f in check_formats(formats)]
     for p in paths:
         fig.savefig(p, dpi=150 if p.suffix == ".png" else None, bbox_inches="tight")
     return paths
@@ -96,7 +95,8 @@ def trial_curves(runs: Sequence[Path], metric: str) -> np.ndarray:
     return out
 
 
-def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path) -> list[Path]:
+def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path, *,
+                         formats: Sequence[str] = FORMATS) -> list[Path]:
     """Figs. 7-8: per trial, tracking error and top-3/5/10% force, mean and 95% CI per setting."""
     fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, sharex=True).ravel()
@@ -116,10 +116,11 @@ def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path) -
         ax.set_xlabel("trial")
     axes[0].legend(fontsize=7)
     fig.suptitle("tracking error and top contact force per trial (mean, 95% interval over seeds)")
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
-def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path) -> list[Path]:
+def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path, *,
+                        formats: Sequence[str] = FORMATS) -> list[Path]:
     """Fig. 8 (middle): mean Ks per trial (Eq. 13), mean and 95% CI over seeds per setting."""
     fig = Figure(figsize=(6.5, 3.8))
     ax = fig.subplots()
@@ -133,7 +134,7 @@ def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path) ->
     ax.set_ylim(0.0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
 def _ks_matrix(runs: Sequence[Path | Sequence[TrialLog]]) -> tuple[np.ndarray, list[list]]:
@@ -154,7 +155,7 @@ def _ks_matrix(runs: Sequence[Path | Sequence[TrialLog]]) -> tuple[np.ndarray, l
 
 
 def plot_ks_band(groups: Mapping[str, Sequence[Path | Sequence[TrialLog]]],
-                 out_stem: Path) -> list[Path]:
+                 out_stem: Path, *, formats: Sequence[str] = FORMATS) -> list[Path]:
     """Per-trial Ks (Eq. 13) per setting: the mean over seeds of each trial's mean Ks (line),
     the range of the seeds' trial means (dark band) and the 5-95% range of Ks over all steps of
     all seeds (light band). ``groups``: setting name -> run folders or lists of trial logs."""
@@ -178,11 +179,11 @@ def plot_ks_band(groups: Mapping[str, Sequence[Path | Sequence[TrialLog]]],
     ax.set_ylim(0.0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
 def plot_reliability(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], out_stem: Path,
-                     title: str = "") -> list[Path]:
+                     title: str = "", *, formats: Sequence[str] = FORMATS) -> list[Path]:
     """Reliability diagram: nominal level p of the central interval (x) against the observed
     fraction of realised values inside it (y), one line per entry of ``curves`` (name ->
     (levels (L,), coverage (L,))); calibrated predictions lie on the diagonal, over-confident
@@ -206,7 +207,7 @@ def plot_reliability(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], out_st
     ax.legend(fontsize=6, loc="upper left")
     if title:
         ax.set_title(title, fontsize=8)
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
 def _binned_max(
@@ -223,7 +224,8 @@ def _binned_max(
 
 
 def plot_force_velocity_map(
-    runs: Mapping[str, Path], out_stem: Path, cell_m: float = 0.01
+    runs: Mapping[str, Path], out_stem: Path, cell_m: float = 0.01, *,
+    formats: Sequence[str] = FORMATS
 ) -> list[Path]:
     """Fig. 9: top view (x, y) of the max contact force (upper row) and max end-effector speed
     (lower row) seen in each ``cell_m`` x ``cell_m`` cell over all trials, one column per run.
@@ -276,11 +278,12 @@ def plot_force_velocity_map(
             if col == len(runs) - 1:
                 fig.colorbar(im, ax=ax, label=name)
     fig.suptitle("max stick force (upper) and speed (lower) over the bowl, all trials")
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
 def plot_control_limits(
-    runs: Mapping[str, Path], out_stem: Path, trial: int = 0, joint: int = 0
+    runs: Mapping[str, Path], out_stem: Path, trial: int = 0, joint: int = 0, *,
+    formats: Sequence[str] = FORMATS
 ) -> list[Path]:
     """Fig. 10: u_min(s), u_max(s) (Eqs. 11-12) and the applied u of one joint over one trial,
     one panel per run (e.g. with and without scaling, with and without translating)."""
@@ -301,12 +304,14 @@ def plot_control_limits(
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("time [s]")
-    return _save(fig, out_stem)
+    return _save(fig, out_stem, formats)
 
 
 def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
-                 trial: int = 0) -> list[Path]:
-    """Draw every figure the runs below ``root`` allow into ``out_dir`` (default root/figures)."""
+                 trial: int = 0, formats: Sequence[str] = FORMATS) -> list[Path]:
+    """Draw every figure the runs below ``root`` allow into ``out_dir`` (default root/figures),
+    each in every one of ``formats``."""
+    formats = check_formats(formats)  # before any work: a typo fails at once
     groups = group_runs(root)
     if not groups:
         raise ValueError(f"no run folder (with config.json) below {root}")
@@ -315,9 +320,9 @@ def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] |
     groups = {k: v for k, v in groups.items() if v}
     if not groups:
         raise ValueError(f"no finished trial below {root}")
-    paths = plot_learning_curves(groups, out / "learning_curves")
-    paths += plot_ks_over_trials(groups, out / "ks_over_trials")
-    paths += plot_ks_band(groups, out / "ks_band")
+    paths = plot_learning_curves(groups, out / "learning_curves", formats=formats)
+    paths += plot_ks_over_trials(groups, out / "ks_over_trials", formats=formats)
+    paths += plot_ks_band(groups, out / "ks_band", formats=formats)
     curves = {}
     for name, runs in sorted(groups.items()):
         k = read_json(runs[0] / "config.json").get("n_joints")
@@ -330,9 +335,11 @@ def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] |
         curves[name] = (levels, cov)
     if curves:
         paths += plot_reliability(curves, out / "reliability",
-                                  title="one-step predictions of the runs (trained models)")
+                                  title="one-step predictions of the runs (trained models)",
+                                  formats=formats)
     first = {name: runs[0] for name, runs in sorted(groups.items())}
-    paths += plot_force_velocity_map(first, out / "force_velocity_map")
-    paths += plot_control_limits(first, out / "control_limits", trial=trial)
+    paths += plot_force_velocity_map(first, out / "force_velocity_map", formats=formats)
+    paths += plot_control_limits(first, out / "control_limits", trial=trial,
+                                 formats=formats)
     logger.info("wrote %d figure files to %s", len(paths), out)
     return paths

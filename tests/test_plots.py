@@ -10,6 +10,7 @@ import pytest
 from scipy import stats
 
 from csmbrl.calibration import reliability
+from csmbrl.cli import main
 from csmbrl.plots import (
     make_figures,
     mean_ci95,
@@ -48,6 +49,23 @@ def _make_sweep(root: os.PathLike[str]) -> None:
                                              "bowl_center": [0.45, 0.0], "bowl_radius": 0.12})
             for trial in range(3):
                 save_trial(run, _log(trial, rng))
+
+
+def test_formats_choose_the_files_and_bad_ones_fail_before_any_drawing(
+        tmp_path: os.PathLike[str], capsys: pytest.CaptureFixture[str]) -> None:
+    rng = np.random.default_rng(2)
+    run = tmp_path / "run"
+    write_json(run / "config.json", {"setting_name": "s", "dt": 0.1})
+    save_trial(run, _log(0, rng))
+    paths = plot_control_limits({"s": run}, tmp_path / "one" / "limits", formats=["svg"])
+    assert [p.name for p in paths] == ["limits.svg"]
+    assert paths[0].read_text().lstrip().startswith("<?xml")
+    for bad in ([], ["png", "png"], ["jpgg"]):
+        with pytest.raises(ValueError, match="formats must be distinct names"):
+            make_figures(tmp_path, tmp_path / "bad", formats=bad)
+    assert not (tmp_path / "bad").exists()  # refused before any figure was drawn
+    assert main(["plot", str(tmp_path), "--out", str(tmp_path / "cli"), "--format", "xyz"]) == 2
+    assert "formats must be distinct names" in capsys.readouterr().err
 
 
 def test_mean_ci95_is_student_t_interval() -> None:
