@@ -15,7 +15,12 @@ marker true.
   MuJoCo is not loaded: under `-m "not mujoco"` the modules marked `mujoco` as a whole are not
   even imported (`pytest_ignore_collect`) and an offending import fails (MuJoCo stays
   unloaded), which makes the check complete there. In a full run, tests after MuJoCo's first
-  (legitimate) import are not checked; subprocesses are not checked.
+  (legitimate) import are not checked; subprocesses are not checked. Under pytest-xdist every
+  worker is a fresh process with its own guard, so the check holds per worker.
+- Workers. pyproject's `-n auto` runs the suite on one worker per available core, at most
+  MAX_WORKERS: each worker imports CasADi (and MuJoCo in a full run) and builds its modules'
+  fixtures again, so past a few cores the copies cost more memory than they save time.
+  PYTEST_XDIST_AUTO_NUM_WORKERS overrides the count; `-n 0` runs in one process.
 """
 
 from __future__ import annotations
@@ -40,8 +45,19 @@ from markguard import GUARDED, MujocoImportGuard, deselects_all, module_marks  #
 
 pytest_plugins = ["pytester"]  # tests/test_markers.py runs the guard in child pytest runs
 
+MAX_WORKERS = 8
+
 GUARD = MujocoImportGuard()
 sys.meta_path.insert(0, GUARD)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
+    """`-n auto`: the available cores, at most MAX_WORKERS (module docstring)."""
+    if "PYTEST_XDIST_AUTO_NUM_WORKERS" in os.environ:
+        return None  # xdist's own provider reads it
+    return min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else os.cpu_count() or 1, MAX_WORKERS)
 
 
 def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool | None:

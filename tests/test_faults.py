@@ -235,8 +235,10 @@ def test_damaged_trial_file_clear_error_and_plot_skips_it(
         assert [lg.trial for lg in load_trials(run)] == [0, 2]
     assert f"skipping a damaged trial file: cannot read trial file {bad}" in caplog.text
     if how == "truncate":  # past the skip, plot and remedy do not depend on the damage
-        assert main(["plot", str(run), "--out", str(tmp_path / "fig")]) == 0
+        # PNG alone: every format reads the same trial files (tests/test_plots.py draws PDFs)
+        assert main(["plot", str(run), "--out", str(tmp_path / "fig"), "--format", "png"]) == 0
         assert (tmp_path / "fig" / "learning_curves.png").stat().st_size > 0
+        assert not list((tmp_path / "fig").glob("*.pdf"))
         # removing it, as the message says, recomputes that trial and the ones after it
         bad.unlink()
         run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)

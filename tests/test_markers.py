@@ -7,14 +7,17 @@ name), so these runs need no MuJoCo and belong to the maths-core selection.
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import pytest
 from markguard import deselects_all, module_marks
 
 HERE = Path(__file__).parent
+# the child runs load no third-party plugin: the guard needs none, and each child starts faster
 INI = """[pytest]
-addopts = --strict-markers -p no:cacheprovider
+addopts = --strict-markers -p no:cacheprovider -p no:xdist -p no:benchmark -p no:hypothesispytest
 markers =
     mujoco: needs MuJoCo
     slow: long
@@ -102,3 +105,15 @@ def test_modules_deselected_by_their_pytestmark_are_not_imported(child: pytest.P
     res = child.runpytest_subprocess("-m", "not slow", "--continue-on-collection-errors")
     res.assert_outcomes(passed=1, errors=1)
     res.stdout.fnmatch_lines(["*the scene module was imported*"])
+
+
+def test_auto_workers_are_the_available_cores_at_most_max_workers(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    conftest = sys.modules["conftest"]  # this suite's tests/conftest.py, loaded by pytest
+    hook = conftest.pytest_xdist_auto_num_workers
+    monkeypatch.delenv("PYTEST_XDIST_AUTO_NUM_WORKERS", raising=False)
+    for cores, expected in ((1, 1), (2, 2), (conftest.MAX_WORKERS + 56, conftest.MAX_WORKERS)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        assert hook(None) == expected
+    monkeypatch.setenv("PYTEST_XDIST_AUTO_NUM_WORKERS", "3")
+    assert hook(None) is None  # the variable wins: xdist's own provider reads it

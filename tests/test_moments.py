@@ -37,8 +37,14 @@ def random_params(rng: np.random.Generator, E: int, M: int, D: int, scale: float
 
 
 def features(W: np.ndarray, b: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] per row of Z (n, D) -> (n, 2M)."""
+    M = W.shape[0]
     arg = Z @ W.T + b
-    return np.hstack([np.cos(arg), np.sin(arg)]) / np.sqrt(W.shape[0])
+    phi = np.empty((Z.shape[0], 2 * M))
+    np.cos(arg, out=phi[:, :M])
+    np.sin(arg, out=phi[:, M:])
+    phi /= np.sqrt(M)
+    return phi
 
 
 def mc_samples(rng: np.random.Generator, mu: np.ndarray, Sigma: np.ndarray, n: int
@@ -103,7 +109,7 @@ def test_mean_var_cov_match_monte_carlo(full_cov: bool) -> None:
             Z = mc_samples(rng, mu, Sigma, n_chunk)
             phi = features(params.W[i], params.b[i], Z)
             f = phi @ params.w[i]
-            g = np.einsum("ni,ij,nj->n", phi, params.Gamma[i], phi)  # E_w[(w'phi)^2] at z
+            g = np.sum((phi @ params.Gamma[i]) * phi, axis=1)  # E_w[(w'phi)^2] at z
             sums += [f.sum(), (f**2).sum(), g.sum(), (g**2).sum(), (g * f).sum(), n_chunk]
             dz = Z - mu
             cross += np.stack([(dz * f[:, None]).sum(0), (dz**2 * f[:, None] ** 2).sum(0)], 1)

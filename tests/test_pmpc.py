@@ -702,7 +702,11 @@ def test_compiled_gauss_newton_matches_mx(model, loss, solver, gn_cache, monkeyp
     cfg = LimitsConfig.from_log(6.0, 6.0)
     opts = dict(solver=solver, warm_start=False, tol=1e-9, max_evaluations=None)
     mx = PMPC.from_model(model, loss, cfg, PMPCConfig(**opts))
-    cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", **opts))
+    # -O0 builds these three libraries in 0.9 s against 3.7 s at the default -O2 (measured);
+    # neither reorders floating-point operations (no -ffast-math), so this checks the same
+    # generated C. The -O2 default is built by test_compiled_variant_matches_mx_and_is_cached.
+    cc = PMPC.from_model(model, loss, cfg, PMPCConfig(variant="compiled", compile_flags=("-O0",),
+                                                      **opts))
     # the linearisation, and the same in two parts (step 1's per-solve constants); Ipopt keeps
     # its caching callback around them (no compiled NLP)
     libs = sorted(p.name.rsplit("_", 1)[0] for p in cache_dir().glob("*.so"))
