@@ -14,6 +14,7 @@ import math
 
 import casadi as ca
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -92,6 +93,7 @@ def cases(draw: st.DrawFn):
             draw(st.floats(0.0, 1.0)))
 
 
+@pytest.mark.slow  # 40 property cases, each a pMPC build and solve
 @settings(max_examples=40, deadline=None)
 @given(case=cases())
 def test_applied_control_stays_in_the_box(case) -> None:

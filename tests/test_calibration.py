@@ -175,6 +175,7 @@ def test_weight_posterior_reproduces_predict() -> None:
                                    rtol=1e-8)
 
 
+@pytest.mark.slow  # 4 Monte Carlo references of 1e5 samples
 def test_one_step_samples_match_fd_in_every_mode() -> None:
     # from a known state one step is Gaussian: mean w'phi, var phi' cov phi + sigma_n^2
     dyn = _small_model()

@@ -74,6 +74,7 @@ def test_kernel_is_unbiased_for_the_ard_squared_exponential() -> None:
     np.testing.assert_allclose(np.diag(est.mean(0)), 1.0, rtol=0, atol=1e-14)
 
 
+@pytest.mark.slow  # 100 feature maps up to M = 2048
 def test_kernel_converges_to_ard_squared_exponential_as_features_grow() -> None:
     # Monte Carlo rate: the RMS error of a mean of M (nearly independent) cosines falls as
     # M^-1/2, i.e. slope -1/2 in log-log; accept [-0.7, -0.3] for the spread of 20 seeds.

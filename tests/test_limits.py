@@ -226,6 +226,7 @@ def general_cases(draw: st.DrawFn):
     return layout, cfg, np.concatenate([mu, var]), draw(st.floats(0.0, 1.0)), u
 
 
+@pytest.mark.slow  # 150 property cases through CasADi and numpy
 @settings(max_examples=150, deadline=None)
 @given(case=general_cases())
 def test_limits_in_force_never_leave_the_box(case) -> None:

@@ -104,6 +104,7 @@ def _is_drawn(paths: list) -> None:
         assert p.stat().st_size > 5000
 
 
+@pytest.mark.slow  # figure rendering
 def test_ks_band_and_reliability_figures(tmp_path: os.PathLike[str]) -> None:
     _make_sweep(tmp_path)
     runs = sorted((tmp_path / "contact-safe").iterdir())
