@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLinearization
-from csmbrl.sqp import GaussNewtonSQP
+from csmbrl.sqp import GaussNewtonSQP, solver_output_logged
 
 __all__ = ["IPOPT_HARD_DEADLINE", "SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers",
            "filter_acceptable", "make_backend", "solver_options", "solver_report"]
@@ -564,7 +564,8 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
             "jac_g": ca.Function("nlp_jac_g", [x, p], [g, jac], ["x", "p"], ["g", "jac"])})
     if stop is not None:  # set last, not merged: a Callback cannot be deep-copied
         opts["iteration_callback"] = stop
-    solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
-    if compile_fn is not None:
-        solver = compile_fn(solver, spec.plugin, opts)
+    with solver_output_logged(f"nlpsol {spec.name}"):
+        solver = ca.nlpsol(f"pmpc_{spec.name.replace('-', '_')}", spec.plugin, nlp, opts)
+        if compile_fn is not None:
+            solver = compile_fn(solver, spec.plugin, opts)
     return _NlpsolBackend(solver, (memo, hessian_cb, stop))

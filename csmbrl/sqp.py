@@ -72,8 +72,12 @@ bound by reference for the whole solve.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -116,6 +120,25 @@ def positive_definite(B: np.ndarray, regularization: float) -> np.ndarray:
     if lam[0] >= floor:
         return B
     return (V * np.maximum(np.abs(lam), floor)) @ V.T
+
+
+_LOG = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def solver_output_logged(what: str) -> Iterator[None]:
+    """Send what CasADi's solvers print while ``what`` is built to the log (DEBUG), not stdout.
+
+    qpOASES prints its license notice when an instance is constructed, before its ``printLevel``
+    option applies; CasADi writes it through ``sys.stdout``, so it is captured here.
+    """
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            yield
+    finally:
+        if buf.getvalue().strip():
+            _LOG.debug("%s printed while built:\n%s", what, buf.getvalue().rstrip())
 
 
 _QP_OPTIONS: dict[str, dict[str, Any]] = {
@@ -235,18 +258,20 @@ class GaussNewtonSQP:
             raise ValueError(f"step_tol must be > 0, got {step_tol!r}")
         opts = dict(_QP_OPTIONS.get(qpsol, {}))
         opts.update(qp_options or {})
-        self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
-                                            "a": ca.Sparsity.dense(self.m, self.n)}, opts)
-        # zero-copy calls (csmbrl.fastcall): the plain ones spent ~1.5 ms of a 2-evaluation
-        # solve converting numpy to DM and back; prepare's outputs are lin_p's inputs in place
+        # each qpOASES instance (conic and buffer memory) prints its license notice when made
+        with solver_output_logged(f"conic {qpsol}"):
+            self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
+                                                "a": ca.Sparsity.dense(self.m, self.n)}, opts)
+            # zero-copy calls (csmbrl.fastcall): no numpy <-> DM conversion per call
+            self._qp_b = BufferedFunction(self.qp)
+            # the elastic QP (module docstring), in (d, t): J d + t >= lbg - g, J d - t <= ubg - g
+            self.qp_elastic = None if self.m == 0 else ca.conic(
+                "gn_qp_elastic", qpsol,
+                {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
+                 "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
         self._lin_b = BufferedLinearization(lin, prepared)
-        self._qp_b = BufferedFunction(self.qp)
         self._qp_out = [self.qp.index_out(k) for k in ("x", "lam_x", "lam_a")]
         self._merit_b = None if merit is None else BufferedFunction(merit)
-        # the elastic QP (module docstring), in (d, t): rows J d + t >= lbg - g, J d - t <= ubg - g
-        self.qp_elastic = None if self.m == 0 else ca.conic(
-            "gn_qp_elastic", qpsol, {"h": ca.Sparsity.dense(self.n + self.m, self.n + self.m),
-                                     "a": ca.Sparsity.dense(2 * self.m, self.n + self.m)}, opts)
 
     def _eval(self, x: np.ndarray, prepared: bool) -> tuple[
             float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -346,3 +346,21 @@ def test_the_secant_option_is_checked() -> None:
         make_backend(SOLVERS["ipopt"], nlp=nlp, gauss_newton=None, cost_scale=1.0, max_iter=10,
                      max_cpu_time=1.0, tol=1e-6, time_budget_s=None, warm_start=False,
                      user_options={"secant_after": 3}, compile_fn=None)
+
+
+def test_qpoases_license_notice_goes_to_the_log_not_stdout(
+        capfd: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture) -> None:
+    # qpOASES prints its notice per instance, before printLevel applies; a user's first screen
+    # must show csmbrl's own output, so it is logged at DEBUG instead
+    lin, nlp = _problem(1.0)
+    with caplog.at_level("DEBUG", logger="csmbrl.sqp"):
+        sqp = GaussNewtonSQP(lin, tol=1e-8, max_iter=50, qpsol="qpoases")
+        res = sqp.solve(np.array([-1.2, 1.0, 0.5]), 1.5, np.array([-2.0, -1.0, -1.0]),
+                        np.array([2.0, 3.0, 1.0]), np.zeros(2), np.full(2, np.inf))
+        make_backend(SOLVERS["sqp-qpoases"], nlp=nlp, gauss_newton=None, cost_scale=1.0,
+                     max_iter=10, max_cpu_time=1.0, tol=1e-6, time_budget_s=None,
+                     warm_start=False, user_options=None, compile_fn=None)
+    assert res.success, res.status
+    out = capfd.readouterr().out
+    assert "qpOASES" not in out
+    assert any("qpOASES" in r.getMessage() for r in caplog.records)
