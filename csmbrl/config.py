@@ -82,14 +82,6 @@ def _normalise_numbers(config: Any) -> None:
             object.__setattr__(config, f.name, float(v))
 
 
-def _run_model_config() -> DynamicsConfig:
-    """The run's model: predicted variances var f + sigma_n^2 (``variance="latent+noise"``):
-    the predictive variance of an observed next state (Eq. 1), whose intervals were calibrated
-    on held-out mixing trials (docs/model.md); the paper's literal var f (Eq. 6) is
-    ``variance="latent"`` (``model.include_noise=False``, DynamicsConfig's own default)."""
-    return DynamicsConfig(include_noise=True)
-
-
 def format_ln_alpha(v: float | None) -> str:
     """ln alpha as text: ``off`` for None (alpha = 0), else the number (``6``, ``6.5``)."""
     return "off" if v is None else f"{v:g}"
@@ -187,9 +179,8 @@ class MBRLConfig:
     n_steps: int = 100
     #: seed of the run: model features, environment resets, random first-trial controls
     seed: int = 0
-    #: the dynamics model f_d (Eq. 9) and its LGM-FF fit (Eqs. 2-4); a run's default predicts
-    #: var f + sigma_n^2 (include_noise, flat name ``variance="latent+noise"``)
-    model: DynamicsConfig = field(default_factory=_run_model_config)
+    #: the dynamics model f_d (Eq. 9) and its LGM-FF fit (Eqs. 2-4), DynamicsConfig's defaults
+    model: DynamicsConfig = field(default_factory=DynamicsConfig)
     #: the pMPC (Eq. 10); ``brake_dt`` is replaced by the task's dt x action_scale (the braking
     #: control in control units), and config.json records the value used
     pmpc: PMPCConfig = field(default_factory=PMPCConfig)

@@ -228,13 +228,20 @@ class DynamicsConfig:
 
     targets: Targets = "delta"
     """Regression targets: "delta" (x_{t+1} - x_t, default) or "absolute" (x_{t+1}, paper)."""
-    include_noise: bool = False
-    """Add the learned observation noise sigma_n^2 to the predicted variances (Eq. 1)."""
+    include_noise: bool = True
+    """Predicted variance var f + sigma_n^2 (Eq. 1: an observed next state's, True, default) or
+    the latent var f alone (Eqs. 2 and 6, the paper's, False); calibration: docs/model.md."""
     prior_signal_var: float = 1.0
     """sigma_f^2 of the untrained model (output units): its predicted variance per step."""
     lgmff: LGMFFConfig = field(default_factory=LGMFFConfig)
     """The LGM-FF fit: M = ``lgmff.n_features`` frequencies per state output (paper Sec. V:
     M = 65), hyperparameter search and numerics."""
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> DynamicsConfig:
+        """The paper-literal model: absolute targets x_{t+1} and the latent variance (Eqs. 6-7);
+        ``kwargs`` as :meth:`from_kwargs`."""
+        return cls.from_kwargs(**{"targets": "absolute", "include_noise": False, **kwargs})
 
     def __post_init__(self) -> None:
         if self.targets not in ("delta", "absolute"):

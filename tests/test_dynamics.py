@@ -10,7 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from csmbrl.config import MBRLConfig
 from csmbrl.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+from csmbrl.lgmff import LGMFFConfig
 
 N_SIGMA = 5.0  # 5 standard errors: a false failure is a < 1e-6 event per checked number
 EPS = np.finfo(float).eps
@@ -31,8 +33,9 @@ def arm_transitions(rng: np.random.Generator, n: int, dt: float = 0.1
 
 @functools.lru_cache(maxsize=4)
 def trained(targets: str = "delta", seed: int = 0, n: int = 300) -> DynamicsModel:
+    """A fitted model predicting the latent variance var f, the moments the references check."""
     S, U, S_next = arm_transitions(np.random.default_rng(seed), n)
-    return DynamicsModel(LAYOUT, n_features=20, seed=seed, targets=targets,
+    return DynamicsModel(LAYOUT, n_features=20, seed=seed, targets=targets, include_noise=False,
                          max_iter=40).fit(S, U, S_next)
 
 
@@ -310,6 +313,16 @@ def test_include_noise_adds_learned_noise() -> None:
     s = np.concatenate([S[3], np.full(6, 1e-3)])
     diff = noisy.predict(s, U[3])[6:] - trained("delta").predict(s, U[3])[6:]
     np.testing.assert_allclose(diff, noisy.model.noise_var_, rtol=1e-9, atol=1e-15)
+
+
+def test_one_default_variance_for_the_model_the_loop_and_the_paper_preset() -> None:
+    # the model a user builds and the loop's model predict the same variance (var f + sigma_n^2)
+    assert DynamicsConfig().include_noise
+    assert DynamicsModel(LAYOUT, n_features=5).config == DynamicsConfig(lgmff=LGMFFConfig(5))
+    assert MBRLConfig().model == DynamicsConfig() and MBRLConfig().variance == "latent+noise"
+    paper = DynamicsConfig.paper(n_features=65)
+    assert (paper.targets, paper.include_noise, paper.n_features) == ("absolute", False, 65)
+    assert DynamicsConfig.paper(targets="delta").targets == "delta"  # kwargs override the preset
 
 
 def test_bad_inputs_raise() -> None:
