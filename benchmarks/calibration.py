@@ -58,6 +58,7 @@ from csmbrl.calibration import (
 )
 from csmbrl.dynamics import DynamicsModel, StateLayout, build_fd_function
 from csmbrl.plots import plot_ks_band, plot_reliability
+from csmbrl.provenance import environment
 from csmbrl.results import (
     TrialLog,
     completed_trials,
@@ -438,7 +439,7 @@ def main() -> None:
         rows = [json.loads(line) for line in cache.read_text().splitlines() if line.strip()]
     done = {(r["model"], r["task"], r["seed"], r["trial"], r["horizon"]) for r in rows}
     root = Path(args.runs_dir) / ("quick" if args.quick else "")
-    t_start, load0 = time.time(), os.getloadavg()[0]
+    t_start, load0, env = time.time(), os.getloadavg()[0], environment()
     all_logs: dict[tuple[str, int], list[TrialLog]] = {}
     for task, seed, trials, steps in proto["runs"]:
         if args.tasks and task not in args.tasks:
@@ -459,7 +460,7 @@ def main() -> None:
         write_json(out, {"protocol": {**proto, "loop": ("contact-safe ln_as=ln_at=6, M=30, "
                                                "default solver, variance latent+noise"),
                                       "levels": list(LEVELS)},
-                         "note": args.note, "loadavg_1min_start": load0,
+                         "note": args.note, "environment": env, "loadavg_1min_start": load0,
                          "loadavg_1min_end": os.getloadavg()[0],
                          "wall_s": time.time() - t_start, "rows": compact(rows),
                          "ks_per_trial": ks_rows, "definitions": definitions,

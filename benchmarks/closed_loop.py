@@ -56,6 +56,7 @@ import numpy as np
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.provenance import environment
 from csmbrl.results import load_trials, top_fraction_mean
 from csmbrl.solvers import SOLVERS
 from csmbrl.tasks import make_task
@@ -376,7 +377,8 @@ def main() -> None:
                           "probe": machine_probe.__doc__.split(":")[0].strip() + " "
                                    "(closed_loop.machine_probe)",
                           "machine": platform.platform(), "cpu_count": os.cpu_count(),
-                          "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+                          "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                          "environment": environment()}
                 args.out.parent.mkdir(parents=True, exist_ok=True)
                 tmp = args.out.with_suffix(".tmp")
                 tmp.write_text(json.dumps(result, indent=1))

@@ -30,6 +30,7 @@ import numpy as np
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.provenance import environment
 from csmbrl.tasks import Task, make_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "fallbacks.json"
@@ -108,7 +109,8 @@ def main() -> None:
                for b in BRANCHES}
     out = {"benchmark": "fallbacks", "n_particles": 100, "push_rad_s_per_step": args.push,
            "after_steps": args.after, "cases": cases, "summary": summary,
-           "default_fallback": PMPCConfig().fallback, "load_average": list(os.getloadavg())}
+           "default_fallback": PMPCConfig().fallback, "load_average": list(os.getloadavg()),
+           "environment": environment()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
     for b, v in summary.items():

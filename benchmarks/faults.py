@@ -52,6 +52,7 @@ from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.provenance import environment
 from csmbrl.results import (
     STEP_FIELDS,
     TIMING_FIELDS,
@@ -344,7 +345,8 @@ def main(argv: list[str] | None = None) -> int:
     n_cases = args.cases or (300 if args.quick else 10_000)
     out = Path(args.out)
     t0 = time.perf_counter()
-    record: dict[str, Any] = {"command": " ".join(["python", *sys.argv]), "quick": args.quick}
+    record: dict[str, Any] = {"command": " ".join(["python", *sys.argv]), "quick": args.quick,
+                              "environment": environment()}
 
     def write(prop: LimitsProperty, final: bool = False) -> None:
         record.update({

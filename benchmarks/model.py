@@ -34,6 +34,7 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.lgmff import LGMFF
+from csmbrl.provenance import environment
 
 LAYOUT = StateLayout(2)
 CFLAGS_FAST = ["-O3", "-march=native", "-ffast-math"]
@@ -279,7 +280,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     result: dict = {"quick": quick, "machine": platform.processor() or platform.machine(),
                     "load_average_at_start": os.getloadavg()[0],
-                    "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+                    "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                    "environment": environment()}
 
     # 1. fit time, paper size (N = 1200, D = 8, E = 6, M = 65), and held-out error vs exact GP
     Xt, _, Ft = arm_data(rng, 500)

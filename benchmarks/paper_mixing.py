@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.provenance import environment
 from csmbrl.results import read_json, write_json
 from csmbrl.study import mixing_findings_table, mixing_statistics
 
@@ -173,7 +174,8 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
     est = study_time_estimate(cost, n_runs, proto["trials"], proto["steps"], cores)
     rec = {"protocol": proto, "n_runs": n_runs, "cores": cores, "step_cost": cost,
            "estimate": est,
-           "command": "python benchmarks/paper_mixing.py " + " ".join(sys.argv[1:])}
+           "command": "python benchmarks/paper_mixing.py " + " ".join(sys.argv[1:]),
+           "environment": environment()}
     path = Path(str(Path(args.out).with_suffix("")) + "_step_cost.json")
     write_json(path, rec)
     print(json.dumps(rec, indent=1))
@@ -208,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
     results = [] if args.collect else run_sweep(specs, engine=args.engine,
                                                 address=args.address, workers=args.workers)
     wall = time.perf_counter() - t0
-    load = os.getloadavg()[0]
+    load, env = os.getloadavg()[0], environment()
     stats = mixing_statistics(runs_dir, n_trials=proto["trials"])
     asked = {r.config.setting_name for r in specs}
     stats = {k: v for k, v in stats.items() if k in asked}
@@ -223,6 +225,7 @@ def main(argv: list[str] | None = None) -> None:
         rec["wall_over_sim_time"] = float(np.mean(walls) / sim_s) if walls else None
         rec["sweep_wall_s"] = wall
         rec["load_avg_1min"] = load
+        rec["environment"] = env  # of this session; each run folder's environment.json: its own
         if args.collect:  # the timing of the sweep that ran them, where --out has it
             for key in ("wall_over_sim_time", "sweep_wall_s", "load_avg_1min"):
                 rec[key] = previous.get(name, {}).get(key)

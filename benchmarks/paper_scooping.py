@@ -52,6 +52,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from csmbrl.provenance import environment
 from csmbrl.results import find_runs, read_json, write_json
 from csmbrl.study import mean_ci95, scooping_findings_table, scooping_statistics
 
@@ -250,8 +251,9 @@ def report(args: argparse.Namespace, proto: dict[str, Any], extra: dict[str, Any
     stats = scooping_statistics(runs_dir, n_trials=proto["trials"])
     if not stats:
         raise SystemExit(f"no finished scooping runs with {proto['trials']} trials in {runs_dir}")
-    unstable = unstable_by_seed(runs_dir)
+    unstable, env = unstable_by_seed(runs_dir), environment()
     for name, rec in stats.items():
+        rec["environment"] = env  # of this session; each run folder's environment.json: its own
         rec["unstable_by_seed"] = unstable.get(name, {})
         rec["protocol"] = {k: proto[k] for k in ("particles", "features", "trials", "steps",
                                                   "seeds", "quick")} | {"dt_s": DT_S}
@@ -297,7 +299,8 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
             / max(1, min(cores, n_runs))}
     rec = {"protocol": proto, "n_runs": n_runs, "cores": cores, "step_cost": cost,
            "estimate": est, "pmpc": pmpc_overrides(args), "solver": cfg.pmpc.solver,
-           "command": "python benchmarks/paper_scooping.py " + " ".join(sys.argv[1:])}
+           "command": "python benchmarks/paper_scooping.py " + " ".join(sys.argv[1:]),
+           "environment": environment()}
     path = Path(str(Path(args.out).with_suffix("")) + "_step_cost.json")
     write_json(path, rec)
     print(json.dumps(rec, indent=1))

@@ -44,6 +44,7 @@ from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.rendering import record_run, save_frames
 from csmbrl.envs.scene import SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
+from csmbrl.provenance import environment
 from csmbrl.results import top_fraction_mean
 from csmbrl.tasks import PAPER_U_MAX
 
@@ -274,7 +275,7 @@ def main() -> None:
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "load_avg_1min_start": os.getloadavg()[0]},
         "sim": asdict(sim), "stirring": f"tracking, |u| <= {PAPER_U_MAX} rad/s per step",
-        "mixing": {}, "rtf": {"mixing": {}},
+        "mixing": {}, "rtf": {"mixing": {}}, "environment": environment(),
     }
 
     def write() -> None:

@@ -51,6 +51,7 @@ from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.pmpc import PMPC, PMPCConfig
+from csmbrl.provenance import environment
 from csmbrl.results import completed_trials, load_trials, read_json
 from csmbrl.tasks import Task, mixing_task, scooping_task
 
@@ -461,6 +462,7 @@ def main() -> None:
         "wall_s": time.perf_counter() - t0,
         # other jobs share the CPU: 1, 5, 15 min load averages at the end of the run
         "load_average": list(os.getloadavg()),
+        "environment": environment(),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2, default=_json))

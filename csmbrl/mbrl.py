@@ -52,6 +52,7 @@ from csmbrl.results import (
     TrialLog,
     load_trials,
     prepare_run_dir,
+    record_environment,
     save_trial,
     trial_summary,
     write_summary,
@@ -290,6 +291,8 @@ def _run(task: Task, config: MBRLConfig, out_dir: str | Path | None, resume: boo
     if out_dir is not None:
         start = prepare_run_dir(out_dir, run_config_dict(task, config), resume, overwrite,
                                 upgrade=upgrade_run_config)
+        if start < config.n_trials:  # this session writes trials: record what it ran on
+            record_environment(out_dir, start)
         if start:
             logs = load_trials(out_dir, range(start))
             D = loop.layout.D

@@ -11,7 +11,10 @@ A run folder holds
   before the model refit (which a resume recomputes from the trial files);
 - ``.lock`` while a run owns the folder (csmbrl.runlock: pid and host of the owner);
 - ``summary.json``: one record per finished trial (tracking error, top-q% contact force, Ks, ...),
-  recomputed from the trial files after each trial.
+  recomputed from the trial files after each trial;
+- ``environment.json``: one entry per session that ran trials in the folder (its start time, first
+  trial, package versions and CPU: csmbrl.provenance), appended; not part of the config, so a
+  run resumes on newer packages.
 
 Every file is written to a temporary name in the same folder and moved into place with
 ``os.replace``, so a run killed at any moment leaves only complete files behind; files get the
@@ -25,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import datetime
 import json
 import logging
 import math
@@ -39,10 +43,13 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.provenance import environment
+
 logger = logging.getLogger(__name__)
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
+ENVIRONMENT_FILE = "environment.json"
 TRIAL_PATTERN = re.compile(r"^trial_(\d{3,})\.npz$")
 
 #: Per-step fields of a trial file: name -> (trailing shape symbol, meaning). L = steps, D = state
@@ -361,12 +368,13 @@ def prepare_run_dir(
 
     Without ``resume`` a folder that already holds trial files raises ``ValueError`` (nothing
     is silently overwritten) unless ``overwrite``, which first deletes its trial files,
-    ``summary.json`` and ``config.json``. With ``resume`` the stored ``config.json``, read
-    through ``upgrade`` when given (an older file format into the current one), must equal
-    ``config``, except for a larger ``n_trials``: the run is then extended after its last trial.
-    The file is then rewritten in the current form, unless the run is finished (``n_trials``
-    trials done): its file keeps recording what ran, not the defaults of later code. The caller
-    holds the folder's lock (csmbrl.runlock).
+    ``summary.json``, ``config.json`` and ``environment.json``. With ``resume`` the stored
+    ``config.json``, read through ``upgrade`` when given (an older file format into the current
+    one), must equal ``config``, except for a larger ``n_trials``: the run is then extended after
+    its last trial. The file is then rewritten in the current form, unless the run is finished
+    (``n_trials`` trials done): its file keeps recording what ran, not the defaults of later code.
+    ``environment.json`` is not compared (:func:`record_environment`). The caller holds the
+    folder's lock (csmbrl.runlock).
     """
     d = Path(run_dir)
     if resume and overwrite:
@@ -374,7 +382,7 @@ def prepare_run_dir(
     stored = d / CONFIG_FILE
     cfg = json.loads(json.dumps(dict(config)))  # normalise tuples/ints as JSON would
     if overwrite:
-        for p in [*_trial_files(d), d / SUMMARY_FILE, stored]:
+        for p in [*_trial_files(d), d / SUMMARY_FILE, stored, d / ENVIRONMENT_FILE]:
             if p.exists():
                 logger.warning("overwriting %s: deleting %s", d, p.name)
                 p.unlink()
@@ -405,6 +413,25 @@ def prepare_run_dir(
     if done:
         logger.info("resuming %s after %d finished trial(s)", d, len(done))
     return len(done) if resume else 0
+
+
+def record_environment(run_dir: str | os.PathLike[str], first_trial: int) -> Path:
+    """Append this session's entry to the folder's ``environment.json``, ``{"sessions": [...]}``:
+    ``started`` (UTC, ISO 8601), ``first_trial`` (0-based) and ``environment``
+    (:func:`csmbrl.provenance.environment`). An unreadable file is replaced, with a warning."""
+    path = Path(run_dir) / ENVIRONMENT_FILE
+    sessions: list[Any] = []
+    if path.exists():
+        try:
+            stored = read_json(path)
+            sessions = list(stored["sessions"])
+        except (ValueError, KeyError, TypeError) as err:
+            logger.warning("replacing unreadable %s (%s)", path, err)
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    sessions.append({"started": started, "first_trial": int(first_trial),
+                     "environment": environment()})
+    write_json(path, {"sessions": sessions})
+    return path
 
 
 def find_runs(root: str | os.PathLike[str]) -> list[Path]:

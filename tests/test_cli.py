@@ -3,6 +3,7 @@ with SIGKILL and resumed giving the same files as an uninterrupted one."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import signal
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from csmbrl.cli import SETTINGS, build_parser, main
+from csmbrl.provenance import environment
 from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials
 
 pytestmark = pytest.mark.mujoco
@@ -35,6 +37,9 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_run_writes_trials_and_summary(tiny_run: Path, capsys: pytest.CaptureFixture[str]) -> None:
     summary = json.loads((tiny_run / "summary.json").read_text())
     assert summary["n_trials_done"] == 2
+    (session,) = json.loads((tiny_run / "environment.json").read_text())["sessions"]
+    assert session["first_trial"] == 0 and session["environment"] == environment()
+    assert session["environment"]["packages"]["mujoco"] == importlib.metadata.version("mujoco")
     assert summary["config"]["setting_name"] == "contact-safe(ln_as=6,ln_at=6)"
     logs = load_trials(tiny_run)
     for rec, log in zip(summary["trials"], logs, strict=True):
@@ -72,6 +77,9 @@ def test_killed_run_resumes_to_the_same_files(tiny_run: Path, tmp_path: Path) ->
     done = sorted(p.name for p in out.glob("trial_*.npz"))
     assert done in (["trial_000.npz"], ["trial_000.npz", "trial_001.npz"])
     assert main([*RUN, "--out", str(out), "--resume"]) == 0
+    sessions = json.loads((out / "environment.json").read_text())["sessions"]
+    # the killed session, and the resume when a trial was left to run
+    assert [s["first_trial"] for s in sessions] == ([0] if len(done) == 2 else [0, 1])
     for a, b in zip(load_trials(tiny_run), load_trials(out), strict=True):
         for name in STEP_FIELDS:
             if name not in TIMING_FIELDS:  # timings

@@ -7,6 +7,7 @@ import math
 import os
 from collections.abc import Mapping
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -18,7 +19,8 @@ from csmbrl.controller import ContactSafeController
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials
+from csmbrl.provenance import environment
+from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
 from csmbrl.tasks import StepMetrics, Task, gym_task, make_task
 
 # ---------------------------------------------------------------- a task on gymnasium's Pendulum
@@ -179,6 +181,12 @@ def test_resume_after_interrupt_equals_uninterrupted(
         run_mbrl(replace(task, make_env=dying_env), PEND, out_dir=tmp_path)
     assert [lg.trial for lg in load_trials(tmp_path)] == [0]
     run_mbrl(task, PEND, out_dir=tmp_path, resume=True)
+    # each session that ran trials is recorded, beside the config (not part of it)
+    sessions = read_json(Path(tmp_path) / "environment.json")["sessions"]
+    assert [s["first_trial"] for s in sessions] == [0, 1]
+    assert all(s["environment"] == environment() for s in sessions)
+    run_mbrl(task, PEND, out_dir=tmp_path, resume=True)  # finished: writes nothing, adds none
+    assert read_json(Path(tmp_path) / "environment.json")["sessions"] == sessions
     for a, b in zip(load_trials(full), load_trials(tmp_path), strict=True):
         for name in STEP_FIELDS:
             if name not in TIMING_FIELDS:  # timings, the only non-deterministic fields

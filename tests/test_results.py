@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from csmbrl.provenance import environment
 from csmbrl.results import (
     STEP_FIELDS,
     StepRecord,
@@ -18,6 +19,8 @@ from csmbrl.results import (
     completed_trials,
     load_trial,
     prepare_run_dir,
+    read_json,
+    record_environment,
     save_trial,
     summarize_run,
     top_fraction_mean,
@@ -154,6 +157,36 @@ def test_prepare_run_dir_resume_rules(tmp_path: os.PathLike[str]) -> None:
     save_trial(orphan, synthetic_log(0, np.random.default_rng(5), L=5))
     with pytest.raises(ValueError, match="no config.json"):
         prepare_run_dir(orphan, cfg, resume=True)
+
+
+def test_environment_is_appended_per_session_and_not_part_of_the_config(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    cfg = {"seed": 1, "n_trials": 4}
+    assert prepare_run_dir(tmp_path, cfg, resume=False) == 0
+    path = record_environment(tmp_path, 0)
+    assert path == tmp_path / "environment.json"
+    (first,) = read_json(path)["sessions"]
+    assert first["first_trial"] == 0 and first["environment"] == environment()
+    assert first["started"].endswith("+00:00")  # UTC, ISO 8601
+    assert read_json(tmp_path / "config.json") == cfg  # the environment stays out of it
+    # an earlier session on other versions (an older numpy) does not stop a resume
+    old = {**first, "environment": {**first["environment"],
+                                    "packages": {**first["environment"]["packages"],
+                                                 "numpy": "1.24.0"}}}
+    write_json(path, {"sessions": [old]})
+    save_trial(tmp_path, synthetic_log(0, np.random.default_rng(4), L=5))
+    assert prepare_run_dir(tmp_path, cfg, resume=True) == 1
+    record_environment(tmp_path, 1)
+    sessions = read_json(path)["sessions"]
+    assert sessions[0] == old
+    assert sessions[1]["first_trial"] == 1 and sessions[1]["environment"] == environment()
+    path.write_text("{broken")  # unreadable: replaced by this session's entry, with a warning
+    record_environment(tmp_path, 1)
+    assert [s["first_trial"] for s in read_json(path)["sessions"]] == [1]
+    assert "replacing unreadable" in caplog.text
+    assert prepare_run_dir(tmp_path, cfg, resume=False, overwrite=True) == 0
+    assert not path.exists()  # --overwrite forgets the replaced run's sessions
 
 
 def test_failed_write_leaves_old_file_and_no_temporary(
