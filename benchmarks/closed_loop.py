@@ -140,7 +140,7 @@ def _probe_problem() -> tuple[PMPC, np.ndarray, np.ndarray, np.ndarray, float]:
     # a damped double integrator with a weak coupling: smooth, so the fit is well posed
     dq1 = 0.9 * dq + u + 0.05 * np.sin(q[:, ::-1])
     q1 = q + task.dt * dq1
-    model = DynamicsModel(layout, n_features=65, seed=0).fit(
+    model = DynamicsModel(layout, n_features=65, seed=0, include_noise=False).fit(
         layout.from_angles(q, dq), u, layout.from_angles(q1, dq1))
     limits = MBRLConfig(**SETTINGS["contact-safe(6,6)"]).limits_config(task.u_min, task.u_max)
     pm = PMPC.from_model(model, task.loss, limits, PMPCConfig(),

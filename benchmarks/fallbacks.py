@@ -78,7 +78,7 @@ def main() -> None:
     task = make_task("mixing", n_particles=100)
     layout = StateLayout(task.n_joints)
     # the solver never gets to run (a budget no evaluation fits in): the model is immaterial
-    model = DynamicsModel(layout, n_features=8, seed=0)
+    model = DynamicsModel(layout, n_features=8, seed=0, include_noise=False)
     limits = LimitsConfig.from_log(6.0, 6.0, u_min=task.u_min, u_max=task.u_max)
     pm = PMPC.from_model(model, task.loss, limits,
                          PMPCConfig(time_budget_s=1e-9, brake_dt=task.dt * task.action_scale),

@@ -27,6 +27,7 @@ average); exits 1 when anything was violated or lost. Progress goes to the JSON 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
@@ -103,13 +104,15 @@ class LimitsProperty:
     def __init__(self) -> None:
         self.loss = _planar_loss()
         self.solvers = available_solvers()
-        self.models = {"untrained": DynamicsModel(LAYOUT, n_features=M, seed=0)}
+        # the latent variance, as faults.json was measured before the default changed
+        model = functools.partial(DynamicsModel, LAYOUT, n_features=M, seed=0, include_noise=False)
+        self.models = {"untrained": model()}
         for k in range(3):
-            self.models[f"trained{k}"] = DynamicsModel(LAYOUT, n_features=M, seed=0).fit(
+            self.models[f"trained{k}"] = model().fit(
                 *_transitions(k, 40 + 40 * k))
         rng = np.random.default_rng(7)
         S = rng.normal(0, 3, (50, D))
-        self.models["garbage_fit"] = DynamicsModel(LAYOUT, n_features=M, seed=0).fit(
+        self.models["garbage_fit"] = model().fit(
             S, rng.normal(0, 3, (50, U)), rng.normal(0, 30, (50, D)))
         self.n_params = self.models["untrained"].n_params
         self._pmpcs: dict[tuple[str, int, bool, str], PMPC] = {}

@@ -181,7 +181,8 @@ def compile_and_time(f: ca.Function, inputs: list[np.ndarray], flags: list[str],
 def trained_dynamics(M: int, n: int, seed: int = 0) -> DynamicsModel:
     rng = np.random.default_rng(seed)
     X = arm_inputs(rng, n)
-    return DynamicsModel(LAYOUT, n_features=M, seed=seed).fit(X[:, :6], X[:, 6:], arm_next(X))
+    return DynamicsModel(LAYOUT, n_features=M, seed=seed, include_noise=False).fit(
+        X[:, :6], X[:, 6:], arm_next(X))
 
 
 def step_functions(model: DynamicsModel) -> tuple[ca.Function, ca.Function, ca.Function]:
@@ -257,7 +258,8 @@ def compare_targets_on_mixing(episodes: int, n_particles: int) -> dict:
     n_train = len(S) * 3 // 4
     out: dict = {"episodes": episodes, "n_particles": n_particles, "n_train": n_train}
     for targets in ("delta", "absolute"):
-        dm = DynamicsModel(LAYOUT, n_features=65, seed=0, targets=targets)
+        dm = DynamicsModel(LAYOUT, n_features=65, seed=0, targets=targets,
+                          include_noise=False)
         dm.fit(S[:n_train], U[:n_train], S_next[:n_train])
         pred = dm.predict(np.hstack([S[n_train:], np.zeros_like(S[n_train:])]), U[n_train:])
         err = pred[:, :6] - S_next[n_train:]
@@ -351,7 +353,8 @@ def main() -> None:
     S_next = arm_next(X) + 0.05 * (arm_next(X) - S).std(0) * rng.standard_normal(S.shape)
     targets_cmp = {}
     for targets in ("delta", "absolute"):
-        dm = DynamicsModel(LAYOUT, n_features=65, seed=0, targets=targets).fit(S, U, S_next)
+        dm = DynamicsModel(LAYOUT, n_features=65, seed=0, targets=targets,
+                          include_noise=False).fit(S, U, S_next)
         # roll 3 steps from held-out states with held-out controls, compare to the true arm
         x = Xt[:, :6].copy()
         pred = np.hstack([x, np.zeros_like(x)])

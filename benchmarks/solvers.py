@@ -116,7 +116,7 @@ def corner_problems(task: Task, n_train: int, n_problems: int, seed: int, horizo
     """Trained model and the one-step-ahead problems of a random-control rollout (``corner``)."""
     layout = StateLayout(task.n_joints)
     S, U, S1, _ = explore(task, n_train, seed)
-    model = DynamicsModel(layout, n_features=features, seed=seed).fit(S, U, S1)
+    model = DynamicsModel(layout, n_features=features, seed=seed, include_noise=False).fit(S, U, S1)
     mu, u, _, refs = explore(task, n_problems, seed + 1)
     theta = model.parameters()
     fd = model.fd_function()

@@ -235,7 +235,7 @@ def test_latent_plus_noise_variance_in_the_loop(tmp_path: os.PathLike[str]) -> N
     noisy = DynamicsModel(StateLayout(1), n_features=cfg.model.n_features, seed=cfg.seed,
                           include_noise=True).fit(*args)
     latent = DynamicsModel(StateLayout(1), n_features=cfg.model.n_features,
-                           seed=cfg.seed).fit(*args)
+                           seed=cfg.seed, include_noise=False).fit(*args)
     s, u = logs[1]["state"], logs[1]["control"]
     np.testing.assert_allclose(noisy.predict(s, u), logs[1]["predicted_next"], rtol=1e-9,
                                atol=1e-12)
