@@ -11,13 +11,13 @@ predict the transitions of trial n + 1:
   s_t (variance 0) and the applied u_t, u_{t+1}, u_{t+2}, against the observed x_{t+3}; and the
   same prediction of the same fitted model by Monte Carlo (``{model}-mc-diag``: f_d's
   approximations, a check; ``-mc-full``: the joint sample cloud, no diagonal covariance;
-  ``-mc-function``: also one function per path; ``csmbrl.calibration.sample_rollout``).
+  ``-mc-function``: also one function per path; ``csmbrl.model.calibration.sample_rollout``).
 
 Models (``model`` field): ``lgmff-delta-noise-M{30,65,130}`` (LGM-FF as the loop uses it:
 delta targets, var f + sigma_n^2), ``lgmff-delta-latent-M*`` (var f only, the paper's Eq. 6),
 ``lgmff-absolute-{latent,noise}-M*`` (the paper's targets x_{t+1}), ``gp-delta-{latent,noise}``
 (exact GP, scikit-learn, ARD RBF + WhiteKernel per output, the same standardised inputs
-[x; u] and delta targets). Scores (``csmbrl.calibration``): NLPD (nats per entry), coverage
+[x; u] and delta targets). Scores (``csmbrl.model.calibration``): NLPD (nats per entry), coverage
 of the central 50 / 68 / 95% intervals, mean predicted std, RMSE, z_rms, the lag-1
 autocorrelation of the standardised errors along the trial (``z_lag1``), per output entry
 (``sin1``, ``cos1``, ``vel1``, ...), over the position entries (``pos``: sin/cos, what
@@ -49,14 +49,14 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from csmbrl.calibration import (
+from csmbrl.model.calibration import (
     LEVELS,
     calibration_metrics,
     lag_correlation,
     reliability,
     sample_rollout,
 )
-from csmbrl.dynamics import DynamicsModel, StateLayout, build_fd_function
+from csmbrl.model.dynamics import DynamicsModel, StateLayout, build_fd_function
 from csmbrl.plots import plot_ks_band, plot_reliability
 from csmbrl.provenance import environment
 from csmbrl.results import (
@@ -87,7 +87,7 @@ FULL: dict[str, Any] = {
                {"features": [130], "absolute_features": [130], "gp": False, "mc": False,
                 "n": list(range(1, 9))}],
 }
-#: Monte Carlo references of the H-step predictions (csmbrl.calibration.sample_rollout):
+#: Monte Carlo references of the H-step predictions (csmbrl.model.calibration.sample_rollout):
 #: (weights, covariance) -> model-name suffix; samples per window
 MC_MODES = {("per-step", "diagonal"): "mc-diag", ("per-step", "full"): "mc-full",
             ("per-rollout", "full"): "mc-function"}

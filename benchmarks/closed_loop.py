@@ -53,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.results import load_trials, top_fraction_mean
@@ -68,7 +68,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # the same solver without its evaluation budget (it runs to convergence unless the
     # control-period deadline stops it): what the default's real-time budget changes
     "sqp-gn-uncapped": {"solver": "sqp-gn", "max_evaluations": None},
-    # the default before step 1 came from per-solve constants (csmbrl.first_step): the same
+    # the default before step 1 came from per-solve constants (csmbrl.model.first_step): the same
     # numbers to round-off, each evaluation of step 1 linearised in full
     "sqp-gn-full-step1": {"solver": "sqp-gn", "first_step_constants_after": None},
     "ipopt-gn": {"solver": "ipopt-gn"},

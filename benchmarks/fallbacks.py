@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.tasks import Task, make_task

@@ -47,9 +47,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig
 from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.results import completed_trials, load_trials, read_json

@@ -14,13 +14,13 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it
 _EXPORTS = {
-    "FastfoodFeatures": "csmbrl.features",
-    "LGMFF": "csmbrl.lgmff",
-    "MomentParams": "csmbrl.moments",
-    "build_moment_function": "csmbrl.moments",
-    "moment_match_numpy": "csmbrl.moments",
-    "StateLayout": "csmbrl.dynamics",
-    "DynamicsModel": "csmbrl.dynamics",
+    "FastfoodFeatures": "csmbrl.model.features",
+    "LGMFF": "csmbrl.model.lgmff",
+    "MomentParams": "csmbrl.model.moments",
+    "build_moment_function": "csmbrl.model.moments",
+    "moment_match_numpy": "csmbrl.model.moments",
+    "StateLayout": "csmbrl.model.dynamics",
+    "DynamicsModel": "csmbrl.model.dynamics",
     "LimitsConfig": "csmbrl.limits",
     "limits_function": "csmbrl.limits",
     "control_limits": "csmbrl.limits",

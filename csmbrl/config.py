@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from csmbrl.checks import is_int, is_real
-from csmbrl.dynamics import DynamicsConfig
 from csmbrl.limits import PAPER_U_MAX, LimitsConfig
+from csmbrl.model.dynamics import DynamicsConfig
 from csmbrl.pmpc import PMPCConfig
 from csmbrl.tasks import TASKS, Task, make_task
 

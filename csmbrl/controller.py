@@ -30,8 +30,8 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.config import MBRLConfig
-from csmbrl.dynamics import DynamicsModel
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits
+from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.pmpc import PMPC, PMPCConfig, PMPCResult
 from csmbrl.tasks import Task
 

@@ -21,7 +21,7 @@ logs; :func:`build_gauss_newton` gives ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
 with E_k the selector of u_k and H_k a positive semi-definite curvature model of the loss in s
 (the loss's own, e.g. :func:`csmbrl.losses.pose_loss_hessian`, or its exact Hessian, lifted to
 PSD by the solver). Only first derivatives of f_d enter: one fused value-and-Jacobian call per
-step (:func:`csmbrl.dynamics.build_fd_linearization`).
+step (:func:`csmbrl.model.dynamics.build_fd_linearization`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 import casadi as ca
 
-from csmbrl.first_step import FirstStep
+from csmbrl.model.first_step import FirstStep
 
 __all__ = ["Horizon", "PreparedGaussNewton", "as_sx", "build_horizon", "build_gauss_newton",
            "build_gauss_newton_prepared", "check_function",
@@ -171,7 +171,7 @@ def limits_linearization(limits_fn: ca.Function) -> ca.Function:
 class PreparedGaussNewton(NamedTuple):
     """``prepare(p) -> consts`` once per solve and ``lin(x, p, *consts) -> (f, grad_f, B, g,
     jac_g)`` per evaluation: :func:`build_gauss_newton` with step 1 from the per-solve constants
-    of :mod:`csmbrl.first_step`."""
+    of :mod:`csmbrl.model.first_step`."""
 
     prepare: ca.Function
     lin: ca.Function
@@ -192,7 +192,7 @@ def build_gauss_newton_prepared(f_lin: ca.Function, f_last_lin: ca.Function | No
                                 limits_fn: ca.Function, H: int,
                                 first_step: FirstStep) -> PreparedGaussNewton:
     """:func:`build_gauss_newton` with step 1, s_hat_2 = f_d(s_1, u_1), from ``first_step``
-    (a :class:`csmbrl.first_step.FirstStep` of the same f_d): its constants depend on p only
+    (a :class:`csmbrl.model.first_step.FirstStep` of the same f_d): its constants depend on p only
     (s_1 and theta) and are computed once per solve by ``prepare``."""
     x, p, consts, outs = _gauss_newton(f_lin, f_last_lin, loss, loss_hessian, limits_fn, H,
                                        first_step)

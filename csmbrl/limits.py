@@ -1,7 +1,7 @@
 """Uncertainty-aware control limits (paper Eqs. 11-14).
 
 For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
-:class:`csmbrl.dynamics.StateLayout`) the admissible controls are
+:class:`csmbrl.model.dynamics.StateLayout`) the admissible controls are
 
     Ks(s) = (1 - beta_s) exp(-alpha_s r) + beta_s                      (Eq. 13)
     Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)
@@ -78,7 +78,7 @@ _LN_FLOAT_MAX = math.log(np.finfo(float).max)
 
 
 class _Layout(Protocol):
-    """What the limits need from :class:`csmbrl.dynamics.StateLayout`."""
+    """What the limits need from :class:`csmbrl.model.dynamics.StateLayout`."""
 
     D: int
     U: int
@@ -252,7 +252,7 @@ def paper_gamma_t(
 def _check_layout(layout: _Layout) -> None:
     for attr in ("D", "U", "pos", "vel"):
         if not hasattr(layout, attr):
-            raise TypeError(f"layout must provide .{attr} like csmbrl.dynamics.StateLayout")
+            raise TypeError(f"layout must provide .{attr} like csmbrl.model.dynamics.StateLayout")
 
 
 def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:

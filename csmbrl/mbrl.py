@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 from csmbrl.checks import is_int
 from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
 from csmbrl.controller import ContactSafeController, ControlStep
-from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.pmpc import PMPCConfig
 from csmbrl.results import (
     StepRecord,

@@ -10,7 +10,7 @@
 - :func:`plot_ks_band`: per trial, the mean Ks over seeds with the band of the seeds' trial
   means and the 5-95% band of all steps (issue 14);
 - :func:`plot_reliability`: reliability diagram, predicted against observed coverage of the
-  central intervals of Gaussian predictions (csmbrl.calibration);
+  central intervals of Gaussian predictions (csmbrl.model.calibration);
 - :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
 
 Figures are drawn on ``matplotlib.figure.Figure`` with an Agg canvas, so no global pyplot state
@@ -30,7 +30,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from csmbrl.calibration import run_reliability
+from csmbrl.model.calibration import run_reliability
 from csmbrl.results import TrialLog, find_runs, load_trials, read_json, summarize_run
 from csmbrl.study import student_t_interval
 

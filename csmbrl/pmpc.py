@@ -47,8 +47,6 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.codegen import compile_function, compile_nlpsol
-from csmbrl.fingerprint import check_parameters
-from csmbrl.first_step import FirstStep
 from csmbrl.horizon import (
     PreparedGaussNewton,
     as_sx,
@@ -61,6 +59,8 @@ from csmbrl.horizon import (
     reads_variance,
 )
 from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
+from csmbrl.model.fingerprint import check_parameters
+from csmbrl.model.first_step import FirstStep
 from csmbrl.plan import PMPCResult
 from csmbrl.pmpc_config import PMPCConfig
 from csmbrl.solvers import SOLVERS, NLPParameters, SolverOutcome, filter_acceptable, make_backend
@@ -75,13 +75,13 @@ class PMPC:
     settings ``limits_config`` (Eqs. 11-14; default ``LimitsConfig()``) and the solver / horizon
     settings ``config``.
 
-    ``layout`` gives the position / velocity index sets (``csmbrl.dynamics.StateLayout``); by
+    ``layout`` gives the position / velocity index sets (``csmbrl.model.dynamics.StateLayout``); by
     default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
     (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
     :func:`csmbrl.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to PSD).
     ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
-    (:func:`csmbrl.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
-    step 1 from per-solve constants (:class:`csmbrl.first_step.FirstStep`, used with
+    (:func:`csmbrl.model.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
+    step 1 from per-solve constants (:class:`csmbrl.model.first_step.FirstStep`, used with
     ``PMPCConfig.first_step_constants_after``). :meth:`from_model` supplies all three from a
     ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
     one-step-ahead planning.
@@ -117,7 +117,7 @@ class PMPC:
             )
         self.D = n_s // 2
         if layout is None:
-            from csmbrl.dynamics import StateLayout  # the maths core's layout owner
+            from csmbrl.model.dynamics import StateLayout  # the maths core's layout owner
 
             layout = StateLayout(self.U)
         self.layout = layout
@@ -161,7 +161,8 @@ class PMPC:
         config: PMPCConfig | None = None,
         loss_hessian: ca.Function | None = None,
     ) -> PMPC:
-        """The pMPC of ``model`` (a ``csmbrl.dynamics.DynamicsModel``) built for solving: f_d =
+        """The pMPC of ``model`` (a ``csmbrl.model.dynamics.DynamicsModel``) built for solving:
+        f_d =
         ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d with a
         Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
         parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
@@ -211,7 +212,7 @@ class PMPC:
             pieces = (f_d_lin, f_d_mean_lin if prune else None, self.loss, self.loss_hessian,
                       self.limits_fn, self.H)
             gn = build_gauss_newton(*pieces)
-            # step 1 from constants of p (csmbrl.first_step)
+            # step 1 from constants of p (csmbrl.model.first_step)
             if cfg.first_step_constants_after is not None and first_step is not None:
                 prepared = build_gauss_newton_prepared(*pieces, first_step)
             if lin_compiled:  # C code of lin, cached by its source
@@ -326,7 +327,7 @@ class PMPC:
         is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
         ValueError; non-finite values give the braking fallback."""
         t_start, c_start = time.perf_counter(), time.thread_time()
-        # weights of this model's configuration? (csmbrl.fingerprint)
+        # weights of this model's configuration? (csmbrl.model.fingerprint)
         check_parameters(model_params, self.model_fingerprint)
         s0, refs, model_params, n_inv = self._checked(s0, refs, model_params, n_inv)
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and

@@ -44,7 +44,7 @@ class PMPCConfig:
     #: Gauss-Newton solvers ("sqp-gn", "ipopt-gn") on a DynamicsModel's f_d
     #: (``PMPC.from_model``): after this many evaluations of a solve, step 1 (whose input s_1
     #: is a parameter) comes from constants computed once for the solve (its exponentials and
-    #: pair terms; csmbrl.first_step): each further evaluation of it is one (2M)^2
+    #: pair terms; csmbrl.model.first_step): each further evaluation of it is one (2M)^2
     #: matrix-vector product per output, the same numbers to round-off. 2: a warm solve that
     #: converges in 2 evaluations (most steps of a converged mixing loop) does not pay for the
     #: constants (measured: 0.7-0.9 ms at k = 2 against 0.35 ms saved per evaluation; at k = 4

@@ -42,7 +42,7 @@ optimum.
 
 With ``prepared`` = (prepare, lin_p), the same linearisation in two parts: ``prepare(p) ->
 consts`` and ``lin_p(x, p, *consts)`` (the pMPC's step 1 depends on its parameters through
-constants that need not be recomputed at each x, :mod:`csmbrl.first_step`). From evaluation
+constants that need not be recomputed at each x, :mod:`csmbrl.model.first_step`). From evaluation
 ``prepare_after`` + 1 of a solve on, lin_p is called (consts computed once, then); before it
 lin: a solve that ends within ``prepare_after`` evaluations (a converged warm start) does not
 pay for the constants. ``evaluations`` counts the calls of either.

@@ -4,7 +4,7 @@ state of Eq. 9, the stage loss of Eq. 10 and the reference over time.
 :class:`Task` is the one object the MBRL loop (:func:`csmbrl.mbrl.run_mbrl`) talks to. It wraps
 any gymnasium environment with a ``Box`` action space:
 
-- ``layout``: a :class:`csmbrl.dynamics.StateLayout` declaring the observed coordinates x
+- ``layout``: a :class:`csmbrl.model.dynamics.StateLayout` declaring the observed coordinates x
   (angle, plain position or velocity each) and which velocities the controls drive; default
   ``StateLayout(n_joints)``, the arm x = [theta; theta_dot] with every joint actuated;
 - ``observe(obs) -> x (n_x,)``: the coordinates of the layout (angles in rad); the loop forms
@@ -35,8 +35,8 @@ import gymnasium as gym
 import numpy as np
 
 from csmbrl.checks import is_real
-from csmbrl.dynamics import StateLayout
 from csmbrl.limits import PAPER_U_MAX, paper_gamma_t
+from csmbrl.model.dynamics import StateLayout
 
 logger = logging.getLogger(__name__)
 

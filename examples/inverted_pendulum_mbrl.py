@@ -30,8 +30,8 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.dynamics import StateLayout
 from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.model.dynamics import StateLayout
 from csmbrl.tasks import StepMetrics, Task, gym_task, random_actions
 
 LAYOUT = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))

@@ -39,7 +39,7 @@ import numpy as np
 
 from csmbrl.config import MBRLConfig, TaskSettings
 from csmbrl.controller import ContactSafeController
-from csmbrl.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.tasks import Task
 
 logger = logging.getLogger("robot_driver")

@@ -17,8 +17,8 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.dynamics import DynamicsModel
 from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.tasks import StepMetrics, Task, gym_task
 
 #: 3 trials (an untrained one, then trained ones), 8 steps, M = 6: seconds per run

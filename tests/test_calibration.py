@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from csmbrl.calibration import (
+from csmbrl.model.calibration import (
     LEVELS,
     calibration_metrics,
     coverage,
@@ -19,8 +19,8 @@ from csmbrl.calibration import (
     sample_rollout,
     z_value,
 )
-from csmbrl.dynamics import DynamicsModel, StateLayout
-from csmbrl.moments import MomentParams
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.moments import MomentParams
 
 N = 200_000  # samples: binomial std of a coverage <= 0.5 / sqrt(N) = 0.0011
 

@@ -1,4 +1,4 @@
-"""Reformulated dynamics f_d (csmbrl.dynamics, paper Eq. 9) against Monte Carlo and limits."""
+"""Reformulated dynamics f_d (csmbrl.model.dynamics, paper Eq. 9) against Monte Carlo and limits."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmbrl.config import MBRLConfig
-from csmbrl.dynamics import DynamicsConfig, DynamicsModel, StateLayout
-from csmbrl.lgmff import LGMFFConfig
+from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+from csmbrl.model.lgmff import LGMFFConfig
 
 N_SIGMA = 5.0  # 5 standard errors: a false failure is a < 1e-6 event per checked number
 EPS = np.finfo(float).eps

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.tasks import make_task
 

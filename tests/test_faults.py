@@ -21,10 +21,10 @@ import pytest
 from faultkit import CONFIG, pendulum_task
 
 from csmbrl.cli import main
-from csmbrl.dynamics import DynamicsModel, StateLayout
-from csmbrl.fingerprint import ModelParameters
 from csmbrl.limits import LimitsConfig
 from csmbrl.mbrl import run_mbrl
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.fingerprint import ModelParameters
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import (
     STEP_FIELDS,

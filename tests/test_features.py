@@ -1,11 +1,12 @@
-"""Fastfood features (csmbrl.features): construction, fixed draws, convergence to the ARD kernel."""
+"""Fastfood features (csmbrl.model.features): construction, fixed draws, convergence to the
+ARD kernel."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from csmbrl.features import FastfoodFeatures
+from csmbrl.model.features import FastfoodFeatures
 
 N_SIGMA = 5.0  # 5 standard errors: a false failure is a < 1e-6 event per checked number
 

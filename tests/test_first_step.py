@@ -1,4 +1,4 @@
-"""Step 1 of the pMPC horizon from per-solve constants (csmbrl.first_step) against the full
+"""Step 1 of the pMPC horizon from per-solve constants (csmbrl.model.first_step) against the full
 linearisation, the numpy twin of the moments, central differences, and in the solvers."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.dynamics import DynamicsModel, StateLayout
-from csmbrl.first_step import build_fd_first_step, first_step_constants
 from csmbrl.horizon import PreparedGaussNewton, build_gauss_newton, build_gauss_newton_prepared
 from csmbrl.limits import LimitsConfig, limits_function
-from csmbrl.moments import MomentParams, feature_moments_numpy, n_params_per_output
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.first_step import build_fd_first_step, first_step_constants
+from csmbrl.model.moments import MomentParams, feature_moments_numpy, n_params_per_output
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.sqp import GaussNewtonSQP
 

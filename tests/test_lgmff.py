@@ -1,4 +1,4 @@
-"""LGM-FF regression (csmbrl.lgmff): evidence, its gradient, fit/predict, and an exact GP."""
+"""LGM-FF regression (csmbrl.model.lgmff): evidence, its gradient, fit/predict, and an exact GP."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from csmbrl.features import FastfoodFeatures
-from csmbrl.lgmff import LGMFF, LGMFFConfig, log_marginal_likelihood
+from csmbrl.model.features import FastfoodFeatures
+from csmbrl.model.lgmff import LGMFF, LGMFFConfig, log_marginal_likelihood
 
 EPS = np.finfo(float).eps
 
@@ -235,11 +235,11 @@ def test_bad_inputs_raise() -> None:
 
 
 def test_fit_runs_blas_on_one_thread_and_restores_the_callers_setting(monkeypatch) -> None:
-    """The hyperparameter search sees one BLAS thread whatever the caller set (csmbrl.lgmff:
+    """The hyperparameter search sees one BLAS thread whatever the caller set (csmbrl.model.lgmff:
     on a busy machine OpenBLAS's threads spin-wait), and the caller's setting is back after."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    import csmbrl.lgmff as lgmff_module
+    import csmbrl.model.lgmff as lgmff_module
 
     def blas_threads() -> list[int]:
         return [int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"]

@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.dynamics import StateLayout
 from csmbrl.limits import (
     NORM_EPS,
     LimitsConfig,
@@ -18,6 +17,7 @@ from csmbrl.limits import (
     limits_function,
     paper_gamma_t,
 )
+from csmbrl.model.dynamics import StateLayout
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from csmbrl.controller import ContactSafeController
-from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment
 from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
 from csmbrl.tasks import StepMetrics, Task, gym_task, make_task

@@ -1,4 +1,4 @@
-"""Analytic moment matching (csmbrl.moments) against Monte Carlo, limits and each other."""
+"""Analytic moment matching (csmbrl.model.moments) against Monte Carlo, limits and each other."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.moments import (
+from csmbrl.model.moments import (
     MomentParams,
     build_moment_function,
     feature_moments_numpy,

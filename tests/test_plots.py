@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from csmbrl.calibration import reliability
 from csmbrl.cli import main
+from csmbrl.model.calibration import reliability
 from csmbrl.plots import (
     make_figures,
     mean_ci95,

@@ -104,7 +104,7 @@ def test_mbrl_config_gamma_t_overrides_the_task() -> None:
 
 
 def test_task_layout_and_state_mean() -> None:
-    from csmbrl.dynamics import StateLayout
+    from csmbrl.model.dynamics import StateLayout
     from csmbrl.tasks import gym_task
 
     loss, reference, _, metrics = _pendulum_parts()

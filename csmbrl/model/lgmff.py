@@ -32,8 +32,8 @@ from scipy.linalg import LinAlgError, cho_solve, cholesky, solve_triangular
 from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
-from csmbrl.features import FastfoodFeatures
-from csmbrl.moments import MomentParams, build_moment_function, moment_match_numpy
+from csmbrl.model.features import FastfoodFeatures
+from csmbrl.model.moments import MomentParams, build_moment_function, moment_match_numpy
 
 __all__ = ["LGMFF", "LGMFFConfig", "log_marginal_likelihood"]
 

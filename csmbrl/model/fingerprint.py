@@ -1,6 +1,6 @@
 """Model parameters that know which model configuration produced them.
 
-theta (P,) of a :class:`csmbrl.dynamics.DynamicsModel` is a :class:`ModelParameters`: a float
+theta (P,) of a :class:`csmbrl.model.dynamics.DynamicsModel` is a :class:`ModelParameters`: a float
 ndarray that carries the :class:`ModelFingerprint` of the model (layout, M, targets, seed,
 noise option). Two models of the same size can differ in meaning (delta vs absolute targets,
 other Fastfood draws), and their thetas are then interchangeable in shape only; a pMPC built with

@@ -10,7 +10,7 @@ output per state entry is moment matched on z = [x; u] ~ N([mu; u], blkdiag(diag
     "delta"    targets y = x_{t+1} - x_t:
                                      mu' = mu + E[f],  var'_i = var_i + var(f_i) + 2 Cov(x_i, f_i)
 
-with Cov(x, f) from Stein's lemma (csmbrl.moments). The covariance stays diagonal, as in the
+with Cov(x, f) from Stein's lemma (csmbrl.model.moments). The covariance stays diagonal, as in the
 paper. The sin/cos means are not projected onto the unit circle: a moment-matched mean of
 sin(theta) has |.| < 1 under uncertainty, and kinematics reads the angle with atan2.
 
@@ -40,10 +40,10 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 
-from csmbrl.fingerprint import ModelFingerprint, ModelParameters
-from csmbrl.first_step import FirstStep, build_fd_first_step
-from csmbrl.lgmff import LGMFF, LGMFFConfig
-from csmbrl.moments import (
+from csmbrl.model.fingerprint import ModelFingerprint, ModelParameters
+from csmbrl.model.first_step import FirstStep, build_fd_first_step
+from csmbrl.model.lgmff import LGMFF, LGMFFConfig
+from csmbrl.model.moments import (
     MomentParams,
     mean_jacobian_expressions,
     moment_expressions,
@@ -593,7 +593,7 @@ class DynamicsModel:
 
     def parameters(self) -> ModelParameters:
         """theta (P,) for ``fd_function``; the prior (no change, variance sigma_f^2) untrained.
-        It carries this model's ``fingerprint`` (csmbrl.fingerprint)."""
+        It carries this model's ``fingerprint`` (csmbrl.model.fingerprint)."""
         noise = self.model.noise_var_ if self.is_trained else np.zeros(self.layout.D)
         return ModelParameters(np.concatenate([self.moment_params().pack(), noise]),
                                self.fingerprint)
@@ -616,7 +616,7 @@ class DynamicsModel:
                                       self.config.targets, self.config.include_noise, mean_only)
 
     def fd_first_step(self) -> FirstStep:
-        """f_d's first pMPC step from per-solve constants (``csmbrl.first_step``)."""
+        """f_d's first pMPC step from per-solve constants (``csmbrl.model.first_step``)."""
         return build_fd_first_step(self.layout.D, self.layout.U, self.config.n_features,
                                    self.config.targets, self.config.include_noise)
 

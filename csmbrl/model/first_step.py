@@ -2,7 +2,7 @@
 constants computed once per solve.
 
 The planning state s_1 = [mu (D,); var (D,)] is a parameter of the NLP; only the control u_1
-(U,) is a decision. In one output's moments (:mod:`csmbrl.moments`), with z = [mu; u],
+(U,) is a decision. In one output's moments (:mod:`csmbrl.model.moments`), with z = [mu; u],
 m = W z + b, c = cos m, sn = sin m, v = [c; sn] (2M,):
 
     e    = exp(-(Wv o Wv) var / 2)                     (M,)       depends on s_1 only
@@ -21,7 +21,7 @@ product per output, (2M)^2 multiply-adds, with
 
 and the rest as in ``moment_jacobian_expressions`` restricted to the u columns. No Jacobian in
 s_1 is formed (s_1 is a parameter). Same numbers as the first step of the full linearisation
-(``csmbrl.dynamics.build_fd_linearization``) to round-off (tests/test_first_step.py).
+(``csmbrl.model.dynamics.build_fd_linearization``) to round-off (tests/test_first_step.py).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from csmbrl.moments import (
+from csmbrl.model.moments import (
     n_params_per_output,
     pair_indices,
     pair_linear_index,
@@ -126,7 +126,7 @@ class FirstStep(NamedTuple):
 
 def build_fd_first_step(D: int, U: int, n_features: int, targets: str,
                         include_noise: bool) -> FirstStep:
-    """The first horizon step of the f_d of ``csmbrl.dynamics`` (D outputs on D + U inputs,
+    """The first horizon step of the f_d of ``csmbrl.model.dynamics`` (D outputs on D + U inputs,
     targets "delta" or "absolute", optional noise; theta as ``build_fd_function``'s)."""
     if targets not in ("delta", "absolute"):
         raise ValueError(f"targets must be 'delta' or 'absolute', got {targets!r}")

@@ -1,0 +1,10 @@
+"""What the robot has learnt: the LGM-FF dynamics and its moment-matched propagation.
+
+Fastfood random Fourier features (``features``; Le et al. 2013) and Bayesian linear regression
+on them with hyperparameters by the log marginal likelihood (``lgmff``, paper Eqs. 1-4);
+analytic moment matching of a Gaussian input through that model (``moments``, Eqs. 5-7); the
+deterministic reformulated dynamics s' = f_d(s, u) over s = [mu; diag Sigma] and the state
+layout (``dynamics``, Eqs. 8-9), its first step from per-solve constants (``first_step``), the
+calibration of predicted variances (``calibration``) and the fingerprint that ties a theta to
+its model (``fingerprint``). Imports numpy, scipy and CasADi only: no MuJoCo, no envs.
+"""
