@@ -53,12 +53,12 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.control.pmpc import PMPC, PMPCConfig
+from csmbrl.control.solvers import SOLVERS
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.results import load_trials, top_fraction_mean
-from csmbrl.solvers import SOLVERS
 from csmbrl.tasks import make_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "closed_loop.json"
@@ -209,7 +209,7 @@ def run_one(config: str, setting: str, seed: int, args: argparse.Namespace,
                                  + kept.sum()),
             "accepted_iterates": int((a["success"][solved] & ~a["fallback"][solved] &
                                       np.isin(a["solver_status"][solved], limit)).sum()),
-            # a stopped Ipopt whose iterate lost to its start used the start (csmbrl.pmpc)
+            # a stopped Ipopt whose iterate lost to its start used the start (csmbrl.control.pmpc)
             "kept_starts": int(kept.sum()),
             "statuses": sorted({str(s) for s in a["solver_status"][solved]}),
             "error_cm": float(np.mean(a["tracking_error"]) * 100),

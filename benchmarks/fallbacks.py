@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.limits import LimitsConfig
+from csmbrl.control.limits import LimitsConfig
+from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.tasks import Task, make_task
 

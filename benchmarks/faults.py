@@ -49,10 +49,11 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.control.limits import LimitsConfig, control_limits
+from csmbrl.control.pmpc import PMPC, PMPCConfig
+from csmbrl.control.solvers import SOLVERS, available_solvers
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.results import (
     STEP_FIELDS,
@@ -61,7 +62,6 @@ from csmbrl.results import (
     completed_trials,
     load_trials,
 )
-from csmbrl.solvers import SOLVERS, available_solvers
 from csmbrl.tasks import StepMetrics, Task, gym_task
 
 LAYOUT = StateLayout(2)

@@ -47,10 +47,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from csmbrl.limits import LimitsConfig
+from csmbrl.control.limits import LimitsConfig
+from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.provenance import environment
 from csmbrl.results import completed_trials, load_trials, read_json
 from csmbrl.tasks import Task, mixing_task, scooping_task

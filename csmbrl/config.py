@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 
 from csmbrl.checks import is_int, is_real
-from csmbrl.limits import PAPER_U_MAX, LimitsConfig
+from csmbrl.control.limits import PAPER_U_MAX, LimitsConfig
+from csmbrl.control.pmpc import PMPCConfig
 from csmbrl.model.dynamics import DynamicsConfig
-from csmbrl.pmpc import PMPCConfig
 from csmbrl.tasks import TASKS, Task, make_task
 
 __all__ = ["FLAT_KEYS", "SETTINGS", "LimitsSettings", "MBRLConfig", "TaskSettings",
@@ -40,7 +40,7 @@ __all__ = ["FLAT_KEYS", "SETTINGS", "LimitsSettings", "MBRLConfig", "TaskSetting
 
 #: the paper's three settings (Sec. V-B.2)
 SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
-#: uncertainty measure r of each setting (csmbrl.limits modes)
+#: uncertainty measure r of each setting (csmbrl.control.limits modes)
 _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
 #: ln alpha of the paper's best setting, the default of both mechanisms (LimitsConfig's default)
 _PAPER_LN_ALPHA = LimitsConfig().ln_alpha_s

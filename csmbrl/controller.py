@@ -1,7 +1,7 @@
 """The contact-safe controller of Algorithm 1, shared by the run loop and a robot driver.
 
 One object holds what a step of Algorithm 1 needs: the pMPC of Eq. 10 (built once with
-:meth:`csmbrl.pmpc.PMPC.from_model`), the current model's weights theta, the limits of
+:meth:`csmbrl.control.pmpc.PMPC.from_model`), the current model's weights theta, the limits of
 Eqs. 11-14 and the policy of the untrained model. Per control period:
 
     s_t       = [mu(joint_angles, joint_velocities); 0]                     (2D,)  measured
@@ -30,9 +30,9 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.config import MBRLConfig
-from csmbrl.limits import ControlLimits, LimitsConfig, control_limits
+from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits
+from csmbrl.control.pmpc import PMPC, PMPCConfig, PMPCResult
 from csmbrl.model.dynamics import DynamicsModel
-from csmbrl.pmpc import PMPC, PMPCConfig, PMPCResult
 from csmbrl.tasks import Task
 
 __all__ = ["ContactSafeController", "ControlStep"]
@@ -167,7 +167,7 @@ class ContactSafeController:
             raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
         res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv)
         # step 1's limits are the numpy ones at s the solve clipped u0 to (the same as
-        # res.u_min[0] ...; those would evaluate the logged trajectory, csmbrl.plan)
+        # res.u_min[0] ...; those would evaluate the logged trajectory, csmbrl.control.plan)
         return ControlStep(np.asarray(res.u0, dtype=float).ravel(), lim.u_min, lim.u_max,
                            float(lim.Ks), np.asarray(lim.Kt, dtype=float), lim.sigma_p_norm,
                            float(res.solve_time_s), str(res.status), bool(res.success),

@@ -44,9 +44,9 @@ from tqdm.auto import tqdm
 
 from csmbrl.checks import is_int
 from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
+from csmbrl.control.pmpc import PMPCConfig
 from csmbrl.controller import ContactSafeController, ControlStep
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPCConfig
 from csmbrl.results import (
     StepRecord,
     TrialLog,

@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 from csmbrl.checks import is_real
-from csmbrl.limits import PAPER_U_MAX, paper_gamma_t
+from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
 from csmbrl.model.dynamics import StateLayout
 
 logger = logging.getLogger(__name__)
@@ -246,7 +246,7 @@ def gym_task(
 
     - ``dt``: ``env.unwrapped.dt``;
     - ``u_min``, ``u_max``: the action space's bounds / action_scale (the actuator's box; the
-      limits in force never leave it, csmbrl.limits);
+      limits in force never leave it, csmbrl.control.limits);
     - ``layout``: ``StateLayout(k)`` for k = the action size (an arm: ``observe`` returns
       (theta, theta_dot)); pass a general layout for anything else (docs/own_env.md);
     - ``gamma_t`` (Eq. 14): the paper's rule u_bound / v_max (``limits.paper_gamma_t``) with
@@ -325,7 +325,7 @@ def _arm_metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> S
 
 def _arm_reference(env: gym.Env, t: float) -> np.ndarray:
     """ref (12,) = [p_ref; vec(R_ref)] of the env's reference pose at time t."""
-    from csmbrl.losses import reference_vector
+    from csmbrl.control.losses import reference_vector
 
     position, rotation = env.unwrapped.reference(t)  # type: ignore[attr-defined]
     return reference_vector(position, rotation)
@@ -355,8 +355,8 @@ class _ArmEnvFactory:
 
 def _arm_task(name: str, env_id: str, config_class: str, robot: str, frame: str,
               n_particles: int | None, metadata: Mapping[str, Any], u_max: float) -> Task:
+    from csmbrl.control.losses import pose_loss, pose_loss_hessian
     from csmbrl.kinematics import load_robot
-    from csmbrl.losses import pose_loss, pose_loss_hessian
 
     rob = load_robot(robot)
     k = rob.nv

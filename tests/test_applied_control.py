@@ -18,9 +18,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.control.limits import LimitsConfig, control_limits
+from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 
 ARM = StateLayout(2)
 CARTPOLE = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))

@@ -14,11 +14,11 @@ import pytest
 
 from csmbrl.cli import build_parser, config_from_args, main, parse_assignment
 from csmbrl.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettings
-from csmbrl.limits import LimitsConfig
+from csmbrl.control.limits import LimitsConfig
+from csmbrl.control.pmpc import PMPCConfig
 from csmbrl.mbrl import run_config_dict, upgrade_run_config
 from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
 from csmbrl.model.lgmff import LGMFF, LGMFFConfig
-from csmbrl.pmpc import PMPCConfig
 from csmbrl.results import prepare_run_dir, read_json
 from csmbrl.tasks import PAPER_U_MAX, StepMetrics, Task
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.control.limits import LimitsConfig, control_limits
+from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.tasks import make_task
 
 pytestmark = pytest.mark.mujoco  # the mixing scene

@@ -1,4 +1,4 @@
-"""csmbrl.fastcall's buffered calls against casadi's plain calls."""
+"""csmbrl.control.fastcall's buffered calls against casadi's plain calls."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.fastcall import BufferedFunction
+from csmbrl.control.fastcall import BufferedFunction
 
 
 def test_dense_and_sparse_inputs_and_outputs_match_the_plain_call() -> None:
@@ -44,7 +44,7 @@ def test_a_bound_input_is_read_in_place() -> None:
 
 
 def test_a_buffered_qp_fails_exactly_where_the_plain_one_does() -> None:
-    # csmbrl.sqp reads a QP's success from the buffer's return flag (stats() describes only
+    # csmbrl.control.sqp reads a QP's success from the buffer's return flag (stats() describes only
     # the plain calls): over feasible and infeasible random QPs the flag is 0 exactly when the
     # plain call's stats say success, and the solutions are the same numbers
     n, m = 4, 5

@@ -21,11 +21,11 @@ import pytest
 from faultkit import CONFIG, pendulum_task
 
 from csmbrl.cli import main
-from csmbrl.limits import LimitsConfig
+from csmbrl.control.limits import LimitsConfig
+from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.mbrl import run_mbrl
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.model.fingerprint import ModelParameters
-from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.results import (
     STEP_FIELDS,
     TIMING_FIELDS,
@@ -281,7 +281,7 @@ def test_cli_maps_expected_errors_to_one_line(tmp_path: Path,
 _BUILD_AND_LOAD = """
 import casadi as ca
 import numpy as np
-from csmbrl.codegen import compile_function
+from csmbrl.control.codegen import compile_function
 x = ca.SX.sym("x", 3)
 f = ca.Function("tinyfault", [x], [ca.sin(x) * ca.sumsqr(x)], ["x"], ["y"])
 g = compile_function(f)
@@ -306,7 +306,7 @@ def _loads_correctly(proc: subprocess.Popen[str]) -> str:
 
 @pytest.mark.slow
 def test_two_processes_build_one_entry_and_a_damaged_library_is_rebuilt(tmp_path: Path) -> None:
-    from csmbrl.codegen import verify_library
+    from csmbrl.control.codegen import verify_library
 
     cache = tmp_path / "cache"
     both = [_build_and_load(cache), _build_and_load(cache)]  # at the same time

@@ -9,13 +9,17 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.horizon import PreparedGaussNewton, build_gauss_newton, build_gauss_newton_prepared
-from csmbrl.limits import LimitsConfig, limits_function
+from csmbrl.control.horizon import (
+    PreparedGaussNewton,
+    build_gauss_newton,
+    build_gauss_newton_prepared,
+)
+from csmbrl.control.limits import LimitsConfig, limits_function
+from csmbrl.control.pmpc import PMPC, PMPCConfig
+from csmbrl.control.sqp import GaussNewtonSQP
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.model.first_step import build_fd_first_step, first_step_constants
 from csmbrl.model.moments import MomentParams, feature_moments_numpy, n_params_per_output
-from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.sqp import GaussNewtonSQP
 
 EPS = np.finfo(float).eps
 LAYOUT = StateLayout(2)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.limits import LimitsConfig, control_limits, limits_function
+from csmbrl.control.limits import LimitsConfig, control_limits, limits_function
 from csmbrl.model.dynamics import DynamicsModel, StateLayout, build_fd_function
 
 CARTPOLE = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))

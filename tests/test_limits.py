@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.limits import (
+from csmbrl.control.limits import (
     NORM_EPS,
     LimitsConfig,
     control_limits,
@@ -28,7 +28,7 @@ def _state(theta: np.ndarray, v: np.ndarray, var: np.ndarray) -> np.ndarray:
 
 
 def _closed_form(cfg: LimitsConfig, s: np.ndarray, n_inv: float = 0.0):
-    """Eqs. 11-14 written out directly from the paper (independent of csmbrl.limits)."""
+    """Eqs. 11-14 written out directly from the paper (independent of csmbrl.control.limits)."""
     var_p = s[D:D + 4]  # sin, cos variances of the 2 joints
     v = s[4:6]
     r = {"unsafe": 0.0, "model": float(np.linalg.norm(var_p)), "global": n_inv}[cfg.mode]

@@ -7,8 +7,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from csmbrl.control.losses import PoseLossConfig, pose_loss, pose_loss_hessian, reference_vector
 from csmbrl.kinematics import load_robot
-from csmbrl.losses import PoseLossConfig, pose_loss, pose_loss_hessian, reference_vector
 
 ARMS = [("mixing_arm", "stick_tip"), ("scooping_arm", "spoon_bowl")]
 

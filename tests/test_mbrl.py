@@ -15,8 +15,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from csmbrl.control.limits import control_limits
 from csmbrl.controller import ContactSafeController
-from csmbrl.limits import control_limits
 from csmbrl.mbrl import MBRLConfig, run_mbrl
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment

@@ -12,11 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from csmbrl.codegen import cache_dir
-from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.control.codegen import cache_dir
+from csmbrl.control.limits import LimitsConfig, control_limits
+from csmbrl.control.pmpc import PMPC, PMPCConfig
+from csmbrl.control.solvers import available_solvers, filter_acceptable, solver_options
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.pmpc import PMPC, PMPCConfig
-from csmbrl.solvers import available_solvers, filter_acceptable, solver_options
 
 LAYOUT = StateLayout(2)
 D, U = LAYOUT.D, LAYOUT.U
@@ -428,7 +428,7 @@ def test_a_loss_that_reads_variances_keeps_the_full_last_step(model) -> None:
 
 
 def test_codegen_compiles_caches_and_reports_errors(tmp_path, monkeypatch) -> None:
-    from csmbrl.codegen import compile_function, compile_source
+    from csmbrl.control.codegen import compile_function, compile_source
 
     monkeypatch.setenv("CSMBRL_CACHE", str(tmp_path))
     x = ca.SX.sym("x", 3)

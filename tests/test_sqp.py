@@ -1,5 +1,5 @@
-"""csmbrl's Gauss-Newton SQP (csmbrl.sqp) and Ipopt on its Gauss-Newton model against Ipopt on small
-constrained problems."""
+"""csmbrl's Gauss-Newton SQP (csmbrl.control.sqp) and Ipopt on its Gauss-Newton model against Ipopt
+on small constrained problems."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.solvers import IPOPT_HARD_DEADLINE, SOLVERS, NLPParameters, make_backend
-from csmbrl.sqp import GaussNewtonSQP, positive_definite, structured_secant
+from csmbrl.control.solvers import IPOPT_HARD_DEADLINE, SOLVERS, NLPParameters, make_backend
+from csmbrl.control.sqp import GaussNewtonSQP, positive_definite, structured_secant
 
 
 def _problem(a: float) -> tuple[ca.Function, dict]:
@@ -122,8 +122,8 @@ def test_soft_budget_goes_on_until_the_iterate_is_feasible_enough() -> None:
 
 
 def test_the_reported_violations_are_those_of_g_at_the_returned_point_and_the_start() -> None:
-    # csmbrl.pmpc accepts a stopped iterate by these numbers instead of rolling the horizon out
-    # twice more: they must be g's violation where lin evaluated it, NaN where it did not
+    # csmbrl.control.pmpc accepts a stopped iterate by these numbers instead of rolling the horizon
+    # out twice more: they must be g's violation where lin evaluated it, NaN where it did not
     lin, _ = _problem(3.0)
     lbx, ubx, lbg, ubg = -np.full(3, 2.0), np.full(3, 3.0), np.zeros(2), np.full(2, np.inf)
 
@@ -275,7 +275,7 @@ def test_a_stopped_ipopt_gn_solve_reports_cost_and_violation_at_its_iterate_and_
 def test_ipopt_gn_stops_at_its_hard_deadline_at_an_iterate_of_its_own_path() -> None:
     # the Gauss-Newton model alone stalls on this problem (3000 iterations, ~1 s), and Ipopt's
     # own max_wall_time is put out of reach: only the callbacks' hard deadline (0.8 of the
-    # budget, csmbrl.solvers) can stop the solve
+    # budget, csmbrl.control.solvers) can stop the solve
     lin, _, lbx, ubx, x0 = _reference(3.0, 2.5)
     params = NLPParameters(ca.DM(2.5), np.array([2.5]))
     budget = 0.15
@@ -353,7 +353,7 @@ def test_qpoases_license_notice_goes_to_the_log_not_stdout(
     # qpOASES prints its notice per instance, before printLevel applies; a user's first screen
     # must show csmbrl's own output, so it is logged at DEBUG instead
     lin, nlp = _problem(1.0)
-    with caplog.at_level("DEBUG", logger="csmbrl.sqp"):
+    with caplog.at_level("DEBUG", logger="csmbrl.control.sqp"):
         sqp = GaussNewtonSQP(lin, tol=1e-8, max_iter=50, qpsol="qpoases")
         res = sqp.solve(np.array([-1.2, 1.0, 0.5]), 1.5, np.array([-2.0, -1.0, -1.0]),
                         np.array([2.0, 3.0, 1.0]), np.zeros(2), np.full(2, np.inf))

@@ -1,7 +1,7 @@
 """Settings of the pMPC (paper Eq. 10, Sec. V defaults): horizon, solver, budgets, fallback.
 
-:class:`PMPCConfig` is consumed by :class:`csmbrl.pmpc.PMPC` (and re-exported there); the fields
-of the solvers' budgets are explained in docs/pmpc.md.
+:class:`PMPCConfig` is consumed by :class:`csmbrl.control.pmpc.PMPC` (and re-exported there); the
+fields of the solvers' budgets are explained in docs/pmpc.md.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from csmbrl.checks import is_int, is_real
-from csmbrl.solvers import SOLVERS
+from csmbrl.control.solvers import SOLVERS
 
 __all__ = ["PMPCConfig"]
 
@@ -30,7 +30,7 @@ class PMPCConfig:
 
     #: H, planning horizon (steps), Eq. 10
     horizon: int = 3
-    #: NLP solver, a name of :data:`csmbrl.solvers.SOLVERS`. Default "sqp-gn", csmbrl's
+    #: NLP solver, a name of :data:`csmbrl.control.solvers.SOLVERS`. Default "sqp-gn", csmbrl's
     #: Gauss-Newton SQP: on the closed-loop problem sets and in the loop it is the fastest
     #: solver that converges on every step (docs/pmpc.md, benchmarks/closed_loop.py); "ipopt"
     #: is the paper's (exact Hessian), "ipopt-gn" Ipopt with the same Gauss-Newton Hessian
@@ -58,7 +58,7 @@ class PMPCConfig:
     #: "sqp-gn" only: at most this many evaluations of the horizon's linearisation per solve,
     #: a deterministic real-time budget; with ``accept_iterate`` the last improved iterate is
     #: then used. 2: real-time iteration (acados' SQP-RTI): one QP step per control step from
-    #: the shifted plan, its trial point evaluated by f and g alone (csmbrl.sqp); the next
+    #: the shifted plan, its trial point evaluated by f and g alone (csmbrl.control.sqp); the next
     #: step goes on from it. Measured in the closed loop at the paper's 900 particles (mixing)
     #: and on the 4-DoF arm with the same tracking and force as 8 (docs/pmpc.md,
     #: benchmarks/closed_loop.py); a task whose optimum moves far between steps may need more
@@ -67,7 +67,7 @@ class PMPCConfig:
     #: "sqp-gn" with ``accept_iterate`` only: a solve at its ``max_evaluations`` that would get
     #: the fallback (no accepted step yet, or planned limits of steps 2..H violated by more than
     #: ``iterate_violation_tol``, 10 tol and its warm start's violation) goes on for up to this
-    #: many more evaluations and stops as soon as its iterate can be used (csmbrl.sqp, soft
+    #: many more evaluations and stops as soon as its iterate can be used (csmbrl.control.sqp, soft
     #: budget); deterministic like the budget. 16: of the 40 braked steps of the first
     #: 900-particle runs (seed 0, replayed), 13 braked again with 0 and none with 16. 0: hard
     extra_evaluations: int = 16
@@ -75,7 +75,7 @@ class PMPCConfig:
     max_cpu_time: float = 30.0
     #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
     #: before an evaluation that would pass it, Ipopt gets 0.6 of it as max_wall_time
-    #: ("ipopt-gn" also a hard deadline at 0.8 inside its iterations, csmbrl.gn_callbacks);
+    #: ("ipopt-gn" also a hard deadline at 0.8 inside its iterations, csmbrl.control.gn_callbacks);
     #: casadi's SQP cannot be interrupted and is only reported late. Out of time -> the
     #: fallback
     time_budget_s: float | None = None

@@ -4,15 +4,16 @@
     subject to           s_hat_{k+1} = f_d(s_hat_k, u_k, theta),   s_hat_1 = s_t
                          u_min(s_hat_k) <= u_k <= u_max(s_hat_k),  k = 1..H      (Eqs. 11-14)
 
-Single shooting (:mod:`csmbrl.horizon`): the decisions are the H*U controls; the predicted states
-are functions of them. The NLP is built once; its parameters are
+Single shooting (:mod:`csmbrl.control.horizon`): the decisions are the H*U controls; the predicted
+states are functions of them. The NLP is built once; its parameters are
 ``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``, so retraining the model, moving the reference
 or collecting samples changes values, never the graph. The limits of step 1 depend on the
 parameter s_t only and are simple bounds computed by the numpy twin
-:func:`csmbrl.limits.control_limits`; those of steps 2..H are nonlinear inequality constraints.
+:func:`csmbrl.control.limits.control_limits`; those of steps 2..H are nonlinear inequality
+constraints.
 
-Solvers (:mod:`csmbrl.solvers`): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
-(:mod:`csmbrl.sqp`) on the fused f_d linearisation, with a wall-clock deadline; the casadi
+Solvers (:mod:`csmbrl.control.solvers`): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
+(:mod:`csmbrl.control.sqp`) on the fused f_d linearisation, with a wall-clock deadline; the casadi
 plugins (Ipopt with its exact or the same Gauss-Newton Hessian, casadi's SQP) remain available.
 
 Safety of the output: ``PMPCResult.u0`` always lies in the limits at the state it is planned
@@ -46,8 +47,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.codegen import compile_function, compile_nlpsol
-from csmbrl.horizon import (
+from csmbrl.control.codegen import compile_function, compile_nlpsol
+from csmbrl.control.horizon import (
     PreparedGaussNewton,
     as_sx,
     build_gauss_newton,
@@ -58,12 +59,18 @@ from csmbrl.horizon import (
     mean_only,
     reads_variance,
 )
-from csmbrl.limits import ControlLimits, LimitsConfig, control_limits, limits_function
+from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits, limits_function
+from csmbrl.control.plan import PMPCResult
+from csmbrl.control.pmpc_config import PMPCConfig
+from csmbrl.control.solvers import (
+    SOLVERS,
+    NLPParameters,
+    SolverOutcome,
+    filter_acceptable,
+    make_backend,
+)
 from csmbrl.model.fingerprint import check_parameters
 from csmbrl.model.first_step import FirstStep
-from csmbrl.plan import PMPCResult
-from csmbrl.pmpc_config import PMPCConfig
-from csmbrl.solvers import SOLVERS, NLPParameters, SolverOutcome, filter_acceptable, make_backend
 
 __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
@@ -78,7 +85,8 @@ class PMPC:
     ``layout`` gives the position / velocity index sets (``csmbrl.model.dynamics.StateLayout``); by
     default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
     (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
-    :func:`csmbrl.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to PSD).
+    :func:`csmbrl.control.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to
+    PSD).
     ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
     (:func:`csmbrl.model.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
     step 1 from per-solve constants (:class:`csmbrl.model.first_step.FirstStep`, used with
@@ -198,7 +206,7 @@ class PMPC:
         hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
         self.pruned_last_step = hz.pruned_last_step
         # the trajectory with theta and the rest of p as separate inputs: a result evaluates its
-        # trajectory later from the cached theta DM and its own small q (csmbrl.plan)
+        # trajectory later from the cached theta DM and its own small q (csmbrl.control.plan)
         u_s, th_s = ca.MX.sym("u", self.H * self.U), ca.MX.sym("theta", self.P)
         q_s = ca.MX.sym("q", hz.p.numel() - self.P)
         self._trajectory_split = ca.Function(
@@ -221,7 +229,8 @@ class PMPC:
                 if prepared is not None:
                     prepared = PreparedGaussNewton(compile_function(prepared.prepare, flags=flags),
                                                    compile_function(prepared.lin, flags=flags))
-        # the SQP's last trial of a budget needs f and g only (csmbrl.sqp): ~60 % of lin's cost
+        # the SQP's last trial of a budget needs f and g only (csmbrl.control.sqp): ~60 % of lin's
+        # cost
         merit = None
         if own_sqp and cfg.max_evaluations is not None:
             merit = ca.Function("gn_merit", [hz.x, hz.p], [hz.cost, hz.g], ["x", "p"],
@@ -247,7 +256,7 @@ class PMPC:
     @property
     def solver(self) -> Any:
         """The solver built once for this NLP (a casadi nlpsol Function, or csmbrl's
-        :class:`~csmbrl.sqp.GaussNewtonSQP`)."""
+        :class:`~csmbrl.control.sqp.GaussNewtonSQP`)."""
         return self._backend.solver
 
     def _compile(self, solver: ca.Function, plugin: str, opts: Mapping[str, Any]) -> ca.Function:
@@ -553,7 +562,8 @@ class PMPC:
             u=u, u0=u[0].copy(), status=out.status, success=success, fallback=fallback,
             iterations=out.iterations, solve_time_s=timing[0], solve_cpu_s=timing[1],
             solver=self.config.solver, converged=out.success,
-            # evaluated on first access (csmbrl.plan): the cached theta DM and this solve's q
+            # evaluated on first access (csmbrl.control.plan): the cached theta DM and this solve's
+            # q
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,

@@ -56,7 +56,7 @@ solve whose iterate the caller could not use: at the limit it goes on while no s
 accepted yet or max viol(x) > max(``feasibility_target``, max viol(x0)) (x0 the clipped start),
 for at most E more calls, and stops at the first limit check where neither holds (still
 deterministic). Stopped by either (or by ``max_iter``), the last accepted
-iterate is returned: with the caller's acceptance (``csmbrl.pmpc``) this is a real-time
+iterate is returned: with the caller's acceptance (``csmbrl.control.pmpc``) this is a real-time
 iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of one iteration.
 With ``merit`` = (x, p) -> (f, g), the trial point that reaches the budget (or its soft cap)
 is evaluated by f and g alone: the solve ends there when the trial is accepted, and nothing
@@ -66,7 +66,7 @@ lin too, counted as the same evaluation: the iterates, statuses and evaluation c
 those without ``merit``, only the QP at the final point (whose step is never taken) is not
 solved, so a budget's last iterate is no longer reported as converged.
 
-All functions are called through casadi's zero-copy buffers (:mod:`csmbrl.fastcall`), p
+All functions are called through casadi's zero-copy buffers (:mod:`csmbrl.control.fastcall`), p
 bound by reference for the whole solve.
 """
 
@@ -84,7 +84,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.fastcall import BufferedFunction, BufferedLinearization
+from csmbrl.control.fastcall import BufferedFunction, BufferedLinearization
 
 __all__ = ["GaussNewtonSQP", "SQPResult", "positive_definite", "structured_secant"]
 
@@ -99,7 +99,7 @@ def structured_secant(S: np.ndarray, B_new: np.ndarray, step: np.ndarray,
     It learns what the Gauss-Newton model B leaves out (second derivatives of the dynamics
     times the loss gradient, constraint curvature), which decides the convergence on problems
     whose optimum keeps a residual (an unreachable reference, active limits). Used by
-    :class:`GaussNewtonSQP` and by Ipopt's Gauss-Newton Hessian (``csmbrl.solvers``)."""
+    :class:`GaussNewtonSQP` and by Ipopt's Gauss-Newton Hessian (``csmbrl.control.solvers``)."""
     ss = float(step @ step)
     if ss <= 1e-30:
         return S
@@ -193,7 +193,7 @@ class GaussNewtonSQP:
     docstring); ``merit``: (x, p) -> (f, g), the budget's last trial (module docstring);
     ``secant_after``: the structured secant correction of B is updated from the step
     of that iteration on (1: always; None: never). When B is a majorizer of f's curvature on
-    purpose (the pMPC's pose loss, :func:`csmbrl.losses.pose_loss_hessian`) the secant would
+    purpose (the pMPC's pose loss, :func:`csmbrl.control.losses.pose_loss_hessian`) the secant would
     pull B back to the norm's flat radial curvature, which the majorizer is there to avoid
     (measured: 4 instead of 32-52 iterations on closed-loop problems of the mixing task): the
     pMPC then starts it at iteration 3, so a solve that Gauss-Newton does not finish in two
@@ -262,7 +262,7 @@ class GaussNewtonSQP:
         with solver_output_logged(f"conic {qpsol}"):
             self.qp = ca.conic("gn_qp", qpsol, {"h": ca.Sparsity.dense(self.n, self.n),
                                                 "a": ca.Sparsity.dense(self.m, self.n)}, opts)
-            # zero-copy calls (csmbrl.fastcall): no numpy <-> DM conversion per call
+            # zero-copy calls (csmbrl.control.fastcall): no numpy <-> DM conversion per call
             self._qp_b = BufferedFunction(self.qp)
             # the elastic QP (module docstring), in (d, t): J d + t >= lbg - g, J d - t <= ubg - g
             self.qp_elastic = None if self.m == 0 else ca.conic(

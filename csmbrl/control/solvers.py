@@ -8,14 +8,14 @@ key), so every plugin option stays reachable.
 Names (all present in the casadi 3.8.2 wheel, checked with ``casadi.has_nlpsol``/``has_conic``):
 
 =================  ==========================================================================
-``sqp-gn``         csmbrl's Gauss-Newton SQP (:mod:`csmbrl.sqp`) on the fused f_d linearisation,
-                   qpOASES for its QPs, with a wall-clock deadline (the default)
+``sqp-gn``         csmbrl's Gauss-Newton SQP (:mod:`csmbrl.control.sqp`) on the fused f_d
+                   linearisation, qpOASES for its QPs, with a wall-clock deadline (the default)
 ``ipopt``          interior point, exact Hessian of the Lagrangian (the paper's solver)
 ``ipopt-gn``       Ipopt with the same Gauss-Newton Hessian as ``sqp-gn`` (``hess_lag``), and its
                    structured secant correction from the 8th point of a solve, made positive
                    definite; from a warm start it also stops at Ipopt's acceptable level on a
                    cost change < 1e-6; a hard deadline inside its iterations
-                   (:mod:`csmbrl.gn_callbacks`)
+                   (:mod:`csmbrl.control.gn_callbacks`)
 ``ipopt-lbfgs``    Ipopt with a limited-memory (L-BFGS) Hessian
 ``sqp-qrqp``       CasADi's SQP (sqpmethod) with a BFGS Hessian and the dense active-set QP qrqp
 ``sqp-qpoases``    sqpmethod with a BFGS Hessian and qpOASES
@@ -41,8 +41,8 @@ from typing import Any, NamedTuple
 import casadi as ca
 import numpy as np
 
-from csmbrl.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLinearization
-from csmbrl.sqp import GaussNewtonSQP, solver_output_logged
+from csmbrl.control.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLinearization
+from csmbrl.control.sqp import GaussNewtonSQP, solver_output_logged
 
 __all__ = ["IPOPT_HARD_DEADLINE", "SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers",
            "filter_acceptable", "make_backend", "solver_options", "solver_report"]
@@ -80,8 +80,8 @@ class SolverSpec:
     #: descent): the limit iterate is then used without comparing its cost with the start's
     limit_needs_check: bool = True
     #: Gauss-Newton Ipopt: its Hessian gets the structured secant correction from this point
-    #: of a solve on (``csmbrl.gn_callbacks.GaussNewtonHessian``); None: the Gauss-Newton model
-    #: alone. The user option ``"secant_after"`` (an int >= 1 or None) overrides it
+    #: of a solve on (``csmbrl.control.gn_callbacks.GaussNewtonHessian``); None: the Gauss-Newton
+    #: model alone. The user option ``"secant_after"`` (an int >= 1 or None) overrides it
     secant_after: int | None = None
     #: True when a warm solve takes several evaluations anyway: step 1's per-solve constants
     #: (``PMPCConfig.first_step_constants_after`` not None) are then used from the first one
@@ -135,15 +135,15 @@ _IPOPT_GN_WARM = {"ipopt": {**_IPOPT_WARM["ipopt"], "warm_start_bound_push": 1e-
                             "acceptable_obj_change_tol": 1e-6,
                             "acceptable_constr_viol_tol": 1e-6,
                             "acceptable_compl_inf_tol": 1e-6}}
-#: "ipopt-gn" stopped by its hard deadline inside an iteration (csmbrl.gn_callbacks)
+#: "ipopt-gn" stopped by its hard deadline inside an iteration (csmbrl.control.gn_callbacks)
 IPOPT_HARD_DEADLINE = "Maximum_WallTime_Exceeded_In_Iteration"
 # Ipopt stopped by its own limits: its last iterate, used when within the planned limits and
 # not dominated by the warm start (PMPCConfig.accept_iterate; the pMPC's filter test)
 _IPOPT_LIMITS = ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
                  "Maximum_CpuTime_Exceeded", IPOPT_HARD_DEADLINE)
 # "ipopt-gn": the structured secant correction of its Hessian from the 8th point of a solve on
-# (csmbrl.gn_callbacks). Measured on the 120 2-DoF problems of the 900-particle runs (warm, no
-# deadline): Gauss-Newton alone converged on 98 (22 at max_iter 100; lin evaluations median 12,
+# (csmbrl.control.gn_callbacks). Measured on the 120 2-DoF problems of the 900-particle runs (warm,
+# no deadline): Gauss-Newton alone converged on 98 (22 at max_iter 100; lin evaluations median 12,
 # mean 73, max 507); from the 5th, 6th, 7th, 8th or 10th point on 120 of 120 (median 13, 12,
 # 12, 12, 12; mean 18.2, 17.6, 16.5, 16.3, 16.7; max 86, 109, 75, 66, 102); from the 1st or
 # 3rd, more iterations on the problems Gauss-Newton alone solves fast (median 20 and 13.5
@@ -155,7 +155,7 @@ _IPOPT_SECANT_AFTER = 8
 # 0.1 s budget in the closed loop (mixing, baseline-1, load ~2)
 _IPOPT_WALL_SHARE = 0.6
 # "ipopt-gn": share of the time left at the start of a solve after which its callbacks refuse
-# new points (csmbrl.gn_callbacks). What can follow: the evaluation under way (~1-3 ms at
+# new points (csmbrl.control.gn_callbacks). What can follow: the evaluation under way (~1-3 ms at
 # M = 65), Ipopt's end at its next iteration and the pMPC's check of the iterate (from the
 # callback's values at the points it evaluated, else a roll-out of ~1.5 ms)
 _IPOPT_HARD_SHARE = 0.8
@@ -288,7 +288,7 @@ def solver_options(
     ``tol`` is the optimality and feasibility tolerance spelt the plugin's way; ``max_cpu_time``
     (s) and ``time_budget_s`` (wall clock, s) are passed where the plugin can bound time
     (Ipopt); casadi's SQP is bounded by ``max_iter`` only; ``warm_start`` adds the spec's
-    ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.sqp.
+    ``warm_start_options``. For "sqp-gn" the options are those of :class:`csmbrl.control.sqp.
     GaussNewtonSQP` (``qpsol``, ``qp_options``, ``regularization``, ``step_tol``,
     ``secant_after``). For the Gauss-Newton Ipopt a user's ``"secant_after"`` stays in the
     options (csmbrl's key, not Ipopt's): :func:`make_backend` takes it out
@@ -386,8 +386,8 @@ class SolverOutcome(NamedTuple):
 
 class NLPParameters(NamedTuple):
     """The NLP's parameters p in the forms a backend reads (``parameter_forms``): a DM for the
-    casadi plugins, a C-contiguous numpy array for the buffered calls (csmbrl.fastcall); None
-    where not read."""
+    casadi plugins, a C-contiguous numpy array for the buffered calls (csmbrl.control.fastcall);
+    None where not read."""
 
     dm: ca.DM | None
     array: np.ndarray | None
@@ -395,7 +395,8 @@ class NLPParameters(NamedTuple):
 
 class _NlpsolBackend:
     """A casadi nlpsol Function; the deadline is the plugin's own (Ipopt) or checked after.
-    With the Gauss-Newton callbacks (csmbrl.gn_callbacks) a solve also gets a hard deadline at
+    With the Gauss-Newton callbacks (csmbrl.control.gn_callbacks) a solve also gets a hard deadline
+    at
     ``_IPOPT_HARD_SHARE`` of its time: met, the solve returns the last accepted iterate
     (status ``IPOPT_HARD_DEADLINE``; NaN before the first), which the pMPC checks as any
     limit iterate."""
@@ -460,7 +461,7 @@ class _NlpsolBackend:
 
 
 class _GaussNewtonBackend:
-    """:class:`csmbrl.sqp.GaussNewtonSQP` on the horizon's ``lin`` function."""
+    """:class:`csmbrl.control.sqp.GaussNewtonSQP` on the horizon's ``lin`` function."""
 
     #: the forms of p that run reads (NLPParameters): its buffered calls read p in place
     parameter_forms = ("numpy",)
@@ -495,17 +496,17 @@ def make_backend(spec: SolverSpec, *, nlp: dict[str, Any], gauss_newton: ca.Func
     (unscaled), needed when ``spec.hessian == "gauss-newton"``: "sqp-gn" iterates on it, Ipopt
     gets ``cost_scale * lam_f * B`` as its Hessian of the Lagrangian, plus the structured
     secant correction from point ``secant_after`` of a solve on, made positive definite, and a
-    hard deadline (csmbrl.gn_callbacks; with the callbacks of the MX and lin-compiled builds,
-    not with ``compile_fn``).
+    hard deadline (csmbrl.control.gn_callbacks; with the callbacks of the MX and lin-compiled
+    builds, not with ``compile_fn``).
     ``compile_fn(solver, plugin, options)`` compiles a casadi plugin's oracles;
     ``secant``: False when the Hessian model is a majorizer (the loss's own curvature model):
     "sqp-gn" then adds its structured secant correction only from iteration 3 on
     (:class:`GaussNewtonSQP`, ``secant_after``); ``extra_evaluations`` and
-    ``feasibility_target``: its soft evaluation budget (csmbrl.sqp); ``prepared``: a
-    :class:`csmbrl.horizon.PreparedGaussNewton` of the same horizon (step 1 from per-solve
+    ``feasibility_target``: its soft evaluation budget (csmbrl.control.sqp); ``prepared``: a
+    :class:`csmbrl.control.horizon.PreparedGaussNewton` of the same horizon (step 1 from per-solve
     constants), used by "sqp-gn" and by Ipopt's Gauss-Newton callback after the first
-    ``prepare_after`` evaluations of a solve (csmbrl.sqp); ``merit``: (x, p) -> (f, g) of the
-    same NLP, "sqp-gn"'s evaluation of the last trial point of its budget."""
+    ``prepare_after`` evaluations of a solve (csmbrl.control.sqp); ``merit``: (x, p) -> (f, g) of
+    the same NLP, "sqp-gn"'s evaluation of the last trial point of its budget."""
     _, opts = solver_options(spec.name, max_iter=max_iter, max_cpu_time=max_cpu_time, tol=tol,
                              user_options=user_options, time_budget_s=time_budget_s,
                              warm_start=warm_start)

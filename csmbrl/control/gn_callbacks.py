@@ -1,5 +1,5 @@
 """The callbacks through which Ipopt works on the pMPC's Gauss-Newton model ("ipopt-gn",
-:mod:`csmbrl.solvers`).
+:mod:`csmbrl.control.solvers`).
 
 - :class:`MemoLinearization`: the fused linearisation ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
   of the horizon evaluated once per point x, for all of Ipopt's oracle calls there, with a hard
@@ -28,8 +28,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.fastcall import BufferedLinearization
-from csmbrl.sqp import positive_definite, structured_secant
+from csmbrl.control.fastcall import BufferedLinearization
+from csmbrl.control.sqp import positive_definite, structured_secant
 
 __all__ = ["DeadlineStop", "GaussNewtonHessian", "MemoLinearization"]
 
@@ -41,7 +41,7 @@ class MemoLinearization(ca.Callback):
     trial points of its line search then also come with their derivatives, as in ``sqp-gn``.
     p is fixed within a solve and bound by :meth:`forget` before each (by reference, through
     casadi's buffers: a callback input p would be copied into a new 55,800-entry DM at each of
-    Ipopt's ~9 oracle calls per iteration). With ``prepared`` (:class:`csmbrl.horizon.
+    Ipopt's ~9 oracle calls per iteration). With ``prepared`` (:class:`csmbrl.control.horizon.
     PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
     solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once.
 
@@ -200,14 +200,14 @@ class GaussNewtonHessian(ca.Callback):
         W_k = PD(lam_f c B(x_k) + S_k),   S_k = structured_secant(S_{k-1}, lam_f c B(x_k), s, y)
         s = x_k - x_{k-1},   y = lam_f c (grad_f(x_k) - grad_f(x_{k-1})) + (J_k - J_{k-1})' lam_g
 
-    S (``csmbrl.sqp.structured_secant``, the correction of "sqp-gn"): the Gauss-Newton model
+    S (``csmbrl.control.sqp.structured_secant``, the correction of "sqp-gn"): the Gauss-Newton model
     alone leaves out the dynamics' second derivatives times the pose loss's gradient, which does
     not vanish at the optimum of a norm; Ipopt's line search then backtracks and its iterations
     stall (measured on 900-particle mixing problems, docs/pmpc.md). S restarts at each solve and
     is updated from the ``secant_after``-th point of a solve on (None: S = 0).
 
-    PD (``csmbrl.sqp.positive_definite`` with ``regularization``; None: W as it is) flips and
-    floors the eigenvalues, as "sqp-gn" does for its QP: the PSB correction need not keep W
+    PD (``csmbrl.control.sqp.positive_definite`` with ``regularization``; None: W as it is) flips
+    and floors the eigenvalues, as "sqp-gn" does for its QP: the PSB correction need not keep W
     positive definite, and Ipopt's own inertia correction adds delta I (measured up to
     delta ~ 1e2, module docstring) and so shortens every direction, not the negative ones.
 

@@ -1,0 +1,10 @@
+"""The probabilistic MPC (paper Eq. 10) with its uncertainty-aware control limits.
+
+The pose loss through forward kinematics (``losses``, Eq. 15); the scaling Ks and translating
+Kt limits (``limits``, Eqs. 11-14); the horizon's predicted states and their Gauss-Newton
+linearisation (``horizon``); the NLP built once with parameters and its settings (``pmpc``,
+``pmpc_config``) and its result (``plan``); the solver registry (``solvers``), csmbrl's
+Gauss-Newton SQP with its evaluation budget and deadline (``sqp``), Ipopt's Gauss-Newton
+callbacks (``gn_callbacks``), C code generation (``codegen``) and zero-copy calls
+(``fastcall``). Imports the model layer and the kinematics below it: no MuJoCo, no envs.
+"""
