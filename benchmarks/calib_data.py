@@ -19,9 +19,9 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.results import TrialLog, completed_trials, load_trials
-from csmbrl.tasks import StepMetrics, Task, gym_task, make_task
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import TrialLog, completed_trials, load_trials
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, make_task
 
 __all__ = ["RunSpec", "ensure_run", "pendulum_task", "task_by_name"]
 

@@ -49,6 +49,13 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
+from csmbrl.loop.results import (
+    TrialLog,
+    completed_trials,
+    load_trials,
+    summarize_run,
+    write_json,
+)
 from csmbrl.model.calibration import (
     LEVELS,
     calibration_metrics,
@@ -57,15 +64,8 @@ from csmbrl.model.calibration import (
     sample_rollout,
 )
 from csmbrl.model.dynamics import DynamicsModel, StateLayout, build_fd_function
-from csmbrl.plots import plot_ks_band, plot_reliability
 from csmbrl.provenance import environment
-from csmbrl.results import (
-    TrialLog,
-    completed_trials,
-    load_trials,
-    summarize_run,
-    write_json,
-)
+from csmbrl.studies.plots import plot_ks_band, plot_reliability
 
 #: runs (task, seed, trials, steps per trial), then passes over them, cheapest and most telling
 #: first (each rewrites the JSON when done): M values with delta / absolute targets, whether

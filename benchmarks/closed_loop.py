@@ -55,11 +55,11 @@ import numpy as np
 
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.control.solvers import SOLVERS
-from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import load_trials, top_fraction_mean
+from csmbrl.loop.tasks import make_task
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment
-from csmbrl.results import load_trials, top_fraction_mean
-from csmbrl.tasks import make_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "closed_loop.json"
 #: configuration name -> PMPCConfig fields (the rest at their defaults)

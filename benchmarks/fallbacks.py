@@ -29,9 +29,9 @@ import numpy as np
 
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPC, PMPCConfig
+from csmbrl.loop.tasks import Task, make_task
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment
-from csmbrl.tasks import Task, make_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "fallbacks.json"
 BRANCHES = ("brake", "shifted_plan", "hold")

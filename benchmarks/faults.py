@@ -52,17 +52,17 @@ from hypothesis import strategies as st
 from csmbrl.control.limits import LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.control.solvers import SOLVERS, available_solvers
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.provenance import environment
-from csmbrl.results import (
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import (
     STEP_FIELDS,
     TIMING_FIELDS,
     DamagedTrialError,
     completed_trials,
     load_trials,
 )
-from csmbrl.tasks import StepMetrics, Task, gym_task
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.provenance import environment
 
 LAYOUT = StateLayout(2)
 D, U = LAYOUT.D, LAYOUT.U

@@ -14,7 +14,7 @@ Runs go to local processes (``--workers``, default all cores) or to a running cl
 command resumes where it stopped (locally trial by trial, on a cluster run by run).
 
 Writes ``--out`` (default ``benchmarks/results/paper_mixing_{full,quick}.json``): setting name ->
-the record of :func:`csmbrl.study.mixing_statistics` (``error_by_trial_cm``,
+the record of :func:`csmbrl.studies.study.mixing_statistics` (``error_by_trial_cm``,
 ``error_trial8_cm``, ``top5_force_n``, ``top5_force_by_trial_n``, ``mean_Ks``, ``n_seeds``,
 95% intervals ``*_ci95``, spreads ``*_sd``, ``per_seed``) plus ``protocol`` (particles,
 features, trials, steps, seeds, u_max, quick) and the timing with the load average; next to it
@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.loop.results import read_json, write_json
 from csmbrl.provenance import environment
-from csmbrl.results import read_json, write_json
-from csmbrl.study import mixing_findings_table, mixing_statistics
+from csmbrl.studies.study import mixing_findings_table, mixing_statistics
 
-# the run path imports csmbrl.sweep / csmbrl.mbrl (CasADi, MuJoCo) only when it runs
-ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.sweep.ENGINES
+# the run path imports csmbrl.studies.sweep / csmbrl.loop.mbrl (CasADi, MuJoCo) only when it runs
+ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.studies.sweep.ENGINES
 
 FULL: dict[str, Any] = {
     "settings": ["baseline-1", "contact-safe:off:6", "contact-safe:off:9",
@@ -65,7 +65,7 @@ STUDY_BUDGET = 8
 
 
 def _max_evaluations(text: str) -> int | None:
-    from csmbrl.sweep import parse_max_evaluations
+    from csmbrl.studies.sweep import parse_max_evaluations
 
     return parse_max_evaluations(text)
 
@@ -108,7 +108,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not args.u_max > 0:
         p.error("--u-max must be > 0")
     for text in args.settings or []:
-        from csmbrl.sweep import parse_setting
+        from csmbrl.studies.sweep import parse_setting
 
         try:
             parse_setting(text)
@@ -135,8 +135,8 @@ def protocol(args: argparse.Namespace) -> dict[str, Any]:
 
 def base_config(proto: dict[str, Any], args: argparse.Namespace) -> Any:
     """The MBRLConfig every run of the study starts from (its setting and seed added by
-    csmbrl.sweep.sweep_specs)."""
-    from csmbrl.mbrl import MBRLConfig
+    csmbrl.studies.sweep.sweep_specs)."""
+    from csmbrl.loop.mbrl import MBRLConfig
 
     return MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(
@@ -157,13 +157,13 @@ def write_table(out: Path, stats: dict[str, Any]) -> Path:
 
 def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
               n_runs: int) -> None:
-    """Measure the per-step cost (csmbrl.study.measure_step_cost, contact-safe (6, 6))
+    """Measure the per-step cost (csmbrl.studies.study.measure_step_cost, contact-safe (6, 6))
     at the protocol's particles and M, and write it with the study's time estimate."""
     import tempfile
 
-    from csmbrl.mbrl import MBRLConfig
-    from csmbrl.study import measure_step_cost, study_time_estimate
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import MBRLConfig
+    from csmbrl.loop.tasks import make_task
+    from csmbrl.studies.study import measure_step_cost, study_time_estimate
 
     task = make_task(task_name, n_particles=proto["particles"])
     cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=6.0,
@@ -188,10 +188,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.table_only:
         print(write_table(out, read_json(out)).read_text())
         return
-    from csmbrl.sweep import ENGINES as SWEEP_ENGINES
-    from csmbrl.sweep import run_sweep, sweep_specs
+    from csmbrl.studies.sweep import ENGINES as SWEEP_ENGINES
+    from csmbrl.studies.sweep import run_sweep, sweep_specs
 
-    assert SWEEP_ENGINES == ENGINES, "keep ENGINES in step with csmbrl.sweep"
+    assert SWEEP_ENGINES == ENGINES, "keep ENGINES in step with csmbrl.studies.sweep"
     proto = protocol(args)
     if args.step_cost:
         step_cost(args, proto, "mixing", len(proto["settings"]) * proto["seeds"])
@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"wall time {wall:.1f} s for {len(results)} runs (load {load:.1f}); wrote {out}")
     if args.no_figures:
         return
-    from csmbrl.plots import make_figures
+    from csmbrl.studies.plots import make_figures
 
     for path in make_figures(runs_dir):
         print(f"figure {path}")

@@ -5,7 +5,7 @@ Default, the paper's protocol: 40 trials x 65 steps x 0.2 s, M = 65, 5 seeds, th
 particles. ``--quick`` is a laptop size (see QUICK). Runs go to local processes
 (``--workers``) or to a running cluster (``--address`` / ``--engine``, docs/mbrl.md); each run
 writes its trials under ``--runs-dir`` and rerunning the same command resumes. After each run
-its trials are replayed (csmbrl.replay.scooping_outcomes, in the worker) for the scene outcomes
+its trials are replayed (csmbrl.loop.replay.scooping_outcomes, in the worker) for the scene outcomes
 a trial file does not keep: particles transferred and spilled, joint torques, and images of the
 bowls at the start and end of the last trial of seed 0.
 
@@ -25,11 +25,11 @@ resumed from its trial files up to K times per invocation (a resumed trial is no
 one: its first plan starts cold), and every loss is recorded in the run's ``unstable.json``
 and the JSON's ``unstable_by_seed``.
 
-A trial is a **successful scoop** when at least ``csmbrl.replay.SCOOP_MIN_PARTICLES`` (3)
+A trial is a **successful scoop** when at least ``csmbrl.loop.replay.SCOOP_MIN_PARTICLES`` (3)
 particles lie in the target bowl at its end (``particles_transferred``).
 
 Writes ``--out`` (default ``benchmarks/results/paper_scooping[_quick].json``): setting name ->
-:func:`csmbrl.study.scooping_statistics` (``scoops_by_trial``, ``spilled_by_trial``,
+:func:`csmbrl.studies.study.scooping_statistics` (``scoops_by_trial``, ``spilled_by_trial``,
 ``top5_torque_by_trial_nm``, ``error_by_trial_cm``, ``n_seeds``, ``n_scoops``, ... with
 ``*_ci95``) plus ``protocol`` and timing with the load average; ``<out>.md`` (the table of the
 paper's statements against ours) and figures in ``--figures-dir``: the per-trial torque band
@@ -52,9 +52,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from csmbrl.loop.results import find_runs, read_json, write_json
 from csmbrl.provenance import environment
-from csmbrl.results import find_runs, read_json, write_json
-from csmbrl.study import mean_ci95, scooping_findings_table, scooping_statistics
+from csmbrl.studies.study import mean_ci95, scooping_findings_table, scooping_statistics
 
 SETTINGS = ["baseline-1", "contact-safe:5:5", "contact-safe:6:6"]
 FULL: dict[str, Any] = {"seeds": 5, "trials": 40, "steps": 65, "particles": 300,
@@ -62,12 +62,12 @@ FULL: dict[str, Any] = {"seeds": 5, "trials": 40, "steps": 65, "particles": 300,
 QUICK: dict[str, Any] = {"seeds": 2, "trials": 2, "steps": 65, "particles": 100,
                          "features": 30}
 DT_S = 0.2  # scooping step interval (paper Sec. V-B)
-ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.sweep.ENGINES
+ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.studies.sweep.ENGINES
 JOINTS = ("base_yaw", "shoulder", "elbow", "wrist")
 
 
 def _max_evaluations(text: str) -> int | None:
-    from csmbrl.sweep import parse_max_evaluations  # the run path's imports, when used
+    from csmbrl.studies.sweep import parse_max_evaluations  # the run path's imports, when used
 
     return parse_max_evaluations(text)
 
@@ -81,11 +81,11 @@ UNSTABLE_FILE = "unstable.json"  # per run folder: the trials lost to an unstabl
 
 
 def run_retrying(spec: Any, retries: int) -> dict[str, Any]:
-    """csmbrl.sweep.run_job, resumed from the trial files after a SimulationUnstableError (at
-    most ``retries`` times); each loss is appended to ``<run>/unstable.json``."""
+    """csmbrl.studies.sweep.run_job, resumed from the trial files after a SimulationUnstableError
+    (at most ``retries`` times); each loss is appended to ``<run>/unstable.json``."""
     from csmbrl.envs import SimulationUnstableError
-    from csmbrl.results import completed_trials
-    from csmbrl.sweep import run_job
+    from csmbrl.loop.results import completed_trials
+    from csmbrl.studies.sweep import run_job
 
     path = Path(spec.out_dir) / UNSTABLE_FILE
     for attempt in range(retries + 1):
@@ -106,7 +106,7 @@ def run_retrying(spec: Any, retries: int) -> dict[str, Any]:
 def run_all(specs: list[Any], args: argparse.Namespace) -> list[dict[str, Any]]:
     """The runs on local processes with :func:`run_retrying`, or on a cluster (no retry)."""
     if args.address is not None or args.engine in ("ray", "dask"):
-        from csmbrl.sweep import run_sweep
+        from csmbrl.studies.sweep import run_sweep
 
         return run_sweep(specs, engine=args.engine, address=args.address, workers=args.workers)
     import concurrent.futures as cf
@@ -277,13 +277,13 @@ def report(args: argparse.Namespace, proto: dict[str, Any], extra: dict[str, Any
 
 def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
               n_runs: int) -> None:
-    """Measure the per-step cost (csmbrl.study.measure_step_cost, contact-safe (5, 5))
+    """Measure the per-step cost (csmbrl.studies.study.measure_step_cost, contact-safe (5, 5))
     at the protocol's particles and M, and write it with the study's time estimate."""
     import tempfile
 
-    from csmbrl.mbrl import MBRLConfig
-    from csmbrl.study import measure_step_cost, study_time_estimate
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import MBRLConfig
+    from csmbrl.loop.tasks import make_task
+    from csmbrl.studies.study import measure_step_cost, study_time_estimate
 
     task = make_task(task_name, n_particles=proto["particles"])
     cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=5.0,
@@ -292,7 +292,7 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
         cost = measure_step_cost(task, cfg, args.step_cost, tmp)
     cores = args.workers or os.cpu_count() or 1
     est = study_time_estimate(cost, n_runs, proto["trials"], proto["steps"], cores)
-    # the after-run replay (csmbrl.replay) steps the scene once more per step
+    # the after-run replay (csmbrl.loop.replay) steps the scene once more per step
     replay_h = n_runs * proto["trials"] * proto["steps"] * cost["sim_step_cpu_s"] / 3600.0
     est |= {"replay_cpu_hours": replay_h, "cpu_hours_with_replay": est["cpu_hours"] + replay_h,
             "wall_hours_with_replay": (est["cpu_hours"] + replay_h)
@@ -320,14 +320,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.step_cost:
         step_cost(args, proto, "scooping", len(args.settings) * proto["seeds"])
         return
-    from csmbrl.mbrl import MBRLConfig
-    from csmbrl.sweep import sweep_specs
+    from csmbrl.loop.mbrl import MBRLConfig
+    from csmbrl.studies.sweep import sweep_specs
 
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(pmpc_overrides(args))
     specs = sweep_specs("scooping", args.settings, list(range(proto["seeds"])), base,
                         args.runs_dir, n_particles=proto["particles"], resume=True,
-                        after_run="csmbrl.replay:scooping_outcomes")
+                        after_run="csmbrl.loop.replay:scooping_outcomes")
     print(f"paper_scooping{' --quick' if args.quick else ''}: {len(args.settings)} settings x "
           f"{proto['seeds']} seeds, {proto['trials']} trials x {proto['steps']} steps x {DT_S} s,"
           f" {proto['particles']} particles, M = {proto['features']} -> {args.runs_dir}",

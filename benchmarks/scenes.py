@@ -44,9 +44,9 @@ from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.rendering import record_run, save_frames
 from csmbrl.envs.scene import SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
+from csmbrl.loop.results import top_fraction_mean
+from csmbrl.loop.tasks import PAPER_U_MAX
 from csmbrl.provenance import environment
-from csmbrl.results import top_fraction_mean
-from csmbrl.tasks import PAPER_U_MAX
 
 PAPER_SIMULATED_S = 12 * 100 * 0.1
 

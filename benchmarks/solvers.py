@@ -49,11 +49,11 @@ import numpy as np
 
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPC, PMPCConfig
-from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import completed_trials, load_trials, read_json
+from csmbrl.loop.tasks import Task, mixing_task, scooping_task
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment
-from csmbrl.results import completed_trials, load_trials, read_json
-from csmbrl.tasks import Task, mixing_task, scooping_task
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "solvers.json"
 # the loss is in metres (k_s = 1 /m, chordal error weighted by k_o = 1): a cost gap of
@@ -152,7 +152,7 @@ def closed_loop_runs(task: Task, runs: Path, trials: int, steps: int, seed: int,
 
 def _planned(task: Task, env: Any, log: Any, j: int, n_prev: int,
              horizon: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """What the loop solved for u_{j+1} (csmbrl.mbrl): s_hat_{j+1}, the references of
+    """What the loop solved for u_{j+1} (csmbrl.loop.mbrl): s_hat_{j+1}, the references of
     s_hat_{j+2}..s_hat_{j+H+1}, and 1/N with N the samples before u_{j+1} is applied."""
     refs = np.vstack([task.reference(env, (j + 2 + h) * task.dt) for h in range(horizon)])
     return log["predicted_next"][j], refs, 1.0 / max(n_prev + j + 1, 1)
@@ -182,7 +182,8 @@ def closed_loop_problems(task: Task, folders: list[Path], per_stage: int, seed: 
                 S = np.vstack([lg["state"][:, :D] for lg in logs[:n]])
                 U = np.vstack([lg["control"] for lg in logs[:n]])
                 S1 = np.vstack([lg["observed_next"][:, :D] for lg in logs[:n]])
-                # the loop's refit (csmbrl.mbrl): a fresh model from the seed, its variance option
+                # the loop's refit (csmbrl.loop.mbrl): a fresh model from the seed, its variance
+                # option
                 model = DynamicsModel(layout, n_features=cfg.n_features, seed=cfg.seed,
                                       targets=cfg.model.targets,
                                       include_noise=cfg.model.include_noise).fit(S, U, S1)

@@ -1,8 +1,16 @@
 """csmbrl: contact-safe model-based reinforcement learning on robot arms.
 
-The maths core (features, LGM-FF, moment matching, dynamics, limits, kinematics, pMPC) is
-imported lazily so that ``import csmbrl`` stays cheap and never pulls in MuJoCo; importing the
-package registers the gymnasium environments ``csmbrl/Mixing-v0`` and ``csmbrl/Scooping-v0``.
+Layers, each importing only those below it:
+
+- :mod:`csmbrl.model`: Fastfood features, LGM-FF, moment matching, f_d (paper Eqs. 1-9);
+- :mod:`csmbrl.control`: losses, the Ks / Kt limits and the pMPC (Eqs. 10-15);
+- :mod:`csmbrl.loop`: tasks, the contact-safe controller and the MBRL loop (Algorithm 1);
+- :mod:`csmbrl.studies`: settings x seeds, the paper's statistics and figures;
+- :mod:`csmbrl.envs` (MuJoCo scenes) and :mod:`csmbrl.kinematics` (URDF -> CasADi) below the
+  loop, and :mod:`csmbrl.cli` on top.
+
+The public names below are imported lazily, so ``import csmbrl`` stays cheap and never pulls in
+MuJoCo; importing the package registers ``csmbrl/Mixing-v0`` and ``csmbrl/Scooping-v0``.
 """
 
 from __future__ import annotations
@@ -29,8 +37,13 @@ _EXPORTS = {
     "PMPC": "csmbrl.control.pmpc",
     "PMPCConfig": "csmbrl.control.pmpc",
     "PMPCResult": "csmbrl.control.pmpc",
-    "MBRLConfig": "csmbrl.mbrl",
-    "run_mbrl": "csmbrl.mbrl",
+    "MBRLConfig": "csmbrl.loop.mbrl",
+    "run_mbrl": "csmbrl.loop.mbrl",
+    "DynamicsConfig": "csmbrl.model.dynamics",
+    "LGMFFConfig": "csmbrl.model.lgmff",
+    "ContactSafeController": "csmbrl.loop.controller",
+    "Task": "csmbrl.loop.tasks",
+    "make_task": "csmbrl.loop.tasks",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -9,7 +9,7 @@ and a short demo.
     csmbrl demo
 
 ``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0). Every field of
-:class:`csmbrl.config.MBRLConfig` is reached by its dotted path with ``--set PATH=VALUE``
+:class:`csmbrl.loop.config.MBRLConfig` is reached by its dotted path with ``--set PATH=VALUE``
 (repeatable, applied after the other options; VALUE is JSON, or a bare string):
 
     csmbrl run mixing --out runs/x --set pmpc.max_iter=50 --set model.lgmff.n_restarts=2 \
@@ -28,8 +28,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from csmbrl.config import SETTINGS, MBRLConfig, TaskSettings
-from csmbrl.results import aggregate_settings, write_json
+from csmbrl.loop.config import SETTINGS, MBRLConfig, TaskSettings
+from csmbrl.loop.results import aggregate_settings, write_json
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
@@ -51,7 +51,7 @@ _UNSET: Any = object()
 
 
 def _ln_alpha(text: str) -> float | None:
-    from csmbrl.sweep import parse_ln_alpha
+    from csmbrl.studies.sweep import parse_ln_alpha
 
     try:
         return parse_ln_alpha(text)
@@ -126,7 +126,7 @@ def config_from_args(args: argparse.Namespace) -> MBRLConfig:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from csmbrl.mbrl import run_mbrl
+    from csmbrl.loop.mbrl import run_mbrl
 
     cfg = config_from_args(args)
     task = cfg.task.make() if cfg.task is not None else None
@@ -141,12 +141,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from csmbrl.sweep import run_sweep, sweep_specs
+    from csmbrl.studies.sweep import run_sweep, sweep_specs
 
     seeds = args.seeds if args.seeds else list(range(args.n_seeds))
     cfg = config_from_args(args)
     assert cfg.task is not None
-    # a RunSpec names its task beside the config (csmbrl.sweep)
+    # a RunSpec names its task beside the config (csmbrl.studies.sweep)
     task, base = cfg.task, cfg.override({"task": None})
     specs = sweep_specs(task.name, args.settings, seeds, base, args.out,
                         n_particles=task.n_particles, resume=args.resume, u_max=task.u_max)
@@ -160,8 +160,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from csmbrl.plots import FORMATS, make_figures
-    from csmbrl.results import skipping_damaged_trials
+    from csmbrl.loop.results import skipping_damaged_trials
+    from csmbrl.studies.plots import FORMATS, make_figures
 
     with skipping_damaged_trials():  # a damaged trial file: a warning, the rest is drawn
         paths = make_figures(args.dir, args.out, trial=args.trial - 1,
@@ -172,8 +172,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from csmbrl.mbrl import run_mbrl
-    from csmbrl.plots import make_figures
+    from csmbrl.loop.mbrl import run_mbrl
+    from csmbrl.studies.plots import make_figures
 
     cfg = MBRLConfig(task=TaskSettings("mixing")).override(DEMO)
     assert cfg.task is not None

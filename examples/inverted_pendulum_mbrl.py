@@ -30,9 +30,9 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
 from csmbrl.model.dynamics import StateLayout
-from csmbrl.tasks import StepMetrics, Task, gym_task, random_actions
 
 LAYOUT = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))
 W_X = 0.01  # weight of the cart's offset (1/m^2)

@@ -32,9 +32,9 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.plots import make_figures
-from csmbrl.tasks import StepMetrics, Task, gym_task, random_actions
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
+from csmbrl.studies.plots import make_figures
 
 SWING_RAD = 0.3  # amplitude of the reference swing around the hanging position (rad)
 PERIOD_S = 3.0  # period of the reference swing (s)

@@ -30,8 +30,8 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.tasks import StepMetrics, Task, gym_task, random_actions
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
 
 LINK_1 = 0.1  # m, shoulder to elbow (reacher.xml)
 LINK_2 = 0.11  # m, elbow to fingertip

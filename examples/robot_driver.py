@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.config import MBRLConfig, TaskSettings
-from csmbrl.controller import ContactSafeController
+from csmbrl.loop.config import MBRLConfig, TaskSettings
+from csmbrl.loop.controller import ContactSafeController
+from csmbrl.loop.tasks import Task
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.tasks import Task
 
 logger = logging.getLogger("robot_driver")
 

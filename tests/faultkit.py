@@ -17,9 +17,9 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task
 from csmbrl.model.dynamics import DynamicsModel
-from csmbrl.tasks import StepMetrics, Task, gym_task
 
 #: 3 trials (an untrained one, then trained ones), 8 steps, M = 6: seconds per run
 CONFIG = MBRLConfig(n_trials=3, n_steps=8, n_features=6, seed=3, gamma_t=0.25)

@@ -96,7 +96,7 @@ def test_run_reliability_reads_trained_steps_of_run_logs() -> None:
     obs = mean + np.sqrt(var) * rng.normal(size=(L, D))
     status = np.array(["random"] * 100 + ["Solve_Succeeded"] * 300)
     obs[:100] += 100.0  # random-control steps would ruin the score if they were counted
-    # the fields run_reliability reads from a csmbrl.results.TrialLog
+    # the fields run_reliability reads from a csmbrl.loop.results.TrialLog
     log = {"predicted_next": np.hstack([mean, var]),
            "observed_next": np.hstack([obs, np.zeros((L, D))]), "solver_status": status}
     levels, cov, n = run_reliability([log])

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from csmbrl.cli import SETTINGS, build_parser, main
+from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, load_trials
 from csmbrl.provenance import environment
-from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials
 
 pytestmark = pytest.mark.mujoco
 
@@ -113,7 +113,7 @@ def test_scooping_run_smoke(tmp_path: Path) -> None:
 
 
 def test_parser_reads_settings_and_rejects_bad_ones(capsys: pytest.CaptureFixture[str]) -> None:
-    from csmbrl import mbrl
+    from csmbrl.loop import mbrl
 
     assert SETTINGS == mbrl.SETTINGS
     p = build_parser()

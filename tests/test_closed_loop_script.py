@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csmbrl.results import load_trials, top_fraction_mean
+from csmbrl.loop.results import load_trials, top_fraction_mean
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.mujoco, pytest.mark.slow]  # child processes running the scenes

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 
 from csmbrl.cli import main
-from csmbrl.mbrl import MBRLConfig
-from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, completed_trials, load_trials, read_json
-from csmbrl.sweep import (
+from csmbrl.loop.mbrl import MBRLConfig
+from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, completed_trials, load_trials, read_json
+from csmbrl.studies.sweep import (
     read_run_files,
     run_cluster_job,
     run_sweep,

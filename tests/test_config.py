@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 
 from csmbrl.cli import build_parser, config_from_args, main, parse_assignment
-from csmbrl.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettings
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPCConfig
-from csmbrl.mbrl import run_config_dict, upgrade_run_config
+from csmbrl.loop.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettings
+from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
+from csmbrl.loop.results import prepare_run_dir, read_json
+from csmbrl.loop.tasks import PAPER_U_MAX, StepMetrics, Task
 from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
 from csmbrl.model.lgmff import LGMFF, LGMFFConfig
-from csmbrl.results import prepare_run_dir, read_json
-from csmbrl.tasks import PAPER_U_MAX, StepMetrics, Task
 
 #: config.json of a 2 x 6 pendulum run written by the flat MBRLConfig (commit f803a8c):
 #: MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25) on the test pendulum

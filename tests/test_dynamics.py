@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from csmbrl.config import MBRLConfig
+from csmbrl.loop.config import MBRLConfig
 from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
 from csmbrl.model.lgmff import LGMFFConfig
 

@@ -13,9 +13,9 @@ import pytest
 from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.scooping import ScoopingEnv
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.results import load_trial, load_trials
-from csmbrl.tasks import make_task
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import load_trial, load_trials
+from csmbrl.loop.tasks import make_task
 
 pytestmark = pytest.mark.mujoco
 

@@ -418,7 +418,7 @@ def test_scene_template_builds_both_tasks_from_their_hooks() -> None:
 def _stir_at_paper_limits(env: MixingEnv, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Track the reference circle with |u| <= 0.2 rad/s per step (the paper's limits, action
     u / dt); returns the observations (steps + 1, 4) and the per-step contact forces (steps,)."""
-    from csmbrl.tasks import PAPER_U_MAX
+    from csmbrl.loop.tasks import PAPER_U_MAX
 
     obs, info = env.reset(seed=0)
     out, forces = [obs], []

@@ -12,9 +12,9 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.results import load_trials
-from csmbrl.tasks import Task, random_actions
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import load_trials
+from csmbrl.loop.tasks import Task, random_actions
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

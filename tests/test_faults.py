@@ -23,10 +23,8 @@ from faultkit import CONFIG, pendulum_task
 from csmbrl.cli import main
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPC, PMPCConfig
-from csmbrl.mbrl import run_mbrl
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.model.fingerprint import ModelParameters
-from csmbrl.results import (
+from csmbrl.loop.mbrl import run_mbrl
+from csmbrl.loop.results import (
     STEP_FIELDS,
     TIMING_FIELDS,
     DamagedTrialError,
@@ -35,7 +33,9 @@ from csmbrl.results import (
     summarize_run,
     trial_path,
 )
-from csmbrl.runlock import LOCK_FILE, RunLock, RunLockedError
+from csmbrl.loop.runlock import LOCK_FILE, RunLock, RunLockedError
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.fingerprint import ModelParameters
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D
@@ -162,7 +162,7 @@ def test_new_run_refuses_another_runs_results_unless_overwrite(
 
 _HOLD = """
 import sys, time
-from csmbrl.runlock import RunLock
+from csmbrl.loop.runlock import RunLock
 with RunLock(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(600)
@@ -194,7 +194,7 @@ def test_a_second_run_fails_at_once_naming_the_owner_and_a_dead_owner_is_taken_o
         holder.stdout.close()
     # the dead owner's lock file stays; the kernel dropped its flock, so it is taken over
     assert json.loads((out / LOCK_FILE).read_text())["pid"] == holder.pid
-    with caplog.at_level(logging.WARNING, logger="csmbrl.runlock"):
+    with caplog.at_level(logging.WARNING, logger="csmbrl.loop.runlock"):
         with RunLock(out) as lock:
             assert lock.held
             assert json.loads((out / LOCK_FILE).read_text())["pid"] == os.getpid()
@@ -231,7 +231,7 @@ def test_damaged_trial_file_clear_error_and_plot_skips_it(
         load_trials(run)
     with pytest.raises(DamagedTrialError, match="cannot read trial file"):
         run_mbrl(pendulum_task(), CONFIG, out_dir=run, resume=True)
-    with caplog.at_level(logging.WARNING, logger="csmbrl.results"), skipping_damaged_trials():
+    with caplog.at_level(logging.WARNING, logger="csmbrl.loop.results"), skipping_damaged_trials():
         assert [lg.trial for lg in load_trials(run)] == [0, 2]
     assert f"skipping a damaged trial file: cannot read trial file {bad}" in caplog.text
     if how == "truncate":  # past the skip, plot and remedy do not depend on the damage
@@ -248,7 +248,7 @@ def test_damaged_trial_file_clear_error_and_plot_skips_it(
 def test_run_files_follow_the_umask(reference: Path, tmp_path: Path) -> None:
     old = os.umask(0o027)
     try:
-        from csmbrl.results import write_json
+        from csmbrl.loop.results import write_json
 
         write_json(tmp_path / "a.json", {"x": 1})
     finally:
@@ -361,7 +361,7 @@ def test_n_particles_is_capped_by_what_the_bowl_holds() -> None:
 
 @pytest.mark.mujoco
 def test_numbers_accept_numpy_scalars_and_refuse_bools() -> None:
-    from csmbrl.mbrl import MBRLConfig
+    from csmbrl.loop.mbrl import MBRLConfig
 
     cfg = LimitsConfig(beta_s=np.float32(0.3), alpha_s=np.float64(2.0), gamma_t=np.int64(0),
                        u_min=np.float32(-0.2), u_max=(np.float32(0.1), 0.2))

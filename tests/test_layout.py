@@ -117,8 +117,8 @@ def test_arm_runs_are_unchanged_under_the_general_layout(name: str, k: int) -> N
     declared kind by kind (a general layout) instead of StateLayout(k)."""
     from dataclasses import replace
 
-    from csmbrl.mbrl import MBRLConfig, run_mbrl
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+    from csmbrl.loop.tasks import make_task
 
     task = make_task(name, n_particles=3)
     general = StateLayout(kinds=("angle",) * k + ("velocity",) * k, actuated=range(k, 2 * k))

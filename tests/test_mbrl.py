@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 from csmbrl.control.limits import control_limits
-from csmbrl.controller import ContactSafeController
-from csmbrl.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.controller import ContactSafeController
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, make_task
 from csmbrl.model.dynamics import DynamicsModel, StateLayout
 from csmbrl.provenance import environment
-from csmbrl.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
-from csmbrl.tasks import StepMetrics, Task, gym_task, make_task
 
 # ---------------------------------------------------------------- a task on gymnasium's Pendulum
 

@@ -10,8 +10,9 @@ import pytest
 from scipy import stats
 
 from csmbrl.cli import main
+from csmbrl.loop.results import TrialLog, load_trials, save_trial, write_json
 from csmbrl.model.calibration import reliability
-from csmbrl.plots import (
+from csmbrl.studies.plots import (
     make_figures,
     mean_ci95,
     plot_control_limits,
@@ -19,7 +20,6 @@ from csmbrl.plots import (
     plot_reliability,
     trial_curves,
 )
-from csmbrl.results import TrialLog, load_trials, save_trial, write_json
 
 
 def _log(trial: int, rng: np.random.Generator, L: int = 30) -> TrialLog:

@@ -15,18 +15,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from csmbrl.mbrl import MBRLConfig, run_mbrl
-from csmbrl.replay import (
+from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
+from csmbrl.loop.replay import (
     SCOOP_MIN_PARTICLES,
     replay_trial,
     scoop_record,
     scooping_outcomes,
     trial_env_seed,
 )
-from csmbrl.results import TrialLog, load_trials, read_json, top_fraction_mean
-from csmbrl.study import scooping_findings_table, scooping_statistics
-from csmbrl.sweep import RunSpec, run_job, sweep_specs
-from csmbrl.tasks import make_task
+from csmbrl.loop.results import TrialLog, load_trials, read_json, top_fraction_mean
+from csmbrl.loop.tasks import make_task
+from csmbrl.studies.study import scooping_findings_table, scooping_statistics
+from csmbrl.studies.sweep import RunSpec, run_job, sweep_specs
 
 pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
 
@@ -41,7 +41,7 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = MBRLConfig(n_trials=2, n_steps=STEPS, n_features=10)
     for spec in sweep_specs("scooping", ["baseline-1", "contact-safe:5:5"], [0], base, root,
                             n_particles=N_PARTICLES, resume=True,
-                            after_run="csmbrl.replay:scooping_outcomes"):
+                            after_run="csmbrl.loop.replay:scooping_outcomes"):
         run_job(spec)
     return root
 
@@ -152,6 +152,6 @@ def test_scooping_statistics_table_and_report(study: Path, tmp_path: Path) -> No
 
 def test_after_run_must_name_a_function(tmp_path: Path) -> None:
     spec = RunSpec("scooping", MBRLConfig(), str(tmp_path))
-    for bad in ("csmbrl.replay", "os.system('x'):y", ":f"):
+    for bad in ("csmbrl.loop.replay", "os.system('x'):y", ":f"):
         with pytest.raises(ValueError, match="module:function"):
             replace(spec, after_run=bad)

@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from csmbrl.provenance import environment
-from csmbrl.results import (
+from csmbrl.loop.results import (
     STEP_FIELDS,
     StepRecord,
     TrialLog,
@@ -29,6 +28,7 @@ from csmbrl.results import (
     write_json,
     write_summary,
 )
+from csmbrl.provenance import environment
 
 
 def synthetic_log(trial: int, rng: np.random.Generator, L: int = 40, k: int = 2) -> TrialLog:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from csmbrl.results import STEP_FIELDS, TrialLog, save_trial, top_fraction_mean, write_json
-from csmbrl.study import (
+from csmbrl.loop.results import STEP_FIELDS, TrialLog, save_trial, top_fraction_mean, write_json
+from csmbrl.studies.study import (
     diff_ci95,
     mean_ci95,
     mixing_findings_table,
@@ -233,9 +233,9 @@ def test_script_collects_a_study_run_in_pieces(study: tuple[Path, dict], tmp_pat
 
 @pytest.mark.mujoco  # the step cost is measured on the mixing scene
 def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
-    from csmbrl.mbrl import MBRLConfig
-    from csmbrl.study import measure_step_cost, study_time_estimate
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import MBRLConfig
+    from csmbrl.loop.tasks import make_task
+    from csmbrl.studies.study import measure_step_cost, study_time_estimate
 
     cost = {"n_steps": 10, "random_trial_cpu_s": 20.0, "trained_step_cpu_s": 0.5}
     est = study_time_estimate(cost, n_runs=6, n_trials=12, n_steps=100, n_cores=2)
@@ -255,12 +255,12 @@ def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
 def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
     # paper_mixing.py pins the budget its committed runs were made with (PMPCConfig's default
     # changed since): with its default arguments every run's configuration is the stored one,
-    # so rerunning the study resumes (csmbrl.results refuses a differing configuration)
+    # so rerunning the study resumes (csmbrl.loop.results refuses a differing configuration)
     import importlib.util
 
-    from csmbrl.mbrl import run_config_dict, upgrade_run_config
-    from csmbrl.sweep import sweep_specs
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
+    from csmbrl.loop.tasks import make_task
+    from csmbrl.studies.sweep import sweep_specs
 
     spec_ = importlib.util.spec_from_file_location("paper_mixing",
                                                    ROOT / "benchmarks" / "paper_mixing.py")

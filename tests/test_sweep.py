@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from csmbrl.mbrl import MBRLConfig
-from csmbrl.sweep import RunSpec, parse_setting, run_sweep, setting_slug, sweep_specs
+from csmbrl.loop.mbrl import MBRLConfig
+from csmbrl.studies.sweep import RunSpec, parse_setting, run_sweep, setting_slug, sweep_specs
 
 
 def test_parse_setting_forms() -> None:

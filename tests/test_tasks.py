@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from csmbrl.tasks import PAPER_U_MAX, make_task
+from csmbrl.loop.tasks import PAPER_U_MAX, make_task
 
 pytestmark = pytest.mark.mujoco
 
@@ -54,7 +54,7 @@ def _pendulum_parts():
 
     import casadi as ca
 
-    from csmbrl.tasks import StepMetrics
+    from csmbrl.loop.tasks import StepMetrics
 
     s, ref = ca.SX.sym("s", 6), ca.SX.sym("ref", 1)
     loss = ca.Function("l", [s, ref], [1 - (s[1] * ca.cos(ref) + s[0] * ca.sin(ref))])
@@ -69,7 +69,7 @@ def _pendulum_parts():
 
 
 def test_gym_task_defaults_from_the_env_and_the_paper_rule() -> None:
-    from csmbrl.tasks import gym_task
+    from csmbrl.loop.tasks import gym_task
 
     parts = _pendulum_parts()
     # an existing caller (no new keywords): the action space's box, the arms' gamma_t 0.2
@@ -97,15 +97,15 @@ def test_gym_task_defaults_from_the_env_and_the_paper_rule() -> None:
 
 
 def test_mbrl_config_gamma_t_overrides_the_task() -> None:
-    from csmbrl.mbrl import MBRLConfig
+    from csmbrl.loop.mbrl import MBRLConfig
 
     assert MBRLConfig().limits_config(-2.0, 2.0, 0.25).gamma_t == 0.25  # the task's
     assert MBRLConfig(gamma_t=0.1).limits_config(-2.0, 2.0, 0.25).gamma_t == 0.1
 
 
 def test_task_layout_and_state_mean() -> None:
+    from csmbrl.loop.tasks import gym_task
     from csmbrl.model.dynamics import StateLayout
-    from csmbrl.tasks import gym_task
 
     loss, reference, _, metrics = _pendulum_parts()
     # a 1-joint pendulum declared kind by kind, observe returning x = [theta, theta_dot]

@@ -13,7 +13,7 @@ For a calibrated predictor c(p) = p at every p (the reliability diagram is the d
 = 1, and the NLPD is as low as the predictor's mean allows. Over-confidence (v too small) shows
 as c(p) < p and z_rms > 1.
 
-``predicted_next`` / ``observed_next`` of a run folder (csmbrl.results) hold exactly such
+``predicted_next`` / ``observed_next`` of a run folder (csmbrl.loop.results) hold exactly such
 predictions: :func:`run_reliability` reads them for ``csmbrl plot``.
 
 :func:`sample_rollout` is the Monte Carlo reference for H-step predictions of f_d (Eq. 7): it
@@ -97,7 +97,7 @@ def run_reliability(logs: Sequence[Any], positions: slice | None = None,
                     levels: Sequence[float] = LEVELS) -> tuple[np.ndarray, np.ndarray, int]:
     """Reliability of a run's one-step predictions (levels, coverage, entries scored).
 
-    ``logs``: trial logs (csmbrl.results.TrialLog) with ``predicted_next`` (L, 2D) = [mean;
+    ``logs``: trial logs (csmbrl.loop.results.TrialLog) with ``predicted_next`` (L, 2D) = [mean;
     var] and ``observed_next`` (L, 2D). Steps whose controls were random (the untrained model of
     trial 1, solver status ``random``) are left out, and so are entries predicted with zero
     variance. ``positions``: the entries of mu scored (default: all D).

@@ -18,7 +18,7 @@ gradient; ``act`` then draws u uniformly inside the limits in force at the plann
 
 Safety: every control returned lies within the limits at the state it was planned from
 (``PMPCResult.u0``'s contract; the random policy draws inside them). The loop
-(:mod:`csmbrl.mbrl`) and ``examples/robot_driver.py`` both drive this class.
+(:mod:`csmbrl.loop.mbrl`) and ``examples/robot_driver.py`` both drive this class.
 """
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.config import MBRLConfig
 from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig, PMPCResult
+from csmbrl.loop.config import MBRLConfig
+from csmbrl.loop.tasks import Task
 from csmbrl.model.dynamics import DynamicsModel
-from csmbrl.tasks import Task
 
 __all__ = ["ContactSafeController", "ControlStep"]
 

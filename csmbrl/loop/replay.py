@@ -10,7 +10,7 @@ bit) and raises otherwise. It gives what a trial file does not keep: the scoopin
 images of the bowls at the start and the end of a trial.
 
 :func:`scooping_outcomes` is the ``after_run`` hook of the scooping study
-(:class:`csmbrl.sweep.RunSpec`): it writes ``outcomes.json`` (one record per trial, see
+(:class:`csmbrl.studies.sweep.RunSpec`): it writes ``outcomes.json`` (one record per trial, see
 :func:`scoop_record`) and, for the runs asked, ``render_start.png`` / ``render_end.png`` of the
 last trial into the run folder; trials already in ``outcomes.json`` are not replayed again.
 """
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.results import (
+from csmbrl.loop.results import (
     TOP_FRACTIONS,
     completed_trials,
     load_trial,
@@ -33,7 +33,7 @@ from csmbrl.results import (
     trial_path,
     write_json,
 )
-from csmbrl.tasks import Task
+from csmbrl.loop.tasks import Task
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def trial_env_seed(seed: int, trial: int) -> int:
 
 def replay_trial(task: Task, env: Any, seed: int, log: Any, render: bool = False
                  ) -> dict[str, Any]:
-    """Replay one trial (``log``: a csmbrl.results.TrialLog) on ``env`` (from task.make_env).
+    """Replay one trial (``log``: a csmbrl.loop.results.TrialLog) on ``env`` (from task.make_env).
 
     Returns per-step arrays ``info_<key>`` (L, ...) of every numeric info entry after each step
     (e.g. ``info_particles_transferred`` (L,), ``info_joint_torque`` (L, k)) and, with

@@ -1,7 +1,7 @@
 """Statistics of a settings x seeds study over its seeds, and the paper-findings table.
 
-A study folder (:mod:`csmbrl.sweep`) holds one run per (setting, seed). For a per-trial metric
-the runs of a setting give an array x (S, T) (S seeds, T trials); its study record is
+A study folder (:mod:`csmbrl.studies.sweep`) holds one run per (setting, seed). For a per-trial
+metric the runs of a setting give an array x (S, T) (S seeds, T trials); its study record is
 
 - ``NAME`` (T,): the mean over seeds, and ``NAME_ci95`` (T, 2): its Student-t 95% interval
   mean +- t_{0.975, S-1} sd / sqrt(S) (NaN for S = 1: one seed gives no interval);
@@ -12,7 +12,7 @@ the runs of a setting give an array x (S, T) (S seeds, T trials); its study reco
 :func:`mixing_findings_table` turns that JSON into the markdown table of the paper's findings
 (a)-(e) of Sec. V-A against ours. :func:`scooping_statistics` and
 :func:`scooping_findings_table` do the same for ``benchmarks/paper_scooping.py`` from the
-replayed trial outcomes of :mod:`csmbrl.replay`.
+replayed trial outcomes of :mod:`csmbrl.loop.replay`.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 from scipy import special
 
-from csmbrl.results import find_runs, load_trials, read_json, summarize_run
+from csmbrl.loop.results import find_runs, load_trials, read_json, summarize_run
 
-#: per-trial metrics of a run summary (csmbrl.results.trial_summary) -> study series name
+#: per-trial metrics of a run summary (csmbrl.loop.results.trial_summary) -> study series name
 MIXING_SERIES: dict[str, str] = {
     "tracking_error_cm": "error_by_trial_cm",
     "top3_force_n": "top3_force_by_trial_n",
@@ -44,8 +44,9 @@ def student_t_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
 
     mean +- t_{0.975, n-1} * std / sqrt(n); with one seed the interval collapses to the mean.
     NaN entries (a seed with fewer trials) are left out per trial. The figures' interval
-    (``csmbrl.plots.mean_ci95`` is this function). The quantile is ``scipy.special.stdtrit``,
-    what ``scipy.stats.t.ppf`` evaluates, without importing scipy.stats (0.65 s).
+    (``csmbrl.studies.plots.mean_ci95`` is this function). The quantile is
+    ``scipy.special.stdtrit``, what ``scipy.stats.t.ppf`` evaluates, without importing scipy.stats
+    (0.65 s).
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 2:
@@ -128,7 +129,7 @@ def scalar_record(name: str, per_seed: Any) -> dict[str, Any]:
 
 
 def run_summaries(root: str | os.PathLike[str]) -> dict[str, list[dict[str, Any]]]:
-    """Run summaries (csmbrl.results.summarize_run, plus ``run_dir``) below ``root`` by the
+    """Run summaries (csmbrl.loop.results.summarize_run, plus ``run_dir``) below ``root`` by the
     config's ``setting_name``, sorted by seed; runs with no finished trial are left out."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for run in find_runs(root):
@@ -327,7 +328,7 @@ def mixing_findings_table(stats: Mapping[str, Any], later_trials: Sequence[int] 
     return "\n".join(rows)
 
 
-#: per-trial fields of a scooping outcome record (csmbrl.replay.scoop_record) -> series name
+#: per-trial fields of a scooping outcome record (csmbrl.loop.replay.scoop_record) -> series name
 SCOOPING_SERIES: dict[str, str] = {
     "scoop": "scoops_by_trial",
     "transferred": "transferred_by_trial",
@@ -343,7 +344,7 @@ SCOOPING_SERIES: dict[str, str] = {
 
 def scooping_statistics(root: str | os.PathLike[str], n_trials: int | None = None
                         ) -> dict[str, Any]:
-    """Per setting over its seeds, from each run's ``outcomes.json`` (csmbrl.replay):
+    """Per setting over its seeds, from each run's ``outcomes.json`` (csmbrl.loop.replay):
 
     per-trial series (mean over seeds with ``*_ci95``) ``scoops_by_trial`` (share of seeds whose
     trial was a successful scoop), ``transferred_by_trial``, ``spilled_by_trial``,
@@ -444,7 +445,7 @@ def measure_step_cost(task: Any, config: Any, n_steps: int,
     import time
     from dataclasses import replace
 
-    from csmbrl.mbrl import run_mbrl
+    from csmbrl.loop.mbrl import run_mbrl
 
     env = task.make_env(n_steps)
     try:

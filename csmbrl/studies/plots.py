@@ -30,9 +30,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from csmbrl.loop.results import TrialLog, find_runs, load_trials, read_json, summarize_run
 from csmbrl.model.calibration import run_reliability
-from csmbrl.results import TrialLog, find_runs, load_trials, read_json, summarize_run
-from csmbrl.study import student_t_interval
+from csmbrl.studies.study import student_t_interval
 
 logger = logging.getLogger(__name__)
 
@@ -45,7 +45,7 @@ CURVE_METRICS: dict[str, str] = {
 
 
 #: the figures' interval over seeds: mean and Student-t 95% interval, (n_seeds, T) -> 3 x (T,)
-#: (csmbrl.study.student_t_interval)
+#: (csmbrl.studies.study.student_t_interval)
 mean_ci95 = student_t_interval
 
 

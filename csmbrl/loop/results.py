@@ -9,7 +9,7 @@ A run folder holds
 - ``trial_000.npz``, ``trial_001.npz``, ...: the per-step log of each finished trial (arrays of
   leading length L = steps, see :data:`STEP_FIELDS`), written as soon as its last step ends,
   before the model refit (which a resume recomputes from the trial files);
-- ``.lock`` while a run owns the folder (csmbrl.runlock: pid and host of the owner);
+- ``.lock`` while a run owns the folder (csmbrl.loop.runlock: pid and host of the owner);
 - ``summary.json``: one record per finished trial (tracking error, top-q% contact force, Ks, ...),
   recomputed from the trial files after each trial;
 - ``environment.json``: one entry per session that ran trials in the folder (its start time, first
@@ -374,7 +374,7 @@ def prepare_run_dir(
     its last trial. The file is then rewritten in the current form, unless the run is finished
     (``n_trials`` trials done): its file keeps recording what ran, not the defaults of later code.
     ``environment.json`` is not compared (:func:`record_environment`). The caller holds the
-    folder's lock (csmbrl.runlock).
+    folder's lock (csmbrl.loop.runlock).
     """
     d = Path(run_dir)
     if resume and overwrite:

@@ -37,8 +37,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from csmbrl.config import SETTINGS, LimitsSettings, MBRLConfig, format_ln_alpha
-from csmbrl.tasks import PAPER_U_MAX
+from csmbrl.loop.config import SETTINGS, LimitsSettings, MBRLConfig, format_ln_alpha
+from csmbrl.loop.tasks import PAPER_U_MAX
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ ENGINES = ("auto", "local", "ray", "dask")
 class RunSpec:
     """One run of a sweep: task name, config, run folder and environment options."""
 
-    #: task name known to csmbrl.tasks.make_task ("mixing", "scooping")
+    #: task name known to csmbrl.loop.tasks.make_task ("mixing", "scooping")
     task: str
     config: MBRLConfig
     out_dir: str
@@ -59,7 +59,7 @@ class RunSpec:
     #: base control limit |u| <= u_max (rad/s per step for the arms), Eqs. 11-12
     u_max: float = PAPER_U_MAX
     #: "module:function" called as f(task, out_dir, seed) in the worker after the run (e.g.
-    #: csmbrl.replay:scooping_outcomes); its files in out_dir travel back with the run's
+    #: csmbrl.loop.replay:scooping_outcomes); its files in out_dir travel back with the run's
     after_run: str | None = None
 
     def __post_init__(self) -> None:
@@ -173,8 +173,8 @@ def sweep_specs(
 def run_job(spec: RunSpec) -> dict[str, Any]:
     """Worker entry point: run one spec (then its ``after_run`` hook) and return
     {out_dir, setting_name, seed, trials, wall_time_s}."""
-    from csmbrl.mbrl import run_mbrl
-    from csmbrl.tasks import make_task
+    from csmbrl.loop.mbrl import run_mbrl
+    from csmbrl.loop.tasks import make_task
 
     task = make_task(spec.task, n_particles=spec.n_particles, u_max=spec.u_max)
     result = run_mbrl(task, spec.config, out_dir=spec.out_dir, resume=spec.resume)

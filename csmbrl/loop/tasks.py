@@ -1,7 +1,7 @@
 """What Algorithm 1 needs to know about a task: an environment, how its observation maps to the
 state of Eq. 9, the stage loss of Eq. 10 and the reference over time.
 
-:class:`Task` is the one object the MBRL loop (:func:`csmbrl.mbrl.run_mbrl`) talks to. It wraps
+:class:`Task` is the one object the MBRL loop (:func:`csmbrl.loop.mbrl.run_mbrl`) talks to. It wraps
 any gymnasium environment with a ``Box`` action space:
 
 - ``layout``: a :class:`csmbrl.model.dynamics.StateLayout` declaring the observed coordinates x

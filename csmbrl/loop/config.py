@@ -32,8 +32,8 @@ import numpy as np
 from csmbrl.checks import is_int, is_real
 from csmbrl.control.limits import PAPER_U_MAX, LimitsConfig
 from csmbrl.control.pmpc import PMPCConfig
+from csmbrl.loop.tasks import TASKS, Task, make_task
 from csmbrl.model.dynamics import DynamicsConfig
-from csmbrl.tasks import TASKS, Task, make_task
 
 __all__ = ["FLAT_KEYS", "SETTINGS", "LimitsSettings", "MBRLConfig", "TaskSettings",
            "format_ln_alpha"]
@@ -144,7 +144,7 @@ class LimitsSettings:
 
 @dataclass(frozen=True)
 class TaskSettings:
-    """One of the paper's tasks (:func:`csmbrl.tasks.make_task`)."""
+    """One of the paper's tasks (:func:`csmbrl.loop.tasks.make_task`)."""
 
     #: "mixing" (Sec. V-A) | "scooping" (Sec. V-C)
     name: str = "mixing"

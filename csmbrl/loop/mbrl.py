@@ -3,7 +3,7 @@
 For n = 1..N_trial: reset; observe s_1; plan u* from s_1; then for j = 1..L_step:
 apply u_j = u*(1); predict s_hat_{j+1} = f_d(s_j, u_j) (Eq. 9); plan u* from s_hat_{j+1} (Eq. 10
 with the limits of Eqs. 11-14 at the planned states); observe s_{j+1}; store (s_j, u_j, s_{j+1}).
-At the end of each trial the trial's log is written (:mod:`csmbrl.results`), then the LGM-FF
+At the end of each trial the trial's log is written (:mod:`csmbrl.loop.results`), then the LGM-FF
 model is retrained on all samples so far (hyperparameters included); a run killed during the
 refit keeps the trial, and its resume recomputes the refit from the trial files.
 
@@ -27,7 +27,7 @@ Conventions (docs/design.md):
   is cleared at every trial start, so trial n depends only on (seed, samples of trials < n).
   A resumed run retrains from the saved samples and gives the same results as an uninterrupted
   one;
-- run folder: owned by one run at a time (csmbrl.runlock); a new run refuses a folder holding
+- run folder: owned by one run at a time (csmbrl.loop.runlock); a new run refuses a folder holding
   another run's trials unless ``overwrite``; ``resume`` with a larger ``n_trials`` extends a run.
 """
 
@@ -43,11 +43,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from csmbrl.checks import is_int
-from csmbrl.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
 from csmbrl.control.pmpc import PMPCConfig
-from csmbrl.controller import ContactSafeController, ControlStep
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
-from csmbrl.results import (
+from csmbrl.loop.config import FLAT_KEYS, SETTINGS, MBRLConfig, format_ln_alpha
+from csmbrl.loop.controller import ContactSafeController, ControlStep
+from csmbrl.loop.results import (
     StepRecord,
     TrialLog,
     load_trials,
@@ -57,8 +56,9 @@ from csmbrl.results import (
     trial_summary,
     write_summary,
 )
-from csmbrl.runlock import RunLock
-from csmbrl.tasks import Task
+from csmbrl.loop.runlock import RunLock
+from csmbrl.loop.tasks import Task
+from csmbrl.model.dynamics import DynamicsModel, StateLayout
 
 __all__ = ["SETTINGS", "MBRLConfig", "RunResult", "format_ln_alpha", "run_config_dict",
            "run_mbrl", "upgrade_run_config"]
@@ -271,7 +271,7 @@ def run_mbrl(
             raise ValueError("run_mbrl needs a Task or config.task (TaskSettings)")
         task = config.task.make()
     elif not isinstance(task, Task):
-        raise TypeError(f"task must be a csmbrl.tasks.Task, got {type(task).__name__}")
+        raise TypeError(f"task must be a csmbrl.loop.tasks.Task, got {type(task).__name__}")
     elif config.task is not None:
         raise ValueError("give the task either as a Task object or as config.task, not both")
     if resume and out_dir is None:
