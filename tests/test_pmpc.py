@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from csmbrl.codegen import cache_dir
 from csmbrl.dynamics import DynamicsModel, StateLayout
 from csmbrl.limits import LimitsConfig, control_limits
+from csmbrl.moments import MomentParams
 from csmbrl.pmpc import PMPC, PMPCConfig
 from csmbrl.solvers import available_solvers, filter_acceptable, solver_options
 
@@ -57,6 +58,68 @@ def _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=1e-3) -> np.ndarray:
 
 
 REFS = np.array([[0.45, 0.35]] * 3)
+
+
+def _known_theta(layout: StateLayout, n_features: int, gain: float = 0.5,
+                 var_growth: float = 0.02, frequency: float = 1.0) -> np.ndarray:
+    """theta (P,) of a hand-set LGM-FF model (no fit: the same numbers under every numpy, scipy
+    and casadi) whose f_d is known in closed form. Per joint j, one frequency reads u_j alone
+    (no state input, so the state's variance does not enter the moments):
+
+        sin_j += gain sin(frequency u_j),   v_j += sin(u_j),   every other mean entry kept,
+        var(sin_j) += var_growth sin(frequency u_j)^2,   every other variance kept
+
+    (the weight variance var_growth M on that sine feature: Gamma = w w' + it). The pMPC on it
+    is built by ``PMPC.from_model`` from an untrained DynamicsModel of the same M, whose f_d
+    graph takes any theta of its shape."""
+    D, U = layout.D, layout.U
+    M = n_features
+    W, b = np.zeros((D, M, D + U)), np.zeros((D, M))
+    w, Gamma = np.zeros((D, 2 * M)), np.zeros((D, 2 * M, 2 * M))
+    sin_rows, vel_rows = np.arange(D)[layout.sin], np.arange(D)[layout.vel]
+    for j in range(U):
+        for i, freq, amplitude, var in ((sin_rows[j], frequency, gain, var_growth),
+                                         (vel_rows[j], 1.0, 1.0, 0.0)):
+            W[i, 0, D + j] = freq  # feature 0 of output i: cos / sin(freq u_j) / sqrt(M)
+            w[i, M] = amplitude * np.sqrt(M)
+            Gamma[i] = np.outer(w[i], w[i])
+            Gamma[i, M, M] += var * M
+    params = MomentParams(W=W, b=b, w=w, Gamma=Gamma, y_mean=np.zeros(D))
+    return np.concatenate([params.pack(), np.zeros(D)])  # sigma_n^2 = 0
+
+
+def _known_step(layout: StateLayout, s: np.ndarray, u: np.ndarray, gain: float = 0.5,
+                var_growth: float = 0.02, frequency: float = 1.0) -> np.ndarray:
+    """s_next of ``_known_theta``'s model, in numpy from its closed form."""
+    D = layout.D
+    out = np.array(s, dtype=float)
+    sin_u = np.sin(frequency * u)
+    out[layout.sin] += gain * sin_u
+    out[layout.vel] += np.sin(u)
+    out[D:][layout.sin] += var_growth * sin_u**2
+    return out
+
+
+@pytest.fixture(scope="module")
+def known_model() -> DynamicsModel:
+    """Untrained: its f_d graph, for the hand-set thetas of ``_known_theta``."""
+    return DynamicsModel(LAYOUT, n_features=M, seed=0)
+
+
+def test_the_hand_set_model_is_its_closed_form(known_model) -> None:
+    rng = np.random.default_rng(7)
+    for lay, model, kwargs in ((LAYOUT, known_model, {}),
+                               (StateLayout(4), DynamicsModel(StateLayout(4), n_features=4),
+                                {"gain": 0.1, "var_growth": 0.0, "frequency": 15.0})):
+        theta = _known_theta(lay, model.config.n_features, **kwargs)
+        f_d = model.fd_function()
+        for _ in range(3):
+            s = np.concatenate([lay.from_angles(rng.uniform(-1, 1, lay.U),
+                                                rng.uniform(-0.5, 0.5, lay.U)),
+                                rng.uniform(0.0, 1e-2, lay.D)])
+            u = rng.uniform(-0.2, 0.2, lay.U)
+            np.testing.assert_allclose(np.asarray(f_d(s, u, theta)).ravel(),
+                                       _known_step(lay, s, u, **kwargs), rtol=1e-13, atol=1e-15)
 
 
 def test_alpha_zero_equals_the_same_nlp_with_simple_bounds(model, loss) -> None:
@@ -446,22 +509,33 @@ def test_codegen_compiles_caches_and_reports_errors(tmp_path, monkeypatch) -> No
         compile_source("int x;", "bad name")
 
 
-@pytest.mark.slow
 def test_four_joint_arm() -> None:
     lay = StateLayout(4)
-    rng = np.random.default_rng(4)
-    th, v = rng.uniform(-1, 1, (80, 4)), rng.uniform(-0.3, 0.3, (80, 4))
-    u = rng.uniform(-0.2, 0.2, (80, 4))
-    v1 = 0.95 * v + 0.1 * u
-    m4 = DynamicsModel(lay, n_features=4, seed=1).fit(lay.from_angles(th, v), u,
-                                                      lay.from_angles(th + 0.1 * v1, v1))
+    m4 = DynamicsModel(lay, n_features=4, seed=1)  # its f_d graph, with a hand-set theta
+    theta = _known_theta(lay, 4)  # sin_j += 0.5 sin(u_j) per step (closed form, no fit)
     s, ref = ca.SX.sym("s", 2 * lay.D), ca.SX.sym("ref", 4)
     l4 = ca.Function("l4", [s, ref], [ca.sumsqr(s[:4] - ref)])
     cfg = LimitsConfig.from_log(6.0, 6.0, u_min=(-0.2, -0.2, -0.1, -0.1), u_max=0.2)
     pm = PMPC.from_model(m4, l4, cfg, PMPCConfig(solver="sqp-qrqp"))
     s0 = np.concatenate([lay.from_angles(np.full(4, 0.3), np.full(4, 0.2)), np.full(12, 1e-3)])
-    res = pm.solve(s0, np.tile([0.5, 0.1, 0.8, 0.9], (3, 1)), m4.parameters())
+    # the references are the sin entries along u_ref's path, in closed form: sin_j moves by
+    # 0.5 sin(u_j) per step, so u_ref is the one plan of cost 0 (|u| <= 0.2 < pi / 2), and it
+    # keeps every limit of its own path with a margin, so no limit is active at the optimum
+    u_ref = np.array([[0.04, -0.06, 0.03, -0.04], [0.02, 0.04, -0.05, 0.02],
+                      [-0.03, 0.05, 0.04, -0.05]])
+    refs = np.sin(0.3) + 0.5 * np.cumsum(np.sin(u_ref), axis=0)
+    x = s0
+    for k in range(3):
+        lim_k = pm.limits_at(x)
+        assert np.all(u_ref[k] > lim_k.u_min + 0.02) and np.all(u_ref[k] < lim_k.u_max - 0.02)
+        x = pm.predict(x, u_ref[k], theta)
+    res = pm.solve(s0, refs, theta)
     assert res.success and res.u.shape == (3, 4) and res.states.shape == (4, 24)
+    # the known optimum, to the solver's KKT tolerance 1e-6: the cost's Hessian there, 2 J'J,
+    # has its smallest eigenvalue at 0.15, so u is within ~1e-5 of u_ref and the cost ~1e-11
+    # (measured: 4e-6 and 4e-12, the same under casadi 3.6.7, 3.7.2 and 3.8.2)
+    np.testing.assert_allclose(res.u, u_ref, atol=1e-4)
+    assert res.cost < 1e-9
     lim = control_limits(lay, cfg, s0)
     assert lim.contains(res.u0) and lim.u_min[2] > -0.1  # per-joint base limits, scaled
 
@@ -540,44 +614,73 @@ def test_a_solve_past_its_deadline_falls_back_and_says_so(model, loss, solver: s
         PMPCConfig(fallback="coast")
 
 
-def _plan_cost(pm: PMPC, loss, s0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> float:
+def _plan_cost(pm: PMPC, loss, s0: np.ndarray, u: np.ndarray, theta: np.ndarray,
+               refs: np.ndarray = REFS) -> float:
     """sum_k l(s_hat_{k+1}, ref_k) of plan u (H, U) rolled out with pm.predict (Eq. 10)."""
     s, cost = s0, 0.0
     for k in range(u.shape[0]):
         s = pm.predict(s, u[k], theta)
-        cost += float(loss(s, REFS[k]))
+        cost += float(loss(s, refs[k]))
     return cost
+
+
+def _tip_path(pm: PMPC, s0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """(H, 2) tip positions of the planar arm at s_hat_2..s_hat_{H+1} along plan u (H, U)."""
+    s, tips = s0, []
+    for k in range(u.shape[0]):
+        s = pm.predict(s, u[k], theta)
+        q = np.arctan2(s[0:2], s[2:4])
+        tips.append([L1 * np.cos(q[0]) + L2 * np.cos(q[0] + q[1]),
+                     L1 * np.sin(q[0]) + L2 * np.sin(q[0] + q[1])])
+    return np.array(tips)
+
+
+#: a plan well inside the limits along its own path (the budget tests' optimum)
+U_REF = np.array([[0.08, -0.06], [0.05, 0.04], [-0.03, 0.07]])
 
 
 # "ipopt-gn" with an iteration cap: the real-time iteration of benchmarks/closed_loop.py's
 # ipopt-gn-rti, its iterate checked from the callback's own evaluations
 @pytest.mark.parametrize("solver", ["sqp-gn", "ipopt", "ipopt-gn"])
-def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(model, loss, solver) -> None:
+def test_a_solve_stopped_by_its_budget_uses_an_improved_iterate(known_model, loss,
+                                                                solver) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    theta = model.parameters()
+    theta = _known_theta(LAYOUT, M)  # hand-set: the same problem under every dependency version
     s0 = _s0(theta=(-0.5, 1.2), v=(0.15, -0.05), var=5e-4)
     lim = control_limits(LAYOUT, cfg, s0)
-    u_start = np.tile(lim.clip(np.zeros(U)), (3, 1))
-    c_start = _plan_cost(PMPC.from_model(model, loss, cfg), loss, s0, u_start, theta)
-    full = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, max_evaluations=None,
-                                                        tol=1e-9))
-    best = full.solve(s0, REFS, theta, u_init=u_start)
+    probe = PMPC.from_model(known_model, loss, cfg)
+    # the references are the tip path of U_REF, which keeps every limit with a margin: the
+    # optimum is U_REF itself, at cost 0, with no limit active (no iterate near one)
+    refs = _tip_path(probe, s0, U_REF, theta)
+    # the start is U_REF mirrored (every control on the other side of 0), also within every
+    # limit: its tips end 3-6 cm off the references, cost 7e-3, far above the optimum's 0
+    u_start = -U_REF
+    assert _plan_violation(probe, s0, U_REF, theta) == 0.0
+    assert _plan_violation(probe, s0, u_start, theta) == 0.0
+    c_start = _plan_cost(probe, loss, s0, u_start, theta, refs)
+    full = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver=solver,
+                                                              max_evaluations=None, tol=1e-9))
+    best = full.solve(s0, refs, theta, u_init=u_start)
     assert best.converged and best.cost < c_start - 1e-3  # the start is far from optimal
+    assert best.cost < 1e-6  # the known optimum, cost 0
+    # a budget that cannot finish: sqp-gn's second evaluation is its trial's f and g only (no
+    # convergence test there); Ipopt and ipopt-gn converge in 5 iterations from this start
+    # (the same count under casadi 3.6.7, 3.7.2 and 3.8.2)
     budget = {"max_evaluations": 2} if solver == "sqp-gn" else {"max_iter": 2}
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, **budget))
-    res = pm.solve(s0, REFS, theta, u_init=u_start)
+    pm = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver=solver, **budget))
+    res = pm.solve(s0, refs, theta, u_init=u_start)
     assert res.success and not res.converged and res.fallback is None, res.status
     assert res.status == ("Evaluation_Limit" if solver == "sqp-gn"
                           else "Maximum_Iterations_Exceeded")
     # used because it is better than where the solver started, within the limits in force
     assert best.cost - 1e-9 <= res.cost <= c_start
-    assert res.cost == pytest.approx(_plan_cost(pm, loss, s0, res.u, theta), rel=1e-12)
+    assert res.cost == pytest.approx(_plan_cost(pm, loss, s0, res.u, theta, refs), rel=1e-12)
     assert lim.contains(res.u0)
     assert np.all(res.u >= res.u_min - 1e-5) and np.all(res.u <= res.u_max + 1e-5)
     # without accept_iterate the same solve gets the fallback
-    off = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver, accept_iterate=False,
-                                                       **budget))
-    res_off = off.solve(s0, REFS, theta, u_init=u_start)
+    off = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver=solver,
+                                                             accept_iterate=False, **budget))
+    res_off = off.solve(s0, refs, theta, u_init=u_start)
     assert not res_off.success and res_off.fallback == "brake"
     with pytest.raises(ValueError, match="max_evaluations"):
         PMPCConfig(max_evaluations=0)
@@ -617,11 +720,21 @@ def _ipopt_optimum(model, loss) -> tuple[LimitsConfig, np.ndarray, np.ndarray, A
     return cfg, theta, s0, lim, best
 
 
-def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss) -> None:
+def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(known_model, loss) -> None:
     """A warm start that violates the planned limits of steps 2..H (the optimum's plan scaled
     by 1.2, step 1 projected): Ipopt stopped after 3 iterations is more feasible but costlier
     than it, and is used; after 1 iteration it is less feasible, and the solve brakes."""
-    cfg, theta, s0, lim, best = _ipopt_optimum(model, loss)
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = _known_theta(LAYOUT, M)  # hand-set: the same problem under every dependency version
+    # tight limits (var 5e-3), and limits that shrink as |u| grows (the variance of sin_j grows
+    # by 0.02 sin(u_j)^2 per step); REFS is out of reach in the direction both joints turn, so
+    # the optimum has every control on its upper limit and the cost falls beyond them
+    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
+    lim = control_limits(LAYOUT, cfg, s0)
+    best = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
+        s0, REFS, theta)
+    assert best.converged
+    np.testing.assert_allclose(best.u, best.u_max, atol=1e-8)
     u_start = np.clip(1.2 * best.u, -0.2, 0.2)
     u_start[0] = lim.clip(u_start[0])
 
@@ -629,17 +742,26 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(model, loss)
         return float(np.max(np.maximum(u[1:] - best.u_max[1:], best.u_min[1:] - u[1:])))
 
     assert planned_violation(u_start) > 1e-2
-    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=3))
+    # Ipopt's own initialisation (warm_start=False: slacks pushed 1e-2 inside their bounds,
+    # mu_init 0.1, whose barrier weighs the limits in): its first step already restores them;
+    # 3 iterations do not converge (6 do, under casadi 3.6.7, 3.7.2 and 3.8.2 alike)
+    pm = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=3,
+                                                            warm_start=False))
     c_start = _plan_cost(pm, loss, s0, u_start, theta)
+    assert c_start < best.cost  # beyond the limits: cheaper than the optimum
     res = pm.solve(s0, REFS, theta, u_init=u_start)
     assert res.status == "Maximum_Iterations_Exceeded" and res.fallback is None
     # a cost test alone would brake here: the iterate costs more than the start
     assert res.cost > c_start
     assert planned_violation(res.u) < 0.5 * planned_violation(u_start)
     assert lim.contains(res.u0)
-    one = PMPC.from_model(model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1)).solve(
+    # the pMPC's warm-start options with u_init (no multipliers: pushed to 1e-9, and the
+    # adaptive mu follows to 1e-9): the limits carry no weight in Ipopt's first direction, the
+    # cost's own Newton step toward REFS beyond them; the slacks absorb it and the fraction-to-
+    # the-boundary rule there lets ~2 % of it through: cheaper, but less feasible than the start
+    one = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1)).solve(
         s0, REFS, theta, u_init=u_start)
-    assert one.fallback == "brake"
+    assert one.status == "Maximum_Iterations_Exceeded" and one.fallback == "brake"
 
 
 def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:
@@ -660,24 +782,36 @@ def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:
     assert off.solve(s0, REFS, theta, u_init=best.u).fallback == "brake"
 
 
-@pytest.mark.parametrize(("var", "angles", "vel"), [
-    (5e-4, (0.2, 0.5), (0.1, -0.2)),  # the budget's iterate leaves the planned limits
-    (5e-3, (0.2, 0.5), (0.1, -0.2)),
-    (2e-2, (1.0, -0.3), (0.3, 0.3)),  # no step accepted within the budget
+@pytest.mark.parametrize(("known", "var", "u_start_value"), [
+    # the budget's iterate leaves the planned limits: from u = 0, where the slope of the
+    # variance growth 0.02 sin(u)^2 is 0, the QP's linearised limits of steps 2..H miss their
+    # shrinking; REFS pulls both joints up, the QP puts u_1 on its bounds and u_2 on those
+    # linearised limits, and the variance that u_1 adds shrinks the true ones (Ks) below u_2
+    ({}, 5e-4, 0.0),
+    ({}, 5e-3, 0.0),
+    # no step accepted within the budget: sin_j follows gain sin(15 u_j), whose peak is at
+    # u_j = pi / 30 = 0.105; at 0.09 the Gauss-Newton model extends the slope there (15 cos
+    # 1.35 = 3.3) linearly toward REFS, which asks for more than the peak gives, so its step
+    # runs to the limits, past the peak, where sin(15 u) is lower than at the start: the cost
+    # rises and the merit rejects the step
+    ({"gain": 0.1, "var_growth": 0.0, "frequency": 15.0}, 5e-4, 0.09),
 ])
-def test_the_soft_budget_replaces_fallbacks_by_usable_plans(model, loss, var, angles,
-                                                            vel) -> None:
+def test_the_soft_budget_replaces_fallbacks_by_usable_plans(known_model, loss, known, var,
+                                                            u_start_value) -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
-    theta = model.parameters()
-    s0 = _s0(theta=angles, v=vel, var=var)
+    theta = _known_theta(LAYOUT, M, **known)  # hand-set: the same problem under every version
+    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=var)
     lim = control_limits(LAYOUT, cfg, s0)
-    u_start = np.tile(lim.clip(np.zeros(U)), (3, 1))  # feasible: every planned limit holds
+    # feasible: every planned limit holds
+    u_start = np.tile(lim.clip(np.full(U, u_start_value)), (3, 1))
     opts = dict(max_evaluations=2, tol=1e-12, iterate_violation_tol=0.0)
-    hard = PMPC.from_model(model, loss, cfg, PMPCConfig(extra_evaluations=0, **opts))
+    hard = PMPC.from_model(known_model, loss, cfg, PMPCConfig(extra_evaluations=0, **opts))
     assert _plan_violation(hard, s0, u_start, theta) == 0.0
     res_hard = hard.solve(s0, REFS, theta, u_init=u_start)
     assert res_hard.fallback == "brake" and res_hard.status.startswith("Evaluation_Limit")
-    soft = PMPC.from_model(model, loss, cfg, PMPCConfig(extra_evaluations=16, **opts))
+    if u_start_value > 0:
+        assert res_hard.status == "Evaluation_Limit_Without_Progress"
+    soft = PMPC.from_model(known_model, loss, cfg, PMPCConfig(extra_evaluations=16, **opts))
     res = soft.solve(s0, REFS, theta, u_init=u_start)
     assert res.success and res.fallback is None, res.status
     # within the acceptance's bar (10 tol; the start violates nothing), the limits in force kept
