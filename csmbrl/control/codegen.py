@@ -1,21 +1,27 @@
 """C code generation of CasADi functions, compiled once and cached on disk by a hash of the source.
 
+Build
+-----
 ``casadi.CodeGenerator`` (or ``nlpsol.generate_dependencies``) writes C; ``gcc -O2 -shared`` turns
 it into a shared library; ``casadi.external`` / ``casadi.nlpsol(name, plugin, library)`` load it.
-The library is stored as ``<cache>/<name>_<sha256[:16]>.so`` with the hash taken over the C
-source, the compiler command, the casadi version and the machine type, so an unchanged problem is
-never recompiled (also across processes) and a changed one never reuses a stale binary. The cache
+Generated code does not depend on numeric parameter values (the model weights are NLP
+parameters), so retraining the model reuses the same library.
+
+Cache
+-----
+The library is stored as ``<cache>/<name>_<sha256[:16]>.so``, the hash taken over the C source,
+the compiler command, the casadi version and the machine type: an unchanged problem is never
+recompiled (also across processes) and a changed one never reuses a stale binary. The cache
 folder is ``$CSMBRL_CACHE`` if set, else ``~/.cache/csmbrl``.
 
-Integrity: the SHA-256 of each library is recorded at build time in ``<lib>.sha256`` and checked
-before every load, so a truncated or corrupted file (full disk, killed copy, bit rot) is rebuilt
-instead of being loaded (loading one crashes the process: bus error, segfault). A build happens
-in a temporary folder and reaches its final names by atomic renames, under an exclusive lock of
-the entry (``<lib>.lock``): two processes asking for the same entry both succeed, the second
-one waiting for the first one's library instead of building its own.
-
-Generated code does not depend on numeric parameter values (the model weights are NLP parameters),
-so retraining the model reuses the same library.
+Integrity
+---------
+The SHA-256 of each library is recorded at build time in ``<lib>.sha256`` and checked before
+every load, so a truncated or corrupted file (full disk, killed copy, bit rot) is rebuilt
+instead of loaded (loading one crashes the process: bus error, segfault). A build happens in a
+temporary folder and reaches its final names by atomic renames, under an exclusive lock of the
+entry (``<lib>.lock``): two processes asking for the same entry both succeed, the second one
+waiting for the first one's library instead of building its own.
 """
 
 from __future__ import annotations

@@ -1,14 +1,18 @@
 """Zero-copy calls of a casadi Function from numpy, through ``casadi.Function.buffer``.
 
-A plain call ``f.call([x, p])`` converts each numpy input to a DM and each DM output back
-(measured, casadi 3.8: ~25 us per small input, 4 ms for the pMPC's 55,800 model weights, and
-~200 us for one call of a 6-variable QP against ~13 us through the buffer). A
+Contract
+--------
+A plain call ``f.call([x, p])`` converts each numpy input to a DM and each DM output back. A
 :class:`BufferedFunction` binds numpy arrays once: inputs are copied into its own arrays, or
 bound by reference (:meth:`BufferedFunction.bind`, no copy at all), and outputs are written
 into arrays it owns. Data are the nonzeros in casadi's column-major order.
 
+Caveat
+------
 The buffer evaluates with its own memory of ``f``: ``f.stats()`` does not describe a buffered
 call (a conic's success shows in the return flag of :meth:`BufferedFunction.__call__`).
+
+The conversion costs that make this worth it: docs/design.md, "Design notes and measurements".
 """
 
 from __future__ import annotations

@@ -1,23 +1,25 @@
 """The callbacks through which Ipopt works on the pMPC's Gauss-Newton model ("ipopt-gn",
 :mod:`csmbrl.control.solvers`).
 
-- :class:`MemoLinearization`: the fused linearisation ``lin(x, p) -> (f, grad_f, B, g, jac_g)``
-  of the horizon evaluated once per point x, for all of Ipopt's oracle calls there, with a hard
-  deadline. Ipopt looks at its clock (``max_wall_time``) once per iteration only: in the
-  closed loop (mixing, 100 particles, baseline-1, seed 1, trial_001, step 67) one solve ended
-  at 102 ms for a 0.1 s period, where the other wall-time stops of that trial ended at
-  70-83 ms. Past the hard deadline a new point is refused (a failed evaluation): Ipopt cuts
-  its step without evaluating, and :class:`DeadlineStop` ends the solve at the next iteration
-  (measured: a 40 ms hard deadline, solves ended at 41 ms); the backend returns the iterate.
-- :class:`DeadlineStop`: Ipopt's iteration callback, which stops the solve once the hard
-  deadline has passed.
-- :class:`GaussNewtonHessian`: W = PD(lam_f c B + S), the Gauss-Newton model with "sqp-gn"'s
-  structured secant correction S, made positive definite, and the last accepted iterate.
-  Without PD Ipopt regularised W itself by delta I with delta up to 1e2 (lg(rg) in its log,
-  from the first secant point on) and crept in steps of 1e-3..1e-2 of its direction. Measured
-  on the 98 problems of that trial (warm, no deadline): 93 instead of 82 converged, lin
-  evaluations mean 41.2 instead of 49.8 (the exact-Hessian Ipopt: 96, 47.5 iterations); on
-  the 120 problems of the 900-particle runs, 120 of 120 either way, mean 14.1 instead of 14.6.
+Linearisation
+-------------
+:class:`MemoLinearization` evaluates the horizon's fused linearisation ``lin(x, p) -> (f,
+grad_f, B, g, jac_g)`` once per point x and answers all of Ipopt's oracle calls there from it.
+
+Hard deadline
+-------------
+Ipopt looks at its clock (``max_wall_time``) once per iteration only. Past a solve's hard
+deadline the memo refuses new points (a failed evaluation): Ipopt cuts its step without
+evaluating, and :class:`DeadlineStop`, its iteration callback, ends the solve at the next
+iteration; the backend returns the iterate.
+
+Hessian
+-------
+:class:`GaussNewtonHessian`: W = PD(lam_f c B + S), the Gauss-Newton model with "sqp-gn"'s
+structured secant correction S, made positive definite, and the last accepted iterate. PD takes
+the place of Ipopt's inertia correction delta I, which shortens every direction.
+
+Measurements behind these choices: docs/design.md, "Design notes and measurements".
 """
 
 from __future__ import annotations
@@ -37,17 +39,17 @@ __all__ = ["DeadlineStop", "GaussNewtonHessian", "MemoLinearization"]
 class MemoLinearization(ca.Callback):
     """``lin(x, p)`` evaluated once per point x, as a callback of x alone: Ipopt asks for f, g,
     grad_f, jac_g and the Hessian at one point in separate calls, and each would roll the
-    horizon out again (one fused f_d linearisation per step, ~1.5 ms at k = 2, M = 65); the
-    trial points of its line search then also come with their derivatives, as in ``sqp-gn``.
-    p is fixed within a solve and bound by :meth:`forget` before each (by reference, through
-    casadi's buffers: a callback input p would be copied into a new 55,800-entry DM at each of
-    Ipopt's ~9 oracle calls per iteration). With ``prepared`` (:class:`csmbrl.control.horizon.
-    PreparedGaussNewton` of the same horizon) the points after the first ``prepare_after`` of a
-    solve are evaluated by its ``lin`` on the constants its ``prepare`` computes once.
+    horizon out again; the trial points of its line search then also come with their
+    derivatives, as in ``sqp-gn``. p is fixed within a solve and bound by :meth:`forget` before
+    each (by reference, through casadi's buffers: a callback input p would be copied into a new
+    DM at each oracle call). With ``prepared`` (a
+    :class:`csmbrl.control.horizon.PreparedGaussNewton` of the same horizon) the points after
+    the first ``prepare_after`` of a solve are evaluated by its ``lin`` on the constants its
+    ``prepare`` computes once.
 
     A solve may carry a hard deadline (:meth:`forget`): past it a new point is not evaluated and
-    the call reports failure, which Ipopt meets by cutting its step at once (no evaluation), so
-    that it ends within ~2 ms (module docstring); :attr:`expired` then says so."""
+    the call reports failure, which Ipopt meets by cutting its step at once (no evaluation);
+    :attr:`expired` then says so."""
 
     def __init__(self, lin: ca.Function,
                  prepared: tuple[ca.Function, ca.Function] | None = None,
@@ -141,9 +143,9 @@ class MemoLinearization(ca.Callback):
         return True
 
     def eval_buffer(self, arg: list[memoryview], res: list[memoryview | None]) -> int:
-        """Copy-free evaluation (casadi's buffers hold x and the outputs' nonzeros in lin's
-        sparsity): a DM per output and call would cost ~40 us each, ~0.5 ms per Ipopt
-        iteration. Outputs casadi does not ask for come as None."""
+        """Copy-free evaluation: casadi's buffers hold x and the outputs' nonzeros in lin's
+        sparsity, so no DM is made per output and call. Outputs casadi does not ask for come as
+        None."""
         # a null input is casadi's encoding of x = 0
         x = np.zeros(self.lin.nnz_in(0)) if arg[0] is None else np.frombuffer(arg[0],
                                                                               dtype=np.float64)
@@ -177,13 +179,13 @@ class MemoLinearization(ca.Callback):
     def evaluated(self, x: np.ndarray) -> tuple[float, float] | None:
         """(f, max violation of g >= 0) at x where the current solve evaluated lin there
         (bit-identical x), else None: the pMPC's check of a stopped iterate then needs no
-        roll-out of its own (~1.5 ms each at M = 65)."""
+        roll-out of its own."""
         return self._seen.get(np.ascontiguousarray(x, dtype=np.float64).tobytes())
 
     def dense(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense (the cached point's when
-        Ipopt asked for it already, as it does before its Hessian; evaluated past the deadline
-        too)."""
+        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense: the cached point's when
+        Ipopt asked for it already (as it does before its Hessian); evaluated past the deadline
+        too."""
         self._evaluate(np.ascontiguousarray(x, dtype=np.float64), force=True)
         out = []
         for i in (1, 2, 4):
@@ -203,13 +205,13 @@ class GaussNewtonHessian(ca.Callback):
     S (``csmbrl.control.sqp.structured_secant``, the correction of "sqp-gn"): the Gauss-Newton model
     alone leaves out the dynamics' second derivatives times the pose loss's gradient, which does
     not vanish at the optimum of a norm; Ipopt's line search then backtracks and its iterations
-    stall (measured on 900-particle mixing problems, docs/pmpc.md). S restarts at each solve and
-    is updated from the ``secant_after``-th point of a solve on (None: S = 0).
+    stall (docs/pmpc.md). S restarts at each solve and is updated from the ``secant_after``-th
+    point of a solve on (None: S = 0).
 
     PD (``csmbrl.control.sqp.positive_definite`` with ``regularization``; None: W as it is) flips
     and floors the eigenvalues, as "sqp-gn" does for its QP: the PSB correction need not keep W
-    positive definite, and Ipopt's own inertia correction adds delta I (measured up to
-    delta ~ 1e2, module docstring) and so shortens every direction, not the negative ones.
+    positive definite, and Ipopt's own inertia correction adds delta I and so shortens every
+    direction, not the negative ones.
 
     x_k are the points Ipopt asks the Hessian at with lam_f > 0, its accepted iterates: the last
     one of a solve is :attr:`iterate`. lam_f = 0 (Ipopt's restoration phase): W = 0."""
@@ -299,9 +301,8 @@ class DeadlineStop(ca.Callback):
     """Ipopt's iteration callback (casadi's ``iteration_callback``): asks Ipopt to stop (status
     "User_Requested_Stop") at the first iteration, of the solve or of its restoration phase,
     after ``memo`` refused a point or its hard deadline passed. Refused points alone end an
-    iteration, not the solve: with its own ``max_wall_time`` out of reach, Ipopt went on for
-    its 3000 iterations on refused trial points (tests/test_sqp.py). The inputs (nlpsol's
-    outputs at the iterate) are not read."""
+    iteration, not the solve: Ipopt would go on to its iteration limit on refused trial points
+    (tests/test_sqp.py). The inputs (nlpsol's outputs at the iterate) are not read."""
 
     def __init__(self, memo: MemoLinearization, nx: int, ng: int, n_p: int) -> None:
         ca.Callback.__init__(self)

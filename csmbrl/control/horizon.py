@@ -1,5 +1,7 @@
 """The pMPC horizon (paper Eq. 10) rolled out once, as the pieces its solvers need.
 
+Problem
+-------
 Single shooting over the decisions x = [u_1; ...; u_H] (H U,) with parameters
 p = [theta (P,); s_1 (2D,); refs (H R,); n_inv (1,)]:
 
@@ -11,17 +13,22 @@ The limits of step 1 depend on the parameter s_1 only: the solvers get them as s
 When the loss reads no variance entry, s_hat_{H+1} only needs its mean (``f_last``: no pair
 terms); the logs still get the full last state from the same rollout.
 
-:func:`build_horizon` gives the NLP (cost, g) and the ``trajectory`` function for results and
-logs; :func:`build_gauss_newton` gives ``lin(x, p) -> (f, grad_f, B, g, jac_g)`` for
-:class:`csmbrl.control.sqp.GaussNewtonSQP` (and ``B`` for Ipopt's Hessian):
-
+Gauss-Newton linearisation
+--------------------------
     dS_{k+1} = A_k dS_k + B_k E_k,   A_k = d s_hat_{k+1} / d s_hat_k,  B_k = d s_hat_{k+1} / d u_k
     grad_f   = sum_k dS_{k+1}' grad_s l_k,     B = sum_k dS_{k+1}' H_k dS_{k+1}
 
 with E_k the selector of u_k and H_k a positive semi-definite curvature model of the loss in s
-(the loss's own, e.g. :func:`csmbrl.control.losses.pose_loss_hessian`, or its exact Hessian, lifted
-to PSD by the solver). Only first derivatives of f_d enter: one fused value-and-Jacobian call per
-step (:func:`csmbrl.model.dynamics.build_fd_linearization`).
+(the loss's own, e.g. :func:`csmbrl.control.losses.pose_loss_hessian`, or its exact Hessian,
+lifted to PSD by the solver). Only first derivatives of f_d enter: one fused value-and-Jacobian
+call per step (:func:`csmbrl.model.dynamics.build_fd_linearization`).
+
+Contract
+--------
+:func:`build_horizon` gives the NLP (cost, g) and the ``trajectory`` function for results and
+logs; :func:`build_gauss_newton` gives ``lin(x, p) -> (f, grad_f, B, g, jac_g)`` for
+:class:`csmbrl.control.sqp.GaussNewtonSQP` (and ``B`` for Ipopt's Hessian);
+:func:`build_gauss_newton_prepared` gives the same with step 1 from per-solve constants.
 """
 
 from __future__ import annotations

@@ -1,20 +1,22 @@
 """Uncertainty-aware control limits (paper Eqs. 11-14).
 
+Limits
+------
 For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
-:class:`csmbrl.model.dynamics.StateLayout`) the admissible controls are
+:class:`csmbrl.model.dynamics.StateLayout`) and mu_v (U,) the velocities the controls drive
+(``layout.vel``):
 
     Ks(s) = (1 - beta_s) exp(-alpha_s r) + beta_s                      (Eq. 13)
     Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)
     u_max(s) = Ks(s) u_max - Kt(s),   u_min(s) = Ks(s) u_min - Kt(s)   (Eqs. 11-12)
 
-(mu_v (U,): the velocities the controls drive, ``layout.vel``),
-
-intersected with the base box [u_min, u_max] (the actuator's range in control units; see
-"Limits in force" below):
+intersected with the base box [u_min, u_max] (the actuator's range in control units):
 
     u_min*(s) = clip(Ks u_min - Kt, u_min, u_max),   u_max*(s) = clip(Ks u_max - Kt, u_min, u_max)
 
-with the uncertainty measure ``r`` chosen by the mode:
+Uncertainty measure
+-------------------
+The mode chooses r:
 
 - ``"unsafe"`` (baseline-1): r = 0, so Ks = 1, Kt = 0 and the limits are the base limits;
 - ``"model"`` (the paper's contact-safe MBRL): r = ||Sigma_p||_2, the Euclidean norm of the
@@ -22,14 +24,16 @@ with the uncertainty measure ``r`` chosen by the mode:
   positions; for a k-joint arm the 2k sin/cos entries);
 - ``"global"`` (baseline-2): r = 1/N, N the number of samples collected so far.
 
-Limits in force. Eqs. 11-12 scale the box [u_min, u_max] by Ks in (0, 1] and translate it by
--Kt. Scaling alone keeps it inside the box (for u_min <= 0 <= u_max); the translation does not:
-with Kt = gamma_t mu_v, a fast joint (|mu_v| gamma_t > (1 - Ks) max|u|) pushes one bound past
-the actuator's range, which the environment then clips silently, so the model would learn from
-controls it never received. The paper sets gamma_t = (control bound) / (max velocity) "to prevent
-over translation": then |Kt| <= u_bound whenever |mu_v| <= v_max, and the translated interval
-always overlaps the box (for a symmetric box, Ks u_max - Kt >= (beta_s - 1) u_max > u_min). The
-intersection is what that rule intends, made exact for every state and setting:
+Limits in force
+---------------
+Eqs. 11-12 scale the box [u_min, u_max] by Ks in (0, 1] and translate it by -Kt. Scaling alone
+keeps it inside the box (for u_min <= 0 <= u_max); the translation does not: with
+Kt = gamma_t mu_v, a fast joint (|mu_v| gamma_t > (1 - Ks) max|u|) pushes one bound past the
+actuator's range, which the environment then clips silently, so the model would learn from
+controls it never received. The paper sets gamma_t = (control bound) / (max velocity) "to
+prevent over translation": then |Kt| <= u_bound whenever |mu_v| <= v_max, and the translated
+interval always overlaps the box (for a symmetric box, Ks u_max - Kt >= (beta_s - 1) u_max >
+u_min). The intersection is what that rule intends, made exact for every state and setting:
 
 - partial overlap: the part of the translated interval inside the box (the translation still
   removes the controls that accelerate along mu_v, as the paper's safety-measure B asks);
@@ -43,9 +47,11 @@ the feasible set of one step is never empty (a single point when collapsed), and
 in it lies inside [u_min, u_max]. Without translation (Kt = 0) and u_min <= 0 <= u_max the
 intersection changes nothing.
 
-The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: it is exact at
-Sigma_p = 0 (the measured state has zero variance), differs from the norm by at most eps elsewhere,
-and has a finite gradient everywhere, which the NLP solvers need.
+Smoothing
+---------
+The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: exact at
+Sigma_p = 0 (the measured state has zero variance), within eps of the norm elsewhere, and with
+a finite gradient everywhere, which the NLP solvers need.
 """
 
 from __future__ import annotations
@@ -63,13 +69,12 @@ from csmbrl.checks import is_real
 __all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "paper_gamma_t",
            "NORM_EPS", "PAPER_U_MAX"]
 
-#: smoothing of ||Sigma_p||_2 at zero (see the module docstring)
+#: eps, smoothing of ||Sigma_p||_2 at zero: sqrt(||Sigma_p||^2 + eps^2) - eps (module docstring)
 NORM_EPS = 1e-12
 
-#: the paper's base limits |u| <= 0.2 rad/s (Sec. V): u is the velocity change per control step,
-#: so the limits, and gamma_t = 0.2 as the ratio u_max / v_max, are in consistent units; the
-#: env's acceleration action is u / dt (docs/design.md gives the measured reason). The one
-#: place this default lives (tasks, configs and the CLI take it from here)
+#: u_max, the paper's base limit |u| <= 0.2 rad/s (Sec. V, Eqs. 11-12): u is the velocity
+#: change per control step, so u_max and gamma_t = u_max / v_max = 0.2 have consistent units;
+#: the env's action is u / dt (docs/design.md says why). The one place this default lives.
 PAPER_U_MAX = 0.2
 
 _MODES = ("unsafe", "model", "global")

@@ -1,14 +1,21 @@
 """The stage loss of the pMPC, paper Eq. 15, as a casadi.Function of the state and the reference.
 
+Loss
+----
     l(s, ref) = k_s ||p_ref - p_ee(theta)||_2 + k_o ||vec(R_ref) - vec(R_ee(theta))||_2   (Eq. 15)
 
 with theta = atan2(mu_sin, mu_cos) the joint angles of the state mean (the paper's
 Re[-i (mu_cos + i mu_sin)] form of the same angle), p_ee, R_ee the forward kinematics of the tool
 frame; the orientation term is the chordal error e = ||R_ee - R_ref||_F of
-:func:`csmbrl.kinematics.orientation_error` (0 iff R_ee = R_ref). The reference is
+:func:`csmbrl.kinematics.orientation_error` (0 iff R_ee = R_ref).
+
+Reference
+---------
 ``ref = [p_ref (3); vec(R_ref) (9)]`` with vec column-major (CasADi's ``vec``,
 ``R.ravel(order="F")`` in numpy), R = 12 entries.
 
+Smoothing
+---------
 Both norms are smoothed as ``sqrt(||x||^2 + eps^2) - eps``: exact at 0 and within eps of the norm
 elsewhere, but differentiable at 0, where the plain norm's gradient is undefined and Ipopt's
 line search stalls on the reference.

@@ -1,8 +1,12 @@
 """One solve of the pMPC (paper Eq. 10): the plan, how it was found, and its predicted trajectory.
 
+Plan
+----
     u (H, U) = u_1..u_H,   u0 = u_1 in [u_min(s_hat_1), u_max(s_hat_1)]       (Eqs. 11-14)
     states (H+1, 2D) = s_hat_1..s_hat_{H+1} under u,  s_hat_{k+1} = f_d(s_hat_k, u_k)   (Eq. 9)
 
+Lazy trajectory
+---------------
 The trajectory (``states``, ``cost``, ``Ks``, ``Kt``, ``u_min``, ``u_max``, ``sigma_p_norm``) is
 evaluated on first access, not inside ``PMPC.solve``: it is H full f_d evaluations (the variance
 pair sums of every step), about as long as one SQP iteration, and a robot driver needs ``u0``

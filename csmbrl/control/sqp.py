@@ -1,73 +1,82 @@
 """Gauss-Newton SQP with a wall-clock deadline, for the pMPC's small dense NLP (paper Eq. 10).
 
-    minimise f(x)  subject to  lbx <= x <= ubx,  lbg <= g(x) <= ubg        x (n,), g (m,)
+Problem
+-------
+    min_x f(x)  s.t.  lbx <= x <= ubx,  lbg <= g(x) <= ubg,        x (n,), g (m,)
 
-Each iteration evaluates ONE function, ``lin(x, p) -> (f, grad_f (n,), B (n, n), g (m,),
-jac_g (m, n))``, where B is a positive semi-definite curvature model of f (for the pMPC the
-generalized Gauss-Newton matrix sum_k J_k' H_k J_k of the stage losses through the predicted
-states: first derivatives of the dynamics only, no second derivatives of f_d), and solves the QP
+One function is evaluated per point: ``lin(x, p) -> (f, grad_f (n,), B (n, n), g (m,),
+jac_g (m, n))``. B is a positive semi-definite curvature model of f; for the pMPC it is the
+generalised Gauss-Newton matrix sum_k J_k' H_k J_k of the stage losses (first derivatives of
+f_d only). grad_f and jac_g are exact, so the fixed points are the NLP's KKT points; B only
+decides how fast they are reached.
 
-    min_d  1/2 d' (B + rho I) d + grad_f' d
+Step
+----
+    min_d  1/2 d' Bk d + grad_f' d
     s.t.   lbx - x <= d <= ubx - x,   lbg - g <= jac_g d <= ubg - g
 
-with a dense active-set solver (casadi ``conic``, qpOASES by default). The step is globalised by
-backtracking on the l1 merit function phi(x) = f(x) + nu sum viol(x) (Armijo, nu above the QP's
-largest multiplier; step fractions 1, 1/2, 1/8, 1/32: on the rugged models of the first trained
-trials the merit often rises up to 1/8 of a bound-to-bound QP step and falls below 1/30 of it),
-the trial point evaluated with ``lin`` so that an
-accepted step's derivatives come for free; when no trial is accepted the QP is re-solved at the
-same point with Levenberg-Marquardt damping B + mu diag(B) (mu x10 per failure, /10 per full
-step), which turns a bad Gauss-Newton direction into a shorter, steeper one, and the step is
-held in a box |d|_inf <= r, r = 1/64 of the failed step (/8 per further failure, x4 after a
-full step at the box, dropped after a full step well inside it), so that a model trusted in no
-direction still gives a descent step (a trust region in the max norm). The iterate never
-leaves [lbx, ubx]. When the QP is infeasible (linearised constraints that cannot all hold, e.g.
-limits whose linearisations cross inside the bounds; only possible at an infeasible x), its
-elastic form is solved instead (S-l1-QP, Fletcher 1985): each linearised constraint relaxed by
-a slack t >= 0 charged nu_e sum(t), the step then a descent direction of the same l1 merit.
+with Bk = PD(B + S) (:func:`positive_definite`) and S the structured secant correction
+(:func:`structured_secant`), which learns the curvature the Gauss-Newton model leaves out when
+the optimum keeps a residual. A dense active-set solver (casadi ``conic``, qpOASES by default)
+solves it. An infeasible QP (linearised constraints that cannot all hold; only at an infeasible
+x) is replaced by its elastic form (S-l1-QP, Fletcher 1985): each linearised constraint is
+relaxed by a slack t >= 0 charged nu_e sum(t), and the step is still a descent direction of the
+l1 merit.
 
-Convergence: max violation <= tol at x and either the dual residual
-||grad_f + jac_g' lam_g + lam_x||_inf (with the QP's multipliers; it equals ||B d||_inf) <= tol
-or the estimated error of x + d is <= step_tol; then x + d is returned. The estimate is the
-step itself, or after a full step (no damping, no backtracking) the contraction estimate
-theta ||d||_inf with theta = min(1, ||d||_inf / ||d_prev||_inf), the error left after a
-linearly converging step (the a-posteriori estimate of Newton-type methods, Deuflhard 2004,
-Sec. 2.1; on converged closed-loop mixing problems the observed next step is below it). grad_f
-and jac_g are exact, only
-the curvature B is a model, so the fixed points are the NLP's KKT points; B decides how fast
-they are reached.
-B is the Gauss-Newton matrix plus a structured secant correction (:func:`structured_secant`),
-which learns the curvature the Gauss-Newton model leaves out on problems with residuals at the
-optimum.
+Globalisation
+-------------
+Backtracking on the l1 merit phi(x) = f(x) + nu sum viol(x), nu above the QP's largest
+multiplier (Armijo; step fractions 1, 1/2, 1/8, 1/32). Trial points are evaluated with ``lin``,
+so an accepted step's derivatives come for free. When no fraction is accepted, the QP is solved
+again at the same point with Levenberg-Marquardt damping Bk + mu diag(Bk) (mu x10 per failure,
+/10 per full step) and inside the max-norm trust box |d|_inf <= r (r = 1/64 of the failed step,
+/8 per further failure, x4 after a full step at the box, dropped after a full step well inside
+it): a model trusted in no direction still gives a descent step. The iterate never leaves
+[lbx, ubx].
 
-With ``prepared`` = (prepare, lin_p), the same linearisation in two parts: ``prepare(p) ->
-consts`` and ``lin_p(x, p, *consts)`` (the pMPC's step 1 depends on its parameters through
-constants that need not be recomputed at each x, :mod:`csmbrl.model.first_step`). From evaluation
-``prepare_after`` + 1 of a solve on, lin_p is called (consts computed once, then); before it
-lin: a solve that ends within ``prepare_after`` evaluations (a converged warm start) does not
-pay for the constants. ``evaluations`` counts the calls of either.
+Convergence
+-----------
+At an x with max viol(x) <= tol, x + d is returned when the dual residual
+||grad_f + jac_g' lam_g + lam_x||_inf = ||Bk d||_inf <= tol (the QP's multipliers), or when the
+estimated error of x + d is <= step_tol. The estimate is ||d||_inf, or after a full step (no
+damping, no backtracking) theta ||d||_inf with theta = min(1, ||d||_inf / ||d_prev||_inf): the
+error left after a linearly converging step (Deuflhard 2004, Sec. 2.1).
 
-Deadline (``time.perf_counter()`` seconds): before each evaluation the solver predicts its end
-from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when
-that would pass ``deadline``; an answer found after it is not returned as a success either.
-``max_evaluations`` is the deterministic counterpart: at most that many calls of ``lin`` per solve
-(status ``"Evaluation_Limit"``). With ``extra_evaluations`` E > 0 that budget is soft for a
-solve whose iterate the caller could not use: at the limit it goes on while no step has been
-accepted yet or max viol(x) > max(``feasibility_target``, max viol(x0)) (x0 the clipped start),
-for at most E more calls, and stops at the first limit check where neither holds (still
-deterministic). Stopped by either (or by ``max_iter``), the last accepted
-iterate is returned: with the caller's acceptance (``csmbrl.control.pmpc``) this is a real-time
-iteration scheme, as acados' SQP-RTI with a fixed evaluation budget instead of one iteration.
-With ``merit`` = (x, p) -> (f, g), the trial point that reaches the budget (or its soft cap)
-is evaluated by f and g alone: the solve ends there when the trial is accepted, and nothing
-would use lin's derivatives at it (the pMPC's merit costs ~60 % of lin; 2 evaluations at
-M = 65: 1 lin + 1 merit). Accepted while the soft budget goes on, the trial is evaluated by
-lin too, counted as the same evaluation: the iterates, statuses and evaluation counts are
-those without ``merit``, only the QP at the final point (whose step is never taken) is not
-solved, so a budget's last iterate is no longer reported as converged.
+Two-part linearisation
+----------------------
+With ``prepared`` = (prepare, lin_p): ``prepare(p) -> consts`` once per solve, then
+``lin_p(x, p, *consts)`` per point (the pMPC's step 1, :mod:`csmbrl.model.first_step`).
+Evaluations 1 .. ``prepare_after`` use lin and the later ones lin_p, so a solve that ends early
+(a converged warm start) never pays for the constants. ``evaluations`` counts both.
 
-All functions are called through casadi's zero-copy buffers (:mod:`csmbrl.control.fastcall`), p
-bound by reference for the whole solve.
+Deadline
+--------
+``deadline`` (``time.perf_counter()`` s): before each evaluation the solver predicts its end
+from the slowest evaluation so far and stops with status ``"Deadline"`` (success False) when it
+would pass the deadline. An answer found after the deadline is never a success.
+
+Evaluation budget
+-----------------
+``max_evaluations``: at most that many evaluations per solve (status ``"Evaluation_Limit"``),
+the deterministic counterpart of the deadline. With ``extra_evaluations`` E > 0 the budget is
+soft: at the limit the solve goes on, for at most E more evaluations, while no step has been
+accepted or max viol(x) > max(``feasibility_target``, max viol(x0)) (x0 the clipped start).
+Stopped by either limit (or by ``max_iter``), the solve returns its last accepted iterate; with
+the caller's acceptance (``csmbrl.control.pmpc``) this is a real-time iteration scheme, as
+acados' SQP-RTI with an evaluation budget instead of one iteration.
+
+``merit`` = (x, p) -> (f, g) evaluates the trial point that reaches the budget (or its soft
+cap) by f and g alone: the solve ends there if it is accepted, and nothing would use lin's
+derivatives. If the soft budget goes on, the trial is evaluated by lin too, counted as the same
+evaluation. Iterates, statuses and evaluation counts are those without ``merit``; only the QP
+at the final point (whose step is never taken) is not solved, so a budget's last iterate is not
+reported as converged.
+
+Calls
+-----
+Every function is called through casadi's zero-copy buffers (:mod:`csmbrl.control.fastcall`);
+p is bound by reference for the whole solve. Measurements behind these choices:
+docs/design.md, "Design notes and measurements".
 """
 
 from __future__ import annotations
@@ -184,22 +193,21 @@ class SQPResult:
 
 class GaussNewtonSQP:
     """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
-    docstring). ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
-    ``max_iter``: QPs per solve; ``max_evaluations``: calls of ``lin`` per solve (None: no
-    limit); ``qpsol``: casadi conic plugin; ``regularization``: rho relative to max(1, ||B||);
-    ``step_tol``: the step tolerance (default ``tol``), in units of x; ``extra_evaluations``,
-    ``feasibility_target``: the soft evaluation budget (module docstring; target in units of g);
-    ``prepared``, ``prepare_after``: lin in two parts with per-solve constants (module
-    docstring); ``merit``: (x, p) -> (f, g), the budget's last trial (module docstring);
-    ``secant_after``: the structured secant correction of B is updated from the step
-    of that iteration on (1: always; None: never). When B is a majorizer of f's curvature on
-    purpose (the pMPC's pose loss, :func:`csmbrl.control.losses.pose_loss_hessian`) the secant would
-    pull B back to the norm's flat radial curvature, which the majorizer is there to avoid
-    (measured: 4 instead of 32-52 iterations on closed-loop problems of the mixing task): the
-    pMPC then starts it at iteration 3, so a solve that Gauss-Newton does not finish in two
-    steps (large residuals: early, unreachable references) learns the curvature Gauss-Newton
-    leaves out (measured on first-trained-trial baseline-1 problems: 11-31 iterations to Ipopt's
-    KKT points or better, where without it 60 iterations ended far off)."""
+    docstring).
+
+    ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
+    ``max_iter``: QPs per solve; ``max_evaluations``: evaluations per solve (None: no limit);
+    ``qpsol``: casadi conic plugin; ``regularization``: rho relative to max(1, ||B||);
+    ``step_tol``: the step tolerance in units of x (default ``tol``); ``extra_evaluations``,
+    ``feasibility_target``: the soft evaluation budget (target in units of g); ``prepared``,
+    ``prepare_after``: the two-part linearisation; ``merit``: (x, p) -> (f, g), the budget's
+    last trial; ``secant_after``: the first iteration whose step updates the secant correction
+    S of B (1: always; None: never).
+
+    Where B is a majorizer of f's curvature on purpose (the pMPC's pose loss,
+    :func:`csmbrl.control.losses.pose_loss_hessian`), the pMPC starts S at iteration 3: earlier,
+    S would pull B back to the norm's flat radial curvature; later, it learns what Gauss-Newton
+    leaves out on large-residual solves (early, unreachable references)."""
 
     def __init__(self, lin: ca.Function, *, tol: float = 1e-6, max_iter: int = 20,
                  qpsol: str = "qpoases", regularization: float = 1e-9,
@@ -420,8 +428,7 @@ class GaussNewtonSQP:
             # converged: that residual (as Ipopt's tol), or the step, within tol; or steps that
             # change the merit by round-off only (3 in a row: nothing can be verified any more)
             step = float(np.abs(d).max())
-            # error of x + d: the step, or after a full step the contraction estimate (module
-            # docstring)
+            # error of x + d: the step, or after a full step the contraction estimate (Convergence)
             err = step if prev_step is None else step * min(1.0, step / max(prev_step, 1e-300))
             small = dual <= self.tol or err <= self.step_tol or stalled >= _STALLED
             # a step held by the trust box says nothing about stationarity
