@@ -1,5 +1,7 @@
 """Calibration of Gaussian predictions: is a predicted variance worth what it says?
 
+Scores
+------
 For predictions y ~ N(m, v) (elementwise, arrays of one shape) and realised values y:
 
 - negative log predictive density  NLPD = mean of 0.5 ln(2 pi v) + (y - m)^2 / (2 v);
@@ -9,17 +11,20 @@ For predictions y ~ N(m, v) (elementwise, arrays of one shape) and realised valu
 - z_rms = sqrt(mean (y - m)^2 / v): 1 for calibrated variances, and z_rms^2 is the factor the
   variances would have to be multiplied by to match the realised squared errors.
 
-For a calibrated predictor c(p) = p at every p (the reliability diagram is the diagonal), z_rms
-= 1, and the NLPD is as low as the predictor's mean allows. Over-confidence (v too small) shows
-as c(p) < p and z_rms > 1.
+Reading them
+------------
+For a calibrated predictor c(p) = p at every p (the reliability diagram is the diagonal),
+z_rms = 1, and the NLPD is as low as the predictor's mean allows. Over-confidence (v too small)
+shows as c(p) < p and z_rms > 1.
 
+Sources
+-------
 ``predicted_next`` / ``observed_next`` of a run folder (csmbrl.loop.results) hold exactly such
-predictions: :func:`run_reliability` reads them for ``csmbrl plot``.
-
-:func:`sample_rollout` is the Monte Carlo reference for H-step predictions of f_d (Eq. 7): it
-propagates samples through functions drawn from the LGM-FF weight posterior, with or without
-the two approximations moment matching makes (a Gaussian with diagonal covariance at every
-step; weights independent from one step to the next).
+predictions: :func:`run_reliability` reads them for ``csmbrl plot``. :func:`sample_rollout` is
+the Monte Carlo reference for H-step predictions of f_d (Eq. 7): it propagates samples through
+functions drawn from the LGM-FF weight posterior, with or without the two approximations moment
+matching makes (a Gaussian with diagonal covariance at every step; weights independent from one
+step to the next).
 """
 
 from __future__ import annotations

@@ -1,13 +1,15 @@
 """Fastfood random Fourier features (Le, Sarlos, Smola 2013; SPEC section 3).
 
-The feature map of one output model is
-
-    phi(z) = M^-1/2 [cos(W z); sin(W z)],   W = Omega diag(1/l)   (M, D),
+Feature map
+-----------
+    phi(z) = M^-1/2 [cos(W z); sin(W z)]  (2M,),   W = Omega diag(1/l)  (M, D),
 
 so that ``sigma_f^2 phi(z)' phi(z')`` approximates the ARD squared-exponential kernel
 ``sigma_f^2 exp(-||(z - z') / l||^2 / 2)``. ``M`` counts *frequencies* (rows of W); the feature
 vector has ``F = 2M`` entries (docs/design.md).
 
+Fixed frequencies
+-----------------
 Omega is drawn once with the Fastfood construction and then kept fixed: the length-scales only
 rescale its columns, so the marginal-likelihood search moves smoothly and a refit with the same
 seed reproduces the same model.

@@ -1,12 +1,18 @@
 """Model parameters that know which model configuration produced them.
 
-theta (P,) of a :class:`csmbrl.model.dynamics.DynamicsModel` is a :class:`ModelParameters`: a float
-ndarray that carries the :class:`ModelFingerprint` of the model (layout, M, targets, seed,
-noise option). Two models of the same size can differ in meaning (delta vs absolute targets,
-other Fastfood draws), and their thetas are then interchangeable in shape only; a pMPC built with
-``PMPC.from_model`` records its model's fingerprint and :func:`check_parameters` refuses a theta
-of another configuration instead of returning a wrong plan with a successful solver status.
-A plain array (no fingerprint) is accepted as it is: its origin cannot be told.
+Contract
+--------
+theta (P,) of a :class:`csmbrl.model.dynamics.DynamicsModel` is a :class:`ModelParameters`: a
+float ndarray that carries the :class:`ModelFingerprint` of the model (layout, M, targets,
+seed, noise option). A pMPC built with ``PMPC.from_model`` records its model's fingerprint, and
+:func:`check_parameters` refuses a theta of another configuration. A plain array (no
+fingerprint) is accepted as it is: its origin cannot be told.
+
+Why
+---
+Two models of the same size can differ in meaning (delta vs absolute targets, other Fastfood
+draws): their thetas are then interchangeable in shape only, and a wrong one would give a
+wrong plan with a successful solver status.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """The first step of the pMPC horizon, s_hat_2 = f_d(s_1, u_1) (paper Eqs. 5-6, 9), from
 constants computed once per solve.
 
+Problem
+-------
 The planning state s_1 = [mu (D,); var (D,)] is a parameter of the NLP; only the control u_1
 (U,) is a decision. In one output's moments (:mod:`csmbrl.model.moments`), with z = [mu; u],
 m = W z + b, c = cos m, sn = sin m, v = [c; sn] (2M,):
@@ -12,15 +14,26 @@ m = W z + b, c = cos m, sn = sin m, v = [c; sn] (2M,):
 with the upper-triangular A_ij = E+_p gp_p + E-_p gm_p (the c_i c_j terms), Bm_ij = E+_p gp_p -
 E-_p gm_p (sn_i sn_j), Dm_ij = E+_p ka_p + E-_p ks_p (c_i sn_j), Em_ij = E-_p ks_p - E+_p ka_p
 (sn_i c_j): the product-to-sum terms of ``moment_expressions`` regrouped by the products of
-cos m and sin m. So e and K, all the exponentials and the M (M + 1) / 2 pair terms, are
-constants of a solve (:func:`prepare`), and each evaluation of step 1 costs one matrix-vector
-product per output, (2M)^2 multiply-adds, with
+cos m and sin m.
+
+Constants
+---------
+e and K, all the exponentials and the M (M + 1) / 2 pair terms, are constants of a solve
+(:func:`prepare`).
+
+Step
+----
+Each evaluation of step 1 costs one matrix-vector product per output, (2M)^2 multiply-adds:
 
     d <Q, Gamma> / d m = 2 (y[M:] o c - y[:M] o sn),  y = K v
     d mean / d u = W_u' g,  g = e o (w_s o c - w_c o sn) / sqrt(M)   (W_u = W[:, D:], (M, U))
 
 and the rest as in ``moment_jacobian_expressions`` restricted to the u columns. No Jacobian in
-s_1 is formed (s_1 is a parameter). Same numbers as the first step of the full linearisation
+s_1 is formed (s_1 is a parameter).
+
+Check
+-----
+Same numbers as the first step of the full linearisation
 (``csmbrl.model.dynamics.build_fd_linearization``) to round-off (tests/test_first_step.py).
 """
 

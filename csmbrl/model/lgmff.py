@@ -1,22 +1,28 @@
 """LGM-FF: one Bayesian linear regression on Fastfood features per output (paper Eqs. 2-4).
 
+Model
+-----
 For output i with features Phi (N, F), F = 2M, prior w ~ N(0, sigma_f^2 I), noise sigma_n^2:
 
     Abar = Phi' Phi + (sigma_n^2 / sigma_f^2) I              (F, F), Cholesky L L' = Abar
     A    = Abar / sigma_n^2,   w_bar = A^-1 Phi' y / sigma_n^2 = Abar^-1 Phi' y     (Eqs. 3-4)
     f(z) ~ N(w_bar' phi(z), phi(z)' A^-1 phi(z))                                     (Eq. 2)
 
+Units
+-----
 Everything is computed on standardised inputs z = (x - x_mean) / x_std and targets
 (y - y_mean) / y_std; the reported noise variance and predictions are in output units.
 
-Hyperparameters (ARD length-scales l (D,), sigma_f^2, sigma_n^2 per output) maximise the log
-marginal likelihood, by Woodbury and the determinant lemma in O(N F^2 + F^3):
+Hyperparameters
+---------------
+ARD length-scales l (D,), sigma_f^2 and sigma_n^2 per output maximise the log marginal
+likelihood, by Woodbury and the determinant lemma in O(N F^2 + F^3):
 
     log p(y) = -(y'y - y'Phi w_bar) / (2 sigma_n^2) - ((N - F) log sigma_n^2 + F log sigma_f^2
                + log|Abar|) / 2 - N log(2 pi) / 2,
 
-with its analytic gradient in the log hyperparameters (see ``log_marginal_likelihood``),
-using L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor).
+with its analytic gradient in the log hyperparameters (``log_marginal_likelihood``), by
+L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor).
 
 Equation numbers: the table of docs/design.md.
 """
@@ -58,7 +64,7 @@ class LGMFFConfig:
     """First jitter added to diag(Abar) relative to its mean diagonal on Cholesky failure."""
     init_lengthscale: float | None = None
     """Initial l in standardised input units; None: sqrt(D), the typical distance between
-    standardised inputs (starting there took about half the L-BFGS-B iterations of l = 1)."""
+    standardised inputs (fewer L-BFGS-B iterations than l = 1, docs/design.md)."""
     init_noise_var: float = 1e-2
     """Initial sigma_n^2 in standardised target units."""
     lengthscale_bounds: tuple[float, float] = (1e-2, 1e3)
@@ -267,8 +273,7 @@ class LGMFF:
 
         BLAS runs on one thread meanwhile: the matrices are (2M, 2M) and (N, 2M), too small
         for threads to pay, and on a busy machine OpenBLAS's threads spin-wait for each other
-        (measured: `csmbrl demo` beside two other jobs on 2 cores took 71.6 s with the default
-        threads, 14.5 s with one, the refits making the difference)."""
+        (docs/design.md)."""
         with threadpool_limits(limits=1, user_api="blas"):
             return self._fit(X, Y)
 
