@@ -1,5 +1,7 @@
 """The settings of a run, composed from the component configs (as mbrl-lib composes groups).
 
+Composition
+-----------
     MBRLConfig
       n_trials, n_steps, seed          Algorithm 1 (N_trial, L_step) and the run's seed
       model:  DynamicsConfig           f_d (Eq. 9) and its LGM-FF fit (model.lgmff: LGMFFConfig)
@@ -7,15 +9,22 @@
       limits: LimitsSettings           which limits of Eqs. 11-14 (setting, ln alpha, beta_s, ...)
       task:   TaskSettings | None      the paper task to build (None: a Task object is passed)
 
-Every default lives in its component's config; this module only composes them. A field is
-reached by its dotted path (``pmpc.max_iter``, ``model.lgmff.n_features``, ``limits.setting``)
-in :meth:`MBRLConfig.override` and in ``csmbrl run ... --set pmpc.max_iter=50``. The flat
-names of the earlier, flat MBRLConfig (:data:`FLAT_KEYS`: ``horizon``, ``n_features``,
-``setting``, ``ln_alpha_s``, ``variance``, ...) still work as constructor keywords, in
+Every default lives in its component's config; this module only composes them.
+
+Dotted paths
+------------
+A field is reached by its dotted path (``pmpc.max_iter``, ``model.lgmff.n_features``,
+``limits.setting``) in :meth:`MBRLConfig.override` and in ``csmbrl run ... --set
+pmpc.max_iter=50``. :meth:`MBRLConfig.to_dict` is the nested form ``config.json`` stores;
+:meth:`MBRLConfig.from_dict` reads it back.
+
+Flat names
+----------
+The names of the flat MBRLConfig (:data:`FLAT_KEYS`: ``horizon``, ``n_features``, ``setting``,
+``ln_alpha_s``, ``variance``, ...) still work as constructor keywords, in
 ``dataclasses.replace`` and as read-only attributes; they set and read their field.
-:meth:`MBRLConfig.to_dict` is the nested form ``config.json`` stores; :meth:`MBRLConfig.from_dict`
-reads it back, and also the flat form written before the composition (``horizon``,
-``n_features``, ``pmpc_variant``, ``solver_tol``, ... at the top level, :data:`FLAT_KEYS`).
+:meth:`MBRLConfig.from_dict` also reads the flat form of older config.json files (those keys at
+the top level).
 """
 
 from __future__ import annotations
@@ -91,8 +100,8 @@ def format_ln_alpha(v: float | None) -> str:
 class LimitsSettings:
     """Which limits (Eqs. 11-14) a run uses; :meth:`build` adds the task's base limits."""
 
-    #: "baseline-1" (alpha = 0) | "baseline-2" (r = 1/N) | "contact-safe" (r = ||Sigma_p||_2),
-    #: Sec. V-B.2
+    #: the paper's setting (Sec. V-B.2): "baseline-1" (alpha = 0) | "baseline-2" (r = 1/N) |
+    #: "contact-safe" (r = ||Sigma_p||_2)
     setting: str = "contact-safe"
     #: ln alpha_s of Eq. 13 (alpha in 1/variance); None: alpha_s = 0, scaling off
     ln_alpha_s: float | None = _PAPER_LN_ALPHA

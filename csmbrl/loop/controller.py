@@ -1,9 +1,13 @@
 """The contact-safe controller of Algorithm 1, shared by the run loop and a robot driver.
 
+Contents
+--------
 One object holds what a step of Algorithm 1 needs: the pMPC of Eq. 10 (built once with
 :meth:`csmbrl.control.pmpc.PMPC.from_model`), the current model's weights theta, the limits of
-Eqs. 11-14 and the policy of the untrained model. Per control period:
+Eqs. 11-14 and the policy of the untrained model.
 
+Per control period
+------------------
     s_t       = [mu(joint_angles, joint_velocities); 0]                     (2D,)  measured
     u_t       = act(s_t, refs)                              first control, planned from s_t
     s_hat_t+1, u_t+1 = plan_ahead(s_t, u_t, refs')          while u_t runs (Sec. IV-A.4):
@@ -12,11 +16,15 @@ Eqs. 11-14 and the policy of the untrained model. Per control period:
 ``refs`` (H, R) are the references of s_hat_2 .. s_hat_{H+1} of the plan (Eq. 10), i.e. of the
 states after u, u+1, ..., u+H-1 have run.
 
-Untrained model (no samples yet): a zero-data model predicts no effect of u, so the pMPC has no
-gradient; ``act`` then draws u uniformly inside the limits in force at the planning state
-(Ks, Kt from the prior variance) from the ``rng`` it is given (solver status ``"random"``).
+Untrained model
+---------------
+With no samples yet, a zero-data model predicts no effect of u, so the pMPC has no gradient;
+``act`` then draws u uniformly inside the limits in force at the planning state (Ks, Kt from the
+prior variance) from the ``rng`` it is given (solver status ``"random"``).
 
-Safety: every control returned lies within the limits at the state it was planned from
+Safety
+------
+Every control returned lies within the limits at the state it was planned from
 (``PMPCResult.u0``'s contract; the random policy draws inside them). The loop
 (:mod:`csmbrl.loop.mbrl`) and ``examples/robot_driver.py`` both drive this class.
 """

@@ -1,5 +1,7 @@
 """Contact-safe MBRL, the paper's Algorithm 1, with one-step-ahead pMPC planning (Sec. IV-A.4).
 
+Algorithm
+---------
 For n = 1..N_trial: reset; observe s_1; plan u* from s_1; then for j = 1..L_step:
 apply u_j = u*(1); predict s_hat_{j+1} = f_d(s_j, u_j) (Eq. 9); plan u* from s_hat_{j+1} (Eq. 10
 with the limits of Eqs. 11-14 at the planned states); observe s_{j+1}; store (s_j, u_j, s_{j+1}).
@@ -7,7 +9,9 @@ At the end of each trial the trial's log is written (:mod:`csmbrl.loop.results`)
 model is retrained on all samples so far (hyperparameters included); a run killed during the
 refit keeps the trial, and its resume recomputes the refit from the trial files.
 
-Conventions (docs/design.md):
+Conventions
+-----------
+Those of docs/design.md:
 
 - the task observes the coordinates of its ``StateLayout`` (an arm: [theta; theta_dot]); the
   state is mu = layout.embed(x) (an arm: [sin theta; cos theta; theta_dot]) with variance 0,
@@ -21,14 +25,19 @@ Conventions (docs/design.md):
   ln alpha = None means alpha = 0 (that mechanism off);
 - ||Sigma_p|| is built from the predicted variances of f_d, by default latent + noise
   (``MBRLConfig.variance``; "latent" is the paper's literal Eq. 6), the definition whose
-  intervals were calibrated on held-out trials (docs/model.md);
-- determinism and resume: every random draw of trial n comes from ``SeedSequence([seed, n])``,
-  each retraining builds a fresh model from the seed and all samples, and the pMPC's warm start
-  is cleared at every trial start, so trial n depends only on (seed, samples of trials < n).
-  A resumed run retrains from the saved samples and gives the same results as an uninterrupted
-  one;
-- run folder: owned by one run at a time (csmbrl.loop.runlock); a new run refuses a folder holding
-  another run's trials unless ``overwrite``; ``resume`` with a larger ``n_trials`` extends a run.
+  intervals were calibrated on held-out trials (docs/model.md).
+
+Determinism and resume
+----------------------
+Every random draw of trial n comes from ``SeedSequence([seed, n])``, each retraining builds a
+fresh model from the seed and all samples, and the pMPC's warm start is cleared at every trial
+start, so trial n depends only on (seed, samples of trials < n). A resumed run retrains from
+the saved samples and gives the same results as an uninterrupted one.
+
+Run folder
+----------
+Owned by one run at a time (csmbrl.loop.runlock); a new run refuses a folder holding another
+run's trials unless ``overwrite``; ``resume`` with a larger ``n_trials`` extends a run.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """Scene outcomes of finished trials, measured by replaying them: the trial's env seed and its
 logged controls drive a fresh environment again, step by step.
 
+Replay
+------
 The csmbrl scenes are deterministic (same seed and actions give bit-identical states,
 docs/envs.md), and Algorithm 1 resets trial n with the seed drawn from
 ``SeedSequence([seed, n])`` (docs/mbrl.md), so the replay reproduces the trial exactly; every
@@ -9,6 +11,8 @@ bit) and raises otherwise. It gives what a trial file does not keep: the scoopin
 ``particles_transferred`` / ``particles_spilled`` and ``joint_torque`` per step, and rendered
 images of the bowls at the start and the end of a trial.
 
+Scooping outcomes
+-----------------
 :func:`scooping_outcomes` is the ``after_run`` hook of the scooping study
 (:class:`csmbrl.studies.sweep.RunSpec`): it writes ``outcomes.json`` (one record per trial, see
 :func:`scoop_record`) and, for the runs asked, ``render_start.png`` / ``render_end.png`` of the

@@ -1,7 +1,7 @@
 """Results of an MBRL run on disk: ``trial_XXX.npz`` per trial, ``config.json``, ``summary.json``.
 
-A run folder holds
-
+Run folder
+----------
 - ``config.json``: the run's configuration (written before the first trial); ``--resume``
   refuses to continue a folder whose configuration differs from the one asked for, except for a
   larger ``n_trials`` (the run is extended); a new run refuses a folder holding another run's
@@ -16,6 +16,8 @@ A run folder holds
   trial, package versions and CPU: csmbrl.provenance), appended; not part of the config, so a
   run resumes on newer packages.
 
+Writes and damage
+-----------------
 Every file is written to a temporary name in the same folder and moved into place with
 ``os.replace``, so a run killed at any moment leaves only complete files behind; files get the
 usual ``0o666 & ~umask`` mode. A damaged trial file (truncated, bit-flipped) raises

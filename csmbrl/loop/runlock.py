@@ -1,12 +1,21 @@
 """One run at a time per run folder: an OS-level lock file holding the owner's pid and host.
 
+Lock
+----
 ``RUN_DIR/.lock`` is locked with ``fcntl.flock`` (exclusive, non-blocking) for the whole run and
 holds ``{"pid", "host", "started"}`` of the owner. A second run on the folder fails at once with
-:class:`RunLockedError` naming that owner. The kernel drops a flock when its process dies, so the
-lock of a killed run (SIGKILL, power loss of a local disk) is stale by construction: the next run
-takes it over, logging the dead owner, and no pid guessing is needed. The file is removed on
-release; an acquirer that locked a file which was removed or replaced meanwhile retries on the
-new one, so two runs can never both hold the folder.
+:class:`RunLockedError` naming that owner.
+
+Stale locks
+-----------
+The kernel drops a flock when its process dies, so the lock of a killed run (SIGKILL, power
+loss of a local disk) is stale by construction: the next run takes it over, logging the dead
+owner, and no pid guessing is needed.
+
+Release
+-------
+The file is removed on release; an acquirer that locked a file which was removed or replaced
+meanwhile retries on the new one, so two runs can never both hold the folder.
 """
 
 from __future__ import annotations

@@ -1,20 +1,24 @@
 """What Algorithm 1 needs to know about a task: an environment, how its observation maps to the
 state of Eq. 9, the stage loss of Eq. 10 and the reference over time.
 
-:class:`Task` is the one object the MBRL loop (:func:`csmbrl.loop.mbrl.run_mbrl`) talks to. It wraps
-any gymnasium environment with a ``Box`` action space:
+Task
+----
+:class:`Task` is the one object the MBRL loop (:func:`csmbrl.loop.mbrl.run_mbrl`) talks to. It
+wraps any gymnasium environment with a ``Box`` action space:
 
 - ``layout``: a :class:`csmbrl.model.dynamics.StateLayout` declaring the observed coordinates x
   (angle, plain position or velocity each) and which velocities the controls drive; default
   ``StateLayout(n_joints)``, the arm x = [theta; theta_dot] with every joint actuated;
 - ``observe(obs) -> x (n_x,)``: the coordinates of the layout (angles in rad); the loop forms
   mu = layout.embed(x) (angles as sin/cos), variance 0 for an observed state. For an arm layout
-  ``observe`` may also return the pair ``(theta (k,), theta_dot (k,))`` (the original contract);
+  ``observe`` may also return the pair ``(theta (k,), theta_dot (k,))``;
 - ``loss``: a ``casadi.Function`` l(s (2D,), ref (R,)) -> (1,), the stage loss of Eq. 10;
 - ``reference(env, t) -> ref (R,)``: the reference at time t (s) from the trial start;
 - ``metrics(obs, info, ref) -> StepMetrics``: tracking error, contact force and the end-effector
   and reference positions after a step, for the logs and figures.
 
+Builders
+--------
 :func:`mixing_task` and :func:`scooping_task` build the paper's two tasks on the ``csmbrl``
 MuJoCo environments; :func:`gym_task` builds one for any other gymnasium environment and
 derives its limits, gamma_t and braking fallback from the env (see docs/own_env.md and
@@ -106,7 +110,7 @@ class Task:
     action_scale: float = 1.0
     #: JSON-able facts stored in the run's config.json (e.g. bowl_center, bowl_radius for Fig. 9)
     metadata: Mapping[str, Any] = field(default_factory=dict)
-    #: the state layout (Eq. 8) of the coordinates ``observe`` returns; None: StateLayout(n_joints)
+    #: the state layout (Eq. 9) of the coordinates ``observe`` returns; None: StateLayout(n_joints)
     layout: StateLayout | None = None
     #: gamma_t of Eq. 14 (control units per velocity unit): the paper's rule is control bound /
     #: max velocity (``limits.paper_gamma_t``); 0.2 for the arms (Sec. V). MBRLConfig.gamma_t,
