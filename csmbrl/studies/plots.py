@@ -1,5 +1,7 @@
 """The paper's figures from a results folder (PNG and PDF by default, matplotlib's Agg canvas).
 
+Figures
+-------
 - :func:`plot_learning_curves`: per-trial tracking error and top-3/5/10% contact force, mean over
   seeds with a 95% Student-t interval (paper Figs. 7-8);
 - :func:`plot_ks_over_trials`: the mean scaling factor Ks (Eq. 13) per trial (Fig. 8, middle);
@@ -8,14 +10,16 @@
 - :func:`plot_control_limits`: u_min, u_max and u over one trial for runs with and without
   scaling / translating (Fig. 10);
 - :func:`plot_ks_band`: per trial, the mean Ks over seeds with the band of the seeds' trial
-  means and the 5-95% band of all steps (issue 14);
+  means and the 5-95% band of all steps;
 - :func:`plot_reliability`: reliability diagram, predicted against observed coverage of the
   central intervals of Gaussian predictions (csmbrl.model.calibration);
 - :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
 
+Output
+------
 Figures are drawn on ``matplotlib.figure.Figure`` with an Agg canvas, so no global pyplot state
 or display is touched. Each is written as PNG (150 dpi) and PDF unless ``formats`` (every plot
-function, ``csmbrl plot --format``) names others: PNG alone takes about half the time.
+function, ``csmbrl plot --format``) names others (docs/mbrl.md, "Command line").
 """
 
 from __future__ import annotations

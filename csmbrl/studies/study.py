@@ -1,5 +1,7 @@
 """Statistics of a settings x seeds study over its seeds, and the paper-findings table.
 
+Records
+-------
 A study folder (:mod:`csmbrl.studies.sweep`) holds one run per (setting, seed). For a per-trial
 metric the runs of a setting give an array x (S, T) (S seeds, T trials); its study record is
 
@@ -8,6 +10,8 @@ metric the runs of a setting give an array x (S, T) (S seeds, T trials); its stu
 - ``NAME_sd`` (T,): the spread over seeds (sample sd), with ``NAME_sd_ci95`` (T, 2) a seeded
   percentile bootstrap interval over seeds (the sd of few samples is far from normal).
 
+Tables
+------
 :func:`mixing_statistics` builds the per-setting JSON of ``benchmarks/paper_mixing.py``;
 :func:`mixing_findings_table` turns that JSON into the markdown table of the paper's findings
 (a)-(e) of Sec. V-A against ours. :func:`scooping_statistics` and
@@ -45,8 +49,8 @@ def student_t_interval(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     mean +- t_{0.975, n-1} * std / sqrt(n); with one seed the interval collapses to the mean.
     NaN entries (a seed with fewer trials) are left out per trial. The figures' interval
     (``csmbrl.studies.plots.mean_ci95`` is this function). The quantile is
-    ``scipy.special.stdtrit``, what ``scipy.stats.t.ppf`` evaluates, without importing scipy.stats
-    (0.65 s).
+    ``scipy.special.stdtrit``, what ``scipy.stats.t.ppf`` evaluates, without the slow import of
+    scipy.stats (docs/mbrl.md).
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 2:
@@ -154,8 +158,8 @@ def mixing_statistics(root: str | os.PathLike[str], error_trial: int = 8,
     1-based, or the last when runs are shorter), ``top{3,5,10}_force_n`` (per seed the mean over
     trials, then over seeds), ``mean_Ks``, ``max_force_n`` (largest over all), ``n_seeds``,
     ``seeds``, ``n_trials``, ``per_seed`` (the per-seed arrays behind the numbers) and
-    ``solver`` (:func:`solve_statistics` of those runs). Only
-    runs with at least ``n_trials`` finished trials count (default: the shortest run's count).
+    ``solver`` (:func:`solve_statistics` of those runs). Only runs with at least ``n_trials``
+    finished trials count (default: the shortest run's count).
     """
     if error_trial < 1:
         raise ValueError(f"error_trial is 1-based, got {error_trial}")
@@ -352,10 +356,10 @@ def scooping_statistics(root: str | os.PathLike[str], n_trials: int | None = Non
     ``top5_force_by_trial_n``, ``max_force_by_trial_n``, ``mean_Ks_by_trial``; per seed then
     over seeds ``n_scoops`` (successful scoops in the run), ``spilled_total`` (over the run's
     trials), ``top5_torque_nm`` and ``top5_force_n`` (mean over trials), each with ``_ci95``;
-    ``max_torque_nm`` / ``max_force_n`` (largest over all), ``n_seeds``, ``seeds``, ``n_trials``
+    ``max_torque_nm`` / ``max_force_n`` (largest over all), ``n_seeds``, ``seeds``, ``n_trials``,
     ``per_seed`` (incl. ``top5_torque_by_joint_nm`` (S, T, k)) and ``solver``
-    (:func:`solve_statistics`). Runs with fewer than
-    ``n_trials`` replayed trials are left out (default: the shortest run's count).
+    (:func:`solve_statistics`). Runs with fewer than ``n_trials`` replayed trials are left out
+    (default: the shortest run's count).
     """
     out: dict[str, Any] = {}
     for name, runs in run_summaries(root).items():

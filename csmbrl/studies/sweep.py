@@ -1,5 +1,7 @@
 """Settings x seeds sweeps of Algorithm 1 on local processes or an existing cluster engine.
 
+Jobs
+----
 Each job is one :class:`RunSpec` (task name, MBRLConfig, run folder) executed by
 :func:`run_job` in a worker. Jobs are handed to an existing executor, never to a scheduler of
 our own:
@@ -9,14 +11,17 @@ our own:
 - ``engine="ray"``: ``ray.init(address)`` and one ``ray.remote`` task per job;
 - ``engine="dask"``: ``dask.distributed.Client(address)`` and ``client.map``.
 
-Ray and Dask are imported only when asked for (``pip install csmbrl[cluster]``). A local run
-writes its trials to its own folder as they finish, so a sweep can be resumed trial by trial. A
-cluster job (:func:`run_cluster_job`) runs in a temporary folder on its worker, seeded with the
-files this machine already has for that run (so ``resume`` continues there), and sends every
-file of the finished run back; :func:`run_sweep` writes them into the run's ``out_dir`` here as
-each job finishes. Results therefore always land on the machine that started the sweep, with or
-without a file system shared with the workers; a cluster sweep resumes run by run (a job killed
-mid-run restarts from the trials that reached this machine).
+Ray and Dask are imported only when asked for (``pip install csmbrl[cluster]``).
+
+Results and resume
+------------------
+A local run writes its trials to its own folder as they finish, so a sweep can be resumed trial
+by trial. A cluster job (:func:`run_cluster_job`) runs in a temporary folder on its worker,
+seeded with the files this machine already has for that run (so ``resume`` continues there),
+and sends every file of the finished run back; :func:`run_sweep` writes them into the run's
+``out_dir`` here as each job finishes. Results therefore always land on the machine that
+started the sweep, with or without a file system shared with the workers; a cluster sweep
+resumes run by run (a job killed mid-run restarts from the trials that reached this machine).
 """
 
 from __future__ import annotations
