@@ -1,6 +1,11 @@
-"""Type checks shared by the configs' ``__post_init__``: where a number is meant, Python and
-numpy integers and floats are accepted (``np.float32(0.3)``, ``np.int64(3)``) and bools refused
-(``True`` is an int to Python, never a meant value of alpha_s or a step count)."""
+"""Type checks shared by the configs' ``__post_init__``.
+
+Contract
+--------
+Where a number is meant, Python and numpy integers and floats are accepted (``np.float32(0.3)``,
+``np.int64(3)``) and bools refused: ``True`` is an int to Python, never a meant value of alpha_s
+or a step count.
+"""
 
 from __future__ import annotations
 

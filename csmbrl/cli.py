@@ -1,6 +1,8 @@
 """The ``csmbrl`` command: run Algorithm 1 on a task, sweep settings x seeds, plot a results folder,
 and a short demo.
 
+Commands
+--------
     csmbrl run mixing --setting contact-safe --ln-alpha-s 6 --ln-alpha-t 6 --trials 12 \\
         --steps 100 --seed 0 --out runs/cs6 [--resume | --overwrite] [--n-particles 900]
     csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --seeds 0 1 2 \\
@@ -8,11 +10,15 @@ and a short demo.
     csmbrl plot runs/sweep
     csmbrl demo
 
-``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0). Every field of
-:class:`csmbrl.loop.config.MBRLConfig` is reached by its dotted path with ``--set PATH=VALUE``
-(repeatable, applied after the other options; VALUE is JSON, or a bare string):
+``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0).
 
-    csmbrl run mixing --out runs/x --set pmpc.max_iter=50 --set model.lgmff.n_restarts=2 \
+Settings
+--------
+Every field of :class:`csmbrl.loop.config.MBRLConfig` is reached by its dotted path with
+``--set PATH=VALUE`` (repeatable, applied after the other options; VALUE is JSON, or a bare
+string):
+
+    csmbrl run mixing --out runs/x --set pmpc.max_iter=50 --set model.lgmff.n_restarts=2 \\
         --set 'pmpc.solver_options={"ipopt": {"mu_init": 0.001}}'
 
 ``csmbrl paths`` lists the paths with their defaults.

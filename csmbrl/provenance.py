@@ -1,9 +1,14 @@
 """The software and machine a result was measured on: package versions, Python, CPU model.
 
+Contract
+--------
 :func:`environment` is what every benchmark JSON records under ``"environment"`` and what a run
-folder's ``environment.json`` appends per session. Versions come from the installed
-distributions' metadata (``importlib.metadata``): nothing is imported, so it is cheap and never
-loads MuJoCo. Standard library only.
+folder's ``environment.json`` appends per session.
+
+Cost
+----
+Versions come from the installed distributions' metadata (``importlib.metadata``): nothing is
+imported, so it is cheap and never loads MuJoCo. Standard library only.
 """
 
 from __future__ import annotations
