@@ -15,8 +15,7 @@ Commands
 Settings
 --------
 Every field of :class:`csmbrl.loop.config.MBRLConfig` is reached by its dotted path with
-``--set PATH=VALUE`` (repeatable, applied after the other options; VALUE is JSON, or a bare
-string):
+``--set PATH=VALUE`` (repeatable, after the other options; VALUE is JSON, or a bare string):
 
     csmbrl run mixing --out runs/x --set pmpc.max_iter=50 --set model.lgmff.n_restarts=2 \\
         --set 'pmpc.solver_options={"ipopt": {"mu_init": 0.001}}'

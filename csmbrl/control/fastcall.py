@@ -98,11 +98,10 @@ class BufferedFunction:
 
 class BufferedLinearization:
     """``lin(x, p)`` and, optionally, the same in two parts, ``prepare(p) -> consts`` and
-    ``lin_p(x, p, *consts)`` (:class:`csmbrl.control.horizon.PreparedGaussNewton`), through buffers:
-    :meth:`bind` p once per solve (by reference), :meth:`prepare` computes the constants into
-    arrays that lin_p reads in place, :meth:`__call__` returns the dense outputs at x (new
-    arrays). Used by csmbrl.control.sqp and by Ipopt's Gauss-Newton callback
-    (csmbrl.control.solvers)."""
+    ``lin_p(x, p, *consts)`` (:class:`csmbrl.control.horizon.PreparedGaussNewton`), through
+    buffers: :meth:`bind` p once per solve (by reference), :meth:`prepare` computes the
+    constants into arrays that lin_p reads in place, :meth:`__call__` returns the dense outputs
+    at x (new arrays). Used by csmbrl.control.sqp and by Ipopt's Gauss-Newton callback."""
 
     def __init__(self, lin: ca.Function,
                  prepared: tuple[ca.Function, ca.Function] | None = None) -> None:

@@ -144,8 +144,7 @@ class MemoLinearization(ca.Callback):
 
     def eval_buffer(self, arg: list[memoryview], res: list[memoryview | None]) -> int:
         """Copy-free evaluation: casadi's buffers hold x and the outputs' nonzeros in lin's
-        sparsity, so no DM is made per output and call. Outputs casadi does not ask for come as
-        None."""
+        sparsity, so no DM is made per output and call; outputs not asked for are None."""
         # a null input is casadi's encoding of x = 0
         x = np.zeros(self.lin.nnz_in(0)) if arg[0] is None else np.frombuffer(arg[0],
                                                                               dtype=np.float64)
@@ -183,9 +182,8 @@ class MemoLinearization(ca.Callback):
         return self._seen.get(np.ascontiguousarray(x, dtype=np.float64).tobytes())
 
     def dense(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense: the cached point's when
-        Ipopt asked for it already (as it does before its Hessian); evaluated past the deadline
-        too."""
+        """(grad_f (n,), B (n, n), jac_g (m, n)) of lin at x, dense, also past the deadline:
+        the cached point's when Ipopt asked for it already (as it does before its Hessian)."""
         self._evaluate(np.ascontiguousarray(x, dtype=np.float64), force=True)
         out = []
         for i in (1, 2, 4):

@@ -177,8 +177,8 @@ def limits_linearization(limits_fn: ca.Function) -> ca.Function:
 
 class PreparedGaussNewton(NamedTuple):
     """``prepare(p) -> consts`` once per solve and ``lin(x, p, *consts) -> (f, grad_f, B, g,
-    jac_g)`` per evaluation: :func:`build_gauss_newton` with step 1 from the per-solve constants
-    of :mod:`csmbrl.model.first_step`."""
+    jac_g)`` per evaluation: :func:`build_gauss_newton` with step 1 from the constants of
+    :mod:`csmbrl.model.first_step`."""
 
     prepare: ca.Function
     lin: ca.Function

@@ -3,8 +3,7 @@
 Limits
 ------
 For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
-:class:`csmbrl.model.dynamics.StateLayout`) and mu_v (U,) the velocities the controls drive
-(``layout.vel``):
+:class:`csmbrl.model.dynamics.StateLayout`), mu_v = mu[layout.vel] (U,) the driven velocities:
 
     Ks(s) = (1 - beta_s) exp(-alpha_s r) + beta_s                      (Eq. 13)
     Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)

@@ -19,9 +19,8 @@ with Bk = PD(B + S) (:func:`positive_definite`) and S the structured secant corr
 (:func:`structured_secant`), which learns the curvature the Gauss-Newton model leaves out when
 the optimum keeps a residual. A dense active-set solver (casadi ``conic``, qpOASES by default)
 solves it. An infeasible QP (linearised constraints that cannot all hold; only at an infeasible
-x) is replaced by its elastic form (S-l1-QP, Fletcher 1985): each linearised constraint is
-relaxed by a slack t >= 0 charged nu_e sum(t), and the step is still a descent direction of the
-l1 merit.
+x) is replaced by its elastic form (S-l1-QP, Fletcher 1985): each linearised constraint gets a
+slack t >= 0 charged nu_e sum(t), and the step stays a descent direction of the l1 merit.
 
 Globalisation
 -------------
@@ -31,8 +30,7 @@ so an accepted step's derivatives come for free. When no fraction is accepted, t
 again at the same point with Levenberg-Marquardt damping Bk + mu diag(Bk) (mu x10 per failure,
 /10 per full step) and inside the max-norm trust box |d|_inf <= r (r = 1/64 of the failed step,
 /8 per further failure, x4 after a full step at the box, dropped after a full step well inside
-it): a model trusted in no direction still gives a descent step. The iterate never leaves
-[lbx, ubx].
+it): a model trusted in no direction still gives a descent step. x stays in [lbx, ubx].
 
 Convergence
 -----------
@@ -165,14 +163,13 @@ _STALLED = 3  # accepted steps in a row that change the merit by round-off only:
 
 @dataclass(frozen=True)
 class SQPResult:
-    """Outcome of :meth:`GaussNewtonSQP.solve`: ``x`` (n,), multipliers ``lam_x`` (n,),
-    ``lam_g`` (m,) (casadi signs), ``f`` at the last evaluated point (on convergence the
-    point before the final step of size <= tol), ``status``, ``success``, ``iterations`` (QPs
-    solved), ``evaluations`` (calls of ``lin``), ``steps`` (accepted steps). Stopped by the
-    iteration limit or the deadline, ``x`` is the last accepted iterate (status
-    "Maximum_Iterations_Exceeded" / "Deadline", success False; it lowered the l1 merit from the
-    clipped x0), or the clipped x0 itself when no step was accepted (the status then ends in
-    "_Without_Progress")."""
+    """Outcome of :meth:`GaussNewtonSQP.solve`: ``x`` (n,), multipliers ``lam_x`` (n,), ``lam_g``
+    (m,) (casadi signs), ``f`` at the last evaluated point (on convergence the point before the
+    final step of size <= tol), ``status``, ``success``, ``iterations`` (QPs solved),
+    ``evaluations`` (calls of ``lin``), ``steps`` (accepted steps). Stopped by the iteration limit
+    or the deadline, ``x`` is the last accepted iterate (status "Maximum_Iterations_Exceeded" /
+    "Deadline", success False; it lowered the l1 merit from the clipped x0), or the clipped x0
+    itself when no step was accepted (status ending in "_Without_Progress")."""
 
     x: np.ndarray
     lam_x: np.ndarray
@@ -192,8 +189,7 @@ class SQPResult:
 
 
 class GaussNewtonSQP:
-    """SQP on ``lin`` (inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g; see the module
-    docstring).
+    """SQP on ``lin``: inputs ``x`` (n,), ``p``; outputs f, grad_f, B, g, jac_g (module doc).
 
     ``tol``: dual residual, step and feasibility tolerance (units of grad_f, x, g);
     ``max_iter``: QPs per solve; ``max_evaluations``: evaluations per solve (None: no limit);

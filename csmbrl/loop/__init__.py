@@ -5,8 +5,7 @@ Modules
 The paper's tasks behind one interface (``tasks``), the composed run settings (``config``:
 ``MBRLConfig``, the three settings of Sec. V-B.2), the contact-safe controller that a robot
 driver also uses (``controller``), the loop itself (``mbrl``), per-trial results on disk with
-resume (``results``, ``replay``) and the lock that keeps two processes out of one run folder
-(``runlock``).
+resume (``results``, ``replay``) and the run folder's lock (``runlock``).
 
 Layer
 -----

@@ -103,8 +103,7 @@ class ContactSafeController:
         ``config.pmpc`` with the task's braking fallback u = -v / brake_dt (``Task.brake_dt``:
         dt x action_scale by default, the control that stops the joints in one step; 1 for the
         arms, whose control is delta(v) per step), and ``model`` (default: an untrained
-        ``DynamicsModel`` on the task's layout, of ``config.model``, seeded with
-        ``config.seed``)."""
+        ``DynamicsModel`` of ``config.model`` on the task's layout, seed ``config.seed``)."""
         assert task.layout is not None  # Task.__post_init__ sets it
         if model is None:
             model = DynamicsModel(task.layout, seed=config.seed, config=config.model)

@@ -100,8 +100,7 @@ def scoop_record(log: Any, rep: dict[str, Any]) -> dict[str, Any]:
     end; ``scoop``: transferred >= SCOOP_MIN_PARTICLES; ``tracking_error_cm``: mean over steps;
     ``top{3,5,10}_torque_nm`` / ``max_torque_nm``: top-q% mean / maximum over steps of the
     largest |joint torque| over the joints (N m, net of gravity compensation); per joint
-    ``top5_torque_by_joint_nm`` (k,); ``top5_force_n`` / ``max_force_n``: the tool's contact
-    force (N)."""
+    ``top5_torque_by_joint_nm`` (k,); ``top5_force_n`` / ``max_force_n``: contact force (N)."""
     if "info_joint_torque" not in rep:
         raise ValueError("the env reports no info['joint_torque'] (needs csmbrl >= issue 15.1)")
     tau = np.abs(np.asarray(rep["info_joint_torque"], float))  # (L, k)

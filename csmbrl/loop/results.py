@@ -89,8 +89,7 @@ STEP_FIELDS: dict[str, str] = {
 class StepRecord:
     """One step of a trial: a row of the trial file (shapes per step and units in
     :data:`STEP_FIELDS`, same names and order). The MBRL loop fills one per step;
-    :meth:`TrialLog.from_steps` stacks them into the file's arrays, :meth:`TrialLog.steps` reads
-    them back."""
+    :meth:`TrialLog.from_steps` stacks them into arrays, :meth:`TrialLog.steps` reads them."""
 
     time: float
     state: np.ndarray

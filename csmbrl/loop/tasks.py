@@ -21,8 +21,7 @@ Builders
 --------
 :func:`mixing_task` and :func:`scooping_task` build the paper's two tasks on the ``csmbrl``
 MuJoCo environments; :func:`gym_task` builds one for any other gymnasium environment and
-derives its limits, gamma_t and braking fallback from the env (see docs/own_env.md and
-``examples/``).
+derives its limits, gamma_t and braking fallback from the env (docs/own_env.md, examples/).
 """
 
 from __future__ import annotations
@@ -171,8 +170,7 @@ class Task:
 
     def state_mean(self, obs: np.ndarray) -> np.ndarray:
         """mu (D,) of an observation: ``layout.embed(observe(obs))`` (or, for an arm's
-        ``(theta, theta_dot)`` pair, ``layout.from_angles``). Raises ValueError when it is not
-        finite."""
+        ``(theta, theta_dot)`` pair, ``layout.from_angles``); ValueError when not finite."""
         x = self.observe(obs)
         lay = self.layout
         assert lay is not None  # set in __post_init__

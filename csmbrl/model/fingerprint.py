@@ -66,8 +66,8 @@ class ModelParameters(np.ndarray):
 def check_parameters(theta: Any, expected: ModelFingerprint | None) -> None:
     """Raise ValueError when ``theta`` carries a fingerprint other than ``expected``.
 
-    Nothing to compare (``expected`` None: a pMPC built from a bare f_d; ``theta`` a plain
-    array) passes.
+    Nothing to compare passes (``expected`` None: a pMPC built from a bare f_d; ``theta`` a
+    plain array).
     """
     got = getattr(theta, "fingerprint", None)
     if expected is None or got is None or got == expected:

@@ -18,8 +18,7 @@ cos m and sin m.
 
 Constants
 ---------
-e and K, all the exponentials and the M (M + 1) / 2 pair terms, are constants of a solve
-(:func:`prepare`).
+e and K, all the exponentials and the M (M + 1) / 2 pair terms, are constants of a solve.
 
 Step
 ----
@@ -130,8 +129,7 @@ def first_step_expressions(
 
 class FirstStep(NamedTuple):
     """``prepare(s (2D,), theta (P,)) -> e (M, D), K (4 M^2, D)`` once per solve (column i:
-    output i), and ``step(u (U,), s, theta, e, K) -> s_next (2D,), jac_u (2D, U)`` per
-    evaluation."""
+    output i); ``step(u (U,), s, theta, e, K) -> s_next (2D,), jac_u (2D, U)`` per point."""
 
     prepare: ca.Function
     step: ca.Function

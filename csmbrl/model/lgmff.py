@@ -271,9 +271,8 @@ class LGMFF:
     def fit(self, X: np.ndarray, Y: np.ndarray) -> LGMFF:
         """Fit E outputs on X (N, D), Y (N, E) with hyperparameter learning; returns self.
 
-        BLAS runs on one thread meanwhile: the matrices are (2M, 2M) and (N, 2M), too small
-        for threads to pay, and on a busy machine OpenBLAS's threads spin-wait for each other
-        (docs/design.md)."""
+        BLAS runs on one thread meanwhile (docs/design.md): the matrices are (2M, 2M) and
+        (N, 2M), too small for threads to pay, and OpenBLAS's threads spin-wait when busy."""
         with threadpool_limits(limits=1, user_api="blas"):
             return self._fit(X, Y)
 

@@ -3,8 +3,7 @@
 Jobs
 ----
 Each job is one :class:`RunSpec` (task name, MBRLConfig, run folder) executed by
-:func:`run_job` in a worker. Jobs are handed to an existing executor, never to a scheduler of
-our own:
+:func:`run_job` in a worker. Jobs go to an existing executor, never to a scheduler of our own:
 
 - ``engine="local"`` (default): ``concurrent.futures.ProcessPoolExecutor`` (spawned processes,
   so MuJoCo/CasADi threads are never forked); one worker runs the jobs in this process;
