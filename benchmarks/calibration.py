@@ -63,7 +63,9 @@ from csmbrl.model.calibration import (
     reliability,
     sample_rollout,
 )
-from csmbrl.model.dynamics import DynamicsModel, StateLayout, build_fd_function
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.fd import build_fd_function
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 from csmbrl.studies.plots import plot_ks_band, plot_reliability
 

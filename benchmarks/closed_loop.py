@@ -58,7 +58,8 @@ from csmbrl.control.solvers import SOLVERS
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import load_trials, top_fraction_mean
 from csmbrl.loop.tasks import make_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "closed_loop.json"

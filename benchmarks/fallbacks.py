@@ -30,7 +30,8 @@ import numpy as np
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.loop.tasks import Task, make_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "fallbacks.json"

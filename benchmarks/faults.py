@@ -61,7 +61,8 @@ from csmbrl.loop.results import (
     load_trials,
 )
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 
 LAYOUT = StateLayout(2)

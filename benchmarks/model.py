@@ -32,7 +32,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.lgmff import LGMFF
 from csmbrl.provenance import environment
 

@@ -52,7 +52,8 @@ from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import completed_trials, load_trials, read_json
 from csmbrl.loop.tasks import Task, mixing_task, scooping_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 
 DEFAULT_OUT = Path(__file__).parent / "results" / "solvers.json"

@@ -27,7 +27,7 @@ _EXPORTS = {
     "MomentParams": "csmbrl.model.moments",
     "build_moment_function": "csmbrl.model.moments",
     "moment_match_numpy": "csmbrl.model.moments",
-    "StateLayout": "csmbrl.model.dynamics",
+    "StateLayout": "csmbrl.model.layout",
     "DynamicsModel": "csmbrl.model.dynamics",
     "LimitsConfig": "csmbrl.control.limits",
     "limits_function": "csmbrl.control.limits",

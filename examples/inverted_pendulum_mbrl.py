@@ -32,7 +32,7 @@ import numpy as np
 
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
-from csmbrl.model.dynamics import StateLayout
+from csmbrl.model.layout import StateLayout
 
 LAYOUT = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))
 W_X = 0.01  # weight of the cart's offset (1/m^2)

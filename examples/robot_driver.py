@@ -40,7 +40,8 @@ import numpy as np
 from csmbrl.loop.config import MBRLConfig, TaskSettings
 from csmbrl.loop.controller import ContactSafeController
 from csmbrl.loop.tasks import Task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 
 logger = logging.getLogger("robot_driver")
 

@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 
 from csmbrl.control.limits import LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 
 ARM = StateLayout(2)
 CARTPOLE = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))

@@ -19,7 +19,8 @@ from csmbrl.model.calibration import (
     sample_rollout,
     z_value,
 )
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.moments import MomentParams
 
 N = 200_000  # samples: binomial std of a coverage <= 0.5 / sqrt(N) = 0.0011

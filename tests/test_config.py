@@ -19,7 +19,8 @@ from csmbrl.loop.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettin
 from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
 from csmbrl.loop.results import prepare_run_dir, read_json
 from csmbrl.loop.tasks import PAPER_U_MAX, StepMetrics, Task
-from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.lgmff import LGMFF, LGMFFConfig
 
 #: config.json of a 2 x 6 pendulum run written by the flat MBRLConfig (commit f803a8c):

@@ -11,7 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmbrl.loop.config import MBRLConfig
-from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.lgmff import LGMFFConfig
 
 N_SIGMA = 5.0  # 5 standard errors: a false failure is a < 1e-6 event per checked number

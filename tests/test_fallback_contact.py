@@ -8,7 +8,8 @@ import pytest
 from csmbrl.control.limits import LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.loop.tasks import make_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 
 pytestmark = pytest.mark.mujoco  # the mixing scene
 

@@ -34,8 +34,9 @@ from csmbrl.loop.results import (
     trial_path,
 )
 from csmbrl.loop.runlock import LOCK_FILE, RunLock, RunLockedError
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.model.fingerprint import ModelParameters
+from csmbrl.model.layout import StateLayout
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D

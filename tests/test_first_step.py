@@ -17,8 +17,9 @@ from csmbrl.control.horizon import (
 from csmbrl.control.limits import LimitsConfig, limits_function
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.control.sqp import GaussNewtonSQP
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.model.first_step import build_fd_first_step, first_step_constants
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.moments import MomentParams, feature_moments_numpy, n_params_per_output
 
 EPS = np.finfo(float).eps

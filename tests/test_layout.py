@@ -11,7 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from csmbrl.control.limits import LimitsConfig, control_limits, limits_function
-from csmbrl.model.dynamics import DynamicsModel, StateLayout, build_fd_function
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.fd import build_fd_function
+from csmbrl.model.layout import StateLayout
 
 CARTPOLE = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))
 

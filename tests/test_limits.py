@@ -17,7 +17,7 @@ from csmbrl.control.limits import (
     limits_function,
     paper_gamma_t,
 )
-from csmbrl.model.dynamics import StateLayout
+from csmbrl.model.layout import StateLayout
 
 LAYOUT = StateLayout(2)
 D = LAYOUT.D

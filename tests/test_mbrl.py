@@ -20,7 +20,8 @@ from csmbrl.loop.controller import ContactSafeController
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, make_task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.provenance import environment
 
 # ---------------------------------------------------------------- a task on gymnasium's Pendulum

@@ -16,7 +16,8 @@ from csmbrl.control.codegen import cache_dir
 from csmbrl.control.limits import LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.control.solvers import available_solvers, filter_acceptable, solver_options
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 from csmbrl.model.moments import MomentParams
 
 LAYOUT = StateLayout(2)

@@ -105,7 +105,7 @@ def test_mbrl_config_gamma_t_overrides_the_task() -> None:
 
 def test_task_layout_and_state_mean() -> None:
     from csmbrl.loop.tasks import gym_task
-    from csmbrl.model.dynamics import StateLayout
+    from csmbrl.model.layout import StateLayout
 
     loss, reference, _, metrics = _pendulum_parts()
     # a 1-joint pendulum declared kind by kind, observe returning x = [theta, theta_dot]

@@ -125,7 +125,7 @@ class PMPC:
             )
         self.D = n_s // 2
         if layout is None:
-            from csmbrl.model.dynamics import StateLayout  # the maths core's layout owner
+            from csmbrl.model.layout import StateLayout  # the maths core's layout owner
 
             layout = StateLayout(self.U)
         self.layout = layout

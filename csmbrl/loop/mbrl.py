@@ -67,7 +67,8 @@ from csmbrl.loop.results import (
 )
 from csmbrl.loop.runlock import RunLock
 from csmbrl.loop.tasks import Task
-from csmbrl.model.dynamics import DynamicsModel, StateLayout
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
 
 __all__ = ["SETTINGS", "MBRLConfig", "RunResult", "format_ln_alpha", "run_config_dict",
            "run_mbrl", "upgrade_run_config"]

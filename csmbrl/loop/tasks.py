@@ -39,7 +39,7 @@ import numpy as np
 
 from csmbrl.checks import is_real
 from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
-from csmbrl.model.dynamics import StateLayout
+from csmbrl.model.layout import StateLayout
 
 logger = logging.getLogger(__name__)
 
