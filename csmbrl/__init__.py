@@ -26,7 +26,7 @@ _EXPORTS = {
     "LGMFF": "csmbrl.model.lgmff",
     "MomentParams": "csmbrl.model.moments",
     "build_moment_function": "csmbrl.model.moments",
-    "moment_match_numpy": "csmbrl.model.moments",
+    "moment_match_numpy": "csmbrl.model.moments_numpy",
     "StateLayout": "csmbrl.model.layout",
     "DynamicsModel": "csmbrl.model.dynamics",
     "LimitsConfig": "csmbrl.control.limits",

@@ -20,7 +20,8 @@ from csmbrl.control.sqp import GaussNewtonSQP
 from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.model.first_step import build_fd_first_step, first_step_constants
 from csmbrl.model.layout import StateLayout
-from csmbrl.model.moments import MomentParams, feature_moments_numpy, n_params_per_output
+from csmbrl.model.moments import MomentParams, n_params_per_output
+from csmbrl.model.moments_numpy import feature_moments_numpy
 
 EPS = np.finfo(float).eps
 LAYOUT = StateLayout(2)

@@ -11,12 +11,11 @@ from hypothesis import strategies as st
 from csmbrl.model.moments import (
     MomentParams,
     build_moment_function,
-    feature_moments_numpy,
     moment_expressions,
     moment_jacobian_expressions,
-    moment_match_numpy,
     n_params_per_output,
 )
+from csmbrl.model.moments_numpy import feature_moments_numpy, moment_match_numpy
 
 # Monte Carlo checks: an estimate of a mean from n iid samples has standard error sd / sqrt(n);
 # 5 standard errors make a false failure a < 1e-6 event per checked number.

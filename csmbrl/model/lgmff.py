@@ -39,7 +39,8 @@ from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from csmbrl.model.features import FastfoodFeatures
-from csmbrl.model.moments import MomentParams, build_moment_function, moment_match_numpy
+from csmbrl.model.moments import MomentParams, build_moment_function
+from csmbrl.model.moments_numpy import moment_match_numpy
 
 __all__ = ["LGMFF", "LGMFFConfig", "log_marginal_likelihood"]
 

@@ -1,6 +1,6 @@
 """Analytic moment matching of LGM-FF outputs under a Gaussian input (paper Eqs. 5-6).
 
-For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z ~ N(mu, Sigma):
+Maths (one output, features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)], z ~ N(mu, Sigma)):
 
     m = W mu + b,  S = W Sigma W',  s = diag(S),  e = exp(-s/2),  c = cos m,  sn = sin m
     q = E[phi]      = M^-1/2 [e*c; e*sn]                                        (2M,)
@@ -11,14 +11,17 @@ For one output with features phi(z) = M^-1/2 [cos(W z + b); sin(W z + b)] and z 
     var  = <Q, Gamma> - (w'q)^2,  Gamma = y_std^2 (w_bar w_bar' + A^-1)           (Eq. 6)
     cov  = Cov(z, f) = Sigma E[grad f] = Sigma W' (e * (w_s*c - w_c*sn)) / sqrt(M)  (Stein)
 
-The product-to-sum identities give Q because var(w_i'z -+ w_j'z) = s_i + s_j -+ 2 S_ij. The
-CasADi version never forms Q: E+- are symmetric, so <Q, Gamma> is a weighted sum over the
-M (M + 1) / 2 pairs i <= j of E+_p and E-_p against the symmetric parts of Gamma's blocks, packed
-in that pair form (``MomentParams.pack``). The numpy twin builds q, Q and <Q, Gamma> explicitly
-from the full Gamma, so the two are independent checks.
+Q follows from the product-to-sum identities, as var(w_i'z -+ w_j'z) = s_i + s_j -+ 2 S_ij.
 
-Parameters of E outputs travel as one flat vector theta (``MomentParams.pack``), so a retrained
-model changes numbers, never the CasADi graph.
+Graph:
+    The CasADi version never forms Q: E+- are symmetric, so <Q, Gamma> is a weighted sum over
+    the M (M + 1) / 2 pairs i <= j of E+_p and E-_p against the symmetric parts of Gamma's
+    blocks, packed in that pair form (``MomentParams.pack``). The numpy twin
+    (``csmbrl.model.moments_numpy``) forms q, Q and <Q, Gamma> from the full Gamma: the two
+    check each other.
+
+Contract: the parameters of E outputs travel as one flat vector theta (``MomentParams.pack``),
+so a retrained model changes numbers, never the CasADi graph.
 
 Equation numbers follow the table in docs/design.md (moment matching: Eqs. 5-6 in both).
 """
@@ -34,11 +37,9 @@ import numpy as np
 __all__ = [
     "MomentParams",
     "build_moment_function",
-    "feature_moments_numpy",
     "moment_expressions",
     "mean_jacobian_expressions",
     "moment_jacobian_expressions",
-    "moment_match_numpy",
     "n_params_per_output",
     "pair_indices",
     "pair_linear_index",
@@ -337,78 +338,6 @@ def build_moment_function(
     )
 
 
-def _check_gaussian(mu: np.ndarray, spread: np.ndarray, D: int) -> tuple[np.ndarray, np.ndarray]:
-    """Validate mu (D,) and a variance (D,) or covariance (D, D); return mu, Sigma."""
-    mu = np.asarray(mu, dtype=float)
-    spread = np.asarray(spread, dtype=float)
-    if mu.shape != (D,):
-        raise ValueError(f"mu must have shape ({D},), got {mu.shape}")
-    if not np.all(np.isfinite(mu)):
-        raise ValueError("mu contains NaN or inf")
-    if not np.all(np.isfinite(spread)):
-        raise ValueError("variance/covariance contains NaN or inf")
-    if spread.shape == (D,):
-        if np.any(spread < 0):
-            raise ValueError(f"variances must be >= 0, got {spread}")
-        return mu, np.diag(spread)
-    if spread.shape == (D, D):
-        if not np.allclose(spread, spread.T):
-            raise ValueError("covariance Sigma must be symmetric")
-        if np.linalg.eigvalsh(spread).min() < -1e-12 * max(1.0, np.abs(spread).max()):
-            raise ValueError("covariance Sigma must be positive semi-definite")
-        return mu, spread
-    raise ValueError(f"variance must have shape ({D},) or covariance ({D}, {D}), got "
-                     f"{spread.shape}")
-
-
-def feature_moments_numpy(
-    W: np.ndarray, b: np.ndarray, mu: np.ndarray, Sigma: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """q = E[phi(z)] (2M,) and Q = E[phi phi'] (2M, 2M) for z ~ N(mu, Sigma), W (M, D), b (M,)."""
-    W = np.asarray(W, dtype=float)
-    M, D = W.shape
-    mu, Sigma = _check_gaussian(mu, Sigma, D)
-    m = W @ mu + np.asarray(b, dtype=float)
-    S = W @ Sigma @ W.T
-    s = np.diag(S)
-    e = np.exp(-s / 2)
-    c, sn = np.cos(m), np.sin(m)
-    h = (s[:, None] + s[None, :]) / 2
-    E_plus, E_minus = np.exp(S - h), np.exp(-S - h)
-    Cp, Cm = (E_plus + E_minus) / 2, (E_plus - E_minus) / 2
-    v = np.concatenate([c, sn])
-    u = np.concatenate([sn, -c])
-    Q = (np.kron(np.ones((2, 2)), Cp) * np.outer(v, v)
-         + np.kron(np.ones((2, 2)), Cm) * np.outer(u, u)) / M
-    q = np.concatenate([e * c, e * sn]) / np.sqrt(M)
-    return q, Q
-
-
-def moment_match_numpy(
-    params: MomentParams, mu: np.ndarray, var_or_Sigma: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(mean (E,), var (E,), cov (D, E)) of the latent outputs for z ~ N(mu, diag(var) | Sigma).
-
-    Numpy twin of ``build_moment_function``: builds q and Q explicitly (see module docstring).
-    """
-    E, M, D = params.shape
-    mu, Sigma = _check_gaussian(mu, var_or_Sigma, D)
-    mean = np.empty(E)
-    var = np.empty(E)
-    cov = np.empty((D, E))
-    for i in range(E):
-        W = params.W[i]
-        q, Q = feature_moments_numpy(W, params.b[i], mu, Sigma)
-        f_bar = params.w[i] @ q
-        mean[i] = params.y_mean[i] + f_bar
-        var[i] = max(float(np.sum(Q * params.Gamma[i])) - f_bar**2, 0.0)
-        m = W @ mu + params.b[i]
-        e = np.exp(-np.einsum("md,de,me->m", W, Sigma, W) / 2)
-        wc, ws = params.w[i, :M], params.w[i, M:]
-        cov[:, i] = Sigma @ W.T @ (e * (ws * np.cos(m) - wc * np.sin(m))) / np.sqrt(M)
-    return mean, var, cov
-
-
 def ramp_slope(x: ca.MX) -> ca.MX:
     """d fmax(x, 0) / dx with CasADi's convention (1/2 at x = 0), so hand-written and AD
     derivatives agree everywhere."""
@@ -428,8 +357,8 @@ def moment_jacobian_expressions(
         d quad / d s_i, s_j += -tau_p / (2M),        d quad / d S_p = sigma_p / M
     (A'_p = dA_p / dm_i = -dA_p / dm_j, B'_p = dB_p / dm_i = dB_p / dm_j), then m = W mu + b,
     s = (Wv o Wv) var, S_p = sum_k var_k W_ik W_jk. The pair sums are products with the
-    lower-triangular pattern that holds the pairs in ``pair_indices`` order, so there is no gather:
-    about 20 passes over the M (M + 1) / 2 pairs against about 37 for reverse-mode AD.
+    lower-triangular pattern that holds the pairs in ``pair_indices`` order, so there is no gather
+    (fewer passes over the pairs than reverse-mode AD: docs/model.md).
     """
     Dv = var.shape[0]
     D = mu.shape[0]
