@@ -4,11 +4,11 @@
 (:class:`csmbrl.envs.scooping.ScoopingEnv`) are registered on ``import csmbrl``. The names below
 are imported lazily so that registration never imports MuJoCo.
 
-Modules: ``scene`` (the MjSpec build shared by both scenes: the arm from its URDF, bowls,
-particles, sensors), ``mixing`` and ``scooping`` (the two tasks), ``base`` (the gymnasium env
-around a scene), ``task_config`` (their frozen settings), ``references`` (the reference
-trajectories of paper Sec. V), ``rendering`` (offscreen frames), ``export`` (a scene as MJCF)
-and ``registration`` (the gymnasium ids).
+Modules: ``scene`` (the MjSpec build shared by both scenes: the scene file, the arm attached
+from its URDF, bowls, particles, sensors), ``mixing`` and ``scooping`` (the two tasks),
+``base`` (the gymnasium env around a scene), ``task_config`` (their frozen settings),
+``references`` (the reference trajectories of paper Sec. V), ``rendering`` (offscreen frames),
+``export`` (a built scene as MJCF) and ``registration`` (the gymnasium ids).
 
 Headless default: without a display and without ``MUJOCO_GL`` set, ``MUJOCO_GL=egl`` is set
 before MuJoCo is first imported, so ``render_mode="rgb_array"`` works offscreen (Mesa's EGL

@@ -74,7 +74,7 @@ class SimulationUnstableError(RuntimeError):
 
 
 def robot_urdf_path(name: str) -> Path:
-    """Path of the shipped ``csmbrl/robots/<name>.urdf`` (package data, csmbrl.resources)."""
+    """Path of the shipped ``robots/<name>.urdf`` (package data, csmbrl.resources)."""
     return robot_urdf(name)
 
 

@@ -1,8 +1,9 @@
-"""Write a task scene as a standalone MJCF file, e.g. to open it in MuJoCo's viewer.
+"""Write a built task scene as a standalone MJCF file, e.g. to open it in MuJoCo's viewer.
 
-The scenes are built in code from the robots' URDFs (see scene.py); an exported file is a
-snapshot of that build, regenerated on demand rather than kept in the repository, so it can
-never drift from the URDF. Usage::
+A scene is built from its file (``models/<task>.xml``) with the robot attached from its URDF,
+and the bowls and particles made to the config (see scene.py); an exported file is a snapshot
+of that build with everything in it (arm, particles, servos, sensors), regenerated on demand
+rather than kept in the repository, so it can never drift from the URDF. Usage::
 
     python -m csmbrl.envs.export mixing /tmp/mixing_scene.xml --n-particles 900
     python -m mujoco.viewer --mjcf=/tmp/mixing_scene.xml

@@ -1,9 +1,10 @@
 """Bowl mixing with the 2-DoF arm (paper Sec. V-A): ``csmbrl/Mixing-v0``.
 
-Scene (built by :meth:`MixingConfig.build` from ``csmbrl/robots/mixing_arm.urdf`` with
-MjSpec): the planar arm (joints ``joint1``, ``joint2`` about z) with its 0.5 m stick, a fixed
-bowl of 0.24 m inner diameter centred 0.45 m from the base along x, filled with 900 spheres of
-0.03 m (9 kg in all), a force sensor at ``ft_sensor`` and the net contact force on the stick.
+Scene (built by :meth:`MixingConfig.build` from ``models/mixing.xml`` and
+``robots/mixing_arm.urdf`` with MjSpec): the planar arm (joints ``joint1``, ``joint2`` about z)
+with its 0.5 m stick, a fixed bowl of 0.24 m inner diameter centred 0.45 m from the base along x,
+filled with 900 spheres of 0.03 m (9 kg in all), a force sensor at ``ft_sensor`` and the net
+contact force on the stick.
 
 Resolution of the paper's geometry (decisions, all parameters of :class:`MixingConfig`):
 
@@ -53,7 +54,7 @@ __all__ = ["MixingConfig", "MixingEnv", "build_mixing_spec"]
 JOINTS = ("joint1", "joint2")
 FRAME = "stick_tip"
 MOUNT = "ft_sensor"  # the arm's sensor frame; the stick hangs from it
-STICK = "stick"  # tool body: its origin coincides with ft_sensor (csmbrl/robots/mixing_arm.urdf)
+STICK = "stick"  # tool body: its origin coincides with ft_sensor (robots/mixing_arm.urdf)
 
 
 @dataclass(frozen=True)
@@ -81,9 +82,11 @@ class MixingConfig(ArmTaskConfig):
     force_limit: float = 30.0  # Nm, servo torque limit per joint
     settle_time: float = 1.5  # s of simulated time to settle the pile at reset
     sim: SimulationConfig = field(default_factory=SimulationConfig)
-    urdf_path: str = ""  # URDF of the arm; "" = the shipped csmbrl/robots/mixing_arm.urdf
+    urdf_path: str = ""  # URDF of the arm; "" = the shipped robots/mixing_arm.urdf
+    scene_path: str = ""  # MJCF scene without the arm; "" = the shipped models/mixing.xml
 
     robot_name: ClassVar[str] = "mixing_arm"
+    scene_name: ClassVar[str] = "mixing"
     particle_mass: ClassVar[float] = 0.01  # kg per particle when total_mass is None
     joints: ClassVar[tuple[str, ...]] = JOINTS
     frame_name: ClassVar[str] = FRAME

@@ -1,13 +1,19 @@
-"""MuJoCo scene building blocks: robot from its URDF, bowls, particles, actuators, sensors.
+"""MuJoCo scene building blocks: the scene file, the robot from its URDF, bowls, particles,
+actuators, sensors.
 
-Every scene starts from the robot's URDF (the single source of truth for its geometry, masses
-and joints), loaded with ``mujoco.MjSpec`` and then extended with the MjSpec API; no second,
-hand-written copy of the robot exists. Design decisions (all parameters of the dataclasses below):
+A task scene is its MJCF file (``models/<task>.xml``: ground, lights, camera, bowls, the default
+classes of bowls, particles and sensor sites) with the robot attached from its URDF (the single
+source of truth for its geometry, masses and joints) and the parts a config sizes made with the
+MjSpec API; no second, hand-written copy of the robot exists. Design decisions (all parameters
+of the dataclasses below):
 
 - **URDF import**: the URDF text gets a ``<mujoco><compiler fusestatic="false"/></mujoco>``
   extension in memory, so fixed-joint frames (``ft_sensor``, ``stick_tip``, ``spoon_bowl``) stay
   bodies of their own; a frame's pose in MuJoCo is then its body's pose, which is what
   Pinocchio's ``updateFramePlacements`` gives for the same URDF.
+- **Attaching**: the robot's bodies hang from the scene's frame ``arm_mount``, which must be the
+  world frame (Pinocchio places the URDF there); they keep their URDF names and come first among
+  the world's bodies, the scene file's bodies after them (:func:`attach_arm`, :func:`add_bowl`).
 - **Bowl**: built from primitives (a cylinder floor and a ring of ``n_wall_segments`` boxes)
   because MuJoCo collides meshes by their convex hull, which would fill the bowl. The boxes
   overlap tangentially so no particle fits between two of them.
@@ -38,8 +44,11 @@ __all__ = [
     "BowlConfig",
     "ParticleConfig",
     "SimulationConfig",
+    "ARM_MOUNT",
     "load_urdf_spec",
-    "add_environment",
+    "load_scene_spec",
+    "attach_arm",
+    "aim_camera",
     "add_bowl",
     "add_particles",
     "add_velocity_actuators",
@@ -58,6 +67,14 @@ _CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCo
 _INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
                 "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
                 "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT}
+
+#: the scene file's frame the robot is attached at (its URDF world frame)
+ARM_MOUNT = "arm_mount"
+# temporary name affixes while the MjSpec attach copies (MuJoCo warns on an empty prefix)
+_ARM_PREFIX = "urdf:"
+_MOVED_SUFFIX = ":moved"
+# camera eye relative to the point it looks at (m)
+_CAMERA_OFFSET = np.array([0.9, -0.9, 0.8])
 
 # Random loose packing fraction of equal spheres (Scott & Kilgour 1969: 0.60 - 0.64 for dense
 # random packing, ~0.56 - 0.60 for loose); a poured pile sits at the loose end.
@@ -278,23 +295,60 @@ def load_urdf_spec(urdf_path: str | Path) -> mujoco.MjSpec:
     return spec
 
 
-def add_environment(spec: mujoco.MjSpec, camera_target: np.ndarray) -> None:
-    """Ground plane, lights, a fixed camera ``overview`` looking at camera_target (3,)."""
-    spec.visual.global_.offwidth = 640
-    spec.visual.global_.offheight = 480
-    tex = spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
-                           builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
-                           rgb1=[0.85, 0.85, 0.85], rgb2=[0.7, 0.7, 0.7])
-    mat = spec.add_material(name="grid", texrepeat=[8, 8])
-    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
-    spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05],
-                            material="grid")
-    spec.worldbody.add_light(name="key", pos=[0.5, -1.0, 2.0], dir=[-0.2, 0.5, -1.0],
-                             castshadow=False)
-    spec.worldbody.add_light(name="fill", pos=[-1.0, 1.0, 2.0], dir=[0.5, -0.5, -1.0],
-                             castshadow=False)
-    target = np.asarray(camera_target, dtype=float)
-    eye = target + np.array([0.9, -0.9, 0.8])
+def load_scene_spec(path: str | Path) -> mujoco.MjSpec:
+    """MjSpec of the scene file ``path`` (MJCF), e.g. ``models/mixing.xml``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"scene file not found: {path}")
+    try:
+        return mujoco.MjSpec.from_file(str(path))
+    except ValueError as exc:
+        raise ValueError(f"MuJoCo cannot parse scene file {path}: {exc}") from exc
+
+
+_NAMED_KINDS = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_GEOM,
+                mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_CAMERA, mujoco.mjtObj.mjOBJ_LIGHT,
+                mujoco.mjtObj.mjOBJ_FRAME)
+
+
+def _strip(name: str, prefix: str = "", suffix: str = "") -> str:
+    if prefix and name.startswith(prefix):
+        name = name[len(prefix):]
+    if suffix and name.endswith(suffix):
+        name = name[: -len(suffix)]
+    return name
+
+
+def attach_arm(scene: mujoco.MjSpec, arm: mujoco.MjSpec, frame: str = ARM_MOUNT) -> None:
+    """Attach the robot spec ``arm`` (from :func:`load_urdf_spec`) at the scene's ``frame``.
+
+    The robot's elements keep their URDF names; ``frame`` must be the world frame (position 0,
+    identity orientation), where Pinocchio's kinematics of the same URDF put the robot.
+    """
+    mount = scene.frame(frame)
+    if mount is None:
+        raise ValueError(f"the scene has no frame {frame!r} to attach the robot at")
+    if (np.any(np.asarray(mount.pos) != 0) or not np.array_equal(mount.quat, [1, 0, 0, 0])
+            or mount.alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT):
+        raise ValueError(f"the scene's frame {frame!r} must be the world frame (pos 0, no "
+                         "rotation): the robot's kinematics come from its URDF alone")
+    scene.attach(arm, frame=mount, prefix=_ARM_PREFIX)
+    # the robot's elements, its URDF meshes and materials, and the geoms' references to them
+    for element in [*scene.bodies, *scene.joints, *scene.geoms, *scene.sites, *scene.cameras,
+                    *scene.lights, *scene.frames, *scene.meshes, *scene.materials]:
+        element.name = _strip(element.name, _ARM_PREFIX)
+    for geom in scene.geoms:
+        geom.meshname = _strip(geom.meshname, _ARM_PREFIX)
+        geom.material = _strip(geom.material, _ARM_PREFIX)
+
+
+def aim_camera(spec: mujoco.MjSpec, name: str, target: np.ndarray) -> None:
+    """Put camera ``name`` 0.9 m in +x, 0.9 m in -y and 0.8 m above target (3,), looking at it."""
+    camera = spec.camera(name)
+    if camera is None:
+        raise ValueError(f"the scene has no camera {name!r}")
+    target = np.asarray(target, dtype=float)
+    eye = target + _CAMERA_OFFSET
     forward = (target - eye) / np.linalg.norm(target - eye)
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
@@ -302,23 +356,57 @@ def add_environment(spec: mujoco.MjSpec, camera_target: np.ndarray) -> None:
     quat = np.zeros(4)
     # camera looks along -z of its frame: columns x = right, y = up, z = -forward
     mujoco.mju_mat2Quat(quat, np.column_stack([right, up, -forward]).ravel())
-    spec.worldbody.add_camera(name="overview", pos=eye, quat=quat, fovy=45)
+    camera.pos = eye
+    camera.quat = quat
+
+
+def _default(spec: mujoco.MjSpec, name: str) -> mujoco.MjsDefault:
+    """The scene's default class ``name``, or its main class (MuJoCo's defaults) without it."""
+    found = spec.find_default(name)
+    return found if found is not None else spec.default
+
+
+def _move_last(spec: mujoco.MjSpec, body: mujoco.MjsBody) -> mujoco.MjsBody:
+    """Move ``body`` (a child of the world) behind all other bodies of the world; same names."""
+    spec.copy_during_attach = True
+    try:
+        moved = spec.worldbody.add_frame().attach_body(body, "", _MOVED_SUFFIX)
+    finally:
+        spec.copy_during_attach = False
+    spec.delete(body)
+    moved.name = _strip(moved.name, suffix=_MOVED_SUFFIX)
+    for kind in _NAMED_KINDS:
+        for element in moved.find_all(kind):
+            element.name = _strip(element.name, suffix=_MOVED_SUFFIX)
+    return moved
 
 
 def add_bowl(spec: mujoco.MjSpec, name: str, bowl: BowlConfig,
-             rgba: tuple[float, float, float, float] = (0.75, 0.75, 0.8, 0.5),
              guard_height: float = 0.0) -> mujoco.MjsBody:
-    """Static bowl body ``name`` (floor disk + wall ring) at ``bowl.center``.
+    """The scene file's bowl body ``name``, moved to ``bowl.center`` and made to ``bowl``'s sizes.
 
-    ``guard_height`` > 0 adds geoms ``{name}_guard{i}`` continuing the wall that far above the
-    rim, for settling only.
+    Its geoms ``{name}_floor``, ``{name}_wall{i}``, ``{name}_guard{i}`` and ``{name}_pedestal``
+    are made anew: floor and walls in the body's childclass, with the first friction coefficient
+    ``bowl.friction``; ``guard_height`` > 0 adds the guards (class ``bowl_guard``), continuing
+    the wall that far above the rim, for settling only; the pedestal (class ``bowl_pedestal``)
+    when ``bowl.pedestal``. Anything else of the body stays as the file has it.
     """
-    body = spec.worldbody.add_body(name=name, pos=bowl.center)
+    template = spec.body(name)
+    if template is None or template.parent.name != spec.worldbody.name:
+        raise ValueError(f"the scene has no bowl body {name!r} in its worldbody")
+    body = _move_last(spec, template)
+    body.pos = bowl.center
+    made = (f"{name}_floor", f"{name}_pedestal")
+    for geom in list(body.geoms):
+        if geom.name in made or geom.name.startswith((f"{name}_wall", f"{name}_guard")):
+            spec.delete(geom)
+    style = _default(spec, body.childclass) if body.childclass else spec.default
     t = bowl.wall_thickness
     outer = bowl.radius + t
-    body.add_geom(name=f"{name}_floor", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                  size=[outer, t / 2, 0], pos=[0, 0, -t / 2], rgba=rgba,
-                  friction=[bowl.friction, 0.005, 0.0001])
+    floor = body.add_geom(default=style, name=f"{name}_floor",
+                          type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[outer, t / 2, 0],
+                          pos=[0, 0, -t / 2])
+    floor.friction = [bowl.friction, *floor.friction[1:]]
     n = bowl.n_wall_segments
     r_mid = bowl.radius + t / 2
     # tangential half-length covers the arc at the outer face plus 5 % overlap: no gaps
@@ -326,26 +414,28 @@ def add_bowl(spec: mujoco.MjSpec, name: str, bowl: BowlConfig,
     for i in range(n):
         phi = 2 * math.pi * i / n
         quat = [math.cos(phi / 2), 0, 0, math.sin(phi / 2)]
-        body.add_geom(name=f"{name}_wall{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                      size=[t / 2, half_len, bowl.wall_height / 2],
-                      pos=[r_mid * math.cos(phi), r_mid * math.sin(phi), bowl.wall_height / 2],
-                      quat=quat, rgba=rgba, friction=[bowl.friction, 0.005, 0.0001])
+        wall = body.add_geom(default=style, name=f"{name}_wall{i}",
+                             type=mujoco.mjtGeom.mjGEOM_BOX,
+                             size=[t / 2, half_len, bowl.wall_height / 2],
+                             pos=[r_mid * math.cos(phi), r_mid * math.sin(phi),
+                                  bowl.wall_height / 2], quat=quat)
+        wall.friction = [bowl.friction, *wall.friction[1:]]
     if guard_height > 0:
-        # invisible ring above the rim, collidable only while the pile settles (the env
-        # switches it off), so particles poured from above the rim cannot splash out
+        # a ring above the rim, collidable only while the pile settles (the env switches it
+        # off), so particles poured from above the rim cannot splash out
+        guard = _default(spec, "bowl_guard")
         for i in range(n):
             phi = 2 * math.pi * i / n
-            body.add_geom(name=f"{name}_guard{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+            body.add_geom(default=guard, name=f"{name}_guard{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
                           size=[t / 2, half_len, guard_height / 2],
                           pos=[r_mid * math.cos(phi), r_mid * math.sin(phi),
                                bowl.wall_height + guard_height / 2],
-                          quat=[math.cos(phi / 2), 0, 0, math.sin(phi / 2)],
-                          rgba=(0, 0, 0, 0), group=3)
+                          quat=[math.cos(phi / 2), 0, 0, math.sin(phi / 2)])
     if bowl.pedestal and bowl.floor_z - t > 1e-3:
         h = bowl.floor_z - t
-        body.add_geom(name=f"{name}_pedestal", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                      size=[0.6 * outer, h / 2, 0], pos=[0, 0, -t - h / 2],
-                      rgba=(0.4, 0.4, 0.45, 1.0), contype=0, conaffinity=0)
+        body.add_geom(default=_default(spec, "bowl_pedestal"), name=f"{name}_pedestal",
+                      type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.6 * outer, h / 2, 0],
+                      pos=[0, 0, -t - h / 2])
     return body
 
 
@@ -402,16 +492,18 @@ def particle_lattice(n: int, bowl: BowlConfig, diameter: float, rng: np.random.G
     return pos
 
 
-def add_particles(spec: mujoco.MjSpec, positions: np.ndarray, particles: ParticleConfig,
-                  rgba: tuple[float, float, float, float] = (0.9, 0.6, 0.2, 1.0)) -> list[str]:
-    """Free spheres ``particle{i}`` at positions (N, 3); returns their body names."""
+def add_particles(spec: mujoco.MjSpec, positions: np.ndarray,
+                  particles: ParticleConfig) -> list[str]:
+    """Free spheres ``particle{i}`` at positions (N, 3) in the scene's class ``particle``, of
+    the config's radius, mass and first friction coefficient; returns their body names."""
+    style = _default(spec, "particle")
     names = []
     for i, p in enumerate(np.asarray(positions, dtype=float)):
         body = spec.worldbody.add_body(name=f"particle{i}", pos=p)
         body.add_freejoint(name=f"particle{i}_free")
-        body.add_geom(name=f"particle{i}_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE,
-                      size=[particles.diameter / 2, 0, 0], mass=particles.mass, condim=3,
-                      friction=[particles.friction, 0.005, 0.0001], rgba=rgba)
+        geom = body.add_geom(default=style, name=f"particle{i}_geom",
+                             size=[particles.diameter / 2, 0, 0], mass=particles.mass)
+        geom.friction = [particles.friction, *geom.friction[1:]]
         names.append(body.name)
     return names
 
@@ -434,8 +526,8 @@ def add_velocity_actuators(spec: mujoco.MjSpec, joints: list[str], kv: float,
 
 
 def add_tool_sensors(spec: mujoco.MjSpec, mount_body: str, tool_body: str) -> None:
-    """Force sensor ``tool_ft`` at site ``ft_sensor_site`` (origin of mount_body); contact sensor
-    ``tool_contact``.
+    """Force sensor ``tool_ft`` at site ``ft_sensor_site`` (origin of mount_body, the scene's
+    class ``ft_sensor``); contact sensor ``tool_contact``.
 
     ``tool_ft``: force (3,) in the site frame that mount_body's subtree exerts on its parent
     (sign as MuJoCo's force sensor); ``tool_contact``: [found, net contact force (3,)] on the
@@ -446,7 +538,7 @@ def add_tool_sensors(spec: mujoco.MjSpec, mount_body: str, tool_body: str) -> No
         raise ValueError(f"URDF has no frame/link {mount_body!r} for the force sensor")
     if spec.body(tool_body) is None:
         raise ValueError(f"URDF has no link {tool_body!r} for the tool")
-    body.add_site(name="ft_sensor_site", size=[0.01, 0, 0], rgba=(1, 0, 0, 0.5))
+    body.add_site(default=_default(spec, "ft_sensor"), name="ft_sensor_site")
     spec.add_sensor(name="tool_ft", type=mujoco.mjtSensor.mjSENS_FORCE,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_sensor_site")
     contact = spec.add_sensor(name="tool_contact", type=mujoco.mjtSensor.mjSENS_CONTACT,

@@ -1,10 +1,10 @@
 """Scooping with the 4-DoF arm (paper Sec. V-B): ``csmbrl/Scooping-v0``.
 
-Scene (built by :meth:`ScoopingConfig.build` from ``csmbrl/robots/scooping_arm.urdf`` with
-MjSpec): the arm (``base_yaw`` about z; ``shoulder``, ``elbow``, ``wrist`` about y) on its
-pedestal with a spoon, a source bowl filled with particles and an empty target bowl on the table
-(z = 0), both at ``bowl_distance`` from the base, at yaw -``bowl_yaw`` (source) and +``bowl_yaw``
-(target).
+Scene (built by :meth:`ScoopingConfig.build` from ``models/scooping.xml`` and
+``robots/scooping_arm.urdf`` with MjSpec): the arm (``base_yaw`` about z; ``shoulder``,
+``elbow``, ``wrist`` about y) on its pedestal with a spoon, a source bowl filled with particles
+and an empty target bowl on the table (z = 0), both at ``bowl_distance`` from the base, at yaw
+-``bowl_yaw`` (source) and +``bowl_yaw`` (target).
 
 Decisions (all parameters of :class:`ScoopingConfig`):
 
@@ -92,9 +92,11 @@ class ScoopingConfig(ArmTaskConfig):
     joint_armature: float | None = None
     settle_time: float = 1.0  # s of simulated time to settle the pile at reset
     sim: SimulationConfig = field(default_factory=SimulationConfig)
-    urdf_path: str = ""  # URDF of the arm; "" = the shipped csmbrl/robots/scooping_arm.urdf
+    urdf_path: str = ""  # URDF of the arm; "" = the shipped robots/scooping_arm.urdf
+    scene_path: str = ""  # MJCF scene without the arm; "" = the shipped models/scooping.xml
 
     robot_name: ClassVar[str] = "scooping_arm"
+    scene_name: ClassVar[str] = "scooping"
     particle_mass: ClassVar[float] = 0.001  # kg per particle when total_mass is None
     joints: ClassVar[tuple[str, ...]] = JOINTS
     frame_name: ClassVar[str] = FRAME
@@ -154,10 +156,6 @@ class ScoopingConfig(ArmTaskConfig):
     def camera_target(self, bowls: Mapping[str, BowlConfig]) -> np.ndarray:
         """Between the base and the two bowls."""
         return np.array([0.35, 0.0, 0.1])
-
-    def bowl_rgba(self, name: str) -> tuple[float, float, float, float]:
-        """The target bowl green, the source bowl grey."""
-        return (0.6, 0.8, 0.6, 0.5) if name == "target_bowl" else super().bowl_rgba(name)
 
 
 def _planar_ik(kin: FrameKinematics, yaw: float, r: float, z: float, phi: float) -> np.ndarray:

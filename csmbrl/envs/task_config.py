@@ -1,22 +1,23 @@
 """Scene configs of the arm tasks and the one recipe that builds a scene from them.
 
-:meth:`ArmTaskConfig.build` is a template method: every arm scene is the robot's URDF, lights
-and a camera, one or more bowls, a particle pile poured into the first bowl, a velocity servo
-per joint and the tool's force and contact sensors, in that order, with the solver and contact
-settings of ``config.sim`` applied last to the whole scene (:meth:`SimulationConfig.apply`, the
-one place they are set). A task config (``MixingConfig``, ``ScoopingConfig``) supplies only what
-differs between tasks, through the hooks
+:meth:`ArmTaskConfig.build` is a template method: every arm scene is its scene file
+(``models/<task>.xml``: ground, lights, camera, bowls, default classes) with the robot attached
+from its URDF, the bowls made to the config's sizes, a particle pile poured into the first bowl,
+a velocity servo per joint and the tool's force and contact sensors, in that order, with the
+solver and contact settings of ``config.sim`` applied last to the whole scene
+(:meth:`SimulationConfig.apply`, the one place they are set). A task config (``MixingConfig``,
+``ScoopingConfig``) supplies only what differs between tasks, through the hooks
 
 - ``bowls(kin)``: the bowls by body name, the particles' bowl first;
 - ``make_reference(kin, bowls)``: the tool reference;
 - ``prepare_robot(spec)``: changes to the robot bodies (gravity compensation, tool-only
   collisions), applied before anything else is added;
-- ``camera_target(bowls)``, ``bowl_rgba(name)``, ``start_keepout()``: looks and the particles'
+- ``camera_target(bowls)``, ``start_keepout()``: where the camera looks and the particles'
   keep-out radius around the tool's start position;
 
-and the class constants ``robot_name``, ``particle_mass``, ``joints``, ``frame_name``,
-``tool_body`` and ``mount_body``. The env (:class:`csmbrl.envs.base.ArmSceneEnv`) reads the rest
-of what it needs (dt, limits, servo, settling) from the config's fields.
+and the class constants ``robot_name``, ``scene_name``, ``particle_mass``, ``joints``,
+``frame_name``, ``tool_body`` and ``mount_body``. The env (:class:`csmbrl.envs.base.ArmSceneEnv`)
+reads the rest of what it needs (dt, limits, servo, settling) from the config's fields.
 """
 
 from __future__ import annotations
@@ -37,20 +38,19 @@ from csmbrl.envs.scene import (
     ParticleConfig,
     SimulationConfig,
     add_bowl,
-    add_environment,
     add_particles,
     add_tool_sensors,
     add_velocity_actuators,
+    aim_camera,
+    attach_arm,
     lattice_height,
+    load_scene_spec,
     load_urdf_spec,
     particle_lattice,
 )
-from csmbrl.resources import robot_urdf
+from csmbrl.resources import robot_urdf, scene_mjcf
 
 __all__ = ["ArmTaskConfig", "Reference", "SceneParts", "check_arm_config"]
-
-_DEFAULT_BOWL_RGBA = (0.75, 0.75, 0.8, 0.5)
-
 
 class Reference(Protocol):
     """A task reference: pose of the tool frame and joint angles at time t (s)."""
@@ -82,9 +82,10 @@ class SceneParts:
 
 class ArmTaskConfig:
     """Mixin of the task configs (frozen dataclasses with the fields annotated here): the URDF,
-    the particle set and the scene recipe :meth:`build` (see the module docstring)."""
+    the scene file, the particle set and the scene recipe :meth:`build` (module docstring)."""
 
     robot_name: ClassVar[str]
+    scene_name: ClassVar[str]  # the shipped scene file models/<scene_name>.xml
     particle_mass: ClassVar[float]  # kg per particle when total_mass is None
     joints: ClassVar[tuple[str, ...]]  # actuated joints, in action order
     frame_name: ClassVar[str]  # tool frame of the reference and of ee_position
@@ -92,6 +93,7 @@ class ArmTaskConfig:
     mount_body: ClassVar[str]  # body at whose origin the F/T sensor sits
     # fields of the dataclasses that use the mixin (annotations only: not fields here)
     urdf_path: str
+    scene_path: str
     n_particles: int
     particle_diameter: float
     total_mass: float | None
@@ -108,8 +110,13 @@ class ArmTaskConfig:
 
     @property
     def urdf(self) -> Path:
-        """Resolved URDF path: ``urdf_path``, or the shipped csmbrl/robots/<robot_name>.urdf."""
+        """Resolved URDF path: ``urdf_path``, or the shipped robots/<robot_name>.urdf."""
         return Path(self.urdf_path) if self.urdf_path else robot_urdf(self.robot_name)
+
+    @property
+    def scene(self) -> Path:
+        """Resolved scene file: ``scene_path``, or the shipped models/<scene_name>.xml."""
+        return Path(self.scene_path) if self.scene_path else scene_mjcf(self.scene_name)
 
     @property
     def particles(self) -> ParticleConfig:
@@ -128,15 +135,18 @@ class ArmTaskConfig:
         if not bowls:
             raise ValueError("a task scene needs at least one bowl")
         reference = self.make_reference(kin, bowls)
-        spec = load_urdf_spec(self.urdf)
-        self.prepare_robot(spec)  # before anything else exists: robot bodies only
-        add_environment(spec, camera_target=self.camera_target(bowls))
+        arm = load_urdf_spec(self.urdf)
+        self.prepare_robot(arm)  # before anything else exists: robot bodies only
+        spec = load_scene_spec(self.scene)
+        attach_arm(spec, arm)
+        spec.modelname = self.urdf.stem  # the compiled scene is named after its robot
+        aim_camera(spec, "overview", self.camera_target(bowls))
         for i, (name, bowl) in enumerate(bowls.items()):
             guard = 0.0
             if i == 0:  # the guard ring keeps the poured pile in while it settles
                 guard = lattice_height(self.n_particles, bowl, self.particle_diameter) \
                     + self.particle_diameter - bowl.wall_height
-            add_bowl(spec, name, bowl, rgba=self.bowl_rgba(name), guard_height=max(guard, 0.0))
+            add_bowl(spec, name, bowl, guard_height=max(guard, 0.0))
         parts = SceneParts(spec, reference, bowls,
                            tuple(f"particle{i}" for i in range(self.n_particles)))
         add_particles(spec, self.particle_start(seed, parts), self.particles)
@@ -167,15 +177,12 @@ class ArmTaskConfig:
         raise NotImplementedError
 
     def prepare_robot(self, spec: mujoco.MjSpec) -> None:
-        """Change the robot bodies of a freshly loaded URDF spec (default: nothing)."""
+        """Change the robot of a freshly loaded URDF spec, before it joins the scene (default:
+        nothing)."""
 
     def camera_target(self, bowls: Mapping[str, BowlConfig]) -> np.ndarray:
         """(3,) point the ``overview`` camera looks at (default: above the first bowl)."""
         return next(iter(bowls.values())).center + np.array([0.0, 0.0, 0.15])
-
-    def bowl_rgba(self, name: str) -> tuple[float, float, float, float]:
-        """Colour of bowl ``name``."""
-        return _DEFAULT_BOWL_RGBA
 
     def start_keepout(self) -> float:
         """Radius (m) around the tool's start position kept free of particles (default 0)."""

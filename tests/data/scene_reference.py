@@ -13,6 +13,9 @@ A fingerprint (dict name -> str) holds, per case (task, n_particles, seed):
 - the sizes (``nq``, ``nv``, ``nbody``, ... every int attribute, ``signature`` included);
 - the names: per object type the list of ``mj_id2name`` (sha256 of the joined list, and its
   count), and the ``names``/``paths`` buffers.
+
+``_meta`` records the MuJoCo version that compiled them: another version may compile the same
+scene to other bits (the test then skips; rerun this script to re-baseline).
 """
 
 from __future__ import annotations
@@ -136,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--npz", type=Path, default=None, help="also save the arrays here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    result: dict[str, dict[str, str]] = {}
+    result: dict[str, dict[str, str]] = {"_meta": {"mujoco": mujoco.__version__}}
     dump: dict[str, np.ndarray] = {}
     for case in CASES:
         model = build_model(*case)
