@@ -12,10 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from csmbrl.control.acceptance import filter_acceptable
 from csmbrl.control.codegen import cache_dir
 from csmbrl.control.limits import LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig
-from csmbrl.control.solvers import available_solvers, filter_acceptable, solver_options
+from csmbrl.control.solvers import available_solvers, solver_options
 from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.model.layout import StateLayout
 from csmbrl.model.moments import MomentParams

@@ -1,39 +1,33 @@
 """Probabilistic MPC with uncertainty-aware control limits (paper Eq. 10, Algorithm 1).
 
+Problem:
     minimise_{u_1..u_H}  sum_{k=2}^{H+1} l(s_hat_k, ref_k)
     subject to           s_hat_{k+1} = f_d(s_hat_k, u_k, theta),   s_hat_1 = s_t
                          u_min(s_hat_k) <= u_k <= u_max(s_hat_k),  k = 1..H      (Eqs. 11-14)
 
-Single shooting (:mod:`csmbrl.control.horizon`): the decisions are the H*U controls; the predicted
-states are functions of them. The NLP is built once; its parameters are
-``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``, so retraining the model, moving the reference
-or collecting samples changes values, never the graph. The limits of step 1 depend on the
-parameter s_t only and are simple bounds computed by the numpy twin
-:func:`csmbrl.control.limits.control_limits`; those of steps 2..H are nonlinear inequality
-constraints.
+NLP (built once, csmbrl.control.pmpc_nlp): single shooting over the H*U controls, parameters
+``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``, so retraining the model, moving the
+reference or collecting samples changes values, never the graph. Step 1's limits depend on s_t
+only: simple bounds from the numpy twin :func:`csmbrl.control.limits.control_limits`; those of
+steps 2..H are nonlinear inequality constraints.
 
-Solvers (:mod:`csmbrl.control.solvers`): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
-(:mod:`csmbrl.control.sqp`) on the fused f_d linearisation, with a wall-clock deadline; the casadi
-plugins (Ipopt with its exact or the same Gauss-Newton Hessian, casadi's SQP) remain available.
+Solvers (csmbrl.control.solvers): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
+(csmbrl.control.sqp) with a wall-clock deadline; the casadi plugins (Ipopt with its exact or the
+same Gauss-Newton Hessian, casadi's SQP) remain available.
 
-Safety of the output: ``PMPCResult.u0`` always lies in the limits at the state it is planned
-from (evaluated in numpy). A solve stopped by its budget (``max_evaluations``, ``max_iter``,
-``time_budget_s``) at an iterate better than its warm start that satisfies every limit is used
-(``PMPCConfig.accept_iterate``: real-time iteration; ``result.converged`` is then False); a
-stopped Ipopt whose iterate loses to a warm start within the limits keeps that start (status
-``"... (start kept)"``). When
-the solver fails otherwise (no progress, infeasible, NaN) ``PMPCConfig.fallback`` chooses the
-control (``result.fallback`` names it):
-
-- ``"brake"`` (default): u0 = clip(-v / dt, limits at s_t): the joints slow down as fast as the
-  limits in force allow; a braking arm does not push harder into what it touches (measured in
-  ``benchmarks/closed_loop.py``, docs/pmpc.md), where the previous plan may keep accelerating;
-- ``"shifted_plan"``: the previous plan shifted by one step, clipped (``"clipped_iterate"``
-  without a previous plan: the solver's last iterate; ``"zero_plan"`` if nothing is finite).
-
-Non-finite state, weights, references or n_inv always brake (``"brake"``): clip(-v / dt,
-beta_s u_min, beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can be
-evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
+Safety of the output:
+    ``PMPCResult.u0`` always lies in the limits at the state it is planned from (numpy).
+    A converged solve, or one stopped by its budget at a usable iterate
+    (csmbrl.control.acceptance; ``result.converged`` False), gives the plan; otherwise
+    ``PMPCConfig.fallback`` does (``result.fallback`` names it):
+    ``"brake"`` (default): u0 = clip(-v / dt, limits at s_t), the joints slow down as fast as
+    the limits in force allow, so a braking arm does not push harder into what it touches
+    (docs/pmpc.md); ``"shifted_plan"``: the previous plan shifted by one step, clipped
+    (``"clipped_iterate"`` without one: the solver's last iterate; ``"zero_plan"`` if nothing
+    is finite).
+    Non-finite state, weights, references or n_inv always brake: clip(-v / dt, beta_s u_min,
+    beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can be
+    evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
 """
 
 from __future__ import annotations
@@ -47,28 +41,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from csmbrl.control.codegen import compile_function, compile_nlpsol
-from csmbrl.control.horizon import (
-    PreparedGaussNewton,
-    as_sx,
-    build_gauss_newton,
-    build_gauss_newton_prepared,
-    build_horizon,
-    check_function,
-    generic_linearization,
-    mean_only,
-    reads_variance,
-)
+from csmbrl.control.acceptance import accept_outcome, brake_plan
+from csmbrl.control.horizon import check_function
 from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.control.plan import PMPCResult
 from csmbrl.control.pmpc_config import PMPCConfig
-from csmbrl.control.solvers import (
-    SOLVERS,
-    NLPParameters,
-    SolverOutcome,
-    filter_acceptable,
-    make_backend,
-)
+from csmbrl.control.pmpc_nlp import build_nlp
+from csmbrl.control.solvers import SOLVERS, NLPParameters, SolverOutcome
 from csmbrl.model.fingerprint import check_parameters
 from csmbrl.model.first_step import FirstStep
 
@@ -76,19 +55,20 @@ __all__ = ["PMPCConfig", "PMPCResult", "PMPC"]
 
 _log = logging.getLogger(__name__)
 
+
 class PMPC:
     """pMPC of Eq. 10 built once from ``f_d(s (2D,), u (U,), theta (P,)) -> s_next (2D,)`` and a
     stage loss ``l(s (2D,), ref (R,)) -> (1,)`` (its first output; more are ignored), the limit
     settings ``limits_config`` (Eqs. 11-14; default ``LimitsConfig()``) and the solver / horizon
     settings ``config``.
 
-    ``layout`` gives the position / velocity index sets (``csmbrl.model.dynamics.StateLayout``); by
+    ``layout`` gives the position / velocity index sets (``csmbrl.model.layout.StateLayout``); by
     default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
     (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
     :func:`csmbrl.control.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to
     PSD).
     ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
-    (:func:`csmbrl.model.dynamics.build_fd_linearization`); ``first_step``, optional, the same f_d's
+    (:func:`csmbrl.model.fd.build_fd_linearization`); ``first_step``, optional, the same f_d's
     step 1 from per-solve constants (:class:`csmbrl.model.first_step.FirstStep`, used with
     ``PMPCConfig.first_step_constants_after``). :meth:`from_model` supplies all three from a
     ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
@@ -146,15 +126,17 @@ class PMPC:
         self.limits_fn = limits_function(self.layout, self.limits_config)
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
         self.spec = SOLVERS[self.config.solver]
-        self._build(f_d_lin, f_d_mean_lin, first_step)
+        self._backend, self._trajectory_split, self.pruned_last_step = build_nlp(
+            f_d, loss, loss_hessian, self.limits_fn, self.spec, self.config, f_d_lin,
+            f_d_mean_lin, first_step)
         self._params_key: np.ndarray | None = None
         self._params_cached: ca.DM | None = None
         self._p: ca.DM | None = None  # the NLP parameters p, updated in place (_parameters)
         self._p_theta: ca.DM | None = None
         self._p_np: np.ndarray | None = None  # the same for the buffered sqp-gn
         self._p_np_key: np.ndarray | None = None  # the _params_key that _p_np holds
-        # the model_params array of the solve in progress, compared once (_sync_params): a
-        # 55,800-entry comparison per use would cost ~40 us each, four times a solve
+        # the model_params array of the solve in progress, compared once (_sync_params), not
+        # at each of a solve's uses (docs/pmpc.md)
         self._params_checked: np.ndarray | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
@@ -170,9 +152,8 @@ class PMPC:
         loss_hessian: ca.Function | None = None,
     ) -> PMPC:
         """The pMPC of ``model`` (a ``csmbrl.model.dynamics.DynamicsModel``) built for solving:
-        f_d =
-        ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d with a
-        Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
+        f_d = ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d
+        with a Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
         parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
         the Gauss-Newton solvers, with its step 1 from per-solve constants
         (``model.fd_first_step()``). Layout: ``model.layout``."""
@@ -187,81 +168,11 @@ class PMPC:
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
 
-    # ------------------------------------------------------------------ construction
-    def _build(self, f_d_lin: ca.Function | None, f_d_mean_lin: ca.Function | None,
-               first_step: FirstStep | None) -> None:
-        cfg, D = self.config, self.D
-        # s_hat_{H+1} only enters the loss: when the loss reads no variance, the last step needs
-        # the predicted mean only, a far smaller graph (no M^2 pair terms); not in the compiled
-        # variant of the casadi plugins (that flat SX graph takes gcc minutes and runs slower
-        # than the VM); "sqp-gn" compiles its MX linearisation, which keeps the pruned step
-        own_sqp = self.spec.plugin == "csmbrl-sqp"
-        # the Gauss-Newton solvers evaluate lin through a buffered call or callback: their
-        # compiled variant compiles lin (and its first-step parts), not the whole NLP
-        lin_compiled = cfg.variant == "compiled" and self.spec.hessian == "gauss-newton"
-        prune = (cfg.prune_last_step and (cfg.variant != "compiled" or lin_compiled)
-                 and not reads_variance(self.loss, D))
-        f_last = mean_only(self.f_d, D) if prune else None
-        f = as_sx(self.f_d) if cfg.variant == "SX" else self.f_d
-        hz = build_horizon(f, self.f_d, f_last, self.loss, self.limits_fn, self.H)
-        self.pruned_last_step = hz.pruned_last_step
-        # the trajectory with theta and the rest of p as separate inputs: a result evaluates its
-        # trajectory later from the cached theta DM and its own small q (csmbrl.control.plan)
-        u_s, th_s = ca.MX.sym("u", self.H * self.U), ca.MX.sym("theta", self.P)
-        q_s = ca.MX.sym("q", hz.p.numel() - self.P)
-        self._trajectory_split = ca.Function(
-            "trajectory_split", [u_s, th_s, q_s],
-            hz.trajectory.call([u_s, ca.vertcat(th_s, q_s)]),
-            ["u", "theta", "q"], hz.trajectory.name_out())
-        gn = prepared = None
-        if self.spec.hessian == "gauss-newton":
-            if f_d_lin is None:
-                f_d_lin = generic_linearization(self.f_d)
-            pieces = (f_d_lin, f_d_mean_lin if prune else None, self.loss, self.loss_hessian,
-                      self.limits_fn, self.H)
-            gn = build_gauss_newton(*pieces)
-            # step 1 from constants of p (csmbrl.model.first_step)
-            if cfg.first_step_constants_after is not None and first_step is not None:
-                prepared = build_gauss_newton_prepared(*pieces, first_step)
-            if lin_compiled:  # C code of lin, cached by its source
-                flags = (*cfg.compile_flags, "-fPIC", "-shared")
-                gn = compile_function(gn, flags=flags)
-                if prepared is not None:
-                    prepared = PreparedGaussNewton(compile_function(prepared.prepare, flags=flags),
-                                                   compile_function(prepared.lin, flags=flags))
-        # the SQP's last trial of a budget needs f and g only (csmbrl.control.sqp): ~60 % of lin's
-        # cost
-        merit = None
-        if own_sqp and cfg.max_evaluations is not None:
-            merit = ca.Function("gn_merit", [hz.x, hz.p], [hz.cost, hz.g], ["x", "p"],
-                                ["f", "g"])
-            if cfg.variant == "compiled":
-                merit = compile_function(merit, flags=(*cfg.compile_flags, "-fPIC", "-shared"))
-        nlp = {"x": hz.x, "p": hz.p, "f": cfg.cost_scale * hz.cost, "g": hz.g}
-        self._backend = make_backend(
-            self.spec, nlp=nlp, gauss_newton=gn, cost_scale=cfg.cost_scale,
-            max_iter=cfg.max_iter, max_cpu_time=cfg.max_cpu_time, tol=cfg.tol,
-            time_budget_s=cfg.time_budget_s, warm_start=cfg.warm_start,
-            user_options=cfg.solver_options, max_evaluations=cfg.max_evaluations,
-            # the soft budget's bar is _accept's for a stopped iterate (without the warm start's
-            # own violation, which the SQP adds from its first evaluation)
-            extra_evaluations=cfg.extra_evaluations if cfg.accept_iterate else 0,
-            feasibility_target=max(10 * cfg.tol, cfg.iterate_violation_tol),
-            compile_fn=self._compile if cfg.variant == "compiled" and not lin_compiled else None,
-            # a loss's own curvature model is a majorizer: no secant correction on top of it
-            secant=self.loss_hessian is None, prepared=prepared,
-            prepare_after=0 if self.spec.first_step_constants_at_once else
-            cfg.first_step_constants_after or 0, merit=merit)
-
     @property
     def solver(self) -> Any:
         """The solver built once for this NLP (a casadi nlpsol Function, or csmbrl's
         :class:`~csmbrl.control.sqp.GaussNewtonSQP`)."""
         return self._backend.solver
-
-    def _compile(self, solver: ca.Function, plugin: str, opts: Mapping[str, Any]) -> ca.Function:
-        return compile_nlpsol(solver, plugin, opts,
-                              flags=(*self.config.compile_flags, "-fPIC", "-shared"))
 
     # ------------------------------------------------------------------ helpers
     def reset(self) -> None:
@@ -279,7 +190,7 @@ class PMPC:
             self._params_cached = None
 
     def _params_dm(self, model_params: np.ndarray) -> ca.DM:
-        # converting ~1e5 weights to a DM costs milliseconds: do it once per model
+        # converting theta (P,) to a DM is costly: once per model
         self._sync_params(model_params)
         if self._params_cached is None:
             self._params_cached = ca.DM(self._params_key)
@@ -287,9 +198,9 @@ class PMPC:
 
     def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> NLPParameters:
         """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv], in the forms the
-        backend reads (``NLPParameters``). Each is kept and updated in place: q is written into
-        it (~20 us), where a new 55,800-entry DM per solve cost 2.4 ms (k = 2, M = 65), a third
-        of a converged solve, and a DM read back into numpy 4 ms."""
+        backend reads (``NLPParameters``). Each is kept and updated in place, q written into
+        it: a new DM of theta per solve, or one read back into numpy, would cost milliseconds
+        (docs/pmpc.md)."""
         forms = self._backend.parameter_forms
         dm = arr = None
         if "numpy" in forms:
@@ -423,61 +334,14 @@ class PMPC:
 
     def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
                 x0: np.ndarray, lim0: ControlLimits) -> SolverOutcome | None:
-        """The outcome used (None: the fallback). The solver's answer is used when it converged,
-        or stopped at a point it cannot improve (the plugin's acceptable statuses) and
-        satisfies every limit within 10 tol, or, with ``accept_iterate``, stopped by its
-        iteration / time limit (``limit_status``) at an iterate better than the warm start x0:
-        its limits of steps 2..H violated by no more than x0's, 10 tol or
-        ``iterate_violation_tol``, and for a solver without monotone descent not dominated by
-        x0 in (violation, cost) (``solvers.filter_acceptable``). Where such a solver's iterate
-        fails that and x0 itself meets the limits within max(10 tol, iterate_violation_tol),
-        x0 is kept: it is the solve's iterate 0 (status "... (start kept)", no multipliers).
-        Step 1's limits always hold: u0 is projected onto them (``solve``). The violations are
-        the backend's own evaluations of the limits of steps 2..H where it reports them
-        (``SolverOutcome.violation``; sqp-gn: saves two roll-outs of the horizon per stopped
-        solve), else recomputed from the trajectory."""
-        if not np.all(np.isfinite(out.u)):
-            return None
-        if out.success:
-            return out
-        th = self._params_dm(model_params)
-        slack = 10 * self.config.tol
-        if out.status in self.spec.acceptable_status:
-            ok = self._planned_violation(out.u, out.violation, lim0, th, q) <= slack
-            return out if ok else None
-        if not (self.config.accept_iterate and out.status in self.spec.limit_status):
-            return None
-        # a stopped iterate need not be feasible yet (measured: 900-particle mixing, contact-safe
-        # (6, 6), trials 2-3: 66 of 200 budget stops left planned limits violated and braked);
-        # it is used when it is not less feasible than where the solver started, up to
-        # iterate_violation_tol on the planned (not the applied) limits
-        u_start = x0.reshape(out.u.shape)
-        check = self.spec.limit_needs_check
-        # roll-outs only where the backend did not evaluate the point (~1.5 ms each, M = 65)
-        tr0 = None if math.isfinite(out.start_violation) and (
-            not check or math.isfinite(out.start_cost)) else \
-            self._trajectory_split(u=x0, theta=th, q=q)
-        start_violation = self._planned_violation(u_start, out.start_violation, lim0, th, q, tr0)
-        bar = max(slack, self.config.iterate_violation_tol)
-        tr_u = None if math.isfinite(out.violation) and (
-            not check or math.isfinite(out.cost)) else \
-            self._trajectory_split(u=out.u.ravel(), theta=th, q=q)
-        violation = self._planned_violation(out.u, out.violation, lim0, th, q, tr_u)
-        if not check:
-            return out if violation <= max(bar, start_violation) else None
-        # a solver without monotone descent: not dominated by where it started
-        cost = out.cost if tr_u is None else float(tr_u["cost"])
-        start_cost = out.start_cost if tr0 is None else float(tr0["cost"])
-        if violation <= max(bar, start_violation) and filter_acceptable(
-                violation, cost, start_violation, start_cost):
-            return out
-        # measured at 900 particles (mixing, Ipopt's wall-time stops in trials 2-4): 12 of 12
-        # rejected iterates came from starts within the limits, 8 of them feasible but 0.1-7 %
-        # costlier than the start, 4 lower in cost but over iterate_violation_tol
-        if start_violation <= bar:
-            return out._replace(u=u_start.copy(), lam_x=None, lam_g=None,
-                                status=f"{out.status} (start kept)", violation=start_violation)
-        return None
+        """The outcome used (None: the fallback): ``csmbrl.control.acceptance.accept_outcome``,
+        its roll-outs at this solve's theta and q."""
+        traj = self._trajectory_split
+
+        def rollout(u: np.ndarray) -> Mapping[str, Any]:
+            return traj(u=u, theta=self._params_dm(model_params), q=q)
+
+        return accept_outcome(out, self.spec, self.config, x0, lim0, rollout)
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:
@@ -520,38 +384,13 @@ class PMPC:
         return s_next, self.solve(s_next, refs, model_params, n_inv)
 
     # ------------------------------------------------------------------ internals
-    def _violation(self, u: np.ndarray, th: ca.DM, q: np.ndarray,
-                   tr: Mapping[str, Any] | None = None) -> float:
-        """max_k,j of the plan's limit violation (control units) at s_hat_1..s_hat_H."""
-        tr = tr if tr is not None else self._trajectory_split(u=u.ravel(), theta=th, q=q)
-        lo, hi = np.asarray(tr["u_min"]), np.asarray(tr["u_max"])
-        u = u.reshape(lo.shape)
-        return float(np.max(np.maximum(lo - u, 0.0) + np.maximum(u - hi, 0.0), initial=0.0))
-
-    def _planned_violation(self, u: np.ndarray, known: float, lim0: ControlLimits, th: ca.DM,
-                           q: np.ndarray, tr: Mapping[str, Any] | None = None) -> float:
-        """``_violation``, with the backend's violation ``known`` of steps 2..H where finite
-        (step 1's then from lim0, the limits at s_hat_1 = s0 in force)."""
-        if not math.isfinite(known):
-            return self._violation(u, th, q, tr)
-        u1 = u.reshape(self.H, self.U)[0]
-        v1 = np.maximum(lim0.u_min - u1, 0.0) + np.maximum(u1 - lim0.u_max, 0.0)
-        return max(float(known), float(v1.max(initial=0.0)))
-
     def _shifted(self, u: np.ndarray) -> np.ndarray:
         return np.vstack([u[1:], u[-1:]])
 
     def _brake_plan(self, s0: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """u_k = clip(-v_k / dt, lo, hi), v_{k+1} = v_k + dt u_k: the joints stop as fast as
-        [lo, hi] allows (v = 0 where not finite)."""
+        """``acceptance.brake_plan`` from the actuated velocities of s0 (2D,)."""
         v = s0[: self.D][self.layout.vel]
-        v = np.where(np.isfinite(v), v, 0.0)
-        dt = self.config.brake_dt
-        u = np.zeros((self.H, self.U))
-        for k in range(self.H):
-            u[k] = np.clip(-v / dt, lo, hi)
-            v = v + dt * u[k]
-        return u
+        return brake_plan(v, lo, hi, self.config.brake_dt, (self.H, self.U))
 
     def _result(self, u: np.ndarray, model_params: np.ndarray, q: np.ndarray,
                 out: SolverOutcome, success: bool, fallback: str | None,
@@ -562,8 +401,7 @@ class PMPC:
             u=u, u0=u[0].copy(), status=out.status, success=success, fallback=fallback,
             iterations=out.iterations, solve_time_s=timing[0], solve_cpu_s=timing[1],
             solver=self.config.solver, converged=out.success,
-            # evaluated on first access (csmbrl.control.plan): the cached theta DM and this solve's
-            # q
+            # evaluated on first access (csmbrl.control.plan): the cached theta DM, this solve's q
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,

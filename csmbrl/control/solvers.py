@@ -45,7 +45,7 @@ from csmbrl.control.gn_callbacks import DeadlineStop, GaussNewtonHessian, MemoLi
 from csmbrl.control.sqp import GaussNewtonSQP, solver_output_logged
 
 __all__ = ["IPOPT_HARD_DEADLINE", "SolverSpec", "SOLVERS", "SolverOutcome", "available_solvers",
-           "filter_acceptable", "make_backend", "solver_options", "solver_report"]
+           "make_backend", "solver_options", "solver_report"]
 
 
 @dataclass(frozen=True)
@@ -338,28 +338,6 @@ def solver_report(solver: ca.Function) -> tuple[str, bool, int]:
     success = bool(stats.get("success", False))
     iterations = int(stats.get("iter_count", -1))
     return status, success, iterations
-
-
-#: the filter's margins (Waechter & Biegler 2006, Eq. 18; Ipopt's gamma_theta, gamma_phi)
-FILTER_GAMMA_THETA = 1e-5
-FILTER_GAMMA_PHI = 1e-8
-
-
-def filter_acceptable(violation: float, cost: float, start_violation: float,
-                      start_cost: float) -> bool:
-    """An iterate (theta, phi) = (violation, cost) not dominated by the start (theta_0, phi_0):
-
-        theta < (1 - gamma_theta) theta_0   or   phi <= phi_0 - gamma_phi theta_0,
-
-    the filter test of Ipopt's own line search against the one filter entry x0 (strict in
-    theta: from a feasible start only the cost can improve). A stopped
-    iterate of a solver without monotone descent (Ipopt's barrier iterates) is used when it
-    is more feasible than its warm start or not more costly: measured at 900 particles
-    (mixing, trials 2-4), Ipopt's wall-time stops from warm starts violating the planned
-    limits by 3e-3-2e-2 had reached violation 0 at a cost 0.03-2 % above the start, and a
-    cost-only test braked on them."""
-    return (violation < (1.0 - FILTER_GAMMA_THETA) * start_violation
-            or cost <= start_cost - FILTER_GAMMA_PHI * start_violation)
 
 
 class SolverOutcome(NamedTuple):
