@@ -10,7 +10,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from csmbrl.control.solvers import IPOPT_HARD_DEADLINE, SOLVERS, NLPParameters, make_backend
+from csmbrl.control.backends import NLPParameters, make_backend
+from csmbrl.control.solvers import IPOPT_HARD_DEADLINE, SOLVERS
 from csmbrl.control.sqp import GaussNewtonSQP, positive_definite, structured_secant
 
 

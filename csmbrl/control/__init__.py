@@ -4,8 +4,9 @@ The pose loss through forward kinematics (``losses``, Eq. 15); the scaling Ks an
 Kt limits (``limits``, Eqs. 11-14); the horizon's predicted states and their Gauss-Newton
 linearisation (``horizon``); the pMPC (``pmpc``) with its settings (``pmpc_config``), its NLP
 built once with parameters (``pmpc_nlp``), the acceptance of a solve's outcome and the braking
-fallback (``acceptance``) and its result (``plan``); the solver registry (``solvers``), csmbrl's
-Gauss-Newton SQP with its evaluation budget and deadline (``sqp``), Ipopt's Gauss-Newton
-callbacks (``gn_callbacks``), C code generation (``codegen``) and zero-copy calls
-(``fastcall``). Imports the model layer and the kinematics below it: no MuJoCo, no envs.
+fallback (``acceptance``) and its result (``plan``); the solver registry (``solvers``) and the
+solvers built from it (``backends``), csmbrl's Gauss-Newton SQP with its evaluation budget and
+deadline (``sqp``), Ipopt's Gauss-Newton callbacks (``gn_callbacks``), C code generation
+(``codegen``) and zero-copy calls (``fastcall``). Imports the model layer and the kinematics
+below it: no MuJoCo, no envs.
 """

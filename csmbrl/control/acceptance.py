@@ -23,9 +23,10 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.control.backends import SolverOutcome
 from csmbrl.control.limits import ControlLimits
 from csmbrl.control.pmpc_config import PMPCConfig
-from csmbrl.control.solvers import SolverOutcome, SolverSpec
+from csmbrl.control.solvers import SolverSpec
 
 __all__ = ["FILTER_GAMMA_PHI", "FILTER_GAMMA_THETA", "accept_outcome", "brake_plan",
            "filter_acceptable", "plan_violation", "planned_violation"]

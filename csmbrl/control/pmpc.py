@@ -42,12 +42,13 @@ import casadi as ca
 import numpy as np
 
 from csmbrl.control.acceptance import accept_outcome, brake_plan
+from csmbrl.control.backends import NLPParameters, SolverOutcome
 from csmbrl.control.horizon import check_function
 from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits, limits_function
 from csmbrl.control.plan import PMPCResult
 from csmbrl.control.pmpc_config import PMPCConfig
 from csmbrl.control.pmpc_nlp import build_nlp
-from csmbrl.control.solvers import SOLVERS, NLPParameters, SolverOutcome
+from csmbrl.control.solvers import SOLVERS
 from csmbrl.model.fingerprint import check_parameters
 from csmbrl.model.first_step import FirstStep
 

@@ -10,7 +10,7 @@ Pieces:
     separate inputs (a result evaluates it later from the cached theta DM);
     for the Gauss-Newton solvers ``lin(x, p) -> (f, grad_f, B, g, jac_g)``, optionally step 1
     from per-solve constants (csmbrl.model.first_step), and "sqp-gn"'s ``gn_merit(x, p) ->
-    (f, g)``; the solver backend (csmbrl.control.solvers.make_backend).
+    (f, g)``; the solver backend (csmbrl.control.backends.make_backend).
 
 Contract: built once per :class:`csmbrl.control.pmpc.PMPC`; retraining, new references or
 samples change p only. "compiled": C code of lin (Gauss-Newton solvers) or of the plugin's
@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 
 import casadi as ca
 
+from csmbrl.control.backends import make_backend
 from csmbrl.control.codegen import compile_function, compile_nlpsol
 from csmbrl.control.horizon import (
     PreparedGaussNewton,
@@ -36,7 +37,7 @@ from csmbrl.control.horizon import (
     reads_variance,
 )
 from csmbrl.control.pmpc_config import PMPCConfig
-from csmbrl.control.solvers import SolverSpec, make_backend
+from csmbrl.control.solvers import SolverSpec
 from csmbrl.model.first_step import FirstStep
 
 __all__ = ["PMPCNLP", "build_nlp"]
