@@ -1,15 +1,16 @@
 """Robots from URDF and their symbolic forward kinematics in CasADi (paper Eq. 15).
 
-The pMPC loss (Eq. 15) compares the end-effector pose ``(p, R)`` predicted from the joint angles
-``theta = atan2(mu_sin, mu_cos)`` with a reference. Pinocchio reads the URDF; the PyPI ``pin`` wheel
-has no ``pinocchio.casadi``, so the kinematic chain is rebuilt here in CasADi from the Pinocchio
-model, with the same recursion as ``pinocchio.forwardKinematics`` / ``updateFramePlacements``:
+Maths (the recursion of ``pinocchio.forwardKinematics`` / ``updateFramePlacements``):
 
     oMi[j] = oMi[parent(j)] * jointPlacements[j] * X_j(q_j),      oMf = oMi[parentJoint] * placement
 
 with ``X_j`` a rotation about the joint axis (revolute: angle q_j; continuous: ``q_j = (cos, sin)``,
-Pinocchio's nq = 2 representation) or a translation along it (prismatic). Fixed URDF joints are
-Pinocchio frames, and joints locked with ``locked_joints`` are folded into the placements by
+Pinocchio's nq = 2 representation) or a translation along it (prismatic).
+
+Contract: the pMPC loss (Eq. 15) compares the end-effector pose ``(p, R)`` at the joint angles
+``theta = atan2(mu_sin, mu_cos)`` with a reference. Pinocchio reads the URDF (the PyPI ``pin``
+wheel has no ``pinocchio.casadi``, hence the chain rebuilt here); fixed URDF joints are
+Pinocchio frames, joints in ``locked_joints`` are folded into the placements by
 ``pinocchio.buildReducedModel``.
 """
 
@@ -92,17 +93,11 @@ def _example_robot_data_urdfs() -> dict[str, Path]:
 def _resolve_urdf(name_or_urdf_path: str | os.PathLike[str]) -> tuple[Path, str]:
     """Map a project name, an example-robot-data name or a path to (URDF path, robot name)."""
     if not isinstance(name_or_urdf_path, str | os.PathLike):
-        raise TypeError(
-            f"name_or_urdf_path must be a robot name or a URDF path, got "
-            f"{type(name_or_urdf_path).__name__}"
-        )
+        raise TypeError(f"name_or_urdf_path must be a robot name or a URDF path, got "
+                        f"{type(name_or_urdf_path).__name__}")
     text = os.fspath(name_or_urdf_path)
-    looks_like_path = (
-        isinstance(name_or_urdf_path, os.PathLike)
-        or text.lower().endswith(".urdf")
-        or os.sep in text
-        or "/" in text
-    )
+    looks_like_path = (isinstance(name_or_urdf_path, os.PathLike) or text.lower().endswith(".urdf")
+                       or os.sep in text or "/" in text)
     if looks_like_path:
         path = Path(text).expanduser()
         if not path.is_file():
@@ -114,19 +109,15 @@ def _resolve_urdf(name_or_urdf_path: str | os.PathLike[str]) -> tuple[Path, str]
     if text in urdfs:
         return urdfs[text], text
     known = sorted(set(PROJECT_ROBOTS) | set(urdfs))
-    raise ValueError(
-        _unknown(f"unknown robot {text!r}: not a file and not a known name", text, known)
-    )
+    raise ValueError(_unknown(f"unknown robot {text!r}: not a file and not a known name", text,
+                              known))
 
 
 def _unknown(message: str, name: str, known: list[str]) -> str:
     """Error text with close matches and the list of valid names."""
     hint = difflib.get_close_matches(name, known, n=3)
-    return (
-        message
-        + (f" (did you mean {', '.join(hint)}?)" if hint else "")
-        + (f"; valid: {', '.join(known)}")
-    )
+    return (message + (f" (did you mean {', '.join(hint)}?)" if hint else "")
+            + (f"; valid: {', '.join(known)}"))
 
 
 def _check_urdf_text(path: Path) -> None:
@@ -189,11 +180,9 @@ class Robot:
             joint = model.joints[j]
             kind, axis = _JOINT_KINDS.get(joint.shortname(), (None, None))
             if kind is None:
-                raise ValueError(
-                    f"{name}: joint {model.names[j]!r} has Pinocchio type {joint.shortname()}, "
-                    f"which the symbolic kinematics does not implement (supported: "
-                    f"{', '.join(sorted(_JOINT_KINDS))})"
-                )
+                raise ValueError(f"{name}: joint {model.names[j]!r} has Pinocchio type "
+                                 f"{joint.shortname()}, which the symbolic kinematics does not "
+                                 f"implement (supported: {', '.join(sorted(_JOINT_KINDS))})")
             if axis is None:  # unaligned: the axis is the joint's motion subspace S (6, 1)
                 jdata = joint.createData()
                 joint.calc(jdata, np.array([1.0, 0.0] if kind == "continuous" else [0.0]))
@@ -235,10 +224,8 @@ class Robot:
         lo, hi = np.full(self.nv, -np.inf), np.full(self.nv, np.inf)
         for kind, _, iq, iv in self._joints:
             if kind != "continuous":
-                lo[iv], hi[iv] = (
-                    self.model.lowerPositionLimit[iq],
-                    self.model.upperPositionLimit[iq],
-                )
+                lo[iv], hi[iv] = (self.model.lowerPositionLimit[iq],
+                                  self.model.upperPositionLimit[iq])
         return lo, hi
 
     def frame_id(self, frame_name: str) -> int:
@@ -295,9 +282,8 @@ class Robot:
             x, (p, R) = build()
             # CasADi names: letters, digits and single underscores only
             fname = re.sub(r"_+", "_", f"fk_{kind}_{re.sub(r'[^0-9A-Za-z]', '_', frame_name)}")
-            self._fk_cache[key] = ca.Function(
-                fname.rstrip("_"), [x], [p, R], [kind], ["position", "rotation"]
-            )
+            self._fk_cache[key] = ca.Function(fname.rstrip("_"), [x], [p, R], [kind],
+                                              ["position", "rotation"])
         return self._fk_cache[key]
 
     def fk_function(self, frame_name: str) -> ca.Function:
@@ -372,9 +358,8 @@ class Robot:
             for base in self.package_dirs:
                 if (base / rel).is_file():
                     return base / rel
-            raise FileNotFoundError(
-                f"{uri} not found in package_dirs {[str(d) for d in self.package_dirs]}"
-            )
+            raise FileNotFoundError(f"{uri} not found in package_dirs "
+                                    f"{[str(d) for d in self.package_dirs]}")
         path = Path(uri[len("file://") :] if uri.startswith("file://") else uri)
         path = path if path.is_absolute() else self.urdf_path.parent / path
         if not path.is_file():
@@ -398,10 +383,8 @@ class Robot:
         return arr
 
     def __repr__(self) -> str:
-        return (
-            f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, joints={self.joint_names}, "
-            f"locked={sorted(self.locked_joints)})"
-        )
+        return (f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, joints={self.joint_names}, "
+                f"locked={sorted(self.locked_joints)})")
 
 
 def load_robot(
@@ -433,9 +416,8 @@ def load_robot(
 
     locked = {} if locked_joints is None else locked_joints
     if not isinstance(locked, Mapping):
-        raise TypeError(
-            f"locked_joints must map joint names to values, got {type(locked).__name__}"
-        )
+        raise TypeError(f"locked_joints must map joint names to values, got "
+                        f"{type(locked).__name__}")
     q_ref = pin.neutral(full)
     lock_ids = []
     for joint_name, value in locked.items():
@@ -453,9 +435,8 @@ def load_robot(
         else:
             lo, hi = full.lowerPositionLimit[iq], full.upperPositionLimit[iq]
             if not lo <= value <= hi:
-                raise ValueError(
-                    f"locked value {value} of {joint_name!r} is outside its limits [{lo}, {hi}]"
-                )
+                raise ValueError(f"locked value {value} of {joint_name!r} is outside its limits "
+                                 f"[{lo}, {hi}]")
             q_ref[iq] = float(value)
         lock_ids.append(jid)
     if len(lock_ids) == full.njoints - 1:
