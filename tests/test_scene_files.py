@@ -1,11 +1,15 @@
 """The task scenes built from models/*.xml with the arm attached from robots/*.urdf.
 
 The compiled scenes are bit-identical to those the code built before the scenes moved into
-the MJCF files: tests/data/scene_reference.json holds a sha256 of every numeric array of the
-compiled ``mujoco.MjModel``, its sizes and its names (mixing with 900 and 100 particles,
-scooping with its default 300, seeds 0 and 1), written before the move by
+the MJCF files: tests/data/scene_reference_mujoco-<version>.json holds a sha256 of every
+numeric array of the compiled ``mujoco.MjModel``, its sizes and its names (mixing with 900 and
+100 particles, scooping with its default 300, seeds 0 and 1), written by the code before the
+move with MuJoCo 4.2.0 and 3.5.0 (the newest and the lowest allowed versions) by
 
     python tests/data/scene_reference.py
+
+Under a recorded version every entry must be equal; under any other, the names, the counts and
+the arrays the scene sets (``STRUCTURE``, equal across the recorded versions) must be.
 
 The other tests check that the files open alone (MuJoCo's viewer), show the default config's
 bowls, and that an edit of a file reaches the env.
@@ -43,24 +47,35 @@ def _reference_module():
 
 
 REF = _reference_module()
-RECORDED = json.loads(REF.REFERENCE.read_text())
+RECORDED = {ref["_meta"]["mujoco"]: ref for ref in
+            (json.loads(p.read_text()) for p in sorted(DATA.glob("scene_reference_mujoco-*.json")))}
+NEWEST = max(RECORDED, key=lambda v: tuple(int(x) for x in v.split(".")))
 
 
 @pytest.mark.parametrize("case", REF.CASES, ids=[REF.case_key(*c) for c in REF.CASES])
 def test_compiled_scene_is_bit_identical_to_the_recorded_one(case: tuple) -> None:
-    recorded_with = RECORDED["_meta"]["mujoco"]
-    if mujoco.__version__ != recorded_with:
-        pytest.skip(f"reference compiled by MuJoCo {recorded_with}, this is "
-                    f"{mujoco.__version__}: rerun tests/data/scene_reference.py to re-baseline")
-    expected = RECORDED[REF.case_key(*case)]
     got = REF.fingerprint(REF.build_model(*case))
-    # every recorded entry (arrays, opt/stat/vis fields, sizes, names) must be equal
-    differ = sorted(k for k in expected if got.get(k) != expected[k])
+    if mujoco.__version__ in RECORDED:  # every entry: arrays, opt/stat/vis, sizes, names
+        expected = RECORDED[mujoco.__version__][REF.case_key(*case)]
+        keys = sorted(expected)
+    else:  # another MuJoCo compiles other bits: what the scene itself sets
+        expected = RECORDED[NEWEST][REF.case_key(*case)]
+        keys = list(REF.STRUCTURE)
+    differ = [k for k in keys if got.get(k) != expected[k]]
     assert not differ, f"{len(differ)} entries differ: {differ}"
 
 
+def test_the_version_independent_part_is_equal_across_recorded_versions() -> None:
+    assert len(RECORDED) >= 2, sorted(RECORDED)
+    for case in REF.CASES:
+        key = REF.case_key(*case)
+        for version, ref in RECORDED.items():
+            differ = [k for k in REF.STRUCTURE if ref[key][k] != RECORDED[NEWEST][key][k]]
+            assert not differ, (version, key, differ)
+
+
 def test_reference_covers_the_arrays_and_names() -> None:
-    entry = RECORDED["mixing-900-seed0"]
+    entry = RECORDED[NEWEST]["mixing-900-seed0"]
     for key in ("array:body_pos", "array:body_mass", "array:geom_size", "array:geom_friction",
                 "array:geom_solref", "array:jnt_range", "array:actuator_gainprm",
                 "array:sensor_type", "array:site_size", "array:cam_pos", "array:light_pos",

@@ -1,8 +1,9 @@
 """Fingerprint of the compiled task scenes: a sha256 per numeric array of ``mujoco.MjModel``.
 
-``python tests/data/scene_reference.py`` rewrites ``tests/data/scene_reference.json`` from the
-scenes the current code builds (the committed file was written before the scenes moved to
-``models/*.xml``, by the scenes built entirely in code); ``--npz PATH`` also saves the arrays
+``python tests/data/scene_reference.py`` writes ``tests/data/scene_reference_mujoco-<version>.json``
+from the scenes the current code builds with the installed MuJoCo (the committed files were
+written by the code before the scenes moved to ``models/*.xml``, at commit faa628c: 4.2.0 with
+the newest versions, 3.5.0 with .ci/lower-bounds.txt); ``--npz PATH`` also saves the arrays
 themselves, to see which values differ. tests/test_scene_files.py compares the scenes built
 now with the committed fingerprints, array by array.
 
@@ -15,7 +16,8 @@ A fingerprint (dict name -> str) holds, per case (task, n_particles, seed):
   count), and the ``names``/``paths`` buffers.
 
 ``_meta`` records the MuJoCo version that compiled them: another version may compile the same
-scene to other bits (the test then skips; rerun this script to re-baseline).
+scene to other bits, so the bit-for-bit check is per version; :data:`STRUCTURE` is the part
+that does not depend on the version (names, counts and the arrays the scene sets).
 """
 
 from __future__ import annotations
@@ -33,7 +35,22 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 HERE = Path(__file__).resolve().parent
-REFERENCE = HERE / "scene_reference.json"
+REFERENCE = HERE / f"scene_reference_mujoco-{mujoco.__version__}.json"
+
+#: fingerprint entries of what the scene itself sets: equal across MuJoCo 3.5.0 and 4.2.0
+#: (the other arrays gain fields and change compiler-derived values between versions)
+STRUCTURE: tuple[str, ...] = (
+    "model_name", "size:nq", "size:nv", "size:nu", "size:na", "size:nbody", "size:njnt",
+    "size:ngeom", "size:nsite", "size:ncam", "size:nlight", "size:nmesh", "size:nmat",
+    "size:ntex", "size:nsensor", "size:nsensordata", "size:neq", "size:ntendon", "size:nkey",
+    *(f"array:{n}" for n in (
+        "geom_size", "geom_pos", "geom_quat", "geom_type", "geom_friction", "geom_solref",
+        "geom_solimp", "geom_rgba", "geom_contype", "geom_conaffinity", "body_pos",
+        "body_quat", "body_mass", "body_inertia", "body_parentid", "jnt_type", "jnt_axis",
+        "jnt_range", "qpos0", "dof_damping", "site_pos", "site_size", "cam_pos", "cam_quat",
+        "light_pos", "light_dir", "actuator_gainprm", "actuator_biasprm",
+        "actuator_ctrlrange", "sensor_type", "opt.timestep")),
+)
 
 #: (task, n_particles (None: the task's default), seed) of the recorded scenes
 CASES: tuple[tuple[str, int | None, int], ...] = (
