@@ -5,7 +5,8 @@ replaced by 1/N) and contact-safe with (ln alpha_s, ln alpha_t) in {off, 6, 9} x
 (off, off is baseline-1), 20 seeds, 900 particles, M = 65, 12 trials x 100 steps x 0.1 s.
 ``--quick`` is a laptop size: baseline-1, contact-safe (6, 6) and baseline-2 (6, 6), 2 seeds,
 8 trials x 50 steps, 100 particles, M = 30. ``--settings`` / ``--seeds`` / ``--trials``
-override either.
+override either; ``--model paper`` runs the paper-literal model (absolute targets, latent
+variance) instead of DynamicsConfig's defaults.
 
 Runs go to local processes (``--workers``, default all cores) or to a running cluster
 (``--address tcp://HOST:8786`` Dask, ``ray://HOST:10001`` Ray client, or ``--engine ray
@@ -58,6 +59,11 @@ QUICK: dict[str, Any] = {
     "seeds": 2, "trials": 8, "steps": 50, "particles": 100, "features": 30,
 }
 DT_S = 0.1  # mixing step interval (paper Sec. V-A)
+#: --model: config overrides of the dynamics model (the paper-literal one: DynamicsConfig.paper)
+MODELS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {"model.targets": "absolute", "model.include_noise": False},
+}
 # pmpc.max_evaluations of the committed study (benchmarks/results/paper_mixing_full_runs): the
 # default until 20 Dec 2026, when real-time iteration (2) became it; a run resumes only with
 # the configuration it started with
@@ -88,6 +94,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help=f"pmpc.max_evaluations of every run (default {STUDY_BUDGET}: the budget "
                         f"the committed study ran with, so its runs resume; not the "
                         f"PMPCConfig default)")
+    p.add_argument("--model", choices=MODELS, default="default",
+                   help="default: DynamicsConfig's defaults (delta targets, latent + noise "
+                        "variance); paper: the paper-literal model (absolute targets, latent "
+                        "variance, Eqs. 6-7; DynamicsConfig.paper)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
     p.add_argument("--no-figures", action="store_true",
                    help="do not redraw the figures of --runs-dir at the end")
@@ -114,8 +124,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parse_setting(text)
         except ValueError as err:
             p.error(str(err))
+    suffix = "" if args.model == "default" else f"_{args.model}_model"
     if args.out is None:
-        args.out = f"benchmarks/results/paper_mixing_{'quick' if args.quick else 'full'}.json"
+        args.out = (f"benchmarks/results/paper_mixing_{'quick' if args.quick else 'full'}"
+                    f"{suffix}.json")
+    args.runs_suffix = suffix
     return args
 
 
@@ -140,7 +153,7 @@ def base_config(proto: dict[str, Any], args: argparse.Namespace) -> Any:
 
     return MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(
-                          {"pmpc.max_evaluations": args.max_evaluations})
+                          {"pmpc.max_evaluations": args.max_evaluations, **MODELS[args.model]})
 
 
 def write_table(out: Path, stats: dict[str, Any]) -> Path:
@@ -197,7 +210,8 @@ def main(argv: list[str] | None = None) -> None:
         step_cost(args, proto, "mixing", len(proto["settings"]) * proto["seeds"])
         return
     runs_dir = Path(args.runs_dir) if args.runs_dir else \
-        Path("runs") / f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
+        Path("runs") / (f"paper_mixing_{'quick' if args.quick else 'full'}_u{args.u_max:g}"
+                        f"{args.runs_suffix}")
     base = base_config(proto, args)
     specs = sweep_specs("mixing", proto["settings"], list(range(proto["seeds"])), base, runs_dir,
                         n_particles=proto["particles"], resume=True, u_max=args.u_max)
@@ -220,7 +234,8 @@ def main(argv: list[str] | None = None) -> None:
         rec["protocol"] = {"particles": proto["particles"], "features": proto["features"],
                            "trials": proto["trials"], "steps": proto["steps"],
                            "seeds": proto["seeds"], "dt_s": DT_S, "u_max": args.u_max,
-                           "quick": proto["quick"]}
+                           "quick": proto["quick"], "model": args.model,
+                           "max_evaluations": args.max_evaluations}
         # runs share the cores, and resumed runs count only their new trials: an upper bound
         rec["wall_over_sim_time"] = float(np.mean(walls) / sim_s) if walls else None
         rec["sweep_wall_s"] = wall

@@ -278,3 +278,21 @@ def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
         stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
         asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
         assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
+
+
+def test_paper_mixing_runs_the_paper_literal_model_on_request() -> None:
+    # --model paper: absolute targets and the latent variance (Eqs. 6-7), in folders and a
+    # JSON of its own, so the default model's committed study is never resumed with it
+    import importlib.util
+
+    spec_ = importlib.util.spec_from_file_location("paper_mixing",
+                                                   ROOT / "benchmarks" / "paper_mixing.py")
+    assert spec_ is not None and spec_.loader is not None
+    pm = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(pm)
+    args = pm.parse_args(["--model", "paper"])
+    cfg = pm.base_config(pm.protocol(args), args)
+    assert (cfg.model.targets, cfg.model.include_noise) == ("absolute", False)
+    assert args.out.endswith("paper_mixing_full_paper_model.json")
+    default = pm.parse_args([])
+    assert pm.base_config(pm.protocol(default), default).model.targets == "delta"
