@@ -42,8 +42,8 @@ import numpy as np
 from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.rendering import record_run, save_frames
-from csmbrl.envs.scene import SimulationConfig
 from csmbrl.envs.scooping import ScoopingEnv
+from csmbrl.envs.simulation import SimulationConfig
 from csmbrl.loop.results import top_fraction_mean
 from csmbrl.loop.tasks import PAPER_U_MAX
 from csmbrl.provenance import environment

@@ -79,3 +79,9 @@ def test_the_public_names_resolve_from_the_package() -> None:
         assert getattr(csmbrl, name) is not None, name
     from csmbrl.loop.controller import ContactSafeController
     assert csmbrl.ContactSafeController is ContactSafeController
+
+
+def test_no_module_over_500_lines() -> None:
+    long = {str(p.relative_to(PACKAGE)): n for p in PACKAGE.rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > 500}
+    assert not long, long

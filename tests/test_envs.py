@@ -19,8 +19,9 @@ from csmbrl.envs.export import export_scene
 from csmbrl.envs.mixing import MixingEnv
 from csmbrl.envs.registration import ENV_IDS, register_envs
 from csmbrl.envs.rendering import save_frames
-from csmbrl.envs.scene import RANDOM_LOOSE_PACKING, SimulationConfig
+from csmbrl.envs.scene import RANDOM_LOOSE_PACKING
 from csmbrl.envs.scooping import ScoopingEnv
+from csmbrl.envs.simulation import SimulationConfig
 
 pytestmark = pytest.mark.mujoco
 

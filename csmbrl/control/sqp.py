@@ -64,17 +64,14 @@ the caller's acceptance (``csmbrl.control.pmpc``) this is a real-time iteration 
 acados' SQP-RTI with an evaluation budget instead of one iteration.
 
 ``merit`` = (x, p) -> (f, g) evaluates the trial point that reaches the budget (or its soft
-cap) by f and g alone: the solve ends there if it is accepted, and nothing would use lin's
-derivatives. If the soft budget goes on, the trial is evaluated by lin too, counted as the same
-evaluation. Iterates, statuses and evaluation counts are those without ``merit``; only the QP
-at the final point (whose step is never taken) is not solved, so a budget's last iterate is not
-reported as converged.
+cap) by f and g alone, since the solve ends there if it is accepted (if the soft budget goes
+on, lin evaluates it too, as the same evaluation). Iterates, statuses and counts are those
+without ``merit``; only the final point's QP is skipped, so that iterate is not "converged".
 
 Calls
 -----
-Every function is called through casadi's zero-copy buffers (:mod:`csmbrl.control.fastcall`);
-p is bound by reference for the whole solve. Measurements behind these choices:
-docs/design.md, "Design notes and measurements".
+Through casadi's zero-copy buffers (:mod:`csmbrl.control.fastcall`), p bound by reference for
+the solve. Measurements behind these choices: docs/design.md, "Design notes and measurements".
 """
 
 from __future__ import annotations

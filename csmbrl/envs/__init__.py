@@ -5,7 +5,8 @@
 are imported lazily so that registration never imports MuJoCo.
 
 Modules: ``scene`` (the MjSpec build shared by both scenes: the scene file, the arm attached
-from its URDF, bowls, particles, sensors), ``mixing`` and ``scooping`` (the two tasks),
+from its URDF, bowls, particles, sensors), ``simulation`` (MuJoCo's solver and contact
+settings), ``mixing`` and ``scooping`` (the two tasks),
 ``base`` (the gymnasium env around a scene), ``task_config`` (their frozen settings),
 ``references`` (the reference trajectories of paper Sec. V), ``rendering`` (offscreen frames),
 ``export`` (a built scene as MJCF) and ``registration`` (the gymnasium ids).
@@ -30,7 +31,7 @@ _EXPORTS = {
     "MixingConfig": "csmbrl.envs.mixing",
     "ScoopingEnv": "csmbrl.envs.scooping",
     "ScoopingConfig": "csmbrl.envs.scooping",
-    "SimulationConfig": "csmbrl.envs.scene",
+    "SimulationConfig": "csmbrl.envs.simulation",
     "SimulationUnstableError": "csmbrl.envs.base",
     "save_frames": "csmbrl.envs.rendering",
     "record_run": "csmbrl.envs.rendering",

@@ -42,11 +42,11 @@ from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.references import CircleReference, FrameKinematics
 from csmbrl.envs.scene import (
     BowlConfig,
-    SimulationConfig,
     check_bowl_holds,
     collide_tool_only,
     pile_height,
 )
+from csmbrl.envs.simulation import SimulationConfig
 from csmbrl.envs.task_config import ArmTaskConfig, SceneParts, check_arm_config
 
 __all__ = ["MixingConfig", "MixingEnv", "build_mixing_spec"]

@@ -31,19 +31,17 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from csmbrl.checks import is_real
+from csmbrl.envs.simulation import check_positive
 
 __all__ = [
     "BowlConfig",
     "ParticleConfig",
-    "SimulationConfig",
     "ARM_MOUNT",
     "load_urdf_spec",
     "load_scene_spec",
@@ -61,13 +59,6 @@ __all__ = [
     "pile_height",
 ]
 
-_SOLVERS = {"pgs": mujoco.mjtSolver.mjSOL_PGS, "cg": mujoco.mjtSolver.mjSOL_CG,
-            "newton": mujoco.mjtSolver.mjSOL_NEWTON}
-_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
-_INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
-                "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
-                "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT}
-
 #: the scene file's frame the robot is attached at (its URDF world frame)
 ARM_MOUNT = "arm_mount"
 # temporary name affixes while the MjSpec attach copies (MuJoCo warns on an empty prefix)
@@ -79,98 +70,6 @@ _CAMERA_OFFSET = np.array([0.9, -0.9, 0.8])
 # Random loose packing fraction of equal spheres (Scott & Kilgour 1969: 0.60 - 0.64 for dense
 # random packing, ~0.56 - 0.60 for loose); a poured pile sits at the loose end.
 RANDOM_LOOSE_PACKING = 0.58
-
-
-def _check_positive(name: str, value: float) -> None:
-    if not (is_real(value) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-
-
-@dataclass(frozen=True)
-class SimulationConfig:
-    """MuJoCo solver settings (``mjOption``); defaults tuned for ~1000 resting spheres.
-
-    The contact time constant solref[0] = 0.02 s needs timestep <= solref/2 (MuJoCo's rule for
-    a critically damped contact spring to be resolved), so timestep <= 0.01 s.
-    """
-
-    timestep: float = 0.005  # h (s), physics step; the env step dt is an integer multiple
-    solver: str = "cg"  # constraint solver: "cg" (fastest stable for big piles), "newton", "pgs"
-    iterations: int = 20  # maximum solver iterations per physics step
-    settle_iterations: int = 50  # iterations while a poured pile settles (impacts need more)
-    ls_iterations: int = 10  # maximum line-search iterations (Newton / CG)
-    tolerance: float = 1e-6  # solver early-termination tolerance (relative cost improvement)
-    cone: str = "pyramidal"  # friction cone approximation
-    integrator: str = "implicitfast"  # implicit in the actuator damping kv, so stiff kv is stable
-    noslip_iterations: int = 0  # extra no-slip iterations (0: off; costly for 900 spheres)
-    islands: bool = False  # constraint-island discovery; a pile is one island: pure overhead
-    contact_timeconst: float = 0.02  # solref[0] (s), contact spring time constant
-    contact_dampratio: float = 1.0  # solref[1], contact damping ratio (1 = critical)
-    particle_condim: int = 3  # contact dimension of particle-particle pairs: 3 (sliding
-    # friction) or 1 (frictionless); pairs with the tool and the bowl keep condim 3 (MuJoCo
-    # takes the larger condim of the two geoms)
-    sleep: bool = False  # MuJoCo's sleeping of islands at rest (needs island discovery)
-    sleep_tolerance: float = 1e-3  # velocity below which an island may sleep (MuJoCo's default)
-
-    def __post_init__(self) -> None:
-        _check_positive("timestep", self.timestep)
-        _check_positive("tolerance", self.tolerance)
-        _check_positive("contact_timeconst", self.contact_timeconst)
-        _check_positive("contact_dampratio", self.contact_dampratio)
-        if self.solver not in _SOLVERS:
-            raise ValueError(f"solver must be one of {sorted(_SOLVERS)}, got {self.solver!r}")
-        if self.cone not in _CONES:
-            raise ValueError(f"cone must be one of {sorted(_CONES)}, got {self.cone!r}")
-        if self.integrator not in _INTEGRATORS:
-            raise ValueError(
-                f"integrator must be one of {sorted(_INTEGRATORS)}, got {self.integrator!r}")
-        for name in ("iterations", "settle_iterations", "ls_iterations"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
-        if not isinstance(self.islands, bool):
-            raise TypeError(f"islands must be a bool, got {self.islands!r}")
-        if not isinstance(self.noslip_iterations, int) or self.noslip_iterations < 0:
-            raise ValueError(
-                f"noslip_iterations must be an int >= 0, got {self.noslip_iterations!r}")
-        if self.particle_condim not in (1, 3) or isinstance(self.particle_condim, bool):
-            raise ValueError(f"particle_condim must be 1 or 3, got {self.particle_condim!r}")
-        if not isinstance(self.sleep, bool):
-            raise TypeError(f"sleep must be a bool, got {self.sleep!r}")
-        _check_positive("sleep_tolerance", self.sleep_tolerance)
-        if self.timestep > self.contact_timeconst / 2:
-            raise ValueError(
-                f"timestep {self.timestep} s exceeds contact_timeconst/2 = "
-                f"{self.contact_timeconst / 2} s: contacts would not be resolved")
-
-    def apply(self, spec: mujoco.MjSpec, particle_geoms: Iterable[str] = ()) -> None:
-        """Write these settings into ``spec.option`` and the contact settings into every geom
-        of ``spec`` (call it once the scene is complete: the one place they are set).
-
-        Contacts: solref = (contact_timeconst, contact_dampratio) on each geom (MuJoCo mixes
-        the two geoms' solref of a contact; equal values give these); condim
-        ``particle_condim`` on the geoms named in ``particle_geoms``.
-        """
-        solref = [self.contact_timeconst, self.contact_dampratio]
-        for geom in spec.geoms:
-            geom.solref = solref
-        for name in particle_geoms:
-            spec.geom(name).condim = self.particle_condim
-        opt = spec.option
-        opt.timestep = self.timestep
-        opt.solver = _SOLVERS[self.solver]
-        opt.iterations = self.iterations
-        opt.ls_iterations = self.ls_iterations
-        opt.tolerance = self.tolerance
-        opt.cone = _CONES[self.cone]
-        opt.integrator = _INTEGRATORS[self.integrator]
-        opt.noslip_iterations = self.noslip_iterations
-        island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
-        # sleeping works on constraint islands, so it turns island discovery on
-        opt.disableflags = (opt.disableflags & ~island) if (self.islands or self.sleep) \
-            else (opt.disableflags | island)
-        sleep = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-        opt.enableflags = (opt.enableflags | sleep) if self.sleep else (opt.enableflags & ~sleep)
-        opt.sleep_tolerance = self.sleep_tolerance
 
 
 @dataclass(frozen=True)
@@ -192,7 +91,7 @@ class BowlConfig:
 
     def __post_init__(self) -> None:
         for name in ("diameter", "floor_z", "wall_height", "wall_thickness", "friction"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         for name in ("center_x", "center_y"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
@@ -236,7 +135,7 @@ class ParticleConfig:
                 self.n_particles, bool) or self.n_particles < 0:
             raise ValueError(f"n_particles must be an int >= 0, got {self.n_particles!r}")
         for name in ("diameter", "total_mass", "friction"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
 
     @property
     def mass(self) -> float:
@@ -511,8 +410,8 @@ def add_particles(spec: mujoco.MjSpec, positions: np.ndarray,
 def add_velocity_actuators(spec: mujoco.MjSpec, joints: list[str], kv: float,
                            force_limit: float) -> None:
     """Velocity servo per joint: tau = clip(kv (ctrl - qdot), -force_limit, force_limit)."""
-    _check_positive("kv", kv)
-    _check_positive("force_limit", force_limit)
+    check_positive("kv", kv)
+    check_positive("force_limit", force_limit)
     for joint in joints:
         act = spec.add_actuator(name=f"{joint}_velocity", target=joint,
                                 trntype=mujoco.mjtTrn.mjTRN_JOINT)

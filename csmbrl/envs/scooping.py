@@ -46,7 +46,8 @@ import numpy as np
 
 from csmbrl.envs.base import ArmSceneEnv
 from csmbrl.envs.references import FrameKinematics, JointPathReference
-from csmbrl.envs.scene import BowlConfig, SimulationConfig, check_bowl_holds
+from csmbrl.envs.scene import BowlConfig, check_bowl_holds
+from csmbrl.envs.simulation import SimulationConfig
 from csmbrl.envs.task_config import ArmTaskConfig, SceneParts, check_arm_config
 
 __all__ = ["ScoopingConfig", "ScoopingEnv", "build_scooping_spec", "scoop_knots"]

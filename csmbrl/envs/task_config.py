@@ -36,7 +36,6 @@ from csmbrl.envs.references import FrameKinematics
 from csmbrl.envs.scene import (
     BowlConfig,
     ParticleConfig,
-    SimulationConfig,
     add_bowl,
     add_particles,
     add_tool_sensors,
@@ -48,6 +47,7 @@ from csmbrl.envs.scene import (
     load_urdf_spec,
     particle_lattice,
 )
+from csmbrl.envs.simulation import SimulationConfig
 from csmbrl.resources import robot_urdf, scene_mjcf
 
 __all__ = ["ArmTaskConfig", "Reference", "SceneParts", "check_arm_config"]

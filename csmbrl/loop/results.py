@@ -2,19 +2,15 @@
 
 Run folder
 ----------
-- ``config.json``: the run's configuration (written before the first trial); ``--resume``
-  refuses to continue a folder whose configuration differs from the one asked for, except for a
-  larger ``n_trials`` (the run is extended); a new run refuses a folder holding another run's
-  trials unless told to overwrite them;
-- ``trial_000.npz``, ``trial_001.npz``, ...: the per-step log of each finished trial (arrays of
-  leading length L = steps, see :data:`STEP_FIELDS`), written as soon as its last step ends,
-  before the model refit (which a resume recomputes from the trial files);
-- ``.lock`` while a run owns the folder (csmbrl.loop.runlock: pid and host of the owner);
-- ``summary.json``: one record per finished trial (tracking error, top-q% contact force, Ks, ...),
-  recomputed from the trial files after each trial;
-- ``environment.json``: one entry per session that ran trials in the folder (its start time, first
-  trial, package versions and CPU: csmbrl.provenance), appended; not part of the config, so a
-  run resumes on newer packages.
+- ``config.json``: the run's configuration, written before the first trial. ``--resume``
+  refuses a folder whose configuration differs (a larger ``n_trials`` extends the run); a new
+  run refuses a folder holding another run's trials unless told to overwrite them.
+- ``trial_XXX.npz``: the per-step log of each finished trial (:data:`STEP_FIELDS`, leading
+  length L = steps), written when its last step ends, before the model refit.
+- ``.lock`` while a run owns the folder (csmbrl.loop.runlock).
+- ``summary.json``: one record per finished trial, recomputed after each trial.
+- ``environment.json``: per session that ran trials, its start, first trial, package versions
+  and CPU (csmbrl.provenance); not part of the config, so a run resumes on newer packages.
 
 Writes and damage
 -----------------
@@ -298,8 +294,7 @@ def completed_trials(run_dir: str | os.PathLike[str]) -> list[int]:
     """Indices 0..n-1 of the consecutive finished trials in ``run_dir`` (those a resume keeps).
 
     A gap (trial 2 present, trial 1 missing) ends the list: later files cannot belong to the
-    same uninterrupted sequence and are ignored (and overwritten on resume).
-    """
+    same uninterrupted sequence and are ignored (and overwritten on resume)."""
     d = Path(run_dir)
     if not d.is_dir():
         return []
@@ -373,10 +368,8 @@ def prepare_run_dir(
     ``config.json``, read through ``upgrade`` when given (an older file format into the current
     one), must equal ``config``, except for a larger ``n_trials``: the run is then extended after
     its last trial. The file is then rewritten in the current form, unless the run is finished
-    (``n_trials`` trials done): its file keeps recording what ran, not the defaults of later code.
-    ``environment.json`` is not compared (:func:`record_environment`). The caller holds the
-    folder's lock (csmbrl.loop.runlock).
-    """
+    (it keeps recording what ran). ``environment.json`` is not compared
+    (:func:`record_environment`). The caller holds the folder's lock (csmbrl.loop.runlock)."""
     d = Path(run_dir)
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
@@ -466,8 +459,7 @@ def aggregate_settings(root: str | os.PathLike[str], error_trial: int = 8) -> di
     (1-based; the last trial when a run is shorter, named in ``error_trial``);
     ``top5_force_n`` / ``top3_force_n`` / ``top10_force_n``: mean over seeds and trials of the
     per-trial top-q% contact force; ``error_by_trial_cm``, ``top5_force_by_trial_n``: per-trial
-    means over seeds; ``n_seeds``, ``seeds``, ``n_trials``.
-    """
+    means over seeds; ``n_seeds``, ``seeds``, ``n_trials``."""
     if error_trial < 1:
         raise ValueError(f"error_trial is 1-based, got {error_trial}")
     groups: dict[str, list[dict[str, Any]]] = {}

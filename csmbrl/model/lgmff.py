@@ -10,8 +10,8 @@ For output i with features Phi (N, F), F = 2M, prior w ~ N(0, sigma_f^2 I), nois
 
 Units
 -----
-Everything is computed on standardised inputs z = (x - x_mean) / x_std and targets
-(y - y_mean) / y_std; the reported noise variance and predictions are in output units.
+Computed on standardised inputs z = (x - x_mean) / x_std and targets (y - y_mean) / y_std;
+the reported noise variance and predictions are in output units.
 
 Hyperparameters
 ---------------
@@ -22,9 +22,8 @@ likelihood, by Woodbury and the determinant lemma in O(N F^2 + F^3):
                + log|Abar|) / 2 - N log(2 pi) / 2,
 
 with its analytic gradient in the log hyperparameters (``log_marginal_likelihood``), by
-L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor).
-
-Equation numbers: the table of docs/design.md.
+L-BFGS-B with bounds (the lower bound of sigma_n^2 is the noise floor). Equation numbers: the
+table of docs/design.md.
 """
 
 from __future__ import annotations
@@ -141,8 +140,7 @@ def log_marginal_likelihood(
         log_hyp: (D + 2,) = [log l (D); log sigma_f^2; log sigma_n^2].
 
     Gradient: d/dtheta = tr((alpha alpha' - C^-1) dC/dtheta) / 2, C = sigma_f^2 Phi Phi' +
-    sigma_n^2 I, alpha = C^-1 y, with C^-1 Phi = Phi Abar^-1 / sigma_f^2 (Woodbury).
-    """
+    sigma_n^2 I, alpha = C^-1 y, with C^-1 Phi = Phi Abar^-1 / sigma_f^2 (Woodbury)."""
     M, D = omega.shape
     N = Z.shape[0]
     F = 2 * M
@@ -209,7 +207,6 @@ class LGMFF:
 
     ``predict`` and ``moment_match`` give the latent function's moments (no observation noise);
     the per-output noise variance is ``noise_var_`` (E,) in output units.
-
     ``LGMFF(config=LGMFFConfig(...), seed=0)``, or with the settings as keywords, not both.
 
     Args:
@@ -217,8 +214,7 @@ class LGMFF:
         seed: int seed or ``numpy.random.Generator`` for the Fastfood draws (fixed per output,
             reused by every refit with the same shapes) and the restarts.
         config: the settings (default ``LGMFFConfig()``).
-        **kwargs: further ``LGMFFConfig`` fields.
-    """
+        **kwargs: further ``LGMFFConfig`` fields."""
 
     def __init__(
         self, n_features: int | None = None, seed: int | np.random.Generator = 0, *,
