@@ -394,9 +394,10 @@ def load_robot(
 ) -> Robot:
     """Load a fixed-base robot from a URDF path or a name; optionally lock joints (reduced model).
 
-    Names: ``"mixing_arm"`` and ``"scooping_arm"`` (package data ``csmbrl/robots/``), short names
-    of example-robot-data (``"ur5"``, ``"panda"``, ``"double_pendulum"``, ``"talos_arm"``, ...) or
-    the file stem of any of its URDFs, found through the installed package's metadata.
+    Names: ``"mixing_arm"`` and ``"scooping_arm"`` (``robots/``, shipped as package data
+    ``csmbrl/robots/``), short names of example-robot-data (``"ur5"``, ``"panda"``,
+    ``"double_pendulum"``, ``"talos_arm"``, ...) or the file stem of any of its URDFs, found through
+    the installed package's metadata.
     ``locked_joints`` maps joint names to the joint coordinate they are fixed at (rad or m; an
     angle also for continuous joints); ``pinocchio.buildReducedModel`` folds them into the
     placements. ``package_dirs`` are searched for ``package://`` URIs (after the URDF's own

@@ -21,7 +21,7 @@ Gauss-Newton linearisation
 with E_k the selector of u_k and H_k a positive semi-definite curvature model of the loss in s
 (the loss's own, e.g. :func:`csmbrl.control.losses.pose_loss_hessian`, or its exact Hessian,
 lifted to PSD by the solver). Only first derivatives of f_d enter: one fused value-and-Jacobian
-call per step (:func:`csmbrl.model.dynamics.build_fd_linearization`).
+call per step (:func:`csmbrl.model.fd.build_fd_linearization`).
 
 Contract
 --------

@@ -3,7 +3,7 @@
 Limits
 ------
 For a predicted state ``s_hat = [mu (D,); diag(Sigma) (D,)]`` (layout of
-:class:`csmbrl.model.dynamics.StateLayout`), mu_v = mu[layout.vel] (U,) the driven velocities:
+:class:`csmbrl.model.layout.StateLayout`), mu_v = mu[layout.vel] (U,) the driven velocities:
 
     Ks(s) = (1 - beta_s) exp(-alpha_s r) + beta_s                      (Eq. 13)
     Kt(s) = (1 - exp(-alpha_t r)) gamma_t mu_v                          (Eq. 14)
@@ -82,7 +82,7 @@ _LN_FLOAT_MAX = math.log(np.finfo(float).max)
 
 
 class _Layout(Protocol):
-    """What the limits need from :class:`csmbrl.model.dynamics.StateLayout`."""
+    """What the limits need from :class:`csmbrl.model.layout.StateLayout`."""
 
     D: int
     U: int
@@ -256,7 +256,7 @@ def paper_gamma_t(
 def _check_layout(layout: _Layout) -> None:
     for attr in ("D", "U", "pos", "vel"):
         if not hasattr(layout, attr):
-            raise TypeError(f"layout must provide .{attr} like csmbrl.model.dynamics.StateLayout")
+            raise TypeError(f"layout must provide .{attr} like csmbrl.model.layout.StateLayout")
 
 
 def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:

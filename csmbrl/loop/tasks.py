@@ -6,7 +6,7 @@ Task
 :class:`Task` is the one object the MBRL loop (:func:`csmbrl.loop.mbrl.run_mbrl`) talks to. It
 wraps any gymnasium environment with a ``Box`` action space:
 
-- ``layout``: a :class:`csmbrl.model.dynamics.StateLayout` declaring the observed coordinates x
+- ``layout``: a :class:`csmbrl.model.layout.StateLayout` declaring the observed coordinates x
   (angle, plain position or velocity each) and which velocities the controls drive; default
   ``StateLayout(n_joints)``, the arm x = [theta; theta_dot] with every joint actuated;
 - ``observe(obs) -> x (n_x,)``: the coordinates of the layout (angles in rad); the loop forms

@@ -33,7 +33,7 @@ s_1 is formed (s_1 is a parameter).
 Check
 -----
 Same numbers as the first step of the full linearisation
-(``csmbrl.model.dynamics.build_fd_linearization``) to round-off (tests/test_first_step.py).
+(``csmbrl.model.fd.build_fd_linearization``) to round-off (tests/test_first_step.py).
 """
 
 from __future__ import annotations
