@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -251,6 +252,18 @@ def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trials1", "trials2"]
 
 
+def _paper_mixing_script() -> types.ModuleType:
+    """benchmarks/paper_mixing.py as a module (it is a script, not part of the package)."""
+    import importlib.util
+
+    spec_ = importlib.util.spec_from_file_location("paper_mixing",
+                                                   ROOT / "benchmarks" / "paper_mixing.py")
+    assert spec_ is not None and spec_.loader is not None
+    pm = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(pm)
+    return pm
+
+
 @pytest.mark.mujoco  # the task facts of a run's config come from the mixing scene
 def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
     # paper_mixing.py pins the budget its committed runs were made with (PMPCConfig's default
@@ -283,13 +296,7 @@ def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
 def test_paper_mixing_runs_the_paper_literal_model_on_request() -> None:
     # --model paper: absolute targets and the latent variance (Eqs. 6-7), in folders and a
     # JSON of its own, so the default model's committed study is never resumed with it
-    import importlib.util
-
-    spec_ = importlib.util.spec_from_file_location("paper_mixing",
-                                                   ROOT / "benchmarks" / "paper_mixing.py")
-    assert spec_ is not None and spec_.loader is not None
-    pm = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(pm)
+    pm = _paper_mixing_script()
     args = pm.parse_args(["--model", "paper"])
     cfg = pm.base_config(pm.protocol(args), args)
     assert (cfg.model.targets, cfg.model.include_noise) == ("absolute", False)
