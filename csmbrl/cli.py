@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from csmbrl.control.limits import MEASURES
 from csmbrl.loop.config import SETTINGS, MBRLConfig, TaskSettings
 from csmbrl.loop.results import aggregate_settings, write_json
 
@@ -48,7 +49,8 @@ DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
 #: command-line option (argparse dest) -> MBRLConfig path it sets
 _OPTION_PATHS = {"trials": "n_trials", "steps": "n_steps", "horizon": "pmpc.horizon",
                  "features": "model.lgmff.n_features", "n_particles": "task.n_particles",
-                 "u_max": "task.u_max", "setting": "limits.setting", "seed": "seed"}
+                 "u_max": "task.u_max", "setting": "limits.setting", "seed": "seed",
+                 "measure": "limits.measure"}
 
 
 #: argparse default of the ln alpha options: not given (None means "off")
@@ -225,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--u-max", type=float,
                        help="base limits |u| <= U_MAX, the velocity change per step in rad/s "
                             f"(task.u_max, default: the paper's {defaults.task.u_max})")
+        q.add_argument("--measure", choices=MEASURES,
+                       help="uncertainty measure r of contact-safe (limits.measure): 'paper' "
+                            "||Sigma_p||_2, 'prior' ||Sigma_p||_2 / ||Sigma_p^0||_2 (default "
+                            f"{defaults.limits.measure})")
         q.add_argument("--set", type=parse_assignment, action="append", metavar="PATH=VALUE",
                        help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "
                             "(repeatable; `csmbrl paths` lists them)")

@@ -79,7 +79,7 @@ def test_flat_names_map_to_their_fields() -> None:
     flat = {"horizon": 4, "solver": "sqp-qpoases", "pmpc_variant": "SX", "solver_tol": 1e-4,
             "cost_scale": 100.0, "n_features": 12, "targets": "absolute", "setting": "baseline-2",
             "ln_alpha_s": 2.0, "ln_alpha_t": None, "beta_s": 0.5, "gamma_t": 0.1,
-            "time_budget_s": 0.1}
+            "time_budget_s": 0.1, "measure": "prior"}
     assert set(flat) | {"variance"} == set(FLAT_KEYS)
     cfg = MBRLConfig(**flat)
     for key, value in flat.items():
@@ -180,3 +180,47 @@ def test_constructors_take_their_config_object() -> None:
     with pytest.raises(TypeError, match="DynamicsConfig"):
         DynamicsModel(layout, config=LGMFFConfig())  # type: ignore[arg-type]
     assert math.isclose(DynamicsModel(layout).config.prior_signal_var, 1.0)
+
+
+def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
+    """limits.measure (flat ``measure``, ``--measure``): recorded in config.json; files written
+    before the option read as the paper's measure, so those runs resume."""
+    from csmbrl.studies.sweep import setting_slug
+
+    cfg = MBRLConfig()
+    assert cfg.limits.measure == "paper" and cfg.measure == "paper"
+    assert cfg.limits_config(-0.2, 0.2).measure == "paper"
+    prior = cfg.override({"measure": "prior"})
+    assert prior == cfg.override({"limits.measure": "prior"}) == MBRLConfig(measure="prior")
+    assert prior.limits_config(-0.2, 0.2) == LimitsConfig(measure="prior")
+    assert prior.setting_name == "contact-safe(ln_as=6,ln_at=6,measure=prior)"
+    assert setting_slug(prior) == "contact-safe_as6_at6_prior"
+    assert setting_slug(cfg) == "contact-safe_as6_at6"
+    # named only where it applies (contact-safe's r)
+    for setting in ("baseline-1", "baseline-2"):
+        other = prior.override({"setting": setting})
+        assert "measure" not in other.setting_name and "prior" not in setting_slug(other)
+    with pytest.raises(ValueError, match="measure"):
+        LimitsSettings(measure="relative")
+    p = build_parser()
+    for argv in (["--measure", "prior"], ["--set", "measure=prior"],
+                 ["--set", "limits.measure=prior"]):
+        args = p.parse_args(["run", "mixing", "--out", "x", *argv])
+        assert config_from_args(args).limits.measure == "prior"
+    with pytest.raises(SystemExit):
+        p.parse_args(["run", "mixing", "--out", "x", "--measure", "relative"])
+    assert main(["run", "mixing", "--out", str(tmp_path / "no"), "--set", "measure=x"]) == 2
+    # config.json holds it; a file without it (older runs) upgrades to "paper" and resumes
+    task = _pendulum_like_task()
+    new = json.loads(json.dumps(run_config_dict(task, cfg)))
+    assert new["limits"]["measure"] == "paper"
+    assert json.loads(json.dumps(run_config_dict(task, prior)))["limits"]["measure"] == "prior"
+    old = json.loads(json.dumps(new))
+    del old["limits"]["measure"]
+    assert json.loads(json.dumps(upgrade_run_config(old))) == new
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    (tmp_path / "trial_000.npz").write_bytes(b"")
+    assert prepare_run_dir(tmp_path, new, resume=True, upgrade=upgrade_run_config) == 1
+    with pytest.raises(ValueError, match=r"differs in \['limits', 'setting_name'\]"):
+        prepare_run_dir(tmp_path, run_config_dict(task, prior), resume=True,
+                        upgrade=upgrade_run_config)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 
 import casadi as ca
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from csmbrl.control.limits import NORM_EPS, LimitsConfig, control_limits
 from csmbrl.loop.config import MBRLConfig
 from csmbrl.model.dynamics import DynamicsConfig, DynamicsModel
 from csmbrl.model.layout import StateLayout
@@ -389,3 +391,86 @@ def test_fused_linearization_equals_fd_and_its_jacobian(variant: str) -> None:
     np.testing.assert_allclose(np.hstack([M_s, M_u]), fd[:6], rtol=0, atol=1e-7 * scale)
     with pytest.raises(TypeError, match="mean_only"):
         model.fd_linearization(mean_only=1)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ Sigma^0 of measure "prior"
+
+def _limits_prior(alpha_s: float = 2.0, alpha_t: float = 3.0) -> LimitsConfig:
+    return LimitsConfig(alpha_s=alpha_s, alpha_t=alpha_t, gamma_t=0.2, measure="prior")
+
+
+@pytest.mark.parametrize(("targets", "noise"), [("delta", True), ("absolute", False)])
+def test_untrained_model_has_r_one_one_step_from_a_measured_state(targets: str,
+                                                                  noise: bool) -> None:
+    model = DynamicsModel(LAYOUT, n_features=10, targets=targets, include_noise=noise,
+                          prior_signal_var=0.37)
+    np.testing.assert_array_equal(model.prior_variance(), np.full(6, 0.37))
+    cfg = _limits_prior()
+    var_ref = model.prior_variance()[LAYOUT.pos]
+    for th, v, u in (([0.4, -1.0], [0.2, -0.1], [0.1, -0.1]), ([2.0, 0.3], [-0.7, 0.5], [0, 0])):
+        s = np.concatenate([LAYOUT.from_angles(np.array(th), np.array(v)), np.zeros(6)])
+        s_next = model.predict(s, np.array(u, dtype=float))
+        lim = control_limits(LAYOUT, cfg, s_next, var_ref=var_ref)
+        # the predicted variance is sigma_f^2 up to round-off (test_untrained_model_predicts_prior)
+        assert lim.r == pytest.approx(1.0, abs=1e-13)
+        assert lim.Ks == pytest.approx((1 - cfg.beta_s) * math.exp(-cfg.alpha_s) + cfg.beta_s,
+                                       abs=1e-13)
+        mu_v = s_next[:6][LAYOUT.vel]
+        np.testing.assert_allclose(lim.Kt, (1 - math.exp(-cfg.alpha_t)) * 0.2 * mu_v,
+                                   rtol=1e-12, atol=1e-15)
+        # the measured state itself: r = 0, the base limits
+        assert control_limits(LAYOUT, cfg, s, var_ref=var_ref).Ks == 1.0
+
+
+def test_trained_prior_variance_is_the_fitted_signal_and_noise_variance() -> None:
+    latent, noisy = trained("delta"), trained_noisy()
+    for model in (latent, noisy):
+        lg = model.model
+        D_in = LAYOUT.D + LAYOUT.U
+        sf2 = np.array([np.exp(f.log_hyp[D_in]) for f in lg._fits]) * lg.y_std_**2
+        sn2 = np.array([np.exp(f.log_hyp[D_in + 1]) for f in lg._fits]) * lg.y_std_**2
+        expect = sf2 + sn2 if model.config.include_noise else sf2
+        np.testing.assert_allclose(model.prior_variance(), expect, rtol=1e-15)
+        assert model.prior_variance().shape == (LAYOUT.D,)
+        assert np.all(model.prior_variance() > 0)
+
+
+def test_prior_measure_is_invariant_to_the_units_of_the_positions() -> None:
+    """Positions' data in another unit (x c): Sigma_p and Sigma_p^0 scale by c^2, r and the
+    limits stay; the paper's ||Sigma_p||_2 scales by c^2. Powers of 2 keep the standardised
+    data, hence the fit, bit-identical; the smoothing eps leaves ~eps / ||Sigma_p|| in r."""
+    lay = StateLayout(kinds=("position", "angle", "velocity", "velocity"), actuated=(2,))
+    rng = np.random.default_rng(1)
+    n = 80
+    x = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-2, 2, n), rng.uniform(-1, 1, n),
+                         rng.uniform(-1, 1, n)])
+    u = rng.uniform(-0.3, 0.3, (n, 1))
+    x1 = x.copy()
+    x1[:, 2] += u[:, 0]
+    x1[:, 0] += 0.1 * x1[:, 2]
+    x1[:, 3] += 0.1 * np.sin(x[:, 1])
+    x1[:, 1] += 0.1 * x1[:, 3]
+    S, S1 = lay.embed(x), lay.embed(x1)
+    cfg = _limits_prior()
+    out = {}
+    for c in (1.0, 2.0**10, 2.0**-4):
+        scale = np.ones(lay.D)
+        scale[lay.pos] = c
+        model = DynamicsModel(lay, n_features=8, seed=0).fit(S * scale, u, S1 * scale)
+        var_ref = model.prior_variance()[lay.pos]
+        s = np.concatenate([lay.embed(np.array([0.2, 0.4, 0.3, -0.1])) * scale, np.zeros(lay.D)])
+        s1 = model.predict(s, np.array([0.1]))
+        s2 = model.predict(s1, np.array([-0.2]))  # two steps: input variances scale too
+        out[c] = [control_limits(lay, cfg, st_, var_ref=var_ref) for st_ in (s1, s2)]
+        for lim, st_ in zip(out[c], (s1, s2), strict=True):
+            paper = control_limits(lay, LimitsConfig(), st_)
+            assert paper.r == paper.sigma_p_norm == lim.sigma_p_norm
+    for c in (2.0**10, 2.0**-4):
+        for ref, lim in zip(out[1.0], out[c], strict=True):
+            tol = 4 * NORM_EPS * (1 / ref.sigma_p_norm + 1 / lim.sigma_p_norm) + 1e-12
+            assert lim.r == pytest.approx(ref.r, rel=tol)
+            np.testing.assert_allclose(lim.sigma_p_norm, c**2 * ref.sigma_p_norm, rtol=1e-12,
+                                       atol=2 * (1 + c**2) * NORM_EPS)
+            for k in ("u_min", "u_max", "Kt", "Ks"):
+                np.testing.assert_allclose(getattr(lim, k), getattr(ref, k), rtol=0,
+                                           atol=3 * tol * max(1.0, abs(ref.r)))

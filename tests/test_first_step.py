@@ -14,7 +14,7 @@ from csmbrl.control.horizon import (
     build_gauss_newton,
     build_gauss_newton_prepared,
 )
-from csmbrl.control.limits import LimitsConfig, limits_function
+from csmbrl.control.limits import LimitsConfig, limits_function, n_positions
 from csmbrl.control.pmpc import PMPC, PMPCConfig
 from csmbrl.control.sqp import GaussNewtonSQP
 from csmbrl.model.dynamics import DynamicsModel
@@ -115,7 +115,9 @@ def _horizon_lins(refs: list[float]) -> tuple[ca.Function, PreparedGaussNewton, 
     model = trained()
     pieces = (model.fd_linearization(), model.fd_linearization(True), _loss(), None,
               limits_function(LAYOUT, LimitsConfig()), 3)
-    p = np.concatenate([model.parameters(), _state(), np.tile(refs, 3), [0.01]])
+    # p = [theta; s_1; refs; n_inv; var_ref] (csmbrl.control.horizon)
+    p = np.concatenate([model.parameters(), _state(), np.tile(refs, 3), [0.01],
+                        np.ones(n_positions(LAYOUT))])
     return (build_gauss_newton(*pieces),
             build_gauss_newton_prepared(*pieces, model.fd_first_step()), p)
 

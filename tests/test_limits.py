@@ -15,6 +15,7 @@ from csmbrl.control.limits import (
     LimitsConfig,
     control_limits,
     limits_function,
+    n_positions,
     paper_gamma_t,
 )
 from csmbrl.model.layout import StateLayout
@@ -274,3 +275,175 @@ def test_paper_gamma_t_rule_and_validation() -> None:
     for bad in ((-1.0, 1.0, 0.0), (-1.0, 1.0, math.inf), ((-1.0, -1.0), 1.0, (1.0, 2.0, 3.0))):
         with pytest.raises(ValueError):
             paper_gamma_t(*bad)
+
+
+# ------------------------------------------------------------------ measure "prior"
+# (beyond the paper, docs/model.md): r = ||Sigma_p||_2 / ||Sigma_p^0||_2
+
+PRIOR = dict(mode="model", measure="prior")
+N_POS = n_positions(LAYOUT)
+
+
+def _closed_form_prior(cfg: LimitsConfig, s: np.ndarray, var_ref: np.ndarray):
+    """Eqs. 11-14 with r = ||Sigma_p|| / ||Sigma_p^0||, written out directly."""
+    r = float(np.linalg.norm(s[D:D + 4]) / np.linalg.norm(var_ref))
+    Ks = (1 - cfg.beta_s) * math.exp(-cfg.alpha_s * r) + cfg.beta_s
+    Kt = (1 - math.exp(-cfg.alpha_t * r)) * cfg.gamma_t * s[4:6]
+    lo, hi = cfg.u_min, cfg.u_max
+    return (np.minimum(np.maximum(Ks * lo - Kt, lo), hi),
+            np.minimum(np.maximum(Ks * hi - Kt, lo), hi), Ks, Kt, r)
+
+
+var_refs = st.lists(st.floats(-6.0, 2.0), min_size=N_POS, max_size=N_POS).map(
+    lambda lv: 10.0 ** np.array(lv))
+
+
+@settings(max_examples=60, deadline=None)
+@given(la_s=st.floats(-2.0, 6.0), la_t=st.floats(-2.0, 6.0), b=st.floats(0.05, 1.0),
+       g=st.floats(0.0, 1.0), s=states, var_ref=var_refs)
+def test_prior_measure_matches_its_closed_form(la_s: float, la_t: float, b: float, g: float,
+                                               s: np.ndarray, var_ref: np.ndarray) -> None:
+    cfg = LimitsConfig(alpha_s=math.exp(la_s), alpha_t=math.exp(la_t), beta_s=b, gamma_t=g,
+                       **PRIOR)
+    lo, hi, Ks, Kt, r = _closed_form_prior(cfg, s, var_ref)
+    lim = control_limits(LAYOUT, cfg, s, var_ref=var_ref)
+    f = limits_function(LAYOUT, cfg)(s=s, n_inv=0.0, var_ref=var_ref)
+    # smoothing: |r - r_exact| <= eps (1/||Sigma_p^0|| + r/||Sigma_p^0||) (+ round-off);
+    # alpha <= e^6 scales it in the exponentials
+    tol_r = 2 * NORM_EPS * (1 + r) / np.linalg.norm(var_ref) + 1e-14 * r
+    assert abs(lim.r - r) <= tol_r
+    tol = 1e-14 + math.exp(6) * tol_r
+    for ref, num, sym in ((lo, lim.u_min, f["u_min"]), (hi, lim.u_max, f["u_max"]),
+                          (Ks, lim.Ks, f["Ks"]), (Kt, lim.Kt, f["Kt"]), (r, lim.r, f["r"])):
+        np.testing.assert_allclose(num, ref, rtol=1e-12, atol=tol)
+        np.testing.assert_allclose(np.asarray(sym).ravel(), np.ravel(num), rtol=1e-13,
+                                   atol=1e-14)
+
+
+def test_prior_measure_is_one_at_the_prior_and_zero_at_zero_variance() -> None:
+    cfg = LimitsConfig(alpha_s=2.0, alpha_t=3.0, gamma_t=0.2, **PRIOR)
+    var_ref = np.array([0.3, 0.7, 0.2, 1.1])
+    s = _state(np.array([0.3, -0.2]), np.array([0.5, -1.0]), np.r_[var_ref, 0.4, 0.4])
+    lim = control_limits(LAYOUT, cfg, s, var_ref=var_ref)
+    f = limits_function(LAYOUT, cfg)(s=s, n_inv=0.0, var_ref=var_ref)
+    # the same smoothed norm above and below: exactly 1
+    assert lim.r == 1.0 and float(f["r"]) == 1.0
+    assert lim.Ks == (1 - 0.3) * math.exp(-2.0) + 0.3
+    np.testing.assert_array_equal(lim.Kt, (1 - math.exp(-3.0)) * 0.2 * np.array([0.5, -1.0]))
+    zero = control_limits(LAYOUT, cfg, _state(np.zeros(2), np.ones(2), np.zeros(6)),
+                          var_ref=var_ref)
+    assert zero.r == 0.0 and zero.Ks == 1.0 and np.all(zero.Kt == 0.0)
+    # the paper's measure at the same state: r = ||Sigma_p||_2 (variance units)
+    paper = control_limits(LAYOUT, LimitsConfig(alpha_s=2.0), s, var_ref=var_ref)
+    assert paper.r == pytest.approx(np.linalg.norm(var_ref), rel=1e-15, abs=2 * NORM_EPS)
+    assert paper.r == paper.sigma_p_norm == lim.sigma_p_norm
+
+
+@settings(max_examples=60, deadline=None)
+@given(var_ref=var_refs, lv=st.lists(st.floats(-8.0, 2.0), min_size=N_POS, max_size=N_POS),
+       t=st.floats(1.01, 100.0), la=st.floats(-2.0, 6.0), b=st.floats(0.05, 0.95),
+       g=st.floats(0.01, 1.0), v=st.floats(0.01, 3.0), w=st.floats(1.01, 3.0))
+def test_the_papers_properties_hold_under_the_prior_measure(var_ref, lv, t, la, b, g, v,
+                                                              w) -> None:
+    """A1-A4 (Ks) and B1-B4 (Kt) of paper Sec. IV-A.3 with r = ||Sigma_p|| / ||Sigma_p^0||."""
+    a = math.exp(la)
+    cfg = LimitsConfig(alpha_s=a, alpha_t=a, beta_s=b, gamma_t=g, **PRIOR)
+    var_p = 10.0 ** np.array(lv)
+    th = np.array([0.1, 0.2])
+
+    def lim(var_p: np.ndarray, vel: float, c: LimitsConfig = cfg):
+        s = _state(th, np.array([vel, -vel]), np.r_[var_p, 0.1, 0.1])
+        return control_limits(LAYOUT, c, s, var_ref=var_ref)
+
+    low, high = lim(var_p, v), lim(t * var_p, v)
+    assert high.r > low.r > 0
+    assert high.Ks <= low.Ks  # A1: Ks decreases with uncertainty
+    assert b <= high.Ks <= low.Ks <= 1.0  # A2: the minimum beta_s
+    assert lim(1e6 * var_ref, v).Ks == pytest.approx(b, abs=1e-12)  # r = 1e6: e^{-a r} ~ 0
+    assert lim(np.zeros(N_POS), v).Ks == 1.0  # A3: 1 at zero variance
+    bigger_a = lim(var_p, v, LimitsConfig(alpha_s=2 * a, alpha_t=a, beta_s=b, gamma_t=g,
+                                          **PRIOR))
+    assert bigger_a.Ks <= low.Ks  # A4: alpha_s tunes the sensitivity
+    # B1: Kt grows with |mu_v| under uncertainty (and with the uncertainty)
+    assert np.all(np.abs(lim(var_p, w * v).Kt) > np.abs(low.Kt))
+    assert np.all(np.abs(high.Kt) >= np.abs(low.Kt)) and np.all(low.Kt * [1, -1] > 0)
+    assert np.all(lim(np.zeros(N_POS), v).Kt == 0.0)  # B2: 0 at zero variance
+    more_t = lim(var_p, v, LimitsConfig(alpha_s=a, alpha_t=2 * a, beta_s=b, gamma_t=g,
+                                        **PRIOR))
+    assert np.all(np.abs(more_t.Kt) >= np.abs(low.Kt))  # B3: alpha_t tunes it
+    more_g = lim(var_p, v, LimitsConfig(alpha_s=a, alpha_t=a, beta_s=b, gamma_t=2 * g,
+                                        **PRIOR))
+    np.testing.assert_allclose(more_g.Kt, 2 * low.Kt, rtol=1e-14)  # B4: linear in gamma_t
+
+
+def test_alpha_for_a_target_scaling_is_eq_13_solved() -> None:
+    # "Ks = 0.5 where the model still has half its prior uncertainty"
+    a = LimitsConfig.alpha_for(0.5, 0.5)
+    assert a == math.log((1 - 0.3) / (0.5 - 0.3)) / 0.5
+    cfg = LimitsConfig(alpha_s=a, **PRIOR)
+    var_ref = np.array([0.2, 0.4, 0.1, 0.3])
+    s = _state(np.zeros(2), np.zeros(2), np.r_[0.5 * var_ref, 0.0, 0.0])
+    assert control_limits(LAYOUT, cfg, s, var_ref=var_ref).Ks == pytest.approx(0.5, rel=1e-11)
+    assert LimitsConfig.alpha_for(0.8, 2.0, beta_s=0.5) == pytest.approx(math.log(0.5 / 0.3) / 2,
+                                                                         rel=1e-15)
+    assert LimitsConfig.alpha_for(1.0, 0.7) == 0.0
+    for bad in ((0.3, 0.5), (0.2, 0.5), (1.1, 0.5), (0.5, 0.0), (0.5, -1.0), (math.nan, 0.5),
+                (0.5, math.inf), (True, 0.5)):
+        with pytest.raises(ValueError):
+            LimitsConfig.alpha_for(*bad)
+    with pytest.raises(ValueError, match="beta_s"):
+        LimitsConfig.alpha_for(0.5, 0.5, beta_s=0.0)
+
+
+def test_prior_jacobian_in_s_matches_central_differences() -> None:
+    cfg = LimitsConfig(alpha_s=3.0, alpha_t=5.0, **PRIOR)
+    f = limits_function(LAYOUT, cfg)
+    s_sym = ca.SX.sym("s", 2 * D)
+    rng = np.random.default_rng(5)
+    var_ref = rng.uniform(0.05, 0.5, N_POS)
+    out = f(s=s_sym, n_inv=0.0, var_ref=var_ref)
+    y = ca.vertcat(out["u_min"], out["u_max"], out["Ks"], out["Kt"], out["r"])
+    J = ca.Function("J", [s_sym], [ca.jacobian(y, s_sym)])
+    F = ca.Function("F", [s_sym], [y])
+    for _ in range(5):
+        s0 = _state(rng.uniform(-3, 3, 2), rng.uniform(-1, 1, 2), rng.uniform(0.01, 0.2, 6))
+        # h = 1e-6 on entries ~0.1: truncation ~h^2 alpha^3 ~ 1e-10, round-off ~eps / h ~ 1e-10
+        h = 1e-6
+        fd = np.column_stack([
+            (np.asarray(F(s0 + h * e)).ravel() - np.asarray(F(s0 - h * e)).ravel()) / (2 * h)
+            for e in np.eye(s0.size)])
+        Jn = np.asarray(J(s0))
+        np.testing.assert_allclose(Jn, fd, rtol=0, atol=1e-7 * max(1.0, np.abs(Jn).max()))
+        # r = ||Sigma_p|| / ||Sigma_p^0||: d r / d Sigma_p = Sigma_p / (||Sigma_p|| ||Sigma_p^0||)
+        var_p = s0[D:D + 4]
+        np.testing.assert_allclose(
+            Jn[-1, D:D + 4], var_p / (np.linalg.norm(var_p) * np.linalg.norm(var_ref)),
+            rtol=1e-9)
+    val = np.asarray(J(_state(np.zeros(2), np.zeros(2), np.zeros(6))))
+    assert np.all(np.isfinite(val))  # finite at zero variance (the smoothing)
+
+
+def test_the_paper_measure_ignores_var_ref_and_the_prior_one_needs_it() -> None:
+    s = _state(np.array([0.2, 0.1]), np.array([0.4, -0.3]), np.full(6, 2e-3))
+    paper = limits_function(LAYOUT, LimitsConfig())
+    a = paper(s=s, n_inv=0.0, var_ref=np.ones(N_POS))
+    b = paper(s=s, n_inv=0.0, var_ref=np.full(N_POS, 1e-3))
+    for k in ("u_min", "u_max", "Ks", "Kt", "r"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    assert paper.sparsity_jac("var_ref", "u_max").nnz() == 0  # structurally unused
+    ref = control_limits(LAYOUT, LimitsConfig(), s)
+    given_ = control_limits(LAYOUT, LimitsConfig(), s, var_ref=np.full(N_POS, 5.0))
+    assert (ref.Ks, ref.r) == (given_.Ks, given_.r)
+    cfg = LimitsConfig(**PRIOR)
+    with pytest.raises(ValueError, match="needs var_ref"):
+        control_limits(LAYOUT, cfg, s)
+    for bad, match in ((np.ones(3), "shape"), (np.r_[1.0, 1.0, 0.0, 1.0], "> 0"),
+                       (np.r_[1.0, -1.0, 1.0, 1.0], "> 0"), (np.r_[1.0, np.nan, 1, 1], "NaN"),
+                       (np.r_[1.0, np.inf, 1, 1], "NaN"), (np.full(N_POS, 1e-30), "too small")):
+        for c in (cfg, LimitsConfig()):  # checked wherever given
+            with pytest.raises(ValueError, match=match):
+                control_limits(LAYOUT, c, s, var_ref=bad)
+    with pytest.raises(ValueError, match="measure"):
+        LimitsConfig(measure="relative")
+    assert LimitsConfig().measure == "paper" and n_positions(StateLayout(3)) == 6
+    assert n_positions(MIXED) == 5 and n_positions(CARTPOLE) == 3

@@ -257,3 +257,41 @@ def test_bad_run_arguments_raise(tmp_path: os.PathLike[str]) -> None:
     task = pendulum_task()
     with pytest.raises(ValueError, match="exceed the action space"):
         run_mbrl(replace(task, u_min=-3.0, u_max=3.0), PEND)
+
+
+def test_controller_passes_its_models_prior_to_the_limits() -> None:
+    """Measure "prior": Sigma_p^0 = the current model's prior_variance()[pos], for the random
+    controls of the untrained model and for every solve after a refit."""
+    from csmbrl.control.limits import LimitsConfig
+
+    lay = StateLayout(1)
+    s_sym, ref = ca.SX.sym("s", 6), ca.SX.sym("ref", 1)
+    loss = ca.Function("l", [s_sym, ref], [1 - (s_sym[1] * ca.cos(ref) + s_sym[0] * ca.sin(ref))])
+    cfg = LimitsConfig(alpha_s=2.0, alpha_t=3.0, gamma_t=0.2, measure="prior")
+    model = DynamicsModel(lay, n_features=6, seed=0, prior_signal_var=0.4)
+    ctrl = ContactSafeController(model, loss, cfg)
+    np.testing.assert_array_equal(ctrl.var_ref, [0.4, 0.4])
+    rng = np.random.default_rng(0)
+    s = ctrl.state(np.array([0.3]), np.array([0.5]))
+    step = ctrl.act(s, rng=rng)
+    assert step.Ks == 1.0 and step.solver_status == "random"  # measured: r = 0
+    s_hat, step = ctrl.plan_ahead(s, step.control, rng=rng)
+    # one step of the untrained model: r = 1 (up to round-off), Ks = (1 - b) e^{-alpha_s} + b
+    assert step.Ks == pytest.approx(0.7 * math.exp(-2.0) + 0.3, abs=1e-13)
+    assert step.solver_status == "random" and np.all(step.u_min <= step.control)
+    assert np.all(step.control <= step.u_max)
+    assert ctrl.limits_at(s_hat).Ks == step.Ks
+    # after a refit: the trained model's prior, in every solve
+    th, v, u = rng.uniform(-1, 1, (120, 1)), rng.uniform(-1, 1, (120, 1)), rng.uniform(
+        -0.2, 0.2, (120, 1))
+    v1 = v + u - 0.05 * np.sin(th)
+    trained = DynamicsModel(lay, n_features=6, seed=0).fit(
+        lay.from_angles(th, v), u, lay.from_angles(th + 0.1 * v1, v1))
+    ctrl.set_model(trained)
+    var_ref = trained.prior_variance()[lay.pos]
+    np.testing.assert_array_equal(ctrl.var_ref, var_ref)
+    refs = np.full((ctrl.horizon, 1), 0.5)
+    step = ctrl.act(s_hat, refs)
+    lim = control_limits(lay, cfg, s_hat, var_ref=var_ref)
+    assert step.result is not None and step.Ks == lim.Ks and lim.contains(step.control)
+    assert step.result.Ks[0] == pytest.approx(lim.Ks, abs=1e-14)  # the solve's var_ref too

@@ -895,3 +895,68 @@ def test_iterate_violation_tol_is_validated() -> None:
     for bad in (-1.0, math.inf, math.nan, "0.1"):
         with pytest.raises(ValueError, match="iterate_violation_tol"):
             PMPCConfig(iterate_violation_tol=bad)
+
+
+# ------------------------------------------------------------------ measure "prior"
+
+def _prior_limits() -> LimitsConfig:
+    # Ks = 0.5 at half the prior's uncertainty, Kt at 95 % of gamma_t mu_v at the prior
+    return LimitsConfig(alpha_s=LimitsConfig.alpha_for(0.5, 0.5), alpha_t=3.0, measure="prior")
+
+
+@pytest.mark.parametrize("solver", ["sqp-gn", "ipopt"])
+def test_prior_measure_plans_inside_the_limits_in_force(model, loss, solver: str) -> None:
+    cfg = _prior_limits()
+    var_ref = model.prior_variance()[LAYOUT.pos]
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(solver=solver))
+    s0 = _s0(v=(0.4, -0.4), var=float(np.min(var_ref)) / 2)
+    res = pm.solve(s0, REFS, model.parameters(), var_ref=var_ref)
+    assert res.success, res.status
+    lim0 = control_limits(LAYOUT, cfg, s0, var_ref=var_ref)
+    assert lim0.contains(res.u0) and pm.limits_at(s0, var_ref=var_ref).Ks == lim0.Ks
+    assert 0 < lim0.r < 1 and lim0.Ks < 1.0
+    for k in range(3):
+        lim = control_limits(LAYOUT, cfg, res.states[k], var_ref=var_ref)
+        np.testing.assert_allclose(res.u_min[k], lim.u_min, atol=1e-12)
+        np.testing.assert_allclose(res.u_max[k], lim.u_max, atol=1e-12)
+        assert res.Ks[k] == pytest.approx(lim.Ks, abs=1e-12)
+        if res.converged:  # stopped iterates: steps 2..H within a bar (control.acceptance)
+            assert np.all(res.u[k] >= lim.u_min - 1e-6) and np.all(res.u[k] <= lim.u_max + 1e-6)
+    # a smaller prior makes the same state more uncertain: tighter limits
+    tight = pm.solve(s0, REFS, model.parameters(), var_ref=var_ref / 4)
+    assert np.all(tight.Ks < res.Ks)
+    s_next, ahead = pm.plan_ahead(s0, res.u0, REFS, model.parameters(), var_ref=var_ref)
+    assert control_limits(LAYOUT, cfg, s_next, var_ref=var_ref).contains(ahead.u0)
+
+
+def test_paper_measure_plans_do_not_depend_on_var_ref(model, loss) -> None:
+    pm = PMPC.from_model(model, loss, LimitsConfig(), PMPCConfig(warm_start=False))
+    theta = model.parameters()
+    s0 = _s0(v=(0.4, -0.4), var=2e-3)
+    base = pm.solve(s0, REFS, theta)
+    for var_ref in (np.ones(4), model.prior_variance()[LAYOUT.pos], np.full(4, 1e-8)):
+        res = pm.solve(s0, REFS, theta, var_ref=var_ref)
+        np.testing.assert_array_equal(res.u, base.u)
+        np.testing.assert_array_equal(res.states, base.states)
+        assert (res.iterations, res.status) == (base.iterations, base.status)
+
+
+def test_bad_var_ref_raises_or_brakes(model, loss) -> None:
+    cfg = _prior_limits()
+    pm = PMPC.from_model(model, loss, cfg, PMPCConfig(brake_dt=0.1))
+    theta = model.parameters()
+    var_ref = model.prior_variance()[LAYOUT.pos]
+    with pytest.raises(ValueError, match="needs var_ref"):
+        pm.solve(_s0(), REFS, theta)
+    with pytest.raises(ValueError, match="needs var_ref"):
+        pm.plan_ahead(_s0(), np.zeros(2), REFS, theta)
+    for bad, match in ((var_ref[:3], "shape"), (np.r_[var_ref[:3], 0.0], "> 0"),
+                       (-var_ref, "> 0"), (np.full(4, 1e-30), "too small")):
+        with pytest.raises(ValueError, match=match):
+            pm.solve(_s0(), REFS, theta, var_ref=bad)
+    with pytest.raises(ValueError, match="shape"):  # checked under the paper's measure too
+        PMPC.from_model(model, loss).solve(_s0(), REFS, theta, var_ref=np.ones(3))
+    # non-finite: the braking fallback, within beta_s times the base limits (as for n_inv)
+    res = pm.solve(_s0(v=(0.01, -1.0)), REFS, theta, var_ref=np.r_[var_ref[:3], np.nan])
+    assert res.fallback == "brake" and not res.success and "var_ref" in res.status
+    np.testing.assert_allclose(res.u0, [-0.06, 0.06], rtol=1e-15)

@@ -3,7 +3,7 @@
 Problem
 -------
 Single shooting over the decisions x = [u_1; ...; u_H] (H U,) with parameters
-p = [theta (P,); s_1 (2D,); refs (H R,); n_inv (1,)]:
+p = [theta (P,); s_1 (2D,); refs (H R,); n_inv (1,); var_ref (n_pos,)]:
 
     s_hat_1 = s_1,   s_hat_{k+1} = f_d(s_hat_k, u_k, theta)                         (Eq. 9)
     cost    = sum_{k=1}^{H} l(s_hat_{k+1}, ref_k)                                 (Eq. 10)
@@ -94,13 +94,14 @@ class Horizon(NamedTuple):
     pruned_last_step: bool
 
 
-def _symbols(H: int, U: int, D: int, R: int, P: int) -> tuple[ca.MX, ...]:
+def _symbols(H: int, U: int, D: int, R: int, P: int, n_pos: int) -> tuple[ca.MX, ...]:
     x = ca.MX.sym("u", H * U)
     theta = ca.MX.sym("theta", P)
     s0 = ca.MX.sym("s0", 2 * D)
     refs = ca.MX.sym("refs", H * R)
     n_inv = ca.MX.sym("n_inv", 1)
-    return x, theta, s0, refs, n_inv, ca.vertcat(theta, s0, refs, n_inv)
+    var_ref = ca.MX.sym("var_ref", n_pos)  # Sigma_p^0 of measure "prior" (limits)
+    return x, theta, s0, refs, n_inv, var_ref, ca.vertcat(theta, s0, refs, n_inv, var_ref)
 
 
 def build_horizon(f: ca.Function, f_full: ca.Function, f_last: ca.Function | None,
@@ -109,13 +110,13 @@ def build_horizon(f: ca.Function, f_full: ca.Function, f_last: ca.Function | Non
     for the logged states and ``f_last`` (mean of s_hat_{H+1}, or None) for the last cost."""
     U, D, R, P = (int(f_full.numel_in(1)), int(f_full.numel_in(0)) // 2,
                   int(loss.numel_in(1)), int(f_full.numel_in(2)))
-    x, theta, s0, refs, n_inv, p = _symbols(H, U, D, R, P)
+    x, theta, s0, refs, n_inv, var_ref, p = _symbols(H, U, D, R, P, limits_fn.numel_in(2))
     s = s0
     states, lims, g = [s0], [], []
     cost = log_cost = 0
     for k in range(H):
         uk = x[k * U:(k + 1) * U]
-        lim = limits_fn(s=s, n_inv=n_inv)
+        lim = limits_fn(s=s, n_inv=n_inv, var_ref=var_ref)
         lims.append(lim)
         if k > 0:  # step 1 limits are simple bounds (the module docstring)
             g += [uk - lim["u_min"], lim["u_max"] - uk]
@@ -165,14 +166,15 @@ def loss_linearization(loss: ca.Function, loss_hessian: ca.Function | None) -> c
 
 
 def limits_linearization(limits_fn: ca.Function) -> ca.Function:
-    """(s, n_inv) -> (u_min, u_max, d u_min / d s (U, 2D), d u_max / d s (U, 2D))."""
+    """(s, n_inv, var_ref) -> (u_min, u_max, d u_min / d s (U, 2D), d u_max / d s (U, 2D))."""
     s = ca.SX.sym("s", limits_fn.sparsity_in(0))
     n_inv = ca.SX.sym("n_inv", limits_fn.sparsity_in(1))
-    out = limits_fn(s=s, n_inv=n_inv)
+    var_ref = ca.SX.sym("var_ref", limits_fn.sparsity_in(2))
+    out = limits_fn(s=s, n_inv=n_inv, var_ref=var_ref)
     lo, hi = out["u_min"], out["u_max"]
-    return ca.Function("limits_lin", [s, n_inv],
+    return ca.Function("limits_lin", [s, n_inv, var_ref],
                        [lo, hi, ca.densify(ca.jacobian(lo, s)), ca.densify(ca.jacobian(hi, s))],
-                       ["s", "n_inv"], ["u_min", "u_max", "jac_min", "jac_max"])
+                       ["s", "n_inv", "var_ref"], ["u_min", "u_max", "jac_min", "jac_max"])
 
 
 class PreparedGaussNewton(NamedTuple):
@@ -221,7 +223,7 @@ def _gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss: ca.F
     U, D, R, P = (int(f_lin.numel_in(1)), int(f_lin.numel_in(0)) // 2,
                   int(loss.numel_in(1)), int(f_lin.numel_in(2)))
     n = H * U
-    x, theta, s0, refs, n_inv, p = _symbols(H, U, D, R, P)
+    x, theta, s0, refs, n_inv, var_ref, p = _symbols(H, U, D, R, P, limits_fn.numel_in(2))
     consts = [] if first_step is None else [
         ca.MX.sym(first_step.prepare.name_out(i), first_step.prepare.sparsity_out(i))
         for i in range(first_step.prepare.n_out())]
@@ -238,7 +240,7 @@ def _gauss_newton(f_lin: ca.Function, f_last_lin: ca.Function | None, loss: ca.F
         for j in range(U):
             E[j, k * U + j] = 1.0
         if k > 0:
-            lo, hi, j_lo, j_hi = g_lin(s, n_inv)
+            lo, hi, j_lo, j_hi = g_lin(s, n_inv, var_ref)
             g += [uk - lo, hi - uk]
             jac_g += [E - ca.mtimes(j_lo, dS), ca.mtimes(j_hi, dS) - E]
         if k == H - 1 and f_last_lin is not None:

@@ -18,9 +18,14 @@ Uncertainty measure
 The mode chooses r:
 
 - ``"unsafe"`` (baseline-1): r = 0, so Ks = 1, Kt = 0 and the limits are the base limits;
-- ``"model"`` (the paper's contact-safe MBRL): r = ||Sigma_p||_2, the Euclidean norm of the
-  position variances of s_hat (``layout.pos``: the sin/cos entries of the angles and the plain
-  positions; for a k-joint arm the 2k sin/cos entries);
+- ``"model"`` (the paper's contact-safe MBRL): r from the position variances Sigma_p of s_hat
+  (``layout.pos``: the sin/cos entries of the angles and the plain positions; for a k-joint arm
+  the 2k sin/cos entries), by ``LimitsConfig.measure``:
+  ``"paper"`` r = ||Sigma_p||_2 (Eqs. 13-14 as published, the default);
+  ``"prior"`` r = ||Sigma_p||_2 / ||Sigma_p^0||_2 (beyond the paper, docs/model.md), Sigma_p^0
+  (n_pos,) > 0 the model's prior position variances (input ``var_ref``): unit-free (under one
+  change of unit of all position outputs), 1 one step from a measured state where the model
+  has no data, 0 where it is sure;
 - ``"global"`` (baseline-2): r = 1/N, N the number of samples collected so far.
 
 Limits in force
@@ -50,7 +55,8 @@ Smoothing
 ---------
 The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: exact at
 Sigma_p = 0 (the measured state has zero variance), within eps of the norm elsewhere, and with
-a finite gradient everywhere, which the NLP solvers need.
+a finite gradient everywhere, which the NLP solvers need. ``"prior"`` divides by the same
+smoothed norm of Sigma_p^0, so r = 1 exactly at Sigma_p = Sigma_p^0.
 """
 
 from __future__ import annotations
@@ -66,7 +72,7 @@ import numpy as np
 from csmbrl.checks import is_real
 
 __all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "paper_gamma_t",
-           "NORM_EPS", "PAPER_U_MAX"]
+           "check_var_ref", "n_positions", "NORM_EPS", "PAPER_U_MAX", "MEASURES"]
 
 #: eps, smoothing of ||Sigma_p||_2 at zero: sqrt(||Sigma_p||^2 + eps^2) - eps (module docstring)
 NORM_EPS = 1e-12
@@ -77,6 +83,8 @@ NORM_EPS = 1e-12
 PAPER_U_MAX = 0.2
 
 _MODES = ("unsafe", "model", "global")
+#: uncertainty measures r of mode "model": the paper's ||Sigma_p||_2, the prior-relative one
+MEASURES = ("paper", "prior")
 #: largest ln alpha whose exp is a finite float (ln of the largest double, 709.78)
 _LN_FLOAT_MAX = math.log(np.finfo(float).max)
 
@@ -120,9 +128,11 @@ class LimitsConfig:
     #: u_max, base upper control limit per joint (control units; rad/s per step for the arms),
     #: Eq. 11; scalar or (U,)
     u_max: float | tuple[float, ...] = PAPER_U_MAX
-    #: alpha_s >= 0, uncertainty awareness of the scaling Ks (1/variance), Eq. 13
+    #: alpha_s >= 0, uncertainty awareness of the scaling Ks (1/variance; dimensionless under
+    #: measure "prior"), Eq. 13
     alpha_s: float = math.exp(6.0)
-    #: alpha_t >= 0, uncertainty awareness of the translation Kt (1/variance), Eq. 14
+    #: alpha_t >= 0, uncertainty awareness of the translation Kt (1/variance; dimensionless
+    #: under measure "prior"), Eq. 14
     alpha_t: float = math.exp(6.0)
     #: beta_s in (0, 1], minimum scaling of the limits (dimensionless), Eq. 13
     beta_s: float = 0.3
@@ -130,8 +140,13 @@ class LimitsConfig:
     #: dimensionless for the arms, whose control is a velocity change per step), Eq. 14; the
     #: paper's rule: gamma_t = control bound / max velocity (see :func:`paper_gamma_t`)
     gamma_t: float = 0.2
-    #: uncertainty measure r: "unsafe" (r = 0), "model" (||Sigma_p||_2), "global" (1/N)
+    #: uncertainty measure r: "unsafe" (r = 0), "model" (from Sigma_p, by ``measure``),
+    #: "global" (1/N)
     mode: str = "model"
+    #: r of mode "model" in Eqs. 13-14: "paper" ||Sigma_p||_2 (variance units, as published);
+    #: "prior" ||Sigma_p||_2 / ||Sigma_p^0||_2 (dimensionless; Sigma_p^0 the model's prior
+    #: position variances, beyond the paper, docs/model.md); unused by the other modes
+    measure: str = "paper"
 
     def __post_init__(self) -> None:
         lo = _as_float_tuple(self.u_min, "u_min")
@@ -154,6 +169,25 @@ class LimitsConfig:
         object.__setattr__(self, "beta_s", float(b))
         if self.mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+        if self.measure not in MEASURES:
+            raise ValueError(f"measure must be one of {MEASURES}, got {self.measure!r}")
+
+    @classmethod
+    def alpha_for(cls, Ks: float, r: float, beta_s: float | None = None) -> float:
+        """alpha_s = ln((1 - beta_s) / (Ks - beta_s)) / r: Eq. 13 solved for the alpha_s that
+        gives the scaling ``Ks`` in (beta_s, 1] at the uncertainty ``r`` > 0 (e.g. Ks = 0.5 at
+        r = 0.5 under measure "prior": half the prior uncertainty). ``beta_s``: default
+        the class default."""
+        b = cls.beta_s if beta_s is None else beta_s
+        for name, v in (("Ks", Ks), ("r", r), ("beta_s", b)):
+            if not (is_real(v) and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if not 0.0 < b <= 1.0:
+            raise ValueError(f"beta_s must be a number in (0, 1], got {b!r}")
+        if not (b < Ks <= 1.0) or r <= 0:
+            raise ValueError(f"need beta_s < Ks <= 1 and r > 0, got Ks={Ks!r}, r={r!r}, "
+                             f"beta_s={b!r}")
+        return math.log((1.0 - b) / (Ks - b)) / r
 
     @classmethod
     def from_log(
@@ -205,15 +239,17 @@ class LimitsConfig:
 
 @dataclass(frozen=True)
 class ControlLimits:
-    """Limits in force at one state (numpy): ``u_min``, ``u_max``, ``Kt`` (U,), ``Ks`` and
-    ``sigma_p_norm`` (floats). [u_min, u_max] lies inside the base box (Eqs. 11-12 intersected
-    with it, module docstring), so :meth:`clip` never leaves the actuator's range."""
+    """Limits in force at one state (numpy): ``u_min``, ``u_max``, ``Kt`` (U,), ``Ks``,
+    ``sigma_p_norm`` (||Sigma_p||_2 smoothed) and ``r`` (the measure Eqs. 13-14 used) floats.
+    [u_min, u_max] lies inside the base box (Eqs. 11-12 intersected with it, module docstring),
+    so :meth:`clip` never leaves the actuator's range."""
 
     u_min: np.ndarray
     u_max: np.ndarray
     Ks: float
     Kt: np.ndarray
     sigma_p_norm: float
+    r: float = math.nan
 
     def contains(self, u: np.ndarray, tol: float = 0.0) -> bool:
         """True when ``u_min - tol <= u <= u_max + tol`` for every joint."""
@@ -259,26 +295,59 @@ def _check_layout(layout: _Layout) -> None:
             raise TypeError(f"layout must provide .{attr} like csmbrl.model.layout.StateLayout")
 
 
+def n_positions(layout: _Layout) -> int:
+    """n_pos, the number of position entries ``layout.pos`` of mu (the length of Sigma_p)."""
+    _check_layout(layout)
+    return int(np.arange(int(layout.D))[layout.pos].size)
+
+
+def _smoothed_norm(v: np.ndarray) -> float:
+    """sqrt(||v||^2 + eps^2) - eps (module docstring)."""
+    return float(np.sqrt(np.sum(v**2) + NORM_EPS**2) - NORM_EPS)
+
+
+def check_var_ref(var_ref: object, n_pos: int, finite: bool = True) -> np.ndarray:
+    """Sigma_p^0 (n_pos,) of measure "prior" as a float array. ValueError on a wrong shape, a
+    finite entry <= 0, a norm below the smoothing's resolution (r would divide by 0) or, with
+    ``finite``, a NaN / inf entry (the pMPC brakes on those instead)."""
+    arr = np.asarray(var_ref, dtype=float)
+    if arr.shape != (n_pos,):
+        raise ValueError(f"var_ref (Sigma_p^0) must have shape ({n_pos},), got {arr.shape}")
+    ok = np.isfinite(arr)
+    if finite and not np.all(ok):
+        raise ValueError(f"var_ref (Sigma_p^0) contains NaN or inf: {arr}")
+    if np.any(arr[ok] <= 0):
+        raise ValueError(f"var_ref (Sigma_p^0, prior position variances) must be > 0, got {arr}")
+    if np.all(ok) and not _smoothed_norm(arr) > 0:
+        raise ValueError(f"var_ref (Sigma_p^0) is too small: its norm is below the smoothing's "
+                         f"resolution (NORM_EPS = {NORM_EPS}), got {arr}")
+    return arr
+
+
 def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:
     """casadi.Function of Eqs. 11-14, the limits in force intersected with the base box.
 
-    Inputs ``s`` (2D,) and ``n_inv`` (1,) (= 1/N, used by mode "global" only); outputs
-    ``u_min`` (U,), ``u_max`` (U,), ``Ks`` (1,), ``Kt`` (U,), ``sigma_p_norm`` (1,) (the smoothed
-    ||Sigma_p||_2 of the position variances, whatever the mode).
+    Inputs ``s`` (2D,), ``n_inv`` (1,) (= 1/N, used by mode "global" only) and ``var_ref``
+    (n_pos,) (Sigma_p^0 > 0, used by measure "prior" only); outputs ``u_min`` (U,), ``u_max``
+    (U,), ``Ks`` (1,), ``Kt`` (U,), ``sigma_p_norm`` (1,) (the smoothed ||Sigma_p||_2 of the
+    position variances, whatever the mode) and ``r`` (1,), the measure Eqs. 13-14 use.
     """
     _check_layout(layout)
     D, U = int(layout.D), int(layout.U)
     lo, hi = config.base_limits(U)
     s = ca.SX.sym("s", 2 * D)
     n_inv = ca.SX.sym("n_inv", 1)
+    var_ref = ca.SX.sym("var_ref", n_positions(layout))
     var = s[D:]
     var_p = var[layout.pos]
     mu_v = s[: D][layout.vel]
     norm = ca.sqrt(ca.sumsqr(var_p) + NORM_EPS**2) - NORM_EPS
     if config.mode == "unsafe":
         r: ca.SX = ca.SX(0.0)
-    elif config.mode == "model":
+    elif config.mode == "model" and config.measure == "paper":
         r = norm
+    elif config.mode == "model":  # the same smoothing: r = 1 exactly at Sigma_p = Sigma_p^0
+        r = norm / (ca.sqrt(ca.sumsqr(var_ref) + NORM_EPS**2) - NORM_EPS)
     else:
         r = n_inv
     Ks = (1.0 - config.beta_s) * ca.exp(-config.alpha_s * r) + config.beta_s
@@ -289,20 +358,22 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
     u_min = ca.fmin(ca.fmax(Ks * lo_dm - Kt, lo_dm), hi_dm)
     return ca.Function(
         name,
-        [s, n_inv],
-        [u_min, u_max, Ks, Kt, norm],
-        ["s", "n_inv"],
-        ["u_min", "u_max", "Ks", "Kt", "sigma_p_norm"],
+        [s, n_inv, var_ref],
+        [u_min, u_max, Ks, Kt, norm, r],
+        ["s", "n_inv", "var_ref"],
+        ["u_min", "u_max", "Ks", "Kt", "sigma_p_norm", "r"],
     )
 
 
 def control_limits(
-    layout: _Layout, config: LimitsConfig, s: np.ndarray, n_inv: float = 0.0
+    layout: _Layout, config: LimitsConfig, s: np.ndarray, n_inv: float = 0.0,
+    var_ref: np.ndarray | None = None,
 ) -> ControlLimits:
-    """Numpy twin of :func:`limits_function` at one state ``s`` (2D,).
+    """Numpy twin of :func:`limits_function` at one state ``s`` (2D,); ``var_ref`` (n_pos,),
+    Sigma_p^0 > 0, is needed by measure "prior" (mode "model") and checked wherever given.
 
-    Raises ValueError on a wrong shape or a non-finite state / n_inv (the limits at a NaN state
-    are undefined; the pMPC handles that case with its braking fallback).
+    Raises ValueError on a wrong shape or a non-finite state / n_inv / var_ref (the limits at a
+    NaN state are undefined; the pMPC handles that case with its braking fallback).
     """
     _check_layout(layout)
     D, U = int(layout.D), int(layout.U)
@@ -314,14 +385,23 @@ def control_limits(
     n_inv = float(n_inv)
     if not math.isfinite(n_inv) or n_inv < 0:
         raise ValueError(f"n_inv must be a finite number >= 0, got {n_inv}")
+    prior = config.mode == "model" and config.measure == "prior"
+    if var_ref is not None:
+        var_ref = check_var_ref(var_ref, n_positions(layout))
+    elif prior:
+        raise ValueError("measure 'prior' needs var_ref, the model's prior position variances "
+                         "Sigma_p^0 (DynamicsModel.prior_variance()[layout.pos])")
     lo, hi = config.base_limits(U)
     var_p = s[D:][layout.pos]
     mu_v = s[:D][layout.vel]
-    norm = float(np.sqrt(np.sum(var_p**2) + NORM_EPS**2) - NORM_EPS)
-    r = {"unsafe": 0.0, "model": norm, "global": n_inv}[config.mode]
+    norm = _smoothed_norm(var_p)
+    if config.mode == "model":
+        r = norm / _smoothed_norm(var_ref) if prior else norm  # type: ignore[arg-type]
+    else:
+        r = 0.0 if config.mode == "unsafe" else n_inv
     Ks = (1.0 - config.beta_s) * math.exp(-config.alpha_s * r) + config.beta_s
     Kt = (1.0 - math.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
     return ControlLimits(
         u_min=np.clip(Ks * lo - Kt, lo, hi), u_max=np.clip(Ks * hi - Kt, lo, hi), Ks=float(Ks),
-        Kt=np.asarray(Kt), sigma_p_norm=norm,
+        Kt=np.asarray(Kt), sigma_p_norm=norm, r=float(r),
     )

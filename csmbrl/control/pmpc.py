@@ -6,10 +6,11 @@ Problem:
                          u_min(s_hat_k) <= u_k <= u_max(s_hat_k),  k = 1..H      (Eqs. 11-14)
 
 NLP (built once, csmbrl.control.pmpc_nlp): single shooting over the H*U controls, parameters
-``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv]``, so retraining the model, moving the
-reference or collecting samples changes values, never the graph. Step 1's limits depend on s_t
-only: simple bounds from the numpy twin :func:`csmbrl.control.limits.control_limits`; those of
-steps 2..H are nonlinear inequality constraints.
+``p = [theta (P,); s_t (2D,); refs (H*R,); n_inv; var_ref (n_pos,)]`` (var_ref: Sigma_p^0 of
+the limits' measure "prior"), so retraining the model, moving the reference or collecting
+samples changes values, never the graph. Step 1's limits depend on s_t only: simple bounds
+from the numpy twin :func:`csmbrl.control.limits.control_limits`; those of steps 2..H are
+nonlinear inequality constraints.
 
 Solvers (csmbrl.control.solvers): the default ``"sqp-gn"`` is csmbrl's Gauss-Newton SQP
 (csmbrl.control.sqp) with a wall-clock deadline; the casadi plugins (Ipopt with its exact or the
@@ -25,9 +26,9 @@ Safety of the output:
     (docs/pmpc.md); ``"shifted_plan"``: the previous plan shifted by one step, clipped
     (``"clipped_iterate"`` without one: the solver's last iterate; ``"zero_plan"`` if nothing
     is finite).
-    Non-finite state, weights, references or n_inv always brake: clip(-v / dt, beta_s u_min,
-    beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can be
-    evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
+    Non-finite state, weights, references, n_inv or var_ref always brake: clip(-v / dt,
+    beta_s u_min, beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can
+    be evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
 """
 
 from __future__ import annotations
@@ -44,7 +45,14 @@ import numpy as np
 from csmbrl.control.acceptance import accept_outcome, brake_plan
 from csmbrl.control.backends import NLPParameters, SolverOutcome
 from csmbrl.control.horizon import check_function
-from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits, limits_function
+from csmbrl.control.limits import (
+    ControlLimits,
+    LimitsConfig,
+    check_var_ref,
+    control_limits,
+    limits_function,
+    n_positions,
+)
 from csmbrl.control.plan import PMPCResult
 from csmbrl.control.pmpc_config import PMPCConfig
 from csmbrl.control.pmpc_nlp import build_nlp
@@ -126,6 +134,7 @@ class PMPC:
         self.loss_hessian = loss_hessian
         self.limits_fn = limits_function(self.layout, self.limits_config)
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
+        self.n_pos = n_positions(self.layout)
         self.spec = SOLVERS[self.config.solver]
         self._backend, self._trajectory_split, self.pruned_last_step = build_nlp(
             f_d, loss, loss_hessian, self.limits_fn, self.spec, self.config, f_d_lin,
@@ -198,10 +207,10 @@ class PMPC:
         return self._params_cached
 
     def _parameters(self, model_params: np.ndarray, q: np.ndarray) -> NLPParameters:
-        """p = [model_params; q] (P + 2D + H R + 1,), q = [s0; refs; n_inv], in the forms the
-        backend reads (``NLPParameters``). Each is kept and updated in place, q written into
-        it: a new DM of theta per solve, or one read back into numpy, would cost milliseconds
-        (docs/pmpc.md)."""
+        """p = [model_params; q] (P + 2D + H R + 1 + n_pos,), q = [s0; refs; n_inv; var_ref], in
+        the forms the backend reads (``NLPParameters``). Each is kept and updated in place, q
+        written into it: a new DM of theta per solve, or one read back into numpy, would cost
+        milliseconds (docs/pmpc.md)."""
         forms = self._backend.parameter_forms
         dm = arr = None
         if "numpy" in forms:
@@ -226,9 +235,11 @@ class PMPC:
             raise ValueError(f"{what} must have shape {shape}, got {arr.shape}")
         return arr
 
-    def limits_at(self, s: np.ndarray, n_inv: float = 0.0) -> ControlLimits:
-        """Numpy limits (Eqs. 11-14) at state ``s`` (2D,)."""
-        return control_limits(self.layout, self.limits_config, s, n_inv)
+    def limits_at(self, s: np.ndarray, n_inv: float = 0.0,
+                  var_ref: np.ndarray | None = None) -> ControlLimits:
+        """Numpy limits (Eqs. 11-14) at state ``s`` (2D,); ``var_ref`` (n_pos,) Sigma_p^0 of
+        measure "prior" (``control_limits``)."""
+        return control_limits(self.layout, self.limits_config, s, n_inv, var_ref)
 
     def predict(self, s: np.ndarray, u: np.ndarray, model_params: np.ndarray) -> np.ndarray:
         """s_next (2D,) = f_d(s, u, model_params), Eq. 9."""
@@ -240,26 +251,30 @@ class PMPC:
     # ------------------------------------------------------------------ solving
     def solve(
         self, s0: np.ndarray, refs: np.ndarray, model_params: np.ndarray, n_inv: float = 0.0,
-        u_init: np.ndarray | None = None,
+        u_init: np.ndarray | None = None, var_ref: np.ndarray | None = None,
     ) -> PMPCResult:
         """Plan u_1..u_H from state ``s0`` (2D,) for references ``refs`` (H, R) (row k-2 is the
-        reference of s_hat_k) with model weights ``model_params`` (P,) and ``n_inv`` = 1/N (mode
-        "global"). ``u_init`` (H, U) replaces the warm start as the initial guess (its first row
-        is clipped to the limits at s0; no multipliers are passed with it). Wrong shapes raise
-        ValueError; non-finite values give the braking fallback."""
+        reference of s_hat_k) with model weights ``model_params`` (P,), ``n_inv`` = 1/N (mode
+        "global") and ``var_ref`` (n_pos,) = Sigma_p^0 > 0, the model's prior position
+        variances (measure "prior", which needs it; ignored by the others, None: ones).
+        ``u_init`` (H, U) replaces the warm start as the initial guess (its first row is clipped
+        to the limits at s0; no multipliers are passed with it). Wrong shapes, n_inv < 0 or a
+        var_ref entry <= 0 raise ValueError; non-finite values give the braking fallback."""
         t_start, c_start = time.perf_counter(), time.thread_time()
         # weights of this model's configuration? (csmbrl.model.fingerprint)
         check_parameters(model_params, self.model_fingerprint)
         s0, refs, model_params, n_inv = self._checked(s0, refs, model_params, n_inv)
+        var_ref = self._checked_var_ref(var_ref)
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
-                np.all(np.isfinite(model_params)) and math.isfinite(n_inv)):
-            return self._brake_invalid(s0, model_params, refs, n_inv)
+                np.all(np.isfinite(model_params)) and math.isfinite(n_inv) and
+                np.all(np.isfinite(var_ref))):
+            return self._brake_invalid(s0, model_params, refs, n_inv, var_ref)
         self._sync_params(model_params)
         self._params_checked = model_params  # unchanged until the solve returns
         try:
-            lim0 = self.limits_at(s0, n_inv)
+            lim0 = self.limits_at(s0, n_inv, var_ref)
             x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
-            q = np.concatenate([s0, refs.ravel(), [n_inv]])
+            q = np.concatenate([s0, refs.ravel(), [n_inv], var_ref])
             p = self._parameters(model_params, q)
             out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
             used = self._accept(out, model_params, q, x0, lim0)
@@ -286,6 +301,17 @@ class PMPC:
         if n_inv < 0:
             raise ValueError(f"n_inv = 1/N must be >= 0, got {n_inv}")
         return s0, refs, model_params, n_inv
+
+    def _checked_var_ref(self, var_ref: Any) -> np.ndarray:
+        """Sigma_p^0 (n_pos,) checked (ValueError, ``check_var_ref``; NaN / inf kept for the
+        braking fallback); None: ones under measures that do not read it."""
+        cfg = self.limits_config
+        if var_ref is None:
+            if cfg.mode == "model" and cfg.measure == "prior":
+                raise ValueError("measure 'prior' needs var_ref, the model's prior position "
+                                 "variances Sigma_p^0 (DynamicsModel.prior_variance())")
+            return np.ones(self.n_pos)
+        return check_var_ref(var_ref, self.n_pos, finite=False)
 
     def _warm_start(
         self, lim0: ControlLimits, u_init: np.ndarray | None
@@ -368,12 +394,12 @@ class PMPC:
 
     def plan_ahead(
         self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray, model_params: np.ndarray,
-        n_inv: float = 0.0,
+        n_inv: float = 0.0, var_ref: np.ndarray | None = None,
     ) -> tuple[np.ndarray, PMPCResult]:
         """One-step-ahead planning (Algorithm 1): while ``u_t`` is applied at the measured state
         ``s_t`` (2D,), predict s_hat_{t+1} = f_d(s_t, u_t) and plan from it. ``refs`` (H, R)
-        are the references of s_hat_{t+2}..s_hat_{t+H+1}. Returns (s_hat_{t+1}, result); apply
-        ``result.u0`` at t+1."""
+        are the references of s_hat_{t+2}..s_hat_{t+H+1}; ``n_inv``, ``var_ref`` as
+        :meth:`solve`. Returns (s_hat_{t+1}, result); apply ``result.u0`` at t+1."""
         s_t = self._vector(s_t, (2 * self.D,), "s_t")
         u_t = self._vector(u_t, (self.U,), "u_t")
         model_params = self._vector(model_params, (self.P,), "model_params (theta)")
@@ -382,7 +408,7 @@ class PMPC:
             s_next = np.asarray(self.f_d(s_t, u_t, self._params_dm(model_params))).ravel()
         else:
             s_next = np.full(2 * self.D, np.nan)
-        return s_next, self.solve(s_next, refs, model_params, n_inv)
+        return s_next, self.solve(s_next, refs, model_params, n_inv, var_ref=var_ref)
 
     # ------------------------------------------------------------------ internals
     def _shifted(self, u: np.ndarray) -> np.ndarray:
@@ -406,7 +432,7 @@ class PMPC:
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,
-                       n_inv: float) -> PMPCResult:
+                       n_inv: float, var_ref: np.ndarray) -> PMPCResult:
         H, U = self.H, self.U
         nan_h = np.full(H, np.nan)
         nan_hu = np.full((H, U), np.nan)
@@ -417,15 +443,16 @@ class PMPC:
         lo = np.clip(beta * self.base_u_min, self.base_u_min, self.base_u_max)
         hi = np.clip(beta * self.base_u_max, self.base_u_min, self.base_u_max)
         u = self._brake_plan(s0, lo, hi)
-        if np.all(np.isfinite(s0)) and math.isfinite(n_inv):
-            lim0 = self.limits_at(s0, n_inv)
+        if np.all(np.isfinite(s0)) and math.isfinite(n_inv) and np.all(np.isfinite(var_ref)):
+            lim0 = self.limits_at(s0, n_inv, var_ref)
             u[0] = lim0.clip(u[0])
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:
             u_min[0], u_max[0] = lo, hi
         bad = [n for n, a in (("state", s0), ("model_params (theta)", model_params),
                               ("refs", refs),
-                              ("n_inv", np.array([n_inv]))) if not np.all(np.isfinite(a))]
+                              ("n_inv", np.array([n_inv])), ("var_ref", var_ref))
+               if not np.all(np.isfinite(a))]
         status = "invalid_input: non-finite " + ", ".join(bad)
         _log.warning("pMPC: %s; braking fallback", status)
         self.reset()

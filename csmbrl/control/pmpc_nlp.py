@@ -1,7 +1,8 @@
 """The pMPC's NLP (paper Eq. 10), built once: horizon, trajectory, Gauss-Newton pieces, solver.
 
 NLP (single shooting, csmbrl.control.horizon):
-    x = [u_1; ...; u_H] (H U,),  p = [theta (P,); s_t (2D,); refs (H R,); n_inv] (P + q,);
+    x = [u_1; ...; u_H] (H U,),
+    p = [theta (P,); s_t (2D,); refs (H R,); n_inv; var_ref (n_pos,)] (P + q,);
     f = c sum_{k=2}^{H+1} l(s_hat_k, ref_k),  g >= 0: the limits of steps 2..H (Eqs. 11-14);
     step 1's limits depend on p only and are the solver's bounds.
 

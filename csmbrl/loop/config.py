@@ -70,6 +70,7 @@ FLAT_KEYS: dict[str, str] = {
     "ln_alpha_t": "limits.ln_alpha_t",
     "beta_s": "limits.beta_s",
     "gamma_t": "limits.gamma_t",
+    "measure": "limits.measure",
 }
 
 
@@ -113,6 +114,9 @@ class LimitsSettings:
     #: arms, whose control is the velocity change per step), Eq. 14; None: the task's
     #: (``Task.gamma_t``: 0.2 for the arms, derived from the env by gym_task)
     gamma_t: float | None = None
+    #: r of "contact-safe" in Eqs. 13-14 (LimitsConfig.measure): "paper" ||Sigma_p||_2 (as
+    #: published) | "prior" ||Sigma_p||_2 / ||Sigma_p^0||_2 (unit-free, beyond the paper)
+    measure: str = LimitsConfig.measure
 
     def __post_init__(self) -> None:
         if self.setting not in SETTINGS:
@@ -128,11 +132,14 @@ class LimitsSettings:
 
     @property
     def setting_name(self) -> str:
-        """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``."""
+        """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``; a measure other
+        than the paper's is named where it applies (``...,measure=prior)``)."""
         if self.setting == "baseline-1":
             return "baseline-1"
+        measure = "" if self.setting != "contact-safe" or self.measure == "paper" else \
+            f",measure={self.measure}"
         return (f"{self.setting}(ln_as={format_ln_alpha(self.ln_alpha_s)},"
-                f"ln_at={format_ln_alpha(self.ln_alpha_t)})")
+                f"ln_at={format_ln_alpha(self.ln_alpha_t)}{measure})")
 
     def build(
         self, u_min: float | Sequence[float], u_max: float | Sequence[float],
@@ -143,7 +150,8 @@ class LimitsSettings:
         lo = u_min if np.isscalar(u_min) else tuple(u_min)  # type: ignore[arg-type]
         hi = u_max if np.isscalar(u_max) else tuple(u_max)  # type: ignore[arg-type]
         g = gamma_t if self.gamma_t is None else self.gamma_t
-        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": g}
+        common = {"u_min": lo, "u_max": hi, "beta_s": self.beta_s, "gamma_t": g,
+                  "measure": self.measure}
         if self.setting == "baseline-1":
             return LimitsConfig.unsafe(**common)
         return LimitsConfig.from_log(

@@ -22,6 +22,10 @@ With no samples yet, a zero-data model predicts no effect of u, so the pMPC has 
 ``act`` then draws u uniformly inside the limits in force at the planning state (Ks, Kt from the
 prior variance) from the ``rng`` it is given (solver status ``"random"``).
 
+The limits' measure "prior" (``LimitsConfig.measure``) reads Sigma_p^0 = the current model's
+``prior_variance()[layout.pos]`` (``var_ref``), passed to every evaluation of the limits and
+every solve, the random controls' included.
+
 Safety
 ------
 Every control returned lies within the limits at the state it was planned from
@@ -120,6 +124,8 @@ class ContactSafeController:
         self.model = model
         #: theta (P,), the model weights the pMPC and f_d are evaluated with
         self.model_params = model.parameters()
+        #: Sigma_p^0 (n_pos,), the model's prior position variances (the limits' measure "prior")
+        self.var_ref = np.asarray(model.prior_variance()[self.layout.pos], dtype=float)
 
     @property
     def trained(self) -> bool:
@@ -146,8 +152,10 @@ class ContactSafeController:
 
     def limits_at(self, s: np.ndarray, n_samples: int = 0) -> ControlLimits:
         """Limits (Eqs. 11-14) at state ``s`` (2D,); baseline-2's r = 1/N with N = n_samples
-        collected before the control is applied (N = 0 counts as 1)."""
-        return control_limits(self.layout, self.limits_config, s, _n_inv(n_samples))
+        collected before the control is applied (N = 0 counts as 1); measure "prior" with the
+        current model's Sigma_p^0 (``var_ref``)."""
+        return control_limits(self.layout, self.limits_config, s, _n_inv(n_samples),
+                              self.var_ref)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_hat_{t+1} = f_d(s_t, u_t, theta) (Eq. 9), (2D,)."""
@@ -163,7 +171,7 @@ class ContactSafeController:
         from ``rng`` inside the limits at ``s`` (``refs`` unused). ``n_samples``: samples
         collected before this control runs (baseline-2's N)."""
         n_inv = _n_inv(n_samples)
-        lim = control_limits(self.layout, self.limits_config, s, n_inv)
+        lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref)
         if not self.trained:
             if rng is None:
                 raise ValueError("the untrained model's policy draws random controls: pass rng")
@@ -172,7 +180,7 @@ class ContactSafeController:
                                "random", True, False)
         if refs is None:
             raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
-        res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv)
+        res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv, var_ref=self.var_ref)
         # step 1's limits are the numpy ones at s the solve clipped u0 to (the same as
         # res.u_min[0] ...; those would evaluate the logged trajectory, csmbrl.control.plan)
         return ControlStep(np.asarray(res.u0, dtype=float).ravel(), lim.u_min, lim.u_max,

@@ -171,6 +171,20 @@ class DynamicsModel:
         return self.model.prior_params(self.layout.D + self.layout.U, self.layout.D,
                                        self.config.prior_signal_var)
 
+    def prior_variance(self) -> np.ndarray:
+        """Sigma^0 (D,) = sigma_f^2 (+ sigma_n^2 with ``include_noise``) per output in output
+        units: the variance f_d predicts one step from a measured state where the model has no
+        data (its prior). Untrained: ``prior_signal_var`` (its theta's noise is 0); trained: the
+        fitted sigma_f^2 and sigma_n^2 (standardised values times y_std^2). The limits' measure
+        "prior" reads its position entries, Sigma_p^0 = ``prior_variance()[layout.pos]``."""
+        D = self.layout.D
+        if not self.is_trained:
+            return np.full(D, float(self.config.prior_signal_var))
+        var = np.asarray(self.model.signal_var_, dtype=float)
+        if self.config.include_noise:
+            var = var + self.model.noise_var_
+        return var
+
     def parameters(self) -> ModelParameters:
         """theta (P,) for ``fd_function``; the prior (no change, variance sigma_f^2) untrained.
         It carries this model's ``fingerprint`` (csmbrl.model.fingerprint)."""
