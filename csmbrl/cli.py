@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
                             f"(task.u_max, default: the paper's {defaults.task.u_max})")
         q.add_argument("--measure", choices=MEASURES,
                        help="uncertainty measure r of contact-safe (limits.measure): 'paper' "
-                            "||Sigma_p||_2, 'prior' ||Sigma_p||_2 / ||Sigma_p^0||_2 (default "
+                            "||Sigma_p||_2, 'prior' RMS of Sigma_p / Sigma_p^0 (default "
                             f"{defaults.limits.measure})")
         q.add_argument("--set", type=parse_assignment, action="append", metavar="PATH=VALUE",
                        help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "

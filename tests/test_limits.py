@@ -278,15 +278,15 @@ def test_paper_gamma_t_rule_and_validation() -> None:
 
 
 # ------------------------------------------------------------------ measure "prior"
-# (beyond the paper, docs/model.md): r = ||Sigma_p||_2 / ||Sigma_p^0||_2
+# (beyond the paper, docs/model.md): r = ||Sigma_p / Sigma_p^0||_2 / sqrt(n_pos)
 
 PRIOR = dict(mode="model", measure="prior")
 N_POS = n_positions(LAYOUT)
 
 
 def _closed_form_prior(cfg: LimitsConfig, s: np.ndarray, var_ref: np.ndarray):
-    """Eqs. 11-14 with r = ||Sigma_p|| / ||Sigma_p^0||, written out directly."""
-    r = float(np.linalg.norm(s[D:D + 4]) / np.linalg.norm(var_ref))
+    """Eqs. 11-14 with r = RMS of Sigma_p / Sigma_p^0, written out directly."""
+    r = float(np.sqrt(np.mean((s[D:D + 4] / var_ref) ** 2)))
     Ks = (1 - cfg.beta_s) * math.exp(-cfg.alpha_s * r) + cfg.beta_s
     Kt = (1 - math.exp(-cfg.alpha_t * r)) * cfg.gamma_t * s[4:6]
     lo, hi = cfg.u_min, cfg.u_max
@@ -308,9 +308,9 @@ def test_prior_measure_matches_its_closed_form(la_s: float, la_t: float, b: floa
     lo, hi, Ks, Kt, r = _closed_form_prior(cfg, s, var_ref)
     lim = control_limits(LAYOUT, cfg, s, var_ref=var_ref)
     f = limits_function(LAYOUT, cfg)(s=s, n_inv=0.0, var_ref=var_ref)
-    # smoothing: |r - r_exact| <= eps (1/||Sigma_p^0|| + r/||Sigma_p^0||) (+ round-off);
-    # alpha <= e^6 scales it in the exponentials
-    tol_r = 2 * NORM_EPS * (1 + r) / np.linalg.norm(var_ref) + 1e-14 * r
+    # smoothing: |r - r_exact| <= eps (1 + r) / sqrt(n_pos) (+ round-off); alpha <= e^6
+    # scales it in the exponentials
+    tol_r = 2 * NORM_EPS * (1 + r) / math.sqrt(N_POS) + 1e-14 * r
     assert abs(lim.r - r) <= tol_r
     tol = 1e-14 + math.exp(6) * tol_r
     for ref, num, sym in ((lo, lim.u_min, f["u_min"]), (hi, lim.u_max, f["u_max"]),
@@ -414,10 +414,11 @@ def test_prior_jacobian_in_s_matches_central_differences() -> None:
             for e in np.eye(s0.size)])
         Jn = np.asarray(J(s0))
         np.testing.assert_allclose(Jn, fd, rtol=0, atol=1e-7 * max(1.0, np.abs(Jn).max()))
-        # r = ||Sigma_p|| / ||Sigma_p^0||: d r / d Sigma_p = Sigma_p / (||Sigma_p|| ||Sigma_p^0||)
-        var_p = s0[D:D + 4]
+        # r = ||rho|| / sqrt(n), rho = Sigma_p / Sigma_p^0: d r / d Sigma_p = rho / (Sigma_p^0
+        # ||rho|| sqrt(n))
+        rho = s0[D:D + 4] / var_ref
         np.testing.assert_allclose(
-            Jn[-1, D:D + 4], var_p / (np.linalg.norm(var_p) * np.linalg.norm(var_ref)),
+            Jn[-1, D:D + 4], rho / (var_ref * np.linalg.norm(rho) * math.sqrt(N_POS)),
             rtol=1e-9)
     val = np.asarray(J(_state(np.zeros(2), np.zeros(2), np.zeros(6))))
     assert np.all(np.isfinite(val))  # finite at zero variance (the smoothing)
@@ -439,7 +440,7 @@ def test_the_paper_measure_ignores_var_ref_and_the_prior_one_needs_it() -> None:
         control_limits(LAYOUT, cfg, s)
     for bad, match in ((np.ones(3), "shape"), (np.r_[1.0, 1.0, 0.0, 1.0], "> 0"),
                        (np.r_[1.0, -1.0, 1.0, 1.0], "> 0"), (np.r_[1.0, np.nan, 1, 1], "NaN"),
-                       (np.r_[1.0, np.inf, 1, 1], "NaN"), (np.full(N_POS, 1e-30), "too small")):
+                       (np.r_[1.0, np.inf, 1, 1], "NaN")):
         for c in (cfg, LimitsConfig()):  # checked wherever given
             with pytest.raises(ValueError, match=match):
                 control_limits(LAYOUT, c, s, var_ref=bad)
@@ -447,3 +448,20 @@ def test_the_paper_measure_ignores_var_ref_and_the_prior_one_needs_it() -> None:
         LimitsConfig(measure="relative")
     assert LimitsConfig().measure == "paper" and n_positions(StateLayout(3)) == 6
     assert n_positions(MIXED) == 5 and n_positions(CARTPOLE) == 3
+
+
+def test_prior_measure_is_unit_free_per_position_output() -> None:
+    # a unit change of output i scales its predicted and its prior variance by c_i^2 alike
+    cfg = LimitsConfig(alpha_s=2.5, alpha_t=4.0, **PRIOR)
+    rng = np.random.default_rng(11)
+    var_ref = rng.uniform(0.01, 1.0, N_POS)
+    s = _state(rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2), rng.uniform(1e-4, 0.5, 6))
+    base = control_limits(LAYOUT, cfg, s, var_ref=var_ref)
+    c2 = np.array([2.0**-6, 2.0**4, 1.0, 2.0**10])  # powers of 2: exact in floating point
+    scaled = s.copy()
+    scaled[D:D + 4] *= c2
+    lim = control_limits(LAYOUT, cfg, scaled, var_ref=var_ref * c2)
+    assert lim.r == pytest.approx(base.r, rel=1e-15) and lim.Ks == pytest.approx(base.Ks)
+    paper = LimitsConfig(alpha_s=2.5)  # the paper's ||Sigma_p||_2 is not
+    assert control_limits(LAYOUT, paper, scaled).r != pytest.approx(
+        control_limits(LAYOUT, paper, s).r, rel=1e-3)

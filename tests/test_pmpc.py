@@ -951,7 +951,7 @@ def test_bad_var_ref_raises_or_brakes(model, loss) -> None:
     with pytest.raises(ValueError, match="needs var_ref"):
         pm.plan_ahead(_s0(), np.zeros(2), REFS, theta)
     for bad, match in ((var_ref[:3], "shape"), (np.r_[var_ref[:3], 0.0], "> 0"),
-                       (-var_ref, "> 0"), (np.full(4, 1e-30), "too small")):
+                       (-var_ref, "> 0")):
         with pytest.raises(ValueError, match=match):
             pm.solve(_s0(), REFS, theta, var_ref=bad)
     with pytest.raises(ValueError, match="shape"):  # checked under the paper's measure too

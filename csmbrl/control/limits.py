@@ -22,10 +22,10 @@ The mode chooses r:
   (``layout.pos``: the sin/cos entries of the angles and the plain positions; for a k-joint arm
   the 2k sin/cos entries), by ``LimitsConfig.measure``:
   ``"paper"`` r = ||Sigma_p||_2 (Eqs. 13-14 as published, the default);
-  ``"prior"`` r = ||Sigma_p||_2 / ||Sigma_p^0||_2 (beyond the paper, docs/model.md), Sigma_p^0
-  (n_pos,) > 0 the model's prior position variances (input ``var_ref``): unit-free (under one
-  change of unit of all position outputs), 1 one step from a measured state where the model
-  has no data, 0 where it is sure;
+  ``"prior"`` r = ||Sigma_p / Sigma_p^0||_2 / sqrt(n_pos), the RMS of the entry-wise ratios
+  (beyond the paper, docs/model.md), Sigma_p^0 (n_pos,) > 0 the model's prior position
+  variances (input ``var_ref``): unit-free (whatever unit each position output has), 1 one
+  step from a measured state where the model has no data, 0 where it is sure;
 - ``"global"`` (baseline-2): r = 1/N, N the number of samples collected so far.
 
 Limits in force
@@ -144,7 +144,7 @@ class LimitsConfig:
     #: "global" (1/N)
     mode: str = "model"
     #: r of mode "model" in Eqs. 13-14: "paper" ||Sigma_p||_2 (variance units, as published);
-    #: "prior" ||Sigma_p||_2 / ||Sigma_p^0||_2 (dimensionless; Sigma_p^0 the model's prior
+    #: "prior" RMS of Sigma_p / Sigma_p^0 (dimensionless; Sigma_p^0 the model's prior
     #: position variances, beyond the paper, docs/model.md); unused by the other modes
     measure: str = "paper"
 
@@ -306,10 +306,16 @@ def _smoothed_norm(v: np.ndarray) -> float:
     return float(np.sqrt(np.sum(v**2) + NORM_EPS**2) - NORM_EPS)
 
 
+def _prior_ratio(var_p: np.ndarray, var_ref: np.ndarray) -> float:
+    """r of measure "prior": smoothed ||Sigma_p / Sigma_p^0|| over that of ones (exactly 1 at
+    Sigma_p = Sigma_p^0)."""
+    return _smoothed_norm(var_p / var_ref) / _smoothed_norm(np.ones(var_ref.size))
+
+
 def check_var_ref(var_ref: object, n_pos: int, finite: bool = True) -> np.ndarray:
     """Sigma_p^0 (n_pos,) of measure "prior" as a float array. ValueError on a wrong shape, a
-    finite entry <= 0, a norm below the smoothing's resolution (r would divide by 0) or, with
-    ``finite``, a NaN / inf entry (the pMPC brakes on those instead)."""
+    finite entry <= 0 or, with ``finite``, a NaN / inf entry (the pMPC brakes on those
+    instead)."""
     arr = np.asarray(var_ref, dtype=float)
     if arr.shape != (n_pos,):
         raise ValueError(f"var_ref (Sigma_p^0) must have shape ({n_pos},), got {arr.shape}")
@@ -318,9 +324,6 @@ def check_var_ref(var_ref: object, n_pos: int, finite: bool = True) -> np.ndarra
         raise ValueError(f"var_ref (Sigma_p^0) contains NaN or inf: {arr}")
     if np.any(arr[ok] <= 0):
         raise ValueError(f"var_ref (Sigma_p^0, prior position variances) must be > 0, got {arr}")
-    if np.all(ok) and not _smoothed_norm(arr) > 0:
-        raise ValueError(f"var_ref (Sigma_p^0) is too small: its norm is below the smoothing's "
-                         f"resolution (NORM_EPS = {NORM_EPS}), got {arr}")
     return arr
 
 
@@ -347,7 +350,9 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
     elif config.mode == "model" and config.measure == "paper":
         r = norm
     elif config.mode == "model":  # the same smoothing: r = 1 exactly at Sigma_p = Sigma_p^0
-        r = norm / (ca.sqrt(ca.sumsqr(var_ref) + NORM_EPS**2) - NORM_EPS)
+        n_pos = var_ref.numel()
+        r = (ca.sqrt(ca.sumsqr(var_p / var_ref) + NORM_EPS**2) - NORM_EPS) / \
+            (math.sqrt(n_pos + NORM_EPS**2) - NORM_EPS)
     else:
         r = n_inv
     Ks = (1.0 - config.beta_s) * ca.exp(-config.alpha_s * r) + config.beta_s
@@ -396,7 +401,7 @@ def control_limits(
     mu_v = s[:D][layout.vel]
     norm = _smoothed_norm(var_p)
     if config.mode == "model":
-        r = norm / _smoothed_norm(var_ref) if prior else norm  # type: ignore[arg-type]
+        r = _prior_ratio(var_p, var_ref) if prior else norm  # type: ignore[arg-type]
     else:
         r = 0.0 if config.mode == "unsafe" else n_inv
     Ks = (1.0 - config.beta_s) * math.exp(-config.alpha_s * r) + config.beta_s

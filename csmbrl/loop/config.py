@@ -115,7 +115,7 @@ class LimitsSettings:
     #: (``Task.gamma_t``: 0.2 for the arms, derived from the env by gym_task)
     gamma_t: float | None = None
     #: r of "contact-safe" in Eqs. 13-14 (LimitsConfig.measure): "paper" ||Sigma_p||_2 (as
-    #: published) | "prior" ||Sigma_p||_2 / ||Sigma_p^0||_2 (unit-free, beyond the paper)
+    #: published) | "prior" RMS of Sigma_p / Sigma_p^0 (unit-free, beyond the paper)
     measure: str = LimitsConfig.measure
 
     def __post_init__(self) -> None:
