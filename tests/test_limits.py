@@ -194,8 +194,8 @@ def test_translation_wholly_outside_the_box_collapses_to_the_braking_bound() -> 
     np.testing.assert_array_equal(lim.u_min, [-0.2, 0.2])
     np.testing.assert_array_equal(lim.u_max, [-0.2, 0.2])
     f = limits_function(LAYOUT, cfg)(s=s, n_inv=0.0)
-    np.testing.assert_array_equal(np.ravel(f["u_min"]), lim.u_min)
-    np.testing.assert_array_equal(np.ravel(f["u_max"]), lim.u_max)
+    np.testing.assert_array_equal(f["u_min"].full().ravel(), lim.u_min)
+    np.testing.assert_array_equal(f["u_max"].full().ravel(), lim.u_max)
     np.testing.assert_array_equal(lim.clip(np.array([0.15, np.nan])), [-0.2, 0.2])
 
 
@@ -235,7 +235,7 @@ def test_limits_in_force_never_leave_the_box(case) -> None:
     lim = control_limits(layout, cfg, s, n_inv)
     f = limits_function(layout, cfg)(s=s, n_inv=n_inv)
     for num, sym in ((lim.u_min, f["u_min"]), (lim.u_max, f["u_max"]), (lim.Kt, f["Kt"])):
-        np.testing.assert_allclose(np.ravel(sym), num, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(sym.full().ravel(), num, rtol=1e-14, atol=1e-14)
     assert np.all(lo <= lim.u_min) and np.all(lim.u_min <= lim.u_max)
     assert np.all(lim.u_max <= hi)
     applied = lim.clip(u)
