@@ -2,9 +2,9 @@
 
 For each task (mixing at 100 particles, scooping, and the gymnasium examples Reacher-v5,
 Pendulum-v1 and InvertedPendulum-v5), each measure and each seed, a short contact-safe run of
-Algorithm 1, then per trial: the mean Ks of the executed steps, the median r behind it (from
-Eq. 13 inverted, r = -ln((Ks - beta_s) / (1 - beta_s)) / alpha_s), the median ||Sigma_p||_2 and
-the mean tracking error (the task's unit). The measures:
+Algorithm 1, then per trial: the mean Ks of the executed steps, the median r behind it
+(||Sigma_p||_2 itself for the paper's; Eq. 13 inverted for the prior one), the median
+||Sigma_p||_2 and the mean tracking error (the task's unit). The measures:
 
 - ``paper``: r = ||Sigma_p||_2 (Eqs. 13-14 as published), ln alpha_s = ln alpha_t = 6, the
   paper's best setting, whose meaning depends on the task's units, dt and state layout;
@@ -80,14 +80,18 @@ def config(measure: str, seed: int, trials: int, steps: int, features: int) -> M
                       measure=measure)
 
 
-def trial_rows(logs: list[Any], alpha_s: float, beta_s: float) -> dict[str, list[float]]:
-    """Per trial: mean Ks, median r (Eq. 13 inverted), median ||Sigma_p||, mean error."""
+def trial_rows(logs: list[Any], measure: str, alpha_s: float,
+               beta_s: float) -> dict[str, list[float]]:
+    """Per trial: mean Ks, median r, median ||Sigma_p||, mean error. r is ||Sigma_p|| itself
+    under "paper"; under "prior", Eq. 13 inverted (exact while alpha_s r stays far below the
+    ~700 where exp underflows: alpha_s = 2.51 here)."""
     ks, r, norm, err = [], [], [], []
     for lg in logs:
         k = np.asarray(lg["Ks"], dtype=float)
         frac = np.clip((k - beta_s) / (1.0 - beta_s), np.finfo(float).tiny, 1.0)
         ks.append(float(np.mean(k)))
-        r.append(float(np.median(-np.log(frac) / alpha_s)))
+        r.append(float(np.median(lg["sigma_p_norm"] if measure == "paper" else
+                                 -np.log(frac) / alpha_s)))
         norm.append(float(np.median(lg["sigma_p_norm"])))
         err.append(float(np.mean(lg["tracking_error"])))
     return {"ks_by_trial": ks, "r_by_trial": r, "sigma_p_norm_by_trial": norm,
@@ -116,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
                 res = run_mbrl(task, cfg, out_dir=args.runs / name / measure / f"seed{seed}",
                                resume=True)
                 lim = cfg.limits_config(task.u_min, task.u_max)
-                per_seed.append(trial_rows(res.logs, lim.alpha_s, lim.beta_s))
+                per_seed.append(trial_rows(res.logs, measure, lim.alpha_s, lim.beta_s))
                 print(f"{name:<18} {measure:<5} seed {seed}: Ks by trial "
                       f"{np.round(per_seed[-1]['ks_by_trial'], 3).tolist()}, r "
                       f"{np.round(per_seed[-1]['r_by_trial'], 4).tolist()} "
