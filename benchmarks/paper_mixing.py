@@ -6,7 +6,8 @@ replaced by 1/N) and contact-safe with (ln alpha_s, ln alpha_t) in {off, 6, 9} x
 ``--quick`` is a laptop size: baseline-1, contact-safe (6, 6) and baseline-2 (6, 6), 2 seeds,
 8 trials x 50 steps, 100 particles, M = 30. ``--settings`` / ``--seeds`` / ``--trials``
 override either; ``--model paper`` runs the paper-literal model (absolute targets, latent
-variance) instead of DynamicsConfig's defaults.
+variance) instead of DynamicsConfig's defaults; ``--measure prior`` the unit-free uncertainty
+measure of the limits (folders and JSON of their own, as for ``--model``).
 
 Runs go to local processes (``--workers``, default all cores) or to a running cluster
 (``--address tcp://HOST:8786`` Dask, ``ray://HOST:10001`` Ray client, or ``--engine ray
@@ -98,6 +99,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="default: DynamicsConfig's defaults (delta targets, latent + noise "
                         "variance); paper: the paper-literal model (absolute targets, latent "
                         "variance, Eqs. 6-7; DynamicsConfig.paper)")
+    p.add_argument("--measure", choices=("paper", "prior"), default="paper",
+                   help="r of the contact-safe settings (LimitsConfig.measure): paper "
+                        "||Sigma_p||_2 (Eqs. 13-14), prior the RMS of Sigma_p / Sigma_p^0 "
+                        "(unit-free, docs/model.md)")
     p.add_argument("--table-only", action="store_true", help="rebuild <out>.md from --out")
     p.add_argument("--no-figures", action="store_true",
                    help="do not redraw the figures of --runs-dir at the end")
@@ -124,7 +129,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parse_setting(text)
         except ValueError as err:
             p.error(str(err))
-    suffix = "" if args.model == "default" else f"_{args.model}_model"
+    suffix = ("" if args.model == "default" else f"_{args.model}_model") + \
+        ("" if args.measure == "paper" else f"_{args.measure}_measure")
     if args.out is None:
         args.out = (f"benchmarks/results/paper_mixing_{'quick' if args.quick else 'full'}"
                     f"{suffix}.json")
@@ -153,7 +159,8 @@ def base_config(proto: dict[str, Any], args: argparse.Namespace) -> Any:
 
     return MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(
-                          {"pmpc.max_evaluations": args.max_evaluations, **MODELS[args.model]})
+                          {"pmpc.max_evaluations": args.max_evaluations, **MODELS[args.model],
+                           "limits.measure": args.measure})
 
 
 def write_table(out: Path, stats: dict[str, Any]) -> Path:
@@ -235,6 +242,7 @@ def main(argv: list[str] | None = None) -> None:
                            "trials": proto["trials"], "steps": proto["steps"],
                            "seeds": proto["seeds"], "dt_s": DT_S, "u_max": args.u_max,
                            "quick": proto["quick"], "model": args.model,
+                           "measure": args.measure,
                            "max_evaluations": args.max_evaluations}
         # runs share the cores, and resumed runs count only their new trials: an upper bound
         rec["wall_over_sim_time"] = float(np.mean(walls) / sim_s) if walls else None

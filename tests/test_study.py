@@ -293,7 +293,7 @@ def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
         assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
 
 
-def test_paper_mixing_runs_the_paper_literal_model_on_request() -> None:
+def test_paper_mixing_runs_the_paper_literal_model_and_the_prior_measure_on_request() -> None:
     # --model paper: absolute targets and the latent variance (Eqs. 6-7), in folders and a
     # JSON of its own, so the default model's committed study is never resumed with it
     pm = _paper_mixing_script()
@@ -303,3 +303,7 @@ def test_paper_mixing_runs_the_paper_literal_model_on_request() -> None:
     assert args.out.endswith("paper_mixing_full_paper_model.json")
     default = pm.parse_args([])
     assert pm.base_config(pm.protocol(default), default).model.targets == "delta"
+    assert pm.base_config(pm.protocol(default), default).limits.measure == "paper"
+    prior = pm.parse_args(["--measure", "prior"])
+    assert pm.base_config(pm.protocol(prior), prior).limits.measure == "prior"
+    assert prior.out.endswith("paper_mixing_full_prior_measure.json")
