@@ -71,12 +71,14 @@ def test_installed_package_reads_its_own_copies(tmp_path: Path,
 
 
 def _setuptools() -> dict:
-    import tomllib
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # the test extra installs tomli there (pyproject.toml)
+        import tomli as tomllib
 
     return tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
 
 
-@pytest.mark.skipif(sys.version_info < (3, 11), reason="tomllib is Python >= 3.11")
 def test_every_data_file_is_declared_package_data() -> None:
     config = _setuptools()
     for folder in DATA_FOLDERS:
@@ -92,7 +94,6 @@ def test_every_data_file_is_declared_package_data() -> None:
                 f"{folder}/{rel} would miss the wheel"
 
 
-@pytest.mark.skipif(sys.version_info < (3, 11), reason="tomllib is Python >= 3.11")
 def test_every_code_package_is_listed() -> None:
     """pyproject.toml lists the packages (a find cannot map the data folders): a new csmbrl/
     package must be added there or it misses the wheel."""
