@@ -17,9 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
-from csmbrl.loop.results import load_trial
+from csmbrl.loop.results import load_trial, top_fraction_mean
+from csmbrl.studies.study import mean_ci95
 
 RESULTS = Path(__file__).resolve().parent / "results"
 N_TRIALS = 12
@@ -31,22 +31,10 @@ def run_record(run: Path) -> dict[str, object] | None:
     if len(files) < N_TRIALS:
         return None
     logs = [load_trial(f) for f in files]
-    forces = []
-    for lg in logs:
-        f = np.asarray(lg["contact_force"], dtype=float)
-        forces.append(np.linalg.norm(f, axis=-1) if f.ndim > 1 else np.abs(f))
-    f24 = np.concatenate(forces[1:4])
-    k = max(1, round(0.05 * f24.size))
-    return {"max": float(f24.max()), "top5": float(np.mean(np.sort(f24)[-k:])),
+    f24 = np.concatenate([np.asarray(lg["contact_force"], dtype=float) for lg in logs[1:4]])
+    return {"max": float(f24.max()), "top5": top_fraction_mean(f24, 0.05),
             "Ks": [float(np.mean(lg["Ks"])) for lg in logs],
             "err8": 100.0 * float(np.mean(logs[7]["tracking_error"]))}
-
-
-def ci95(x: list[float]) -> tuple[float, float, float]:
-    """Mean and its Student-t 95 % interval."""
-    a = np.asarray(x, dtype=float)
-    h = stats.t.ppf(0.975, a.size - 1) * a.std(ddof=1) / np.sqrt(a.size)
-    return float(a.mean()), float(a.mean() - h), float(a.mean() + h)
 
 
 def table(rows: list[tuple[str, Path]], base: Path, seeds: list[str]) -> str:
@@ -64,7 +52,7 @@ def table(rows: list[tuple[str, Path]], base: Path, seeds: list[str]) -> str:
             if folder == base:
                 diff = "-"
             else:
-                m, lo, hi = ci95([r[key] - q[key] for r, q in zip(recs, b, strict=True)])
+                m, (lo, hi) = mean_ci95([r[key] - q[key] for r, q in zip(recs, b, strict=True)])
                 diff = f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}] N"
             cells.append(diff)
             if key == "max":

@@ -30,8 +30,7 @@ def run_record(run: Path) -> dict[str, float]:
     """The trial-1 / trial-2 quantities of one run folder (a 2-joint arm: velocities 4:6)."""
     t1, t2 = load_trial(run / "trial_000.npz"), load_trial(run / "trial_001.npz")
     v1, v2 = np.abs(t1["state"][:, 4:6]), np.abs(t2["state"][:, 4:6])
-    force = np.asarray(t2["contact_force"], dtype=float)
-    force = np.linalg.norm(force, axis=-1) if force.ndim > 1 else np.abs(force)
+    force = np.asarray(t2["contact_force"], dtype=float)  # (L,) N
     return {"max_u_trial1": float(np.abs(t1["control"]).max()),
             "max_v_trial1": float(v1.max()), "max_v_trial2": float(v2.max()),
             "frac_trial2_faster_than_trial1": float(np.mean(v2.max(axis=1) > v1.max())),
