@@ -44,6 +44,7 @@ _EXPORTS = {
     "ContactSafeController": "csmbrl.loop.controller",
     "Task": "csmbrl.loop.tasks",
     "make_task": "csmbrl.loop.tasks",
+    "tune_alpha": "csmbrl.studies.tune",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

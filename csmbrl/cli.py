@@ -8,6 +8,8 @@ Commands
     csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --seeds 0 1 2 \\
         --out runs/sweep [--workers 2] [--address ray://host:10001 | tcp://host:8786]
     csmbrl plot runs/sweep
+    csmbrl tune-alpha mixing --ln-alphas 9 8 7 6 --seeds 0 1 2 --force-cap 80 --out runs/tune \\
+        [--measure prior] [--ln-alphas-t 6 9] [--target-cm 2] [--collect]
     csmbrl demo
 
 ``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0).
@@ -166,6 +168,60 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def format_tune_table(result: dict[str, Any]) -> str:
+    """tune-alpha's table: per setting the mean (upper 95 % bound) max and the paired
+    differences of trials 2-4, trials to the target, error at trial 8; then the answer."""
+    st, rec = result["statistics"], result["recommendation"]
+    u = st["unit"]
+    head = (f"{'setting':<44} {'seeds':>5} {'max [' + u + ']':>10} {'upper95':>8} "
+            f"{'max-b1':>16} {'top5-b1':>16} {'trials->' + format(st['target_cm'], 'g'):>10} "
+            f"{'err@8 [cm]':>10}")
+    lines = [head, "-" * len(head)]
+
+    def ci(c: list[float | None]) -> str:
+        return "[" + ", ".join("nan" if v is None else f"{v:+.1f}" for v in c) + "]"
+
+    for r in [{"setting_name": "baseline-1", **st["baseline_1"]}, *st["settings"]]:
+        hi = r["peak_ci95"][1]
+        lines.append(f"{r['setting_name']:<44} {r['n_seeds']:>5d} {r['peak']:>10.1f} "
+                     f"{'nan' if hi is None else format(hi, '.1f'):>8} "
+                     f"{ci(r['peak_diff_ci95']) if 'peak_diff' in r else '-':>16} "
+                     f"{ci(r['top5_diff_ci95']) if 'top5_diff' in r else '-':>16} "
+                     f"{r['trials_to_target']:>10.2f} {r['error_trial8_cm']:>10.2f}")
+    answer = rec["setting_name"] or "none"
+    lines += ["", f"recommended: {answer} ({rec['statistic']} <= {rec['cap']:g} {u})",
+              rec["reason"]]
+    return "\n".join(lines)
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from csmbrl.studies.tune import tune_alpha
+
+    if args.seeds and args.n_seeds:
+        raise ValueError("give --seeds or --n-seeds, not both")
+    seeds = args.seeds or (list(range(args.n_seeds or 3)) if not args.collect or args.n_seeds
+                           else None)
+    if not args.collect and not args.ln_alphas:
+        raise ValueError("tune-alpha needs --ln-alphas (or --collect to use finished runs)")
+    if args.ln_alphas_t and not args.ln_alphas:
+        raise ValueError("--ln-alphas-t needs --ln-alphas")
+    cfg = config_from_args(args)
+    assert cfg.task is not None
+    task, base = cfg.task, cfg.override({"task": None})
+    print(f"csmbrl tune-alpha {args.task}, measure {cfg.limits.measure} -> {args.out}")
+    result = tune_alpha(task.name, args.out, args.force_cap, ln_alphas=args.ln_alphas,
+                        seeds=seeds, base=base, measure=cfg.limits.measure,
+                        ln_alphas_t=args.ln_alphas_t, metric=args.metric,
+                        target_cm=args.target_cm, collect=args.collect,
+                        n_particles=task.n_particles, u_max=task.u_max, workers=args.workers,
+                        engine=args.engine, address=args.address, report_dir=args.report_dir)
+    print(format_tune_table(result))
+    report = Path(args.report_dir or args.out)
+    print(f"runs started: {result['runs_started']}; wrote {report / 'tune_alpha.json'}, "
+          + ", ".join(result["figures"]))
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from csmbrl.loop.results import skipping_damaged_trials
     from csmbrl.studies.plots import FORMATS, make_figures
@@ -215,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     defaults = MBRLConfig(task=TaskSettings())
     assert defaults.task is not None
 
-    def common(q: argparse.ArgumentParser) -> None:
+    def common(q: argparse.ArgumentParser, resume: bool = True) -> None:
         q.add_argument("task", choices=sorted(TASK_DEFAULTS))
         q.add_argument("--trials", type=_positive_int, help="N_trial (default: paper's)")
         q.add_argument("--steps", type=_positive_int, help="L_step (default: paper's)")
@@ -235,8 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "
                             "(repeatable; `csmbrl paths` lists them)")
         q.add_argument("--out", required=True, help="results folder")
-        q.add_argument("--resume", action="store_true",
-                       help="continue an interrupted run (a larger --trials extends it)")
+        if resume:
+            q.add_argument("--resume", action="store_true",
+                           help="continue an interrupted run (a larger --trials extends it)")
 
     run = sub.add_parser("run", help="one run of Algorithm 1")
     common(run)
@@ -261,6 +318,31 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto")
     sw.add_argument("--address", help="existing Ray (ray://...) or Dask (tcp://...) cluster")
     sw.set_defaults(func=_cmd_sweep)
+
+    tu = sub.add_parser("tune-alpha", help="sweep ln alpha against baseline-1, draw the "
+                        "force / learning trade-off and recommend an alpha under a force cap")
+    common(tu, resume=False)
+    tu.add_argument("--ln-alphas", type=_ln_alpha, nargs="+",
+                    help="ln alpha_s values (ln alpha_t the same unless --ln-alphas-t); "
+                         "needed unless --collect")
+    tu.add_argument("--ln-alphas-t", type=_ln_alpha, nargs="+",
+                    help="ln alpha_t values: the grid --ln-alphas x --ln-alphas-t")
+    tu.add_argument("--force-cap", type=float, required=True,
+                    help="cap on the upper 95%% bound of the mean max force of trials 2-4 (N; "
+                         "N m with --metric torque)")
+    tu.add_argument("--target-cm", type=float, default=2.0,
+                    help="tracking error every seed must reach (cm, default 2)")
+    tu.add_argument("--metric", choices=("force", "torque"),
+                    help="peak signal (default: force for mixing, torque for scooping)")
+    tu.add_argument("--seeds", type=int, nargs="+", help="explicit seeds")
+    tu.add_argument("--n-seeds", type=_positive_int, help="seeds 0..n-1 (default 3)")
+    tu.add_argument("--collect", action="store_true",
+                    help="run nothing: use the finished runs below --out")
+    tu.add_argument("--report-dir", help="where tune_alpha.json and figures/ go (default --out)")
+    tu.add_argument("--workers", type=_positive_int, help="local processes (default: all cores)")
+    tu.add_argument("--engine", choices=("auto", "local", "ray", "dask"), default="auto")
+    tu.add_argument("--address", help="existing Ray (ray://...) or Dask (tcp://...) cluster")
+    tu.set_defaults(func=_cmd_tune)
 
     pl = sub.add_parser("plot", help="figures of a results folder (PNG + PDF, or --format)")
     pl.add_argument("dir")

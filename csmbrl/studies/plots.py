@@ -67,7 +67,7 @@ def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     return fmts
 
 
-def _save(fig: Figure, stem: Path, formats: Sequence[str] = FORMATS) -> list[Path]:
+def save_figure(fig: Figure, stem: Path, formats: Sequence[str] = FORMATS) -> list[Path]:
     """Write ``fig`` as ``stem.<format>`` for each of ``formats`` (PNG at 150 dpi)."""
     FigureCanvasAgg(fig)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -120,7 +120,7 @@ def plot_learning_curves(groups: Mapping[str, Sequence[Path]], out_stem: Path, *
         ax.set_xlabel("trial")
     axes[0].legend(fontsize=7)
     fig.suptitle("tracking error and top contact force per trial (mean, 95% interval over seeds)")
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path, *,
@@ -138,7 +138,7 @@ def plot_ks_over_trials(groups: Mapping[str, Sequence[Path]], out_stem: Path, *,
     ax.set_ylim(0.0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def _ks_matrix(runs: Sequence[Path | Sequence[TrialLog]]) -> tuple[np.ndarray, list[list]]:
@@ -183,7 +183,7 @@ def plot_ks_band(groups: Mapping[str, Sequence[Path | Sequence[TrialLog]]],
     ax.set_ylim(0.0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def plot_reliability(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], out_stem: Path,
@@ -211,7 +211,7 @@ def plot_reliability(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], out_st
     ax.legend(fontsize=6, loc="upper left")
     if title:
         ax.set_title(title, fontsize=8)
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def _binned_max(
@@ -282,7 +282,7 @@ def plot_force_velocity_map(
             if col == len(runs) - 1:
                 fig.colorbar(im, ax=ax, label=name)
     fig.suptitle("max stick force (upper) and speed (lower) over the bowl, all trials")
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def plot_control_limits(
@@ -308,7 +308,7 @@ def plot_control_limits(
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("time [s]")
-    return _save(fig, out_stem, formats)
+    return save_figure(fig, out_stem, formats)
 
 
 def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
