@@ -48,6 +48,7 @@ from csmbrl.loop.results import (
     write_json,
 )
 from csmbrl.loop.tasks import PAPER_U_MAX
+from csmbrl.studies.safety_plots import plot_ks_by_measure, plot_tradeoff
 from csmbrl.studies.study import mean_ci95
 from csmbrl.studies.sweep import RunSpec, run_sweep, sweep_specs
 
@@ -346,15 +347,15 @@ def tune_alpha(task: str, out_dir: str | os.PathLike[str], cap: float,
                address: str | None = None, progress: bool = True,
                formats: Sequence[str] = ("png",),
                report_dir: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """Sweep ln alpha on ``task`` paired with baseline-1 (:func:`tune_specs`; finished runs in
-    ``out_dir`` are reused, unfinished ones resumed), then :func:`tune_statistics`,
-    :func:`recommend` and the figures (``figures/tradeoff``, ``figures/ks_by_trial``); writes
-    and returns ``tune_alpha.json`` in ``report_dir`` (default ``out_dir``) ({``statistics``, ``recommendation``, ``figures``,
-    ``runs_started``}). ``collect`` runs nothing and uses the finished runs below ``out_dir``
-    (those of ``ln_alphas`` and ``seeds`` when given; a sweep needs both). ``metric`` defaults
-    to :data:`TASK_METRICS`."""
-    from csmbrl.studies.safety_plots import plot_ks_by_measure, plot_tradeoff
+    """Sweep ln alpha on ``task`` against baseline-1 and recommend one (module doc).
 
+    Runs :func:`tune_specs` (finished runs in ``out_dir`` are reused, unfinished ones resumed),
+    then :func:`statistics_from_records`, :func:`recommend` and the figures
+    ``figures/tradeoff`` and ``figures/ks_by_trial``; writes and returns ``tune_alpha.json``
+    ({``task``, ``statistics``, ``recommendation``, ``figures``, ``runs_started``}) in
+    ``report_dir`` (default ``out_dir``). ``collect`` runs nothing and uses the finished runs
+    below ``out_dir`` (those of ``ln_alphas`` and ``seeds`` when given; a sweep needs both).
+    ``metric`` defaults to :data:`TASK_METRICS`."""
     metric = metric or TASK_METRICS.get(task)
     if metric not in METRICS:
         raise ValueError(f"no peak signal known for task {task!r}; pass metric 'force' or "
