@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import runpy
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from csmbrl.cli import main
 from csmbrl.loop.config import MBRLConfig
 from csmbrl.loop.results import TrialLog, save_trial, write_json
 from csmbrl.studies import safety_plots, tune
+from csmbrl.studies.study import mean_ci95
 from csmbrl.studies.sweep import RunSpec
 
 L, T = 20, 5  # steps per trial, trials per run
@@ -289,3 +291,53 @@ def test_cli_collect_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture
         main(["tune-alpha", "mixing", "--out", str(tmp_path), "--ln-alphas", "x",
               "--force-cap", "3"])
     assert "ln alpha must be a number" in capsys.readouterr().err
+
+
+def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
+    script = runpy.run_path(str(Path(__file__).parents[1] / "benchmarks" / "contact_safety.py"),
+                            run_name="contact_safety")
+    truth = _make_study(tmp_path / "grid", seeds=(0, 1, 2))
+    _make_study(tmp_path / "paper", seeds=(0, 1))
+    rng = np.random.default_rng(11)
+    for seed in (1, 2, 5):  # seed 5 has no grid baseline-1: left out of the pairing
+        _write_run(tmp_path / "prior" / "cs" / f"seed_{seed:03d}",
+                   _config("contact-safe", 1.0, 1.0, seed, "prior"), _forces(rng, 3.0),
+                   [5, 3, 1, 1, 1], [0.5] * T)
+    for slug, setting, ls in (("b1", "baseline-1", None), ("cs", "contact-safe", 6.0)):
+        for seed in (0, 1):
+            _write_run(tmp_path / "scoop" / slug / f"seed_{seed:03d}",
+                       _config(setting, ls, ls, seed), _forces(rng, 1.0), [5.0] * T, [1.0] * T,
+                       torques=[rng.normal(0, 2, (L, 2)) for _ in range(T)])
+    (tmp_path / "ex").mkdir()
+    (tmp_path / "ex" / "reacher.json").write_text(json.dumps(
+        [{"seed": s, "trials": [{"final_cm": 9.0}, {"final_cm": 1.0 + s}]} for s in (0, 1)]))
+    out = tmp_path / "cs.json"
+    script["main"](["--grid", str(tmp_path / "grid"), "--paper-model", str(tmp_path / "paper"),
+                    "--prior", str(tmp_path / "prior"), "--scooping", str(tmp_path / "scoop"),
+                    "--examples", str(tmp_path / "ex"), "--out", str(out),
+                    "--figures", str(tmp_path / "fig")])
+    data = json.loads(out.read_text())
+    assert data["default"] == "contact-safe(ln_as=6,ln_at=6)" and "packages" in data["environment"]
+    rows = {(r["task"], Path(r.get("run_folder", "ex/x")).parent.name, r["setting"]): r
+            for r in data["rows"]}
+    prior = rows[("mixing", "prior", "contact-safe(ln_as=1,ln_at=1,measure=prior)")]
+    assert prior["seeds"] == [1, 2] and prior["baseline_1_folder"].endswith("grid/baseline-1")
+    peak = [truth["contact-safe_as9_at9"][s].max() for s in (0, 1, 2)]
+    b1 = [truth["baseline-1"][s].max() for s in (0, 1, 2)]
+    cs9 = rows[("mixing", "grid", "contact-safe(ln_as=9,ln_at=9)")]
+    assert cs9["max_force_trials_2_4_n"] == pytest.approx(np.mean(peak))
+    assert cs9["max_force_ratio_to_baseline_1"] == pytest.approx(np.mean(peak) / np.mean(b1))
+    assert cs9["max_force_diff_ci95"] == pytest.approx(
+        list(mean_ci95(np.subtract(peak, b1))[1]))
+    assert rows[("mixing", "grid", "baseline-1")]["max_force_diff_ci95"] is None
+    assert rows[("mixing", "grid", "contact-safe(ln_as=6,ln_at=6)")]["seeds"] == [0, 1, 2]
+    assert rows[("mixing", "paper", "contact-safe(ln_as=6,ln_at=6)")]["seeds"] == [0, 1]
+    assert data["prior_measure_baseline_check"]["same_config"]
+    scoop = rows[("scooping", "scoop", "contact-safe(ln_as=6,ln_at=6)")]
+    assert "top5_torque_nm" in scoop and "top5_torque_diff_ci95" in scoop
+    assert not any(k.endswith("force_trials_2_4_n") for k in scoop)
+    (ex,) = [r for r in data["rows"] if r["task"] == "Reacher-v5"]
+    assert ex["final_error"] == pytest.approx(1.5) and ex["final_error_baseline_1"] is None
+    assert len(list((tmp_path / "fig").glob("contact_safety_*.png"))) == 5
+    assert script["preset"]({"model": {"targets": "absolute"}}) == "paper-literal"
+    assert script["preset"]({"model": {"targets": "delta"}}) == "delta"

@@ -90,7 +90,9 @@ def plot_tradeoff(stats: Mapping[str, Any], out_stem: Path, cap: float | None = 
                         fontsize=7)
         if cap is not None and key == "peak":
             ax.axhline(cap, color="r", ls="--", lw=1, label=f"cap {cap:g} {unit}")
-        ax.set_xlabel(f"trials to reach {stats['target_cm']:g} cm (mean, 95%)")
+        censored = any(r["n_reached"] < r["n_seeds"] for r in [stats["baseline_1"], *rows])
+        ax.set_xlabel(f"trials to reach {stats['target_cm']:g} cm (mean, 95%)"
+                      + ("; a seed not reaching it counts n_trials + 1" if censored else ""))
         ax.set_ylabel(f"{title} {what}, trials {w[0]}-{w[1]} [{unit}]")
         ax.set_ylim(bottom=0.0)
         ax.grid(alpha=0.3)

@@ -57,7 +57,7 @@ logger = logging.getLogger(__name__)
 #: metric -> (unit, what it is) of the peak signal
 METRICS: dict[str, tuple[str, str]] = {
     "force": ("N", "contact force"),
-    "torque": ("N m", "largest |joint torque| over the joints"),
+    "torque": ("N m", "largest |joint torque|"),
 }
 #: the signal a task's peak is measured in: mixing's stick force, scooping's joint torque
 TASK_METRICS: dict[str, str] = {"mixing": "force", "scooping": "torque"}
