@@ -170,12 +170,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def format_tune_table(result: dict[str, Any]) -> str:
     """tune-alpha's table: per setting the mean (upper 95 % bound) max and the paired
-    differences of trials 2-4, trials to the target, error at trial 8; then the answer."""
+    differences of trials 2-4, trials to the target, error at trial 8 (or the last); then the
+    answer."""
     st, rec = result["statistics"], result["recommendation"]
     u = st["unit"]
     head = (f"{'setting':<44} {'seeds':>5} {'max [' + u + ']':>10} {'upper95':>8} "
             f"{'max-b1':>16} {'top5-b1':>16} {'trials->' + format(st['target_cm'], 'g'):>10} "
-            f"{'err@8 [cm]':>10}")
+            f"{'err@' + str(st['baseline_1']['error_trial']) + ' [cm]':>10}")
     lines = [head, "-" * len(head)]
 
     def ci(c: list[float | None]) -> str:

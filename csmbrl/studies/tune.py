@@ -102,15 +102,16 @@ def run_record(run_dir: str | os.PathLike[str], metric: str = "force",
         raise ValueError(f"{run} has {n} trials; the force window needs trials {window[0]}-"
                          f"{window[1]}")
     logs = load_trials(run, range(n))
-    sig = np.concatenate([peak_signal(lg, metric) for lg in logs[window[0] - 1:window[1]]])
+    every = [peak_signal(lg, metric) for lg in logs]
     what = METRICS[metric][1]
-    if not np.all(np.isfinite(sig)):
+    if not all(np.all(np.isfinite(x)) for x in every):
         raise ValueError(f"{run} logs no {what} (NaN); use "
                          f"--metric {'torque' if metric == 'force' else 'force'} if it has that")
-    if not np.any(sig > 0):
-        raise ValueError(f"{run}: the {what} is 0 at every step of trials {window[0]}-"
-                         f"{window[1]}: this task has none to cap"
-                         + ("; its joint torque: --metric torque" if metric == "force" else ""))
+    if not any(np.any(x > 0) for x in every):
+        raise ValueError(f"{run}: the {what} is 0 at every step of every trial: this task has "
+                         "none to cap" + ("; its joint torque: --metric torque"
+                                          if metric == "force" else ""))
+    sig = np.concatenate(every[window[0] - 1:window[1]])
     err = [100.0 * float(np.mean(lg["tracking_error"])) for lg in logs]
     reached = [i + 1 for i, e in enumerate(err) if e <= target_cm]
     return {"seed": int(cfg.get("seed", -1)), "peak": float(sig.max()),
@@ -241,7 +242,7 @@ def recommend(stats: Mapping[str, Any], cap: float) -> dict[str, Any]:
                          f"{target}; raise the cap or run more trials")
     else:
         out["reason"] = (f"no setting meets the cap of {cap:g} {unit}: the lowest upper 95 % "
-                         f"bound is {lowest['peak_ci95'][1]} {unit} ({lowest['setting_name']});"
+                         f"bound is {lowest['peak_ci95'][1]:.4g} {unit} ({lowest['setting_name']});"
                          " sweep larger ln alpha, or more seeds for a narrower interval")
     return out
 
