@@ -2,8 +2,11 @@
 ``benchmarks/results/contact_safety.json`` and the figures ``figures/contact_safety_*.png``.
 
 One row per setting, task and measure: each setting paired with the baseline-1 of the same model
-preset on the seeds finished in both (the prior-measure runs with the delta grid's baseline-1,
-whose configuration is checked to match). Mixing rows: the max and top-5 % stick force of trials
+preset on the seeds finished in both. The prior-measure folder holds its own baseline-1, rerun
+by the code of its contact-safe runs: the grid's baseline-1 has the same configuration but was
+made by earlier code and packages and is not reproduced by today's (docs/mbrl.md); only a
+folder without one is paired with the grid's, whose configuration is then checked to match.
+Mixing rows: the max and top-5 % stick force of trials
 2-4 (the young model), their paired differences to baseline-1 with Student-t 95 % intervals
 (csmbrl.studies.tune), the ratio of the mean maxima, the error at trial 8 and Ks per trial.
 Scooping rows carry the largest |joint torque| per step instead (N m): top-5 % and max of trials
@@ -174,9 +177,10 @@ def main(argv: list[str] | None = None) -> None:
     paper = collect_records(args.paper_model)
     prior = collect_records(args.prior)
     scoop = collect_records(args.scooping, metric="torque")
+    prior_base, prior_base_dir = (prior, args.prior) if "baseline-1" in prior else (grid, args.grid)
     rows = (rows_of(grid, grid, args.grid, "mixing", False)
             + rows_of(paper, paper, args.paper_model, "mixing", False)
-            + rows_of(prior, grid, args.grid, "mixing", False)
+            + rows_of(prior, prior_base, prior_base_dir, "mixing", False)
             + rows_of(scoop, scoop, args.scooping, "scooping", True)
             + example_rows(args.examples))
     checks = {r["setting"]: r["config_differences_to_baseline_1"] for r in rows
@@ -189,11 +193,11 @@ def main(argv: list[str] | None = None) -> None:
                    "finished in both; differences and intervals are paired per seed "
                    "(Student-t 95 %)",
         "prior_measure_baseline_check": {
-            "baseline_1": _rel(args.grid / "baseline-1"),
+            "baseline_1": _rel(prior_base_dir / "baseline-1"),
             "config_differences": checks,
             "same_config": all(not v for v in checks.values())}})
     print(table(rows))
-    print(f"prior-measure rows against {_rel(args.grid / 'baseline-1')}: config differences "
+    print(f"prior-measure rows against {_rel(prior_base_dir / 'baseline-1')}: config differences "
           f"{checks}")
 
     def runs(groups: dict[str, Any], names: list[str]) -> dict[str, list[Path]]:
@@ -205,12 +209,12 @@ def main(argv: list[str] | None = None) -> None:
     paths = plot_ks_by_measure({
         "paper, delta model": runs(grid, ["baseline-1", "baseline-2(ln_as=6,ln_at=6)", *cs]),
         "paper, paper-literal model": runs(paper, list(paper)),
-        "prior, delta model": {**runs(grid, ["baseline-1"]), **runs(prior, list(prior))}},
+        "prior, delta model": {**runs(prior_base, ["baseline-1"]), **runs(prior, list(prior))}},
         args.figures / "contact_safety_ks_by_trial", formats=["png"])
     for stem, groups, base, measure, metric in (
             ("paper", grid, grid, "paper", "force"),
             ("paper_literal", paper, paper, "paper", "force"),
-            ("prior", prior, grid, "prior", "force"),
+            ("prior", prior, prior_base, "prior", "force"),
             ("scooping", scoop, scoop, "paper", "torque")):
         st = tradeoff_stats(groups, base, measure, metric, 2.0)
         paths += plot_tradeoff(st, args.figures / f"contact_safety_tradeoff_{stem}",
