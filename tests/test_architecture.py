@@ -15,8 +15,9 @@ import pytest
 import csmbrl
 
 PACKAGE = Path(csmbrl.__file__).parent
-#: group -> rank; a module may import its own group or any group of lower rank
-RANKS = {"base": 0, "model": 1, "kinematics": 1, "control": 2, "envs": 2, "loop": 3,
+#: group -> rank; a module may import its own group or any group of lower rank (gravity builds
+#: on the kinematics' chain)
+RANKS = {"base": 0, "model": 1, "kinematics": 1, "gravity": 1.5, "control": 2, "envs": 2, "loop": 3,
          "studies": 4, "cli": 5}
 BASE = {"checks", "resources", "provenance"}
 #: third-party packages the maths layers must not need (they run against a real robot driver)

@@ -51,6 +51,20 @@ the feasible set of one step is never empty (a single point when collapsed), and
 in it lies inside [u_min, u_max]. Without translation (Kt = 0) and u_min <= 0 <= u_max the
 intersection changes nothing.
 
+Centred limits (beyond the paper, its future work 1; docs/pmpc.md)
+--------------------------------------------------------------------
+With a compensation u_c(mu) (U,) (a casadi.Function of the state mean, e.g. the gravity torque
+by RNEA, csmbrl.control.compensation), Eqs. 11-12 scale about u_c* = clip(u_c, u_min, u_max)
+instead of 0:
+
+    u_max(s) = Ks u_max + (1 - Ks) u_c* - Kt,   u_min(s) = Ks u_min + (1 - Ks) u_c* - Kt,
+
+intersected with the box as above. Ks in (0, 1] makes [Ks u_min + (1 - Ks) u_c*, Ks u_max +
+(1 - Ks) u_c*] a convex combination of the box and the point u_c* inside it: it lies in the box,
+has the width Ks (u_max - u_min) > 0 (A2), contains u_c* for Kt = 0 and is the box at Ks = 1
+(A3, exactly, no u_c - u_c round-off); Ks and Kt are Eqs. 13-14 unchanged (A1, A4, B1-B4).
+Without a compensation the expressions above are used as they are (u_c = 0 bit-identically).
+
 Smoothing
 ---------
 The norm is evaluated as ``sqrt(||Sigma_p||^2 + eps^2) - eps`` with ``eps = 1e-12``: exact at
@@ -72,7 +86,8 @@ import numpy as np
 from csmbrl.checks import is_real
 
 __all__ = ["LimitsConfig", "ControlLimits", "limits_function", "control_limits", "paper_gamma_t",
-           "check_var_ref", "n_positions", "NORM_EPS", "PAPER_U_MAX", "MEASURES"]
+           "check_var_ref", "check_compensation", "n_positions", "NORM_EPS", "PAPER_U_MAX",
+           "MEASURES"]
 
 #: eps, smoothing of ||Sigma_p||_2 at zero: sqrt(||Sigma_p||^2 + eps^2) - eps (module docstring)
 NORM_EPS = 1e-12
@@ -250,6 +265,8 @@ class ControlLimits:
     Kt: np.ndarray
     sigma_p_norm: float
     r: float = math.nan
+    #: u_c* (U,), the clipped compensation the limits are centred on; None: centred on 0
+    u_c: np.ndarray | None = None
 
     def contains(self, u: np.ndarray, tol: float = 0.0) -> bool:
         """True when ``u_min - tol <= u <= u_max + tol`` for every joint."""
@@ -327,8 +344,25 @@ def check_var_ref(var_ref: object, n_pos: int, finite: bool = True) -> np.ndarra
     return arr
 
 
-def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits") -> ca.Function:
-    """casadi.Function of Eqs. 11-14, the limits in force intersected with the base box.
+def check_compensation(compensation: ca.Function | None, layout: _Layout) -> None:
+    """TypeError / ValueError unless ``compensation`` is None or a casadi.Function mu (D,) ->
+    u_c (U,) (one input, one output)."""
+    if compensation is None:
+        return
+    if not isinstance(compensation, ca.Function):
+        raise TypeError(f"compensation must be a casadi.Function mu (D,) -> u_c (U,), got "
+                        f"{type(compensation).__name__}")
+    D, U = int(layout.D), int(layout.U)
+    if compensation.n_in() != 1 or compensation.n_out() != 1 or \
+            compensation.numel_in(0) != D or compensation.numel_out(0) != U:
+        raise ValueError(f"compensation must map mu ({D},) to u_c ({U},), got "
+                         f"{compensation.size_in(0)} -> {compensation.size_out(0)}")
+
+
+def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits",
+                    compensation: ca.Function | None = None) -> ca.Function:
+    """casadi.Function of Eqs. 11-14, the limits in force intersected with the base box;
+    ``compensation`` mu (D,) -> u_c (U,) centres them (module docstring; None: on 0).
 
     Inputs ``s`` (2D,), ``n_inv`` (1,) (= 1/N, used by mode "global" only) and ``var_ref``
     (n_pos,) (Sigma_p^0 > 0, used by measure "prior" only); outputs ``u_min`` (U,), ``u_max``
@@ -336,6 +370,7 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
     position variances, whatever the mode) and ``r`` (1,), the measure Eqs. 13-14 use.
     """
     _check_layout(layout)
+    check_compensation(compensation, layout)
     D, U = int(layout.D), int(layout.U)
     lo, hi = config.base_limits(U)
     s = ca.SX.sym("s", 2 * D)
@@ -359,8 +394,13 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
     Kt = (1.0 - ca.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
     lo_dm, hi_dm = ca.DM(lo), ca.DM(hi)
     # Eqs. 11-12 intersected with the box (module docstring)
-    u_max = ca.fmin(ca.fmax(Ks * hi_dm - Kt, lo_dm), hi_dm)
-    u_min = ca.fmin(ca.fmax(Ks * lo_dm - Kt, lo_dm), hi_dm)
+    if compensation is None:
+        u_max = ca.fmin(ca.fmax(Ks * hi_dm - Kt, lo_dm), hi_dm)
+        u_min = ca.fmin(ca.fmax(Ks * lo_dm - Kt, lo_dm), hi_dm)
+    else:  # centred on u_c* = clip(u_c, box) (module docstring)
+        u_c = ca.fmin(ca.fmax(compensation(s[:D]), lo_dm), hi_dm)
+        u_max = ca.fmin(ca.fmax(Ks * hi_dm + (1.0 - Ks) * u_c - Kt, lo_dm), hi_dm)
+        u_min = ca.fmin(ca.fmax(Ks * lo_dm + (1.0 - Ks) * u_c - Kt, lo_dm), hi_dm)
     return ca.Function(
         name,
         [s, n_inv, var_ref],
@@ -372,15 +412,17 @@ def limits_function(layout: _Layout, config: LimitsConfig, name: str = "limits")
 
 def control_limits(
     layout: _Layout, config: LimitsConfig, s: np.ndarray, n_inv: float = 0.0,
-    var_ref: np.ndarray | None = None,
+    var_ref: np.ndarray | None = None, compensation: ca.Function | None = None,
 ) -> ControlLimits:
     """Numpy twin of :func:`limits_function` at one state ``s`` (2D,); ``var_ref`` (n_pos,),
-    Sigma_p^0 > 0, is needed by measure "prior" (mode "model") and checked wherever given.
+    Sigma_p^0 > 0, is needed by measure "prior" (mode "model") and checked wherever given;
+    ``compensation`` mu (D,) -> u_c (U,) centres the limits (``ControlLimits.u_c``).
 
-    Raises ValueError on a wrong shape or a non-finite state / n_inv / var_ref (the limits at a
-    NaN state are undefined; the pMPC handles that case with its braking fallback).
+    Raises ValueError on a wrong shape or a non-finite state / n_inv / var_ref / u_c (the limits
+    at a NaN state are undefined; the pMPC handles that case with its braking fallback).
     """
     _check_layout(layout)
+    check_compensation(compensation, layout)
     D, U = int(layout.D), int(layout.U)
     s = np.asarray(s, dtype=float)
     if s.shape != (2 * D,):
@@ -406,7 +448,17 @@ def control_limits(
         r = 0.0 if config.mode == "unsafe" else n_inv
     Ks = (1.0 - config.beta_s) * math.exp(-config.alpha_s * r) + config.beta_s
     Kt = (1.0 - math.exp(-config.alpha_t * r)) * config.gamma_t * mu_v
+    if compensation is None:
+        return ControlLimits(
+            u_min=np.clip(Ks * lo - Kt, lo, hi), u_max=np.clip(Ks * hi - Kt, lo, hi),
+            Ks=float(Ks), Kt=np.asarray(Kt), sigma_p_norm=norm, r=float(r),
+        )
+    u_c = np.asarray(compensation(s[:D]), dtype=float).reshape(U)
+    if not np.all(np.isfinite(u_c)):
+        raise ValueError(f"compensation u_c is not finite at this state: {u_c}")
+    u_c = np.clip(u_c, lo, hi)
     return ControlLimits(
-        u_min=np.clip(Ks * lo - Kt, lo, hi), u_max=np.clip(Ks * hi - Kt, lo, hi), Ks=float(Ks),
-        Kt=np.asarray(Kt), sigma_p_norm=norm, r=float(r),
+        u_min=np.clip(Ks * lo + (1.0 - Ks) * u_c - Kt, lo, hi),
+        u_max=np.clip(Ks * hi + (1.0 - Ks) * u_c - Kt, lo, hi), Ks=float(Ks), Kt=np.asarray(Kt),
+        sigma_p_norm=norm, r=float(r), u_c=u_c,
     )

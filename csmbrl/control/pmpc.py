@@ -95,6 +95,7 @@ class PMPC:
         f_d_lin: ca.Function | None = None,
         f_d_mean_lin: ca.Function | None = None,
         first_step: FirstStep | None = None,
+        compensation: ca.Function | None = None,
     ) -> None:
         self.config = config if config is not None else PMPCConfig()
         self.limits_config = limits_config if limits_config is not None else LimitsConfig()
@@ -132,7 +133,10 @@ class PMPC:
         self.f_d = f_d
         self.loss = loss
         self.loss_hessian = loss_hessian
-        self.limits_fn = limits_function(self.layout, self.limits_config)
+        #: u_c(mu) (U,) the limits are centred on (csmbrl.control.compensation); None: on 0
+        self.compensation = compensation
+        self.limits_fn = limits_function(self.layout, self.limits_config,
+                                         compensation=compensation)
         self.base_u_min, self.base_u_max = self.limits_config.base_limits(self.U)
         self.n_pos = n_positions(self.layout)
         self.spec = SOLVERS[self.config.solver]
@@ -160,13 +164,15 @@ class PMPC:
         limits_config: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
         loss_hessian: ca.Function | None = None,
+        compensation: ca.Function | None = None,
     ) -> PMPC:
         """The pMPC of ``model`` (a ``csmbrl.model.dynamics.DynamicsModel``) built for solving:
         f_d = ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d
         with a Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
         parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
         the Gauss-Newton solvers, with its step 1 from per-solve constants
-        (``model.fd_first_step()``). Layout: ``model.layout``."""
+        (``model.fd_first_step()``). Layout: ``model.layout``; ``compensation`` mu (D,) -> u_c
+        (U,) centres the limits (csmbrl.control.limits)."""
         for attr in ("fd_function", "fd_linearization", "layout"):
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
@@ -174,7 +180,7 @@ class PMPC:
         pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
                    f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True),
-                   first_step=model.fd_first_step())
+                   first_step=model.fd_first_step(), compensation=compensation)
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
 
@@ -239,7 +245,8 @@ class PMPC:
                   var_ref: np.ndarray | None = None) -> ControlLimits:
         """Numpy limits (Eqs. 11-14) at state ``s`` (2D,); ``var_ref`` (n_pos,) Sigma_p^0 of
         measure "prior" (``control_limits``)."""
-        return control_limits(self.layout, self.limits_config, s, n_inv, var_ref)
+        return control_limits(self.layout, self.limits_config, s, n_inv, var_ref,
+                              self.compensation)
 
     def predict(self, s: np.ndarray, u: np.ndarray, model_params: np.ndarray) -> np.ndarray:
         """s_next (2D,) = f_d(s, u, model_params), Eq. 9."""

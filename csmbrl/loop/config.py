@@ -71,6 +71,7 @@ FLAT_KEYS: dict[str, str] = {
     "beta_s": "limits.beta_s",
     "gamma_t": "limits.gamma_t",
     "measure": "limits.measure",
+    "compensation": "limits.compensation",
 }
 
 
@@ -117,8 +118,14 @@ class LimitsSettings:
     #: r of "contact-safe" in Eqs. 13-14 (LimitsConfig.measure): "paper" ||Sigma_p||_2 (as
     #: published) | "prior" RMS of Sigma_p / Sigma_p^0 (unit-free, beyond the paper)
     measure: str = LimitsConfig.measure
+    #: centre Eqs. 11-12 on the task's compensation u_c(mu) (``Task.compensation``: gravity by
+    #: RNEA for the torque arms, m g l / 2 sin theta for Pendulum-v1; csmbrl.control.limits,
+    #: beyond the paper); False: on 0, as published
+    compensation: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.compensation, bool):
+            raise TypeError(f"compensation must be a bool, got {self.compensation!r}")
         if self.setting not in SETTINGS:
             raise ValueError(f"setting must be one of {SETTINGS}, got {self.setting!r}")
         for name in ("ln_alpha_s", "ln_alpha_t"):
@@ -134,12 +141,13 @@ class LimitsSettings:
     def setting_name(self) -> str:
         """Readable name of the setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``; a measure other
         than the paper's is named where it applies (``...,measure=prior)``)."""
+        comp = "+compensation" if self.compensation else ""
         if self.setting == "baseline-1":
-            return "baseline-1"
+            return "baseline-1" + comp
         measure = "" if self.setting != "contact-safe" or self.measure == "paper" else \
             f",measure={self.measure}"
         return (f"{self.setting}(ln_as={format_ln_alpha(self.ln_alpha_s)},"
-                f"ln_at={format_ln_alpha(self.ln_alpha_t)}{measure})")
+                f"ln_at={format_ln_alpha(self.ln_alpha_t)}{measure}){comp}")
 
     def build(
         self, u_min: float | Sequence[float], u_max: float | Sequence[float],

@@ -58,7 +58,8 @@ class ControlStep:
     ``solve_time`` s (0 for random controls); ``solver_status`` ("random" for the untrained
     model's controls); ``success``; ``fallback`` (the pMPC's safe fallback was used);
     ``iterations``, ``solve_cpu_time`` s of the solve (0 for random controls); ``result`` the
-    full pMPC solve (None for random controls)."""
+    full pMPC solve (None for random controls); ``u_c`` (U,) the limits' centre (zeros without
+    a compensation)."""
 
     control: np.ndarray
     u_min: np.ndarray
@@ -73,6 +74,7 @@ class ControlStep:
     iterations: int = 0
     solve_cpu_time: float = 0.0
     result: PMPCResult | None = None
+    u_c: np.ndarray | None = None
 
 
 class ContactSafeController:
@@ -85,18 +87,22 @@ class ContactSafeController:
         pmpc_config: horizon, solver and fallback settings (default ``PMPCConfig()``).
         loss_hessian: the loss's Gauss-Newton Hessian for the "sqp-gn" / "ipopt-gn" solvers
             (``Task.loss_hessian``; see ``PMPC.from_model``).
+        compensation: u_c(mu (D,)) -> (U,), the centre of the limits (e.g.
+            ``csmbrl.control.compensation.gravity_compensation``); None: centred on 0.
     """
 
     def __init__(self, model: DynamicsModel, loss: ca.Function, limits_config: LimitsConfig,
                  pmpc_config: PMPCConfig | None = None,
-                 loss_hessian: ca.Function | None = None) -> None:
+                 loss_hessian: ca.Function | None = None,
+                 compensation: ca.Function | None = None) -> None:
         if not isinstance(model, DynamicsModel):
             raise TypeError(f"model must be a DynamicsModel, got {type(model).__name__}")
         self.layout = model.layout
         self.limits_config = limits_config
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(model, loss, limits_config, pmpc_config,
-                                    loss_hessian=loss_hessian)
+                                    loss_hessian=loss_hessian, compensation=compensation)
+        self.compensation = compensation
         self.set_model(model)
 
     @classmethod
@@ -106,14 +112,22 @@ class ContactSafeController:
         task's base limits (and the task's gamma_t unless ``config.limits.gamma_t`` is set),
         ``config.pmpc`` with the task's braking fallback u = -v / brake_dt (``Task.brake_dt``:
         dt x action_scale by default, the control that stops the joints in one step; 1 for the
-        arms, whose control is delta(v) per step), and ``model`` (default: an untrained
-        ``DynamicsModel`` of ``config.model`` on the task's layout, seed ``config.seed``)."""
+        arms, whose control is delta(v) per step), ``model`` (default: an untrained
+        ``DynamicsModel`` of ``config.model`` on the task's layout, seed ``config.seed``) and,
+        with ``config.limits.compensation``, the task's ``Task.compensation`` as the limits'
+        centre (ValueError when the task has none)."""
         assert task.layout is not None  # Task.__post_init__ sets it
         if model is None:
             model = DynamicsModel(task.layout, seed=config.seed, config=config.model)
         pmpc_config = replace(config.pmpc, brake_dt=task.brake_dt)
         limits = config.limits_config(task.u_min, task.u_max, task.gamma_t)
-        return cls(model, task.loss, limits, pmpc_config, task.loss_hessian)
+        compensation = None
+        if config.limits.compensation:
+            if task.compensation is None:
+                raise ValueError(f"task {task.name} has no compensation to centre the limits on "
+                                 "(Task.compensation); set compensation=false")
+            compensation = task.compensation
+        return cls(model, task.loss, limits, pmpc_config, task.loss_hessian, compensation)
 
     # ------------------------------------------------------------------ model and state
     def set_model(self, model: DynamicsModel) -> None:
@@ -155,7 +169,7 @@ class ContactSafeController:
         collected before the control is applied (N = 0 counts as 1); measure "prior" with the
         current model's Sigma_p^0 (``var_ref``)."""
         return control_limits(self.layout, self.limits_config, s, _n_inv(n_samples),
-                              self.var_ref)
+                              self.var_ref, self.compensation)
 
     def predict(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
         """s_hat_{t+1} = f_d(s_t, u_t, theta) (Eq. 9), (2D,)."""
@@ -171,13 +185,14 @@ class ContactSafeController:
         from ``rng`` inside the limits at ``s`` (``refs`` unused). ``n_samples``: samples
         collected before this control runs (baseline-2's N)."""
         n_inv = _n_inv(n_samples)
-        lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref)
+        lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref,
+                             self.compensation)
         if not self.trained:
             if rng is None:
                 raise ValueError("the untrained model's policy draws random controls: pass rng")
             u = rng.uniform(lim.u_min, lim.u_max)
             return ControlStep(u, lim.u_min, lim.u_max, lim.Ks, lim.Kt, lim.sigma_p_norm, 0.0,
-                               "random", True, False)
+                               "random", True, False, u_c=_centre(lim))
         if refs is None:
             raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
         res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv, var_ref=self.var_ref)
@@ -187,7 +202,7 @@ class ContactSafeController:
                            float(lim.Ks), np.asarray(lim.Kt, dtype=float), lim.sigma_p_norm,
                            float(res.solve_time_s), str(res.status), bool(res.success),
                            res.fallback is not None, int(res.iterations),
-                           float(res.solve_cpu_s), res)
+                           float(res.solve_cpu_s), res, _centre(lim))
 
     def plan_ahead(self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray | None = None, *,
                    n_samples: int = 0, rng: np.random.Generator | None = None
@@ -198,6 +213,11 @@ class ContactSafeController:
         samples collected before u_{t+1} runs. Returns (s_hat_{t+1}, the step of u_{t+1})."""
         s_hat = self.predict(s_t, u_t)
         return s_hat, self.act(s_hat, refs, n_samples=n_samples, rng=rng)
+
+
+def _centre(lim: ControlLimits) -> np.ndarray:
+    """u_c* (U,) of the limits, zeros where they are centred on 0."""
+    return np.zeros_like(lim.u_min) if lim.u_c is None else np.asarray(lim.u_c, dtype=float)
 
 
 def _n_inv(n_samples: Any) -> float:

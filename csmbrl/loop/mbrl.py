@@ -183,7 +183,8 @@ class _Loop:
                 ref_position=np.asarray(m.ref_position, float).reshape(3),
                 solve_time=step.solve_time, solver_status=step.solver_status,
                 success=step.success, fallback=step.fallback,
-                solve_cpu_time=step.solve_cpu_time, iterations=step.iterations))
+                solve_cpu_time=step.solve_cpu_time, iterations=step.iterations,
+                u_c=np.zeros_like(u) if step.u_c is None else step.u_c))
             s, step = s_next, nxt
             if progress is not None:
                 progress.update(1)

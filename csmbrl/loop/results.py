@@ -77,8 +77,8 @@ STEP_FIELDS: dict[str, str] = {
                       "written before the field existed)",
     "iterations": "(L,) int, solver iterations of the plan that gave u_t (0 for random "
                   "controls, -1 in files written before the field existed)",
+    "u_c": "(L, U) centre u_c* of those limits, the clipped compensation (0 without one)",
 }
-
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,7 @@ class StepRecord:
     fallback: bool
     solve_cpu_time: float
     iterations: int
+    u_c: np.ndarray
 
 
 #: step fields that measure time, the only ones that differ between identical runs
@@ -115,7 +116,7 @@ TIMING_FIELDS: tuple[str, ...] = ("solve_time", "solve_cpu_time")
 
 #: step fields added later: (field of the same length, fill value) for logs without them
 _LATER_FIELDS: dict[str, tuple[str, Any]] = {"solve_cpu_time": ("solve_time", np.nan),
-                                             "iterations": ("solve_time", -1)}
+                                             "iterations": ("solve_time", -1), "u_c": ("u_min", 0)}
 
 #: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
 TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
@@ -203,7 +204,7 @@ class TrialLog:
         for name, (like, fill) in _LATER_FIELDS.items():
             # fields added after files (or hand-made logs) without them existed
             if name not in arrays and like in arrays:
-                arrays[name] = np.full(np.shape(arrays[like])[:1], fill)
+                arrays[name] = np.full(np.shape(arrays[like]), fill)
         object.__setattr__(self, "arrays", arrays)
         missing = sorted(set(STEP_FIELDS) - set(self.arrays))
         if missing:

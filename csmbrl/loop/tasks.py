@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 
 from csmbrl.checks import is_real
-from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
+from csmbrl.control.limits import PAPER_U_MAX, check_compensation, paper_gamma_t
 from csmbrl.model.layout import StateLayout
 
 logger = logging.getLogger(__name__)
@@ -123,6 +123,9 @@ class Task:
     #: solvers (``PMPC(loss_hessian=...)``; the arms: ``losses.pose_loss_hessian``); None: the
     #: loss's exact Hessian, lifted to PSD
     loss_hessian: ca.Function | None = None
+    #: u_c(mu (D,)) -> (U,), the compensation the limits are centred on under
+    #: ``MBRLConfig.limits.compensation`` (csmbrl.control.compensation); None: the task has none
+    compensation: ca.Function | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):
@@ -167,6 +170,7 @@ class Task:
         if not is_real(b) or not (0 < b < math.inf):
             raise ValueError(f"brake_dt must be a finite number > 0, got {b!r}")
         object.__setattr__(self, "brake_dt", float(b))
+        check_compensation(self.compensation, self.layout)
 
     def state_mean(self, obs: np.ndarray) -> np.ndarray:
         """mu (D,) of an observation: ``layout.embed(observe(obs))`` (or, for an arm's
@@ -239,6 +243,7 @@ def gym_task(
     gamma_t: float | None = None,
     velocity_bound: float | Sequence[float] | None = None,
     brake_dt: float | None = None,
+    compensation: ca.Function | None = None,
     **env_kwargs: Any,
 ) -> Task:
     """Task on any registered gymnasium environment with a 1-D Box action space.
@@ -260,8 +265,9 @@ def gym_task(
       control bound at v_max under the paper's rule and is clipped into the limits. With
       gamma_t = 0 there is no velocity scale to brake with: pass ``brake_dt``.
 
-    ``wrapper`` (e.g. a ``gym.Wrapper`` class changing the reset) is applied to every env made;
-    ``env_kwargs`` go to ``gym.make``.
+    ``compensation`` mu (D,) -> u_c (U,): ``Task.compensation``, the limits' centre when a run
+    asks for it. ``wrapper`` (e.g. a ``gym.Wrapper`` class changing the reset) is applied to
+    every env made; ``env_kwargs`` go to ``gym.make``.
     """
     if not (isinstance(action_scale, (int, float)) and math.isfinite(action_scale)
             and action_scale > 0):
@@ -315,6 +321,7 @@ def gym_task(
         layout=layout,
         gamma_t=float(gamma_t),
         brake_dt=float(brake_dt),
+        compensation=compensation,
     )
 
 

@@ -1,0 +1,83 @@
+"""Torque-controlled tasks that need a compensation to hold a pose (csmbrl.control.compensation).
+
+Pendulum hold (gymnasium's Pendulum-v1, theta = 0 upright, torque box [-2, 2] N m, dt = 0.05 s):
+
+    theta_dot' = theta_dot + (3 g / (2 l) sin theta + 3 / (m l^2) u) dt,   m = l = 1, g = 10
+
+so the torque that holds theta at rest is u_c = -(m g l / 2) sin theta = -5 mu_sin (the
+feed-forward in closed form). The reference theta_ref = pi - 0.35 rad holds the pendulum 0.35
+rad off hanging, which takes 5 sin 0.35 = 1.71 N m of the 2 N m box; limits centred on 0 and
+scaled by Ks = beta_s = 0.3 allow 0.6 N m only, the pendulum then sags to asin(0.6 / 5) = 0.12
+rad off hanging (docs/pmpc.md, "Centred limits").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+
+from csmbrl.control.compensation import feedforward_compensation
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task
+from csmbrl.model.layout import StateLayout
+
+__all__ = ["pendulum_hold_task", "PENDULUM_HOLD_OFFSET", "PENDULUM_MGL_2"]
+
+#: theta_ref = pi - 0.35 rad: 0.35 rad off hanging, holding torque 5 sin 0.35 = 1.71 N m < 2
+PENDULUM_HOLD_OFFSET = 0.35
+#: m g l / 2 of Pendulum-v1 (N m): m = 1 kg, l = 1 m, g = 10 m/s^2 (the env's defaults)
+PENDULUM_MGL_2 = 5.0
+#: Pendulum-v1's speed bound (rad/s, its observation space): gamma_t = 2 / 8 by the paper's rule
+_VELOCITY_BOUND = 8.0
+#: half-width of the hanging start (rad) drawn by the env's seeded generator
+_START_SPREAD = 0.2
+
+
+def _reference(env: gym.Env, t: float) -> np.ndarray:
+    return np.array([math.pi - PENDULUM_HOLD_OFFSET])
+
+
+def _observe(obs: np.ndarray) -> np.ndarray:
+    """obs [cos, sin, theta_dot] -> x = [theta, theta_dot] (StateLayout(1))."""
+    return np.array([math.atan2(obs[1], obs[0]), float(obs[2])])
+
+
+def _loss() -> ca.Function:
+    """l(s (6,), ref (1,)) = 1 - cos(theta - theta_ref)."""
+    s, ref = ca.SX.sym("s", 6), ca.SX.sym("ref", 1)
+    return ca.Function("hold_loss", [s, ref], [1.0 - (s[1] * ca.cos(ref) + s[0] * ca.sin(ref))],
+                       ["s", "ref"], ["l"])
+
+
+def _metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepMetrics:
+    """|theta - theta_ref| (rad), no contact force, tip positions (unit length)."""
+    theta = math.atan2(obs[1], obs[0])
+    err = abs(math.remainder(theta - float(ref[0]), 2.0 * math.pi))
+    tip = np.array([math.sin(theta), math.cos(theta), 0.0])
+    ref_tip = np.array([math.sin(ref[0]), math.cos(ref[0]), 0.0])
+    return StepMetrics(err, 0.0, tip, ref_tip)
+
+
+class _HangingStart(gym.Wrapper):
+    """Reset to theta = pi +- 0.2 rad at rest, from the env's seeded generator."""
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(**kwargs)
+        theta = math.pi + self.unwrapped.np_random.uniform(-_START_SPREAD, _START_SPREAD)
+        self.unwrapped.state = np.array([theta, 0.0])  # type: ignore[attr-defined]
+        return np.array([math.cos(theta), math.sin(theta), 0.0], dtype=np.float32), {}
+
+
+def pendulum_hold_task() -> Task:
+    """Pendulum-v1 held at theta_ref = pi - 0.35 rad (module docstring): torque box +-2 N m,
+    gamma_t = 2 / 8, ``Task.compensation`` u_c = -(m g l / 2) sin theta."""
+    layout = StateLayout(1)
+    comp = feedforward_compensation(layout, lambda mu: -PENDULUM_MGL_2 * mu[layout.sin],
+                                    name="pendulum_holding_torque")
+    return gym_task("Pendulum-v1", _loss(), _reference, _observe, _metrics,
+                    name="pendulum_hold", wrapper=_HangingStart, layout=layout,
+                    velocity_bound=_VELOCITY_BOUND, compensation=comp)
