@@ -8,7 +8,8 @@ Modules: ``scene`` (the MjSpec build shared by both scenes: the scene file, the 
 from its URDF, bowls, particles, sensors), ``simulation`` (MuJoCo's solver and contact
 settings), ``mixing`` and ``scooping`` (the two tasks),
 ``base`` (the gymnasium env around a scene), ``task_config`` (their frozen settings),
-``references`` (the reference trajectories of paper Sec. V), ``rendering`` (offscreen frames),
+``references`` (the reference trajectories of paper Sec. V), ``torque_arm`` (a torque-controlled
+arm from its URDF without gravity compensation, holding a pose), ``rendering`` (offscreen frames),
 ``export`` (a built scene as MJCF) and ``registration`` (the gymnasium ids).
 
 Headless default: without a display and without ``MUJOCO_GL`` set, ``MUJOCO_GL=egl`` is set

@@ -404,7 +404,22 @@ def scooping_task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) ->
                      "scooping_arm", "spoon_bowl", n_particles, {}, u_max)
 
 
-TASKS: dict[str, Callable[..., Task]] = {"mixing": mixing_task, "scooping": scooping_task}
+@dataclass(frozen=True)
+class _TorqueTask:
+    """Builder of a task of csmbrl.loop.torque_tasks, imported on first use (it imports this)."""
+
+    name: str
+
+    def __call__(self, n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
+        from csmbrl.loop.torque_tasks import TORQUE_TASKS
+
+        return TORQUE_TASKS[self.name](n_particles=n_particles, u_max=u_max)
+
+
+#: the paper's tasks and the torque-controlled ones that need a compensation (torque_tasks)
+TASKS: dict[str, Callable[..., Task]] = {
+    "mixing": mixing_task, "scooping": scooping_task,
+    **{n: _TorqueTask(n) for n in ("pendulum_hold", "vertical_arm", "scooping_torque")}}
 
 
 def make_task(name: str, n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:

@@ -1,5 +1,11 @@
 """Torque-controlled tasks that need a compensation to hold a pose (csmbrl.control.compensation).
 
+Torque arms (``csmbrl.envs.torque_arm``, no gravcomp, motor box = the URDF effort limits):
+``vertical_arm`` (the 2-DoF mixing arm in a vertical plane) and ``scooping_torque`` (the 4-DoF
+scooping arm), loss l = sum_j (1 - cos(theta_j - theta_ref_j)), tracking error the frame's
+position error (m), ``Task.compensation`` the URDF's gravity torque g(theta) by RNEA
+(csmbrl.gravity), gamma_t = min_j effort_j / v_max_j by the paper's rule.
+
 Pendulum hold (gymnasium's Pendulum-v1, theta = 0 upright, torque box [-2, 2] N m, dt = 0.05 s):
 
     theta_dot' = theta_dot + (3 g / (2 l) sin theta + 3 / (m l^2) u) dt,   m = l = 1, g = 10
@@ -15,17 +21,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
 import gymnasium as gym
 import numpy as np
 
-from csmbrl.control.compensation import feedforward_compensation
-from csmbrl.loop.tasks import StepMetrics, Task, gym_task
+from csmbrl.control.compensation import feedforward_compensation, gravity_compensation
+from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
+from csmbrl.loop.tasks import StepMetrics, Task, gym_task, index_observer
 from csmbrl.model.layout import StateLayout
 
-__all__ = ["pendulum_hold_task", "PENDULUM_HOLD_OFFSET", "PENDULUM_MGL_2"]
+__all__ = ["pendulum_hold_task", "torque_arm_task", "TORQUE_TASKS", "PENDULUM_HOLD_OFFSET",
+           "PENDULUM_MGL_2"]
 
 #: theta_ref = pi - 0.35 rad: 0.35 rad off hanging, holding torque 5 sin 0.35 = 1.71 N m < 2
 PENDULUM_HOLD_OFFSET = 0.35
@@ -81,3 +90,88 @@ def pendulum_hold_task() -> Task:
     return gym_task("Pendulum-v1", _loss(), _reference, _observe, _metrics,
                     name="pendulum_hold", wrapper=_HangingStart, layout=layout,
                     velocity_bound=_VELOCITY_BOUND, compensation=comp)
+
+
+@dataclass(frozen=True)
+class _TorqueArmFactory:
+    """Picklable factory of a TorqueArmEnv that runs ``n_steps`` steps per trial."""
+
+    config: Any
+
+    def __call__(self, n_steps: int) -> gym.Env:
+        from csmbrl.envs.torque_arm import TorqueArmEnv
+
+        env = TorqueArmEnv(replace(self.config, max_episode_steps=n_steps))
+        return gym.wrappers.TimeLimit(env, max_episode_steps=n_steps)
+
+
+def _joint_loss(k: int) -> ca.Function:
+    """l(s (6k,), ref (k,)) = sum_j 1 - cos(theta_j - ref_j) = sum_j 1 - (c c_r + s s_r)."""
+    s, ref = ca.SX.sym("s", 6 * k), ca.SX.sym("ref", k)
+    l_sum = ca.sum1(1.0 - (s[k:2 * k] * ca.cos(ref) + s[:k] * ca.sin(ref)))
+    return ca.Function("joint_loss", [s, ref], [l_sum], ["s", "ref"], ["l"])
+
+
+def _info_metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepMetrics:
+    return StepMetrics(float(info["tracking_error"]), float(info["contact_force"]),
+                       np.asarray(info["ee_position"], float),
+                       np.asarray(info["ref_position"], float))
+
+
+@dataclass(frozen=True)
+class _Hold:
+    """Reference of a pose hold: theta_ref (k,) at every time."""
+
+    target: tuple[float, ...]
+
+    def __call__(self, env: gym.Env, t: float) -> np.ndarray:
+        return np.asarray(self.target, dtype=float)
+
+
+def torque_arm_task(config: Any, name: str) -> Task:
+    """Task on ``TorqueArmEnv(config)`` (a :class:`csmbrl.envs.torque_arm.TorqueArmConfig`):
+    torque box +-effort (N m), braking u = -gamma_t v, ``Task.compensation`` g(theta)."""
+    from csmbrl.kinematics import load_robot
+
+    robot = load_robot(config.robot)
+    k = robot.nv
+    layout = StateLayout(k)
+    effort = np.asarray(robot.model.effortLimit, dtype=float)
+    gamma_t = paper_gamma_t(-effort, effort, np.asarray(robot.model.velocityLimit, dtype=float))
+    return Task(name=name, make_env=_TorqueArmFactory(config), n_joints=k, loss=_joint_loss(k),
+                reference=_Hold(tuple(config.target)),
+                observe=index_observer(range(k), range(k, 2 * k)), metrics=_info_metrics,
+                dt=float(config.dt), u_min=tuple(-effort), u_max=tuple(effort), layout=layout,
+                gamma_t=gamma_t, brake_dt=1.0 / gamma_t,
+                compensation=gravity_compensation(robot, layout, gravity=config.gravity),
+                metadata={"gravity": list(config.gravity), "target": list(config.target)})
+
+
+def _registered(build: Any) -> Any:
+    """make_task's signature: the torque tasks' box is the actuators', not +-u_max."""
+
+    def task(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
+        if n_particles is not None or u_max != PAPER_U_MAX:
+            raise ValueError("the torque tasks have no particles and their control box is the "
+                             "actuators' torque range: leave n_particles and u_max unset")
+        return build()
+
+    return task
+
+
+def _vertical_arm() -> Task:
+    from csmbrl.envs.torque_arm import TorqueArmConfig
+
+    return torque_arm_task(TorqueArmConfig.vertical_2dof(), "vertical_arm")
+
+
+def _scooping_torque() -> Task:
+    from csmbrl.envs.torque_arm import TorqueArmConfig
+
+    return torque_arm_task(TorqueArmConfig.scooping_4dof(), "scooping_torque")
+
+
+#: name -> builder with make_task's signature (csmbrl.loop.tasks.TASKS lists them)
+TORQUE_TASKS: dict[str, Any] = {"pendulum_hold": _registered(pendulum_hold_task),
+                                "vertical_arm": _registered(_vertical_arm),
+                                "scooping_torque": _registered(_scooping_torque)}
