@@ -38,7 +38,9 @@ from csmbrl.loop.config import SETTINGS, MBRLConfig, TaskSettings
 from csmbrl.loop.results import aggregate_settings, write_json
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
-TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65)}
+TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65),
+                 # the torque tasks (csmbrl.loop.torque_tasks): benchmarks/compensation.py's
+                 "pendulum_hold": (6, 60), "vertical_arm": (5, 60), "scooping_torque": (4, 40)}
 #: the README's demo (embedded default): contact-safe with the paper's best setting (the
 #: defaults of LimitsSettings: ln alpha_s = ln alpha_t = 6) on a small bowl, the paper's base
 #: limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env
@@ -50,7 +52,7 @@ DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
 _OPTION_PATHS = {"trials": "n_trials", "steps": "n_steps", "horizon": "pmpc.horizon",
                  "features": "model.lgmff.n_features", "n_particles": "task.n_particles",
                  "u_max": "task.u_max", "setting": "limits.setting", "seed": "seed",
-                 "measure": "limits.measure"}
+                 "measure": "limits.measure", "compensation": "limits.compensation"}
 
 
 #: argparse default of the ln alpha options: not given (None means "off")
@@ -231,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="uncertainty measure r of contact-safe (limits.measure): 'paper' "
                             "||Sigma_p||_2, 'prior' RMS of Sigma_p / Sigma_p^0 (default "
                             f"{defaults.limits.measure})")
+        q.add_argument("--compensation", action="store_true", default=None,
+                       help="centre the limits on the task's compensation (torque tasks: "
+                            "gravity by RNEA; pendulum_hold: m g l / 2 sin theta)")
         q.add_argument("--set", type=parse_assignment, action="append", metavar="PATH=VALUE",
                        help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "
                             "(repeatable; `csmbrl paths` lists them)")

@@ -24,7 +24,15 @@ inside the limits in force), a fit of the model on those samples, then ``--steps
 with the pMPC. Every control sent is within the limits in force at the state it was planned
 from (the controller's contract) and is clipped to the actuator's range before it is sent.
 
+Compensation (beyond the paper): ``--task vertical_arm --compensation`` drives the 2-DoF arm
+in a vertical plane with torque control (no gravity compensation in the simulation) and centres
+the limits on its gravity torque g(theta), the URDF's RNEA at rest
+(``ContactSafeController(..., compensation=gravity_compensation(robot, layout))``, which
+``for_task`` builds from ``Task.compensation``): while Ks < 1 the limits then still contain the
+torque that holds the arm.
+
     python examples/robot_driver.py --warmup 40 --steps 60 [--realtime]
+    python examples/robot_driver.py --task vertical_arm --compensation --warmup 60 --steps 60
 """
 
 from __future__ import annotations
@@ -49,8 +57,9 @@ logger = logging.getLogger("robot_driver")
 class SimulatedArm:
     """A simulated arm with a robot driver's interface (see the module docstring).
 
-    ``send(u)`` takes the control in control units (velocity change per period, rad/s); the
-    simulation's action is ``task.action(u)`` clipped to the actuator's range.
+    ``send(u)`` takes the control in control units (velocity change per period, rad/s, for
+    the mixing arm; torque, N m, for the vertical arm); the simulation's action is
+    ``task.action(u)`` clipped to the actuator's range.
     """
 
     def __init__(self, task: Task, n_periods: int, seed: int, realtime: bool) -> None:
@@ -149,16 +158,29 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--features", type=int, default=30, help="M, Fastfood frequencies")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--realtime", action="store_true", help="hold the period in wall-clock time")
+    p.add_argument("--task", default="mixing", choices=("mixing", "vertical_arm"),
+                   help="mixing (velocity control) or vertical_arm (torque control)")
+    p.add_argument("--compensation", action="store_true",
+                   help="centre the limits on the task's compensation (vertical_arm: gravity)")
     args = p.parse_args(argv)
     if args.warmup < 2 or args.steps < 1:
         p.error("need --warmup >= 2 and --steps >= 1")
-    config = MBRLConfig(seed=args.seed, task=TaskSettings("mixing", args.n_particles)).override(
-        {"model.lgmff.n_features": args.features})
+    n_particles = args.n_particles if args.task == "mixing" else None
+    config = MBRLConfig(seed=args.seed, task=TaskSettings(args.task, n_particles)).override(
+        {"model.lgmff.n_features": args.features, "compensation": args.compensation})
     assert config.task is not None
     task = config.task.make()
     if args.realtime:  # a late solve ends in the pMPC's fallback, not in a missed period
         config = config.override({"pmpc.max_cpu_time": 0.8 * task.dt})
     controller = ContactSafeController.for_task(task, config.override({"task": None}))
+    if controller.compensation is not None:  # the limits one step ahead of the start pose
+        arm0 = SimulatedArm(task, 1, args.seed, False)
+        s0 = controller.state(*arm0.measure())
+        arm0.close()
+        lim = controller.limits_at(controller.predict(s0, np.zeros(task.n_joints)))
+        print(f"untrained model, one step ahead of the start: Ks = {lim.Ks:.2f}, limits "
+              f"centred on u_c = {np.round(lim.u_c, 2).tolist()}: "
+              f"[{np.round(lim.u_min, 2).tolist()}, {np.round(lim.u_max, 2).tolist()}]")
     rng = np.random.default_rng(args.seed)
     results = {}
     for phase, n in (("warmup", args.warmup), ("pmpc", args.steps)):
@@ -169,7 +191,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             arm.close()
         r = results[phase]
         print(f"{phase:>6}: {n} periods of {task.dt} s, mean tracking error "
-              f"{100 * np.mean(r['tracking_error_m']):.2f} cm, planning "
+              f"{100 * np.mean(r['tracking_error_m']):.2f} cm, "
+              f"{sum(not x for x in r['within_limits'])} outside the limits, planning "
               f"{1e3 * np.mean(r['plan_time_s']):.1f} ms mean / "
               f"{1e3 * np.max(r['plan_time_s']):.1f} ms max, "
               f"{r['missed_deadlines']} missed deadline(s), {arm.n_clipped} clipped")

@@ -31,3 +31,13 @@ def test_robot_driver_runs_both_phases_within_the_limits(capsys: pytest.CaptureF
         np.testing.assert_array_equal(r["S"][1:], r["S_next"][:-1])
     out = capsys.readouterr().out
     assert "warmup: 5 periods" in out and "pmpc: 3 periods" in out
+
+
+def test_robot_driver_centres_the_limits_on_gravity(capsys: pytest.CaptureFixture[str]) -> None:
+    main = runpy.run_path(str(EXAMPLE))["main"]
+    res = main(["--task", "vertical_arm", "--compensation", "--warmup", "5", "--steps", "2",
+                "--features", "6"])
+    for r in res.values():
+        assert all(r["within_limits"])
+    out = capsys.readouterr().out
+    assert "limits centred on u_c = [4.45, 1.18]" in out  # g(0, 0) of the horizontal arm

@@ -290,7 +290,8 @@ def plot_control_limits(
     formats: Sequence[str] = FORMATS
 ) -> list[Path]:
     """Fig. 10: u_min(s), u_max(s) (Eqs. 11-12) and the applied u of one joint over one trial,
-    one panel per run (e.g. with and without scaling, with and without translating)."""
+    one panel per run (e.g. with and without scaling, with and without translating); the
+    limits' centre u_c* (csmbrl.control.limits) as a dashed line where it is not 0."""
     if not runs:
         raise ValueError("plot_control_limits needs at least one run")
     fig = Figure(figsize=(7.0, 2.4 * len(runs)))
@@ -303,6 +304,9 @@ def plot_control_limits(
         ax.fill_between(t, log["u_min"][:, joint], log["u_max"][:, joint], step="post",
                         color="C0", alpha=0.25, label="[u_min, u_max]")
         ax.step(t, log["control"][:, joint], where="post", color="k", lw=1.0, label="u")
+        if np.any(log["u_c"][:, joint] != 0):  # a run with a compensation
+            ax.step(t, log["u_c"][:, joint], where="post", color="C1", lw=1.0, ls="--",
+                    label="centre u_c")
         ax.set_ylabel(f"u{joint + 1} [rad/s per step]")
         ax.set_title(f"{label}, trial {trial + 1}", fontsize=8)
         ax.grid(alpha=0.3)
