@@ -224,3 +224,15 @@ def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"differs in \['limits', 'setting_name'\]"):
         prepare_run_dir(tmp_path, run_config_dict(task, prior), resume=True,
                         upgrade=upgrade_run_config)
+
+
+def test_compensation_is_off_by_default_and_named_when_on() -> None:
+    cfg = MBRLConfig()
+    assert cfg.limits.compensation is False
+    assert cfg.setting_name == "contact-safe(ln_as=6,ln_at=6)"  # as before the option
+    on = cfg.override({"compensation": True})
+    assert on.limits.compensation is True
+    assert on.setting_name == "contact-safe(ln_as=6,ln_at=6)+compensation"
+    assert MBRLConfig.from_dict(on.to_dict()) == on
+    with pytest.raises(TypeError, match="compensation must be a bool"):
+        cfg.override({"limits.compensation": 1})

@@ -171,7 +171,7 @@ class LimitsSettings:
 class TaskSettings:
     """One of the paper's tasks (:func:`csmbrl.loop.tasks.make_task`)."""
 
-    #: "mixing" (Sec. V-A) | "scooping" (Sec. V-C)
+    #: "mixing" (Sec. V-A) | "scooping" (Sec. V-C) | a torque task of csmbrl.loop.torque_tasks
     name: str = "mixing"
     #: particles in the bowl; None: the scene's default
     n_particles: int | None = None
