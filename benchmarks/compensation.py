@@ -139,11 +139,21 @@ def main(argv: list[str] | None = None) -> None:
             write_json(args.out, {"rows": rows, "environment": environment(),
                                   "command": "python benchmarks/compensation.py "
                                              + " ".join(argv or [])})
-    for r in rows:
-        print(f"{r['task']:<16} {r['setting']:<13} comp={r['compensated']!s:<5} error "
-              f"{np.round(r['error_by_trial'], 3).tolist()} {r['error_unit']}, sagged/failed "
-              f"{r['sagged_or_failed_runs']}/{len(r['seeds'])}")
+    print(markdown(rows))
     print(f"wrote {args.out}")
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The docs' table: error per trial (mean over seeds), mean Ks, sagged or failed runs."""
+    out = ["| task | limits | centred on | error by trial (mean of seeds) | Ks by trial | "
+           "sagged or failed |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        err = " / ".join(f"{e:.3f}" for e in r["error_by_trial"])
+        ks = " / ".join(f"{k:.2f}" for k in r["Ks_by_trial"])
+        out.append(f"| {r['task']} | {r['setting']} | {'u_c' if r['compensated'] else '0'} | "
+                   f"{err} {r['error_unit']} | {ks} | {r['sagged_or_failed_runs']} / "
+                   f"{len(r['seeds'])} |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":
