@@ -3,7 +3,9 @@
 Tasks (csmbrl.loop.torque_tasks, all torque-controlled, none with MuJoCo's gravity compensation):
 ``pendulum_hold`` (Pendulum-v1 held 0.35 rad off hanging, u_c = -(m g l / 2) sin theta),
 ``vertical_arm`` (the 2-DoF mixing arm in a vertical plane holding itself horizontal) and
-``scooping_torque`` (the 4-DoF scooping arm holding a raised pose), u_c = g(theta) by RNEA.
+``scooping_torque`` (the 4-DoF scooping arm holding a raised pose), u_c = g(theta) by RNEA, and
+``scooping_scene_torque`` (the scooping scene with 100 particles, its scoop-and-pour path, torque
+motors, no gravcomp; run with --seeds 3 for the committed rows).
 For each task, two limit settings and each seed, one run with ``compensation=true`` and one
 without (same seed: same features, resets and first-trial draws):
 
@@ -23,13 +25,14 @@ computed here per task from the env, stored as ``sag_threshold``). Each run's fo
 under ``--runs`` (resumable: rerunning skips finished trials and runs); the JSON is rewritten
 after every pair.
 
-    python benchmarks/compensation.py                     (the committed table)
-    python benchmarks/compensation.py --seeds 2 --tasks pendulum_hold
+    python benchmarks/compensation.py --tasks pendulum_hold vertical_arm scooping_torque
+    python benchmarks/compensation.py --tasks scooping_scene_torque --seeds 3
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -45,12 +48,16 @@ ROOT = Path(__file__).resolve().parents[1]
 #: task -> (trials, steps per trial, beta_s of the young-model setting), derivations above
 PROTOCOL: dict[str, tuple[int, int, float]] = {
     "pendulum_hold": (6, 60, 0.3), "vertical_arm": (5, 60, 0.1), "scooping_torque": (4, 40, 0.1),
+    "scooping_scene_torque": (4, 30, 0.1),
 }
+#: particles of the scooping scene (fewer than its 300: a short run; settling is per seed)
+SCENE_PARTICLES = 100
 #: the error per trial is the mean over the trial's second half (the first half may swing in)
 SETTLED_FRACTION = 0.5
 #: s of zero torque from the held pose that define the sag error
 SAG_TIME_S = 1.0
-ERROR_UNIT = {"pendulum_hold": "rad", "vertical_arm": "m", "scooping_torque": "m"}
+ERROR_UNIT = {"pendulum_hold": "rad", "vertical_arm": "m", "scooping_torque": "m",
+              "scooping_scene_torque": "m"}
 
 
 def settings(beta_young: float) -> dict[str, dict[str, Any]]:
@@ -69,6 +76,8 @@ def sag_error(task: Task, seed: int = 0) -> float:
         base = env.unwrapped
         if hasattr(base, "set_state"):  # the torque arm: at theta_ref, at rest
             base.set_state(ref, np.zeros_like(ref))
+        elif hasattr(base, "reference_joints"):  # the scooping scene starts on its path
+            ref = task.reference(env, SAG_TIME_S)
         else:  # Pendulum-v1
             base.state = np.array([float(ref[0]), 0.0])
         info: dict[str, Any] = {}
@@ -100,9 +109,11 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
-    rows: list[dict[str, Any]] = []
+    # rows of the tasks not run now are kept (one JSON for several invocations)
+    old = json.loads(args.out.read_text())["rows"] if args.out.is_file() else []
+    rows: list[dict[str, Any]] = [r for r in old if r["task"] not in args.tasks]
     for name in args.tasks:
-        task = make_task(name)
+        task = make_task(name, n_particles=SCENE_PARTICLES if "scene" in name else None)
         trials, steps, beta = PROTOCOL[name]
         threshold = sag_error(task) / 3.0
         for setting, over in settings(beta).items():

@@ -40,7 +40,8 @@ from csmbrl.loop.results import aggregate_settings, write_json
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
 TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65),
                  # the torque tasks (csmbrl.loop.torque_tasks): benchmarks/compensation.py's
-                 "pendulum_hold": (6, 60), "vertical_arm": (5, 60), "scooping_torque": (4, 40)}
+                 "pendulum_hold": (6, 60), "vertical_arm": (5, 60), "scooping_torque": (4, 40),
+                 "scooping_scene_torque": (4, 30)}
 #: the README's demo (embedded default): contact-safe with the paper's best setting (the
 #: defaults of LimitsSettings: ln alpha_s = ln alpha_t = 6) on a small bowl, the paper's base
 #: limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env

@@ -12,6 +12,9 @@ command instead (v_cmd += u dt per step, an integrator hidden from the observati
 v_cmd saturates at +-``max_velocity`` (the actuator's speed limit); the action itself is never
 clipped: an action outside the Box, of the wrong shape, or non-finite raises ValueError.
 
+Torque control (``actuation="torque"``, a scene option, off by default): the action is the
+motor torque (k,) N m inside the URDF effort box, held over the step (no servo, no ramp).
+
 Observation: [theta (k); theta_dot (k)] float64 (raw joint angles, not wrapped).
 Info: ``contact_force`` (N): magnitude of the net contact force on the tool (stick / spoon),
 averaged over the physics steps of the env step (a force sensor with a dt averaging window;
@@ -144,10 +147,13 @@ class ArmSceneEnv(gym.Env):
         if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tool_body) < 0:
             raise ValueError(f"scene has no tool body {tool_body!r}")
         self.tool_body = tool_body
+        #: "velocity" (action = acceleration, servos) | "torque" (action = motor torque, N m)
+        self.actuation = config.actuation
+        kind = "motor" if self.actuation == "torque" else "velocity"
         self._act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
-                                                f"{j}_velocity") for j in joints])
+                                                f"{j}_{kind}") for j in joints])
         if self._act.min() < 0:
-            raise ValueError("scene lacks the velocity actuators")
+            raise ValueError(f"scene lacks the {kind} actuators")
         self._contact_adr = model.sensor_adr[model.sensor("tool_contact").id]
         self._ft_adr = model.sensor_adr[model.sensor("tool_ft").id]
         self._particle_bodies = np.array(
@@ -162,6 +168,8 @@ class ArmSceneEnv(gym.Env):
 
         k = self.n_joints
         high = np.full(k, self.max_acceleration)
+        if self.actuation == "torque":  # the motors' box, the URDF effort limits
+            high = model.actuator_ctrlrange[self._act, 1].copy()
         self.action_space = gym.spaces.Box(-high, high, dtype=np.float64)
         obs_high = np.concatenate([np.full(k, np.inf), np.full(k, np.inf)])
         self.observation_space = gym.spaces.Box(-obs_high, obs_high, dtype=np.float64)
@@ -228,6 +236,8 @@ class ArmSceneEnv(gym.Env):
         """Apply the joint acceleration ``action`` (k,) rad/s^2 for dt seconds."""
         u = self._check_action(action)
         m, d = self.model, self.data
+        if self.actuation == "torque":
+            d.ctrl[self._act] = u  # held over the step
         if self.velocity_command == "measured":
             v0 = np.clip(d.qvel[self._vadr], -self.max_velocity, self.max_velocity)
         else:
@@ -238,7 +248,8 @@ class ArmSceneEnv(gym.Env):
         for j in range(1, self.n_substeps + 1):
             v = np.clip(v0 + u * (self.dt * j / self.n_substeps),
                         -self.max_velocity, self.max_velocity)
-            d.ctrl[self._act] = v
+            if self.actuation != "torque":
+                d.ctrl[self._act] = v
             mujoco.mj_step(m, d)
             f = math.sqrt(float(np.dot(d.sensordata[self._contact_adr + 1:self._contact_adr + 4],
                                        d.sensordata[self._contact_adr + 1:self._contact_adr + 4])))
@@ -289,9 +300,9 @@ class ArmSceneEnv(gym.Env):
             raise ValueError(f"action must have shape ({self.n_joints},), got {u.shape}")
         if not np.all(np.isfinite(u)):
             raise ValueError(f"action must be finite, got {u}")
-        if np.any(np.abs(u) > self.max_acceleration):
-            raise ValueError(f"action {u} rad/s^2 outside the acceleration bound "
-                             f"+-{self.max_acceleration} rad/s^2")
+        if np.any(np.abs(u) > self.action_space.high):
+            raise ValueError(f"action {u} outside the action box +-{self.action_space.high} "
+                             f"({'N m' if self.actuation == 'torque' else 'rad/s^2'})")
         return u
 
     def _check_stable(self) -> None:

@@ -50,6 +50,7 @@ __all__ = [
     "add_bowl",
     "add_particles",
     "add_velocity_actuators",
+    "add_motor_actuators",
     "add_tool_sensors",
     "collide_tool_only",
     "particle_lattice",
@@ -422,6 +423,20 @@ def add_velocity_actuators(spec: mujoco.MjSpec, joints: list[str], kv: float,
         joint_spec = spec.joint(joint)
         # the URDF effort limit becomes actuatorfrcrange; keep it from clipping below ours
         joint_spec.actfrclimited = mujoco.mjtLimited.mjLIMITED_FALSE
+
+
+def add_motor_actuators(spec: mujoco.MjSpec, joints: list[str]) -> None:
+    """Torque motor per joint, ``{joint}_motor``: tau = ctrl in [-effort, effort] N m, the URDF
+    effort limit (MuJoCo's URDF import stores it as the joint's actuator force range)."""
+    for joint in joints:
+        joint_spec = spec.joint(joint)
+        effort = float(joint_spec.actfrcrange[1])
+        check_positive(f"effort limit of {joint}", effort)
+        act = spec.add_actuator(name=f"{joint}_motor", target=joint,
+                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_motor()
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.ctrlrange = [-effort, effort]
 
 
 def add_tool_sensors(spec: mujoco.MjSpec, mount_body: str, tool_body: str) -> None:

@@ -15,7 +15,9 @@ Decisions (all parameters of :class:`ScoopingConfig`):
 - Gravity compensation: every robot body has ``gravcomp = 1``, so MuJoCo cancels the arm's
   weight as a passive joint force (qfrc_gravcomp, outside the servo torque limits), as the
   paper's gravity-compensated velocity control does.
-- Velocity servos kv = 50 Nm s/rad, force limit 20 Nm per joint.
+- Velocity servos kv = 50 Nm s/rad, force limit 20 Nm per joint. Options (off by default):
+  ``gravity_compensation=False`` (no gravcomp) and ``actuation="torque"`` (motors with the URDF
+  effort box, 20 / 40 / 20 / 10 N m), the torque-controlled arm of ``scooping_scene_torque``.
 - Joint armature (reflected rotor inertia of geared actuators such as the paper's HEBI arm)
   ``joint_armature``, default kv h / 2 = 0.125 kg m^2 at the 0.005 s physics step h. Without it
   the wrist (0.0032 kg m^2 about its axis) falls into a period-2 limit cycle of the saturated
@@ -92,6 +94,10 @@ class ScoopingConfig(ArmTaskConfig):
     #: kg m^2, armature of every arm joint; None: kv * sim.timestep / 2 (module docstring)
     joint_armature: float | None = None
     settle_time: float = 1.0  # s of simulated time to settle the pile at reset
+    #: gravcomp = 1 on every robot body (MuJoCo cancels the arm's weight); False: none
+    gravity_compensation: bool = True
+    #: "velocity" (servos, the paper's) | "torque" (motors, box = the URDF effort limits)
+    actuation: str = "velocity"
     sim: SimulationConfig = field(default_factory=SimulationConfig)
     urdf_path: str = ""  # URDF of the arm; "" = the shipped robots/scooping_arm.urdf
     scene_path: str = ""  # MJCF scene without the arm; "" = the shipped models/scooping.xml
@@ -107,6 +113,11 @@ class ScoopingConfig(ArmTaskConfig):
     def __post_init__(self) -> None:
         check_arm_config(self, ("bowl_diameter", "bowl_wall_height", "bowl_distance", "bowl_yaw",
                                 "dt", "max_acceleration", "max_velocity", "kv", "force_limit"))
+        if self.actuation not in ("velocity", "torque"):
+            raise ValueError(f"actuation must be 'velocity' or 'torque', got {self.actuation!r}")
+        if not isinstance(self.gravity_compensation, bool):
+            raise TypeError(f"gravity_compensation must be a bool, got "
+                            f"{self.gravity_compensation!r}")
         if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be >= 0, got {self.settle_time!r}")
         a = self.joint_armature
@@ -147,10 +158,10 @@ class ScoopingConfig(ArmTaskConfig):
         return self.kv * self.sim.timestep / 2
 
     def prepare_robot(self, spec: mujoco.MjSpec) -> None:
-        """Gravity-compensated arm with joint armature (only the robot's bodies exist when this
-        runs)."""
+        """Gravity-compensated arm (unless ``gravity_compensation`` is False) with joint
+        armature (only the robot's bodies exist when this runs)."""
         for body in spec.worldbody.find_all(mujoco.mjtObj.mjOBJ_BODY):
-            body.gravcomp = 1.0
+            body.gravcomp = 1.0 if self.gravity_compensation else 0.0
         for joint in self.joints:
             spec.joint(joint).armature = self.armature
 

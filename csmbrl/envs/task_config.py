@@ -37,6 +37,7 @@ from csmbrl.envs.scene import (
     BowlConfig,
     ParticleConfig,
     add_bowl,
+    add_motor_actuators,
     add_particles,
     add_tool_sensors,
     add_velocity_actuators,
@@ -107,6 +108,9 @@ class ArmTaskConfig:
     force_limit: float
     settle_time: float
     sim: SimulationConfig
+    #: "velocity" (the paper's servos, every scene's default) | "torque" (motors, the URDF
+    #: effort box; a field of the configs that offer it, e.g. ScoopingConfig)
+    actuation: str = "velocity"
 
     @property
     def urdf(self) -> Path:
@@ -150,7 +154,10 @@ class ArmTaskConfig:
         parts = SceneParts(spec, reference, bowls,
                            tuple(f"particle{i}" for i in range(self.n_particles)))
         add_particles(spec, self.particle_start(seed, parts), self.particles)
-        add_velocity_actuators(spec, list(self.joints), self.kv, self.force_limit)
+        if self.actuation == "torque":
+            add_motor_actuators(spec, list(self.joints))
+        else:
+            add_velocity_actuators(spec, list(self.joints), self.kv, self.force_limit)
         add_tool_sensors(spec, self.mount_body, self.tool_body)
         # solver options and every contact setting, in one place
         self.sim.apply(spec, [f"{b}_geom" for b in parts.particle_bodies])

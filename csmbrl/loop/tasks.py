@@ -419,7 +419,8 @@ class _TorqueTask:
 #: the paper's tasks and the torque-controlled ones that need a compensation (torque_tasks)
 TASKS: dict[str, Callable[..., Task]] = {
     "mixing": mixing_task, "scooping": scooping_task,
-    **{n: _TorqueTask(n) for n in ("pendulum_hold", "vertical_arm", "scooping_torque")}}
+    **{n: _TorqueTask(n) for n in ("pendulum_hold", "vertical_arm", "scooping_torque",
+                                    "scooping_scene_torque")}}
 
 
 def make_task(name: str, n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:

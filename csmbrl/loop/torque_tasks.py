@@ -5,6 +5,8 @@ Torque arms (``csmbrl.envs.torque_arm``, no gravcomp, motor box = the URDF effor
 scooping arm), loss l = sum_j (1 - cos(theta_j - theta_ref_j)), tracking error the frame's
 position error (m), ``Task.compensation`` the URDF's gravity torque g(theta) by RNEA
 (csmbrl.gravity), gamma_t = min_j effort_j / v_max_j by the paper's rule.
+``scooping_scene_torque``: the scooping scene itself (bowls, particles, the paper's path and
+loss) with ``ScoopingConfig(actuation="torque", gravity_compensation=False)``.
 
 Pendulum hold (gymnasium's Pendulum-v1, theta = 0 upright, torque box [-2, 2] N m, dt = 0.05 s):
 
@@ -33,7 +35,8 @@ from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, index_observer
 from csmbrl.model.layout import StateLayout
 
-__all__ = ["pendulum_hold_task", "torque_arm_task", "TORQUE_TASKS", "PENDULUM_HOLD_OFFSET",
+__all__ = ["pendulum_hold_task", "torque_arm_task", "scooping_scene_task", "TORQUE_TASKS",
+           "PENDULUM_HOLD_OFFSET",
            "PENDULUM_MGL_2"]
 
 #: theta_ref = pi - 0.35 rad: 0.35 rad off hanging, holding torque 5 sin 0.35 = 1.71 N m < 2
@@ -147,6 +150,51 @@ def torque_arm_task(config: Any, name: str) -> Task:
                 metadata={"gravity": list(config.gravity), "target": list(config.target)})
 
 
+@dataclass(frozen=True)
+class _ScoopingSceneFactory:
+    """``csmbrl/Scooping-v0`` with torque motors and no gravcomp, ``n_steps`` steps a trial."""
+
+    n_particles: int | None
+
+    def __call__(self, n_steps: int) -> gym.Env:
+        from csmbrl.envs.scooping import ScoopingConfig
+
+        extra = {} if self.n_particles is None else {"n_particles": self.n_particles}
+        config = ScoopingConfig(max_episode_steps=n_steps, actuation="torque",
+                                gravity_compensation=False, **extra)
+        return gym.make("csmbrl/Scooping-v0", max_episode_steps=n_steps, config=config)
+
+
+def _pose_reference(env: gym.Env, t: float) -> np.ndarray:
+    """ref (12,) = [p_ref; vec(R_ref)] of the scene's reference pose at time t."""
+    from csmbrl.control.losses import reference_vector
+
+    position, rotation = env.unwrapped.reference(t)  # type: ignore[attr-defined]
+    return reference_vector(position, rotation)
+
+
+def scooping_scene_task(n_particles: int | None = None) -> Task:
+    """The scooping scene (bowls, particles, the paper's scoop-and-pour path, loss Eq. 15 on
+    ``spoon_bowl``) with torque motors (box = the URDF effort limits, N m) and no gravcomp;
+    ``Task.compensation`` the URDF's gravity g(theta); dt = 0.2 s."""
+    from csmbrl.control.losses import pose_loss, pose_loss_hessian
+    from csmbrl.kinematics import load_robot
+
+    robot = load_robot("scooping_arm")
+    k = robot.nv
+    layout = StateLayout(k)
+    effort = np.asarray(robot.model.effortLimit, dtype=float)
+    gamma_t = paper_gamma_t(-effort, effort, np.asarray(robot.model.velocityLimit, dtype=float))
+    fk = robot.fk_from_sincos("spoon_bowl")
+    return Task(name="scooping_scene_torque", make_env=_ScoopingSceneFactory(n_particles),
+                n_joints=k, loss=pose_loss(fk, k), loss_hessian=pose_loss_hessian(fk, k),
+                reference=_pose_reference, observe=index_observer(range(k), range(k, 2 * k)),
+                metrics=_info_metrics, dt=0.2, u_min=tuple(-effort), u_max=tuple(effort),
+                layout=layout, gamma_t=gamma_t, brake_dt=1.0 / gamma_t,
+                compensation=gravity_compensation(robot, layout),
+                metadata={"n_particles": n_particles, "actuation": "torque"})
+
+
 def _registered(build: Any) -> Any:
     """make_task's signature: the torque tasks' box is the actuators', not +-u_max."""
 
@@ -157,6 +205,13 @@ def _registered(build: Any) -> Any:
         return build()
 
     return task
+
+
+def _scooping_scene(n_particles: int | None = None, u_max: float = PAPER_U_MAX) -> Task:
+    if u_max != PAPER_U_MAX:
+        raise ValueError("the torque tasks' control box is the actuators' torque range: leave "
+                         "u_max unset")
+    return scooping_scene_task(n_particles)
 
 
 def _vertical_arm() -> Task:
@@ -174,4 +229,5 @@ def _scooping_torque() -> Task:
 #: name -> builder with make_task's signature (csmbrl.loop.tasks.TASKS lists them)
 TORQUE_TASKS: dict[str, Any] = {"pendulum_hold": _registered(pendulum_hold_task),
                                 "vertical_arm": _registered(_vertical_arm),
-                                "scooping_torque": _registered(_scooping_torque)}
+                                "scooping_torque": _registered(_scooping_torque),
+                                "scooping_scene_torque": _scooping_scene}
