@@ -23,7 +23,7 @@ which some planned trial (2..T; trial 1 is random) has that error above one thir
 error, the error after 1 s of zero torque from the held pose (the pose falling under gravity;
 computed here per task from the env, stored as ``sag_threshold``). Each run's folder is kept
 under ``--runs`` (resumable: rerunning skips finished trials and runs); the JSON is rewritten
-after every pair.
+after every setting, each row naming the command that made it.
 
     python benchmarks/compensation.py --tasks pendulum_hold vertical_arm scooping_torque
     python benchmarks/compensation.py --tasks scooping_scene_torque --seeds 3
@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -106,6 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", type=Path, default=Path("runs/compensation"))
     ap.add_argument("--out", type=Path,
                     default=ROOT / "benchmarks" / "results" / "compensation.json")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = " ".join(["python benchmarks/compensation.py", *argv])
     args = ap.parse_args(argv)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
@@ -146,10 +149,9 @@ def main(argv: list[str] | None = None) -> None:
                     "error_unit": ERROR_UNIT[name], "sag_threshold": threshold,
                     "Ks_by_trial": np.mean([r["Ks_by_trial"] for r in runs], axis=0).tolist(),
                     "sagged_or_failed_runs": int(sum(r["sagged_or_failed"] for r in runs)),
-                    "per_seed": runs})
+                    "per_seed": runs, "command": command})
             write_json(args.out, {"rows": rows, "environment": environment(),
-                                  "command": "python benchmarks/compensation.py "
-                                             + " ".join(argv or [])})
+                                  "commands": sorted({r["command"] for r in rows})})
     print(markdown(rows))
     print(f"wrote {args.out}")
 
