@@ -142,3 +142,19 @@ def test_bad_plot_inputs_raise(tmp_path: os.PathLike[str]) -> None:
     run = tmp_path / "baseline-1" / "seed_0"
     with pytest.raises(ValueError, match="joint 5 out of range"):
         plot_control_limits({"a": run}, tmp_path / "f", joint=5)
+
+
+def test_limits_figure_draws_the_centre_only_where_there_is_one(
+        tmp_path: os.PathLike[str]) -> None:
+    sizes = {}
+    for name, u_c in (("none", 0.0), ("centred", 0.1)):
+        rng = np.random.default_rng(3)  # the same log but its centre
+        log = _log(0, rng)
+        arrays = {**log.arrays, "u_c": np.full((log.n_steps, 2), u_c)}
+        run = tmp_path / name
+        write_json(run / "config.json", {"setting_name": name, "dt": 0.1})
+        save_trial(run, TrialLog(0, arrays))
+        (path,) = plot_control_limits({"s": run}, tmp_path / name / "limits", formats=["svg"])
+        sizes[name] = path.read_text().count("<path")
+    # the dashed centre line and its legend entry are drawn only for the centred run
+    assert sizes["centred"] >= sizes["none"] + 2, sizes
