@@ -7,6 +7,7 @@ built once with parameters (``pmpc_nlp``), the acceptance of a solve's outcome a
 fallback (``acceptance``) and its result (``plan``); the solver registry (``solvers``) and the
 solvers built from it (``backends``), csmbrl's Gauss-Newton SQP with its evaluation budget and
 deadline (``sqp``), Ipopt's Gauss-Newton callbacks (``gn_callbacks``), C code generation
-(``codegen``) and zero-copy calls (``fastcall``). Imports the model layer and the kinematics
+(``codegen``), f_d as hand-structured C (``fd_native``, its source from ``fd_native_source``)
+and zero-copy calls (``fastcall``). Imports the model layer and the kinematics
 below it: no MuJoCo, no envs.
 """
