@@ -9,6 +9,11 @@ learning) and ``step_us`` (one compiled f_d step, D = 6 state + U = 2 control in
 M = 65); per M also ``jac_us`` / ``jac_su_us``, the compiled Jacobian d s_next / d(s, u) through
 the exact f_d and through ``fd_function(theta_derivatives=False)``, and at M = 65
 ``rollout3_jac_us`` / ``rollout3_jac_su_us`` (3 steps and their Jacobian in the 6 controls).
+Beside today's path (CasADi's C of the MX graph) the hand-structured C of
+``csmbrl.control.fd_native``, per M: ``native_step_us`` / ``native_jac_su_us``, timed
+interleaved with ``step_us`` / ``jac_su_us`` in the same run (``side_by_side``: the minimum of
+the rounds, their ratios and the 1-minute load average at each figure; the machine may be
+shared, so compare only figures of one run).
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
+from csmbrl.control.fd_native import NATIVE_FLAGS
+from csmbrl.control.fd_native_source import fd_native_source
 from csmbrl.model.dynamics import DynamicsModel
 from csmbrl.model.layout import StateLayout
 from csmbrl.model.lgmff import LGMFF
@@ -177,6 +184,76 @@ def compile_and_time(f: ca.Function, inputs: list[np.ndarray], flags: list[str],
     out = subprocess.run([str(exe), str(data), str(reps)], check=True, capture_output=True,
                          text=True).stdout.split()
     return float(out[0]), compile_s
+
+
+def native_harness(dyn: DynamicsModel, flags: list[str], workdir: Path
+                   ) -> tuple[dict[str, Path], float]:
+    """Timing executables of ``f_d_native`` and ``jac_f_d_native`` (the functions
+    ``build_native_fd`` loads) built from their C with HARNESS: ({name: exe}, gcc seconds)."""
+    cfg = dyn.config
+    src = workdir / "f_d_native.c"
+    src.write_text(fd_native_source(dyn.layout.D, dyn.layout.U, cfg.n_features,
+                                    cfg.targets == "delta", cfg.include_noise))
+    exes, compile_s = {}, 0.0
+    for fn in ("f_d_native", "jac_f_d_native"):
+        (workdir / "fn.h").write_text(
+            "#define casadi_int long long int\n"
+            f"casadi_int {fn}_n_in(void);\ncasadi_int {fn}_n_out(void);\n"
+            f"const casadi_int* {fn}_sparsity_in(casadi_int);\n"
+            f"const casadi_int* {fn}_sparsity_out(casadi_int);\n"
+            f"int {fn}_work(casadi_int*, casadi_int*, casadi_int*, casadi_int*);\n"
+            f"int {fn}(const double**, double**, casadi_int*, double*, int);\n")
+        harness = workdir / f"main_{fn}.c"
+        harness.write_text(HARNESS.replace("FN", fn))
+        exes[fn] = workdir / f"bench_{fn}"
+        t0 = time.perf_counter()
+        subprocess.run(["gcc", *flags, "-o", str(exes[fn]), str(harness), str(src), "-lm"],
+                       check=True, cwd=workdir)
+        compile_s += time.perf_counter() - t0
+    return exes, compile_s
+
+
+def run_exe(exe: Path, inputs: list[np.ndarray], reps: int, workdir: Path) -> float:
+    """us per call of a HARNESS executable on the given inputs."""
+    data = workdir / f"{exe.name}.bin"
+    np.concatenate([np.ravel(x, order="F") for x in inputs]).astype(np.float64).tofile(data)
+    out = subprocess.run([str(exe), str(data), str(reps)], check=True, capture_output=True,
+                         text=True).stdout.split()
+    return float(out[0])
+
+
+def side_by_side(dyn: DynamicsModel, jac_su: ca.Function, s0: np.ndarray, u0: np.ndarray,
+                 reps: int, rounds: int, workdir: Path) -> dict:
+    """Today's compiled step and (s, u) Jacobian against the native ones, interleaved over
+    ``rounds`` rounds in this process (min per figure, load average beside each)."""
+    f = dyn.fd_function(theta_derivatives=False)
+    theta = np.asarray(dyn.parameters())
+    native_flags = [x for x in NATIVE_FLAGS if x not in ("-fPIC", "-shared")]
+    exes, native_compile_s = native_harness(dyn, native_flags, workdir)
+    figures: dict[str, list[tuple[float, float]]] = {k: [] for k in (
+        "step_us", "jac_su_us", "native_step_us", "native_jac_su_us")}
+    for _ in range(rounds):
+        for key, run in (
+            ("step_us", lambda: compile_and_time(f, [s0, u0, theta], CFLAGS_FAST, reps,
+                                                 workdir)[0]),
+            ("native_step_us", lambda: run_exe(exes["f_d_native"], [s0, u0, theta], reps,
+                                               workdir)),
+            ("jac_su_us", lambda: compile_and_time(jac_su, [s0, u0, theta], CFLAGS_FAST,
+                                                   reps // 10, workdir)[0]),
+            ("native_jac_su_us", lambda: run_exe(exes["jac_f_d_native"],
+                                                 [s0, u0, theta, np.zeros(s0.size)],
+                                                 reps // 4, workdir)),
+        ):
+            figures[key].append((run(), os.getloadavg()[0]))
+    out: dict = {"rounds": rounds, "casadi_flags": " ".join(CFLAGS_FAST),
+                 "native_flags": " ".join(native_flags), "native_compile_s": native_compile_s}
+    for key, vals in figures.items():
+        best = min(vals)
+        out[key], out["loadavg_" + key] = best
+        out["all_" + key] = [v for v, _ in vals]
+    out["step_speedup"] = out["step_us"] / out["native_step_us"]
+    out["jac_su_speedup"] = out["jac_su_us"] / out["native_jac_su_us"]
+    return out
 
 
 def trained_dynamics(M: int, n: int, seed: int = 0) -> DynamicsModel:
@@ -335,6 +412,10 @@ def main() -> None:
             row["vm_step_us"] = vm_time_us(f, [s0, u0, theta], 50 if quick else 200)
             row["vm_jac_us"] = vm_time_us(jac, [s0, u0, theta], 10 if quick else 40)
             row["vm_jac_su_us"] = vm_time_us(jac_su, [s0, u0, theta], 10 if quick else 40)
+            row["side_by_side"] = side_by_side(dyn, jac_su, s0, u0, reps, 2 if quick else 3,
+                                               work)
+            row["native_step_us"] = row["side_by_side"]["native_step_us"]
+            row["native_jac_su_us"] = row["side_by_side"]["native_jac_su_us"]
             by_m.append(row)
             if M == 65:  # 3-step rollout and its Jacobian in the 6 controls (one pMPC iteration)
                 U0 = np.tile(u0, 3)
@@ -348,6 +429,8 @@ def main() -> None:
     paper = next(r for r in by_m if r["M"] == 65)
     result["step_us"] = paper["step_us"]
     result["step_compile_flags"] = " ".join(CFLAGS_FAST)
+    result["native_step_us"] = paper["native_step_us"]
+    result["native_jac_su_us"] = paper["native_jac_su_us"]
 
     # 4. delta vs absolute targets on the same transitions: one-step and 3-step errors
     S, U = X[:, :6], X[:, 6:]
@@ -389,6 +472,17 @@ def main() -> None:
               f"{r['step_us']:7.1f} | {r['step_us_O2']:11.1f} | {r['jac_us']:6.0f} | "
               f"{r['jac_su_us']:9.0f} | {r['vm_step_us']:7.0f} | {r['vm_jac_us']:6.0f} | "
               f"{r['vm_jac_su_us']:9.0f} | {r['compile_s']:5.1f}")
+    print("\nside by side, interleaved in this run (min of the rounds; load average beside "
+          "each; native = csmbrl.control.fd_native)")
+    print("   M | step us (load) | native step us (load) | x | jac_su us (load) | "
+          "native jac_su us (load) | x")
+    for r in by_m:
+        b = r["side_by_side"]
+        print(f"{r['M']:4d} | {b['step_us']:7.1f} ({b['loadavg_step_us']:.1f}) | "
+              f"{b['native_step_us']:14.1f} ({b['loadavg_native_step_us']:.1f}) | "
+              f"{b['step_speedup']:4.1f} | {b['jac_su_us']:9.0f} ({b['loadavg_jac_su_us']:.1f}) | "
+              f"{b['native_jac_su_us']:16.1f} ({b['loadavg_native_jac_su_us']:.1f}) | "
+              f"{b['jac_su_speedup']:4.1f}")
     print(f"3-step rollout + Jacobian in the 6 controls, M=65: compiled "
           f"{result['rollout3_jac_us']:.0f} us (exact f_d) vs {result['rollout3_jac_su_us']:.0f} "
           f"us (theta_derivatives=False); VM {result['vm_rollout3_jac_us']:.0f} vs "

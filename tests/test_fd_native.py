@@ -206,3 +206,33 @@ def test_bad_settings_raise() -> None:
         fd_native_source(6, 2, 0, True, True)
     with pytest.raises(ValueError, match="C identifier"):
         fd_native_source(6, 2, 4, True, True, name="f-d")
+
+
+def _planar_loss() -> ca.Function:
+    """Squared distance of a planar two-link tip (links 0.35, 0.3 m) from ref (2,)."""
+    s, ref = ca.SX.sym("s", 2 * D), ca.SX.sym("ref", 2)
+    th = ca.atan2(s[:2], s[2:4])
+    tip = ca.vertcat(0.35 * ca.cos(th[0]) + 0.3 * ca.cos(th[0] + th[1]),
+                     0.35 * ca.sin(th[0]) + 0.3 * ca.sin(th[0] + th[1]))
+    return ca.Function("loss", [s, ref], [ca.sumsqr(tip - ref)])
+
+
+def test_pmpc_on_the_native_f_d_plans_as_the_default() -> None:
+    """``PMPC.from_model(native_fd=True)``: the default solver's plans from the same states
+    agree to round-off (the linearisations do, and a Gauss-Newton step is smooth in them)."""
+    from csmbrl.control.limits import LimitsConfig
+    from csmbrl.control.pmpc import PMPC
+    from csmbrl.control.pmpc_config import PMPCConfig
+
+    model = _trained(16, "delta", True)
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    ref = PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig())
+    nat = PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig(), native_fd=True)
+    theta = model.parameters()
+    refs = np.array([[0.45, 0.35]] * ref.config.horizon)
+    for s, _ in _states(np.random.default_rng(8), 3):
+        a, b = ref.solve(s, refs, theta), nat.solve(s, refs, theta)
+        assert (a.status, a.iterations, a.fallback) == (b.status, b.iterations, b.fallback)
+        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="variant 'MX'"):
+        PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig(variant="SX"), native_fd=True)

@@ -44,6 +44,7 @@ import numpy as np
 
 from csmbrl.control.acceptance import accept_outcome, brake_plan
 from csmbrl.control.backends import NLPParameters, SolverOutcome
+from csmbrl.control.fd_native import build_native_fd
 from csmbrl.control.horizon import check_function
 from csmbrl.control.limits import (
     ControlLimits,
@@ -160,20 +161,38 @@ class PMPC:
         limits_config: LimitsConfig | None = None,
         config: PMPCConfig | None = None,
         loss_hessian: ca.Function | None = None,
+        native_fd: bool = False,
     ) -> PMPC:
         """The pMPC of ``model`` (a ``csmbrl.model.dynamics.DynamicsModel``) built for solving:
         f_d = ``model.fd_function(theta_derivatives=False)`` (the same values as the default f_d
         with a Jacobian in (s, u) only: theta is an NLP parameter and every solver runs without
         parametric sensitivities) and its fused linearisations ``model.fd_linearization()`` for
         the Gauss-Newton solvers, with its step 1 from per-solve constants
-        (``model.fd_first_step()``). Layout: ``model.layout``."""
+        (``model.fd_first_step()``). Layout: ``model.layout``.
+
+        ``native_fd`` (off by default): f_d and its fused linearisation from
+        :func:`csmbrl.control.fd_native.build_native_fd` (compiled C, the same numbers to
+        round-off; CasADi's f_d, logged, when no C compiler), for the ``"MX"`` variant only
+        (an external has no SX expansion and is not part of generated NLP code) and solvers
+        that need no second derivative of f_d (the Gauss-Newton ones)."""
         for attr in ("fd_function", "fd_linearization", "layout"):
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
                                 f"layout), got {type(model).__name__}")
-        pmpc = cls(model.fd_function(theta_derivatives=False), loss, limits_config, config,
+        if not isinstance(native_fd, bool):
+            raise TypeError(f"native_fd must be a bool, got {type(native_fd).__name__}")
+        f_d, f_d_lin = model.fd_function(theta_derivatives=False), model.fd_linearization()
+        if native_fd:
+            variant = (config if config is not None else PMPCConfig()).variant
+            if variant != "MX":
+                raise ValueError(f"native_fd needs variant 'MX', got {variant!r}")
+            native = build_native_fd(model.layout, model.config.n_features,
+                                     model.config.targets, model.config.include_noise,
+                                     fallback=True)
+            f_d, f_d_lin = native.f_d, native.f_d_lin
+        pmpc = cls(f_d, loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
-                   f_d_lin=model.fd_linearization(), f_d_mean_lin=model.fd_linearization(True),
+                   f_d_lin=f_d_lin, f_d_mean_lin=model.fd_linearization(True),
                    first_step=model.fd_first_step())
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
