@@ -135,6 +135,14 @@ def test_extreme_inputs_take_the_guarded_paths() -> None:
     z = np.concatenate([fast[0][0][:D], fast[0][1]])
     assert np.abs(p.W @ z + p.b).max() > 1e5  # the C library's sin and cos
     assert _check_against_casadi(model, huge_var + fast, native) < RTOL
+    # a negative variance (not a state f_d is meant for, but no overflow either): the rows
+    # leave the fused exponentials, the same formula as CasADi's
+    s, u = _states(rng, 1)[0]
+    s[D + 2] = -1e-3
+    theta = np.asarray(model.parameters())
+    ref = build_fd_function(LAYOUT, 16, "delta", True, theta_derivatives=False)
+    np.testing.assert_allclose(np.asarray(native.f_d(s, u, theta)), np.asarray(ref(s, u, theta)),
+                               rtol=RTOL, atol=RTOL)
     s, u = _states(rng, 1)[0]
     s[0] = np.nan
     a = np.asarray(build_fd_function(LAYOUT, 16, "delta", True, theta_derivatives=False)(

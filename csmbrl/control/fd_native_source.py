@@ -165,7 +165,8 @@ _EXP_PAIR = r"""
     ep = ((a) * fp_) * (ev_ + od_);                                                          \
     em = ((a) * fm_) * (ev_ - od_);                                                          \
   } while (0)
-/* rows whose h may pass 700 (a huge variance) take exp(+-S - h) separately */
+/* rows whose h may pass 700 (a huge variance), or any s < 0 (a negative variance, outside
+   |S| <= h), take exp(+-S - h) separately */
 #define EXP_TWO(S, a, ep, em)                                                                \
   do {                                                                                       \
     double h_ = (hi + s[j]) / 2;                                                             \
@@ -193,15 +194,18 @@ CLONES static double pair_quad(const double* var, const double* th, const double
   const double* gp = th + M * DZ + 3 * M + 1;
   const double *ka = gp + NP, *gm = ka + NP, *ks = gm + NP;
   const double *c = wk, *sn = wk + M, *s = wk + 2 * M, *e = wk + 3 * M;
-  double quad = 0, smax = 0;
+  double quad = 0, smax = 0, smin = 0;
   int off = 0;
-  for (int k = 0; k < M; ++k) smax = s[k] > smax ? s[k] : smax;
+  for (int k = 0; k < M; ++k) {
+    smax = s[k] > smax ? s[k] : smax;
+    smin = s[k] < smin ? s[k] : smin;
+  }
   for (int i = 0; i < M; ++i) {
     %(ws_decl)s
     const double ci = c[i], si = sn[i], hi = s[i], ei = e[i];
     const double *gpi = gp + off - i, *kai = ka + off - i, *gmi = gm + off - i, *ksi = ks + off - i;
     double acc = 0;
-    if (hi + smax <= 1400) {
+    if (hi + smax <= 1400 && smin >= 0) {
 #define EXPS EXP_PAIR
 %(value_loop)s
 #undef EXPS
@@ -244,16 +248,20 @@ CLONES static double pair_quad_jac(const double* var, const double* th, double* 
   const double *ka = gp + NP, *gm = ka + NP, *ks = gm + NP;
   const double *c = wk, *sn = wk + M, *s = wk + 2 * M, *e = wk + 3 * M;
   double *dq_dm = wk + 6 * M, *dq_ds = wk + 7 * M, *dq_dvs = wk + 8 * M;
-  double quad = 0, smax = 0;
+  double quad = 0, smax = 0, smin = 0;
   int off = 0;
-  for (int k = 0; k < M; ++k) { dq_dm[k] = dq_ds[k] = 0; smax = s[k] > smax ? s[k] : smax; }
+  for (int k = 0; k < M; ++k) {
+    dq_dm[k] = dq_ds[k] = 0;
+    smax = s[k] > smax ? s[k] : smax;
+    smin = s[k] < smin ? s[k] : smin;
+  }
   for (int k = 0; k < D; ++k) dq_dvs[k] = 0;
   for (int i = 0; i < M; ++i) {
     %(ws_decl)s
     const double ci = c[i], si = sn[i], hi = s[i], ei = e[i];
     const double *gpi = gp + off - i, *kai = ka + off - i, *gmi = gm + off - i, *ksi = ks + off - i;
     double rm = 0, rs = 0%(t_decl)s;
-    if (hi + smax <= 1400) {
+    if (hi + smax <= 1400 && smin >= 0) {
 #define EXPS EXP_PAIR
 %(jac_loop)s
 #undef EXPS
