@@ -12,8 +12,8 @@ output i = 0..D-1 with theta_i = ``MomentParams.pack`` block i:
 
 and the hand-written Jacobian of ``moments.moment_jacobian_expressions`` (row and column sums
 of the pair terms accumulated in the same pass). The pair loop is one dense, vectorisable loop
-per row i (``#pragma omp simd``, a branch-free exp), the symmetric half only; the parameters
-stay an input, so a retrained model reuses the library.
+per row i (``#pragma omp simd``; E+-_p = e_i e_j exp(+-S_p) from one range reduction of S_p),
+the symmetric half only; the parameters stay an input, so a retrained model reuses the library.
 
 Contract: the C follows CasADi's external-function API (``casadi.external``): ``<name>``
 (s (2D,), u (U,), theta (P,)) -> s_next (2D,); ``jac_<name>`` -> d s_next / d s (2D, 2D),
@@ -41,7 +41,7 @@ _HEAD = r"""
 #define P (D * P1 + D)
 #define DELTA %(delta)d
 #define NOISE %(noise)d
-#if defined(__x86_64__) && defined(__GNUC__)
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) /* gcc's target_clones */
 #define CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define CLONES
