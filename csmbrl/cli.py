@@ -11,6 +11,8 @@ Commands
     csmbrl demo
 
 ``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0).
+``--force-threshold 60 [--force-gain 0.05]`` lets the measured tool force shrink and brake the
+limits above 60 N (csmbrl.control.force_safety, beyond the paper; off by default).
 
 Settings
 --------
@@ -50,7 +52,8 @@ DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
 _OPTION_PATHS = {"trials": "n_trials", "steps": "n_steps", "horizon": "pmpc.horizon",
                  "features": "model.lgmff.n_features", "n_particles": "task.n_particles",
                  "u_max": "task.u_max", "setting": "limits.setting", "seed": "seed",
-                 "measure": "limits.measure"}
+                 "measure": "limits.measure", "force_threshold": "force.threshold_n",
+                 "force_gain": "force.gain"}
 
 
 #: argparse default of the ln alpha options: not given (None means "off")
@@ -231,6 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="uncertainty measure r of contact-safe (limits.measure): 'paper' "
                             "||Sigma_p||_2, 'prior' RMS of Sigma_p / Sigma_p^0 (default "
                             f"{defaults.limits.measure})")
+        q.add_argument("--force-threshold", type=float, metavar="F0_N",
+                       help="measured-force factor on above F0 newtons (force.threshold_n; "
+                            "beyond the paper, docs/pmpc.md; default off)")
+        q.add_argument("--force-gain", type=float, metavar="ALPHA_F",
+                       help=f"rate alpha_F (1/N) of the force factor exp(-alpha_F (F - F0)) "
+                            f"(force.gain, default {defaults.force.gain})")
         q.add_argument("--set", type=parse_assignment, action="append", metavar="PATH=VALUE",
                        help="any MBRLConfig field by its dotted path, e.g. pmpc.max_iter=50 "
                             "(repeatable; `csmbrl paths` lists them)")

@@ -44,6 +44,12 @@ import numpy as np
 
 from csmbrl.control.acceptance import accept_outcome, brake_plan
 from csmbrl.control.backends import NLPParameters, SolverOutcome
+from csmbrl.control.force_safety import (
+    ForceSafetyConfig,
+    check_force_safety,
+    force_factor_checked,
+    force_limits,
+)
 from csmbrl.control.horizon import check_function
 from csmbrl.control.limits import (
     ControlLimits,
@@ -150,7 +156,37 @@ class PMPC:
         self._params_checked: np.ndarray | None = None
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
+        #: the measured-force factor's settings (beyond the paper; off: set_force_safety)
+        self.force_safety = ForceSafetyConfig()
         self.reset()
+
+    def set_force_safety(self, config: ForceSafetyConfig) -> None:
+        """Use ``config`` for the force factor kappa of :meth:`solve` (csmbrl.control.force_safety;
+        step 1's limits only, so the NLP is unchanged). ValueError unless the base box contains
+        0 and gamma_F >= gamma_t."""
+        if not isinstance(config, ForceSafetyConfig):
+            raise TypeError(f"config must be a ForceSafetyConfig, got {type(config).__name__}")
+        if config.enabled:
+            self._check_force(config)
+        self.force_safety = config
+
+    def _check_force(self, config: ForceSafetyConfig) -> None:
+        check_force_safety(config, self.base_u_min, self.base_u_max,
+                           self.limits_config.gamma_t, self.config.brake_dt)
+
+    def step_limits(self, s0: np.ndarray, n_inv: float = 0.0, var_ref: np.ndarray | None = None,
+                    force_factor: float = 1.0) -> ControlLimits:
+        """Step 1's limits in force at ``s0`` (2D,): Eqs. 11-14 (:meth:`limits_at`) with the
+        measured-force factor ``force_factor`` = kappa in [0, 1] (Eq. F2 of
+        csmbrl.control.force_safety; 1: the limits of Eqs. 11-14 unchanged)."""
+        lim = self.limits_at(s0, n_inv, var_ref)
+        kappa = force_factor_checked(force_factor)
+        if kappa == 1.0:
+            return lim
+        self._check_force(self.force_safety)
+        v = np.asarray(s0, dtype=float)[: self.D][self.layout.vel]
+        return force_limits(lim, kappa, v, self.base_u_min, self.base_u_max, self.force_safety,
+                            self.force_safety.gamma_for(self.config.brake_dt))
 
     @classmethod
     def from_model(
@@ -252,14 +288,19 @@ class PMPC:
     def solve(
         self, s0: np.ndarray, refs: np.ndarray, model_params: np.ndarray, n_inv: float = 0.0,
         u_init: np.ndarray | None = None, var_ref: np.ndarray | None = None,
+        force_factor: float = 1.0,
     ) -> PMPCResult:
         """Plan u_1..u_H from state ``s0`` (2D,) for references ``refs`` (H, R) (row k-2 is the
         reference of s_hat_k) with model weights ``model_params`` (P,), ``n_inv`` = 1/N (mode
         "global") and ``var_ref`` (n_pos,) = Sigma_p^0 > 0, the model's prior position
         variances (measure "prior", which needs it; ignored by the others, None: ones).
         ``u_init`` (H, U) replaces the warm start as the initial guess (its first row is clipped
-        to the limits at s0; no multipliers are passed with it). Wrong shapes, n_inv < 0 or a
-        var_ref entry <= 0 raise ValueError; non-finite values give the braking fallback."""
+        to the limits at s0; no multipliers are passed with it). ``force_factor`` kappa in
+        [0, 1] of the measured force (:meth:`step_limits`; beyond the paper) tightens step 1's
+        limits, the solver's bounds, so u0 and every fallback lie in them. Wrong shapes, n_inv
+        < 0 or a var_ref entry <= 0 raise ValueError; non-finite values give the braking
+        fallback."""
+        force_factor = force_factor_checked(force_factor)
         t_start, c_start = time.perf_counter(), time.thread_time()
         # weights of this model's configuration? (csmbrl.model.fingerprint)
         check_parameters(model_params, self.model_fingerprint)
@@ -268,11 +309,11 @@ class PMPC:
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
                 np.all(np.isfinite(model_params)) and math.isfinite(n_inv) and
                 np.all(np.isfinite(var_ref))):
-            return self._brake_invalid(s0, model_params, refs, n_inv, var_ref)
+            return self._brake_invalid(s0, model_params, refs, n_inv, var_ref, force_factor)
         self._sync_params(model_params)
         self._params_checked = model_params  # unchanged until the solve returns
         try:
-            lim0 = self.limits_at(s0, n_inv, var_ref)
+            lim0 = self.step_limits(s0, n_inv, var_ref, force_factor)
             x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
             q = np.concatenate([s0, refs.ravel(), [n_inv], var_ref])
             p = self._parameters(model_params, q)
@@ -432,7 +473,8 @@ class PMPC:
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,
-                       n_inv: float, var_ref: np.ndarray) -> PMPCResult:
+                       n_inv: float, var_ref: np.ndarray,
+                       force_factor: float = 1.0) -> PMPCResult:
         H, U = self.H, self.U
         nan_h = np.full(H, np.nan)
         nan_hu = np.full((H, U), np.nan)
@@ -444,7 +486,7 @@ class PMPC:
         hi = np.clip(beta * self.base_u_max, self.base_u_min, self.base_u_max)
         u = self._brake_plan(s0, lo, hi)
         if np.all(np.isfinite(s0)) and math.isfinite(n_inv) and np.all(np.isfinite(var_ref)):
-            lim0 = self.limits_at(s0, n_inv, var_ref)
+            lim0 = self.step_limits(s0, n_inv, var_ref, force_factor)
             u[0] = lim0.clip(u[0])
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:

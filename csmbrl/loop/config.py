@@ -7,6 +7,7 @@ Composition
       model:  DynamicsConfig           f_d (Eq. 9) and its LGM-FF fit (model.lgmff: LGMFFConfig)
       pmpc:   PMPCConfig               the pMPC of Eq. 10 (horizon, solver, tolerances, ...)
       limits: LimitsSettings           which limits of Eqs. 11-14 (setting, ln alpha, beta_s, ...)
+      force:  ForceSafetyConfig        the measured-force factor (beyond the paper; off)
       task:   TaskSettings | None      the paper task to build (None: a Task object is passed)
 
 Every default lives in its component's config; this module only composes them.
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from csmbrl.checks import is_int, is_real
+from csmbrl.control.force_safety import ForceSafetyConfig
 from csmbrl.control.limits import PAPER_U_MAX, LimitsConfig
 from csmbrl.control.pmpc import PMPCConfig
 from csmbrl.loop.tasks import TASKS, Task, make_task
@@ -71,6 +73,8 @@ FLAT_KEYS: dict[str, str] = {
     "beta_s": "limits.beta_s",
     "gamma_t": "limits.gamma_t",
     "measure": "limits.measure",
+    "force_threshold_n": "force.threshold_n",
+    "force_gain": "force.gain",
 }
 
 
@@ -203,6 +207,9 @@ class MBRLConfig:
     pmpc: PMPCConfig = field(default_factory=PMPCConfig)
     #: which uncertainty-aware limits (Eqs. 11-14)
     limits: LimitsSettings = field(default_factory=LimitsSettings)
+    #: the measured-force factor of the limits (csmbrl.control.force_safety, Eqs. F1-F2; beyond
+    #: the paper), off unless ``force.threshold_n`` is set
+    force: ForceSafetyConfig = field(default_factory=ForceSafetyConfig)
     #: the paper task to run (None: ``run_mbrl`` is given a Task object)
     task: TaskSettings | None = None
 
@@ -227,7 +234,7 @@ class MBRLConfig:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         _normalise_numbers(self)
         for name, cls in (("model", DynamicsConfig), ("pmpc", PMPCConfig),
-                          ("limits", LimitsSettings)):
+                          ("limits", LimitsSettings), ("force", ForceSafetyConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"{name} must be a {cls.__name__}, got "
                                 f"{type(getattr(self, name)).__name__}")
@@ -237,8 +244,11 @@ class MBRLConfig:
 
     @property
     def setting_name(self) -> str:
-        """Readable name of the limits setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``."""
-        return self.limits.setting_name
+        """Readable name of the limits setting, e.g. ``contact-safe(ln_as=6,ln_at=6)``; with
+        the force factor on, ``+force(F0=60,gain=0.05)`` is appended."""
+        if not self.force.enabled:
+            return self.limits.setting_name
+        return f"{self.limits.setting_name}+force({self.force.label})"
 
     def limits_config(
         self, u_min: float | Sequence[float], u_max: float | Sequence[float],

@@ -26,10 +26,19 @@ The limits' measure "prior" (``LimitsConfig.measure``) reads Sigma_p^0 = the cur
 ``prior_variance()[layout.pos]`` (``var_ref``), passed to every evaluation of the limits and
 every solve, the random controls' included.
 
+Measured force (beyond the paper)
+---------------------------------
+With a :class:`csmbrl.control.force_safety.ForceSafetyConfig` that sets a threshold, the tool
+force F measured at the planning time (``contact_force`` of :meth:`act` / :meth:`plan_ahead`)
+gives kappa(F) (Eq. F1), which tightens step 1's limits of the plan (Eq. F2); :meth:`guard`
+applies the newest measurement, F_{t+1} at the end of the period, to the planned u_{t+1}
+before it is sent: kappa = min(kappa of the plan, kappa(F_{t+1})) and u_{t+1} projected onto
+those limits, which only moves it against the velocity (docs/pmpc.md). Off by default.
+
 Safety
 ------
-Every control returned lies within the limits at the state it was planned from
-(``PMPCResult.u0``'s contract; the random policy draws inside them). The loop
+Every control returned lies within the limits at the state it was planned from, the force
+factor included (``PMPCResult.u0``'s contract; the random policy draws inside them). The loop
 (:mod:`csmbrl.loop.mbrl`) and ``examples/robot_driver.py`` both drive this class.
 """
 
@@ -41,6 +50,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from csmbrl.control.force_safety import ForceSafetyConfig, force_factor, force_limits
 from csmbrl.control.limits import ControlLimits, LimitsConfig, control_limits
 from csmbrl.control.pmpc import PMPC, PMPCConfig, PMPCResult
 from csmbrl.loop.config import MBRLConfig
@@ -58,7 +68,10 @@ class ControlStep:
     ``solve_time`` s (0 for random controls); ``solver_status`` ("random" for the untrained
     model's controls); ``success``; ``fallback`` (the pMPC's safe fallback was used);
     ``iterations``, ``solve_cpu_time`` s of the solve (0 for random controls); ``result`` the
-    full pMPC solve (None for random controls)."""
+    full pMPC solve (None for random controls); ``force_factor`` kappa of the measured force
+    (Eq. F1, 1 when off) the limits include; ``state`` (2D,) the planning state and
+    ``model_limits`` the limits of Eqs. 11-14 there without the force factor (for
+    :meth:`ContactSafeController.guard`)."""
 
     control: np.ndarray
     u_min: np.ndarray
@@ -73,6 +86,9 @@ class ControlStep:
     iterations: int = 0
     solve_cpu_time: float = 0.0
     result: PMPCResult | None = None
+    force_factor: float = 1.0
+    state: np.ndarray | None = None
+    model_limits: ControlLimits | None = None
 
 
 class ContactSafeController:
@@ -85,11 +101,13 @@ class ContactSafeController:
         pmpc_config: horizon, solver and fallback settings (default ``PMPCConfig()``).
         loss_hessian: the loss's Gauss-Newton Hessian for the "sqp-gn" / "ipopt-gn" solvers
             (``Task.loss_hessian``; see ``PMPC.from_model``).
+        force_safety: the measured-force factor (beyond the paper; default off).
     """
 
     def __init__(self, model: DynamicsModel, loss: ca.Function, limits_config: LimitsConfig,
                  pmpc_config: PMPCConfig | None = None,
-                 loss_hessian: ca.Function | None = None) -> None:
+                 loss_hessian: ca.Function | None = None,
+                 force_safety: ForceSafetyConfig | None = None) -> None:
         if not isinstance(model, DynamicsModel):
             raise TypeError(f"model must be a DynamicsModel, got {type(model).__name__}")
         self.layout = model.layout
@@ -97,6 +115,8 @@ class ContactSafeController:
         # theta is an NLP parameter: the solver's f_d skips the derivatives in theta
         self.pmpc = PMPC.from_model(model, loss, limits_config, pmpc_config,
                                     loss_hessian=loss_hessian)
+        self.force_safety = force_safety if force_safety is not None else ForceSafetyConfig()
+        self.pmpc.set_force_safety(self.force_safety)
         self.set_model(model)
 
     @classmethod
@@ -107,13 +127,14 @@ class ContactSafeController:
         ``config.pmpc`` with the task's braking fallback u = -v / brake_dt (``Task.brake_dt``:
         dt x action_scale by default, the control that stops the joints in one step; 1 for the
         arms, whose control is delta(v) per step), and ``model`` (default: an untrained
-        ``DynamicsModel`` of ``config.model`` on the task's layout, seed ``config.seed``)."""
+        ``DynamicsModel`` of ``config.model`` on the task's layout, seed ``config.seed``);
+        the measured-force factor ``config.force``."""
         assert task.layout is not None  # Task.__post_init__ sets it
         if model is None:
             model = DynamicsModel(task.layout, seed=config.seed, config=config.model)
         pmpc_config = replace(config.pmpc, brake_dt=task.brake_dt)
         limits = config.limits_config(task.u_min, task.u_max, task.gamma_t)
-        return cls(model, task.loss, limits, pmpc_config, task.loss_hessian)
+        return cls(model, task.loss, limits, pmpc_config, task.loss_hessian, config.force)
 
     # ------------------------------------------------------------------ model and state
     def set_model(self, model: DynamicsModel) -> None:
@@ -163,41 +184,73 @@ class ContactSafeController:
 
     # ------------------------------------------------------------------ planning
     def act(self, s: np.ndarray, refs: np.ndarray | None = None, *, n_samples: int = 0,
-            rng: np.random.Generator | None = None) -> ControlStep:
+            rng: np.random.Generator | None = None,
+            contact_force: float | None = None) -> ControlStep:
         """The control to apply at the state ``s`` (2D,) (measured, or s_hat predicted).
 
         Trained model: the pMPC's first control for ``refs`` (H, R), the references of the
         states after this control and the H - 1 next ones. Untrained model: a uniform draw
         from ``rng`` inside the limits at ``s`` (``refs`` unused). ``n_samples``: samples
-        collected before this control runs (baseline-2's N)."""
+        collected before this control runs (baseline-2's N). ``contact_force`` (N): the tool
+        force measured last (None: none yet); with the force factor on, kappa(F) tightens the
+        limits (Eq. F2)."""
         n_inv = _n_inv(n_samples)
-        lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref)
+        model_lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref)
+        kappa = force_factor(self.force_safety, contact_force)
+        lim = model_lim if kappa == 1.0 else \
+            self.pmpc.step_limits(s, n_inv, self.var_ref, kappa)
+        extra = {"force_factor": kappa, "state": np.array(s, dtype=float),
+                 "model_limits": model_lim}
         if not self.trained:
             if rng is None:
                 raise ValueError("the untrained model's policy draws random controls: pass rng")
             u = rng.uniform(lim.u_min, lim.u_max)
             return ControlStep(u, lim.u_min, lim.u_max, lim.Ks, lim.Kt, lim.sigma_p_norm, 0.0,
-                               "random", True, False)
+                               "random", True, False, **extra)
         if refs is None:
             raise ValueError(f"a trained model plans: pass refs ({self.horizon}, R)")
-        res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv, var_ref=self.var_ref)
+        res = self.pmpc.solve(s, refs, self.model_params, n_inv=n_inv, var_ref=self.var_ref,
+                              force_factor=kappa)
         # step 1's limits are the numpy ones at s the solve clipped u0 to (the same as
         # res.u_min[0] ...; those would evaluate the logged trajectory, csmbrl.control.plan)
         return ControlStep(np.asarray(res.u0, dtype=float).ravel(), lim.u_min, lim.u_max,
                            float(lim.Ks), np.asarray(lim.Kt, dtype=float), lim.sigma_p_norm,
                            float(res.solve_time_s), str(res.status), bool(res.success),
                            res.fallback is not None, int(res.iterations),
-                           float(res.solve_cpu_s), res)
+                           float(res.solve_cpu_s), res, **extra)
 
     def plan_ahead(self, s_t: np.ndarray, u_t: np.ndarray, refs: np.ndarray | None = None, *,
-                   n_samples: int = 0, rng: np.random.Generator | None = None
-                   ) -> tuple[np.ndarray, ControlStep]:
+                   n_samples: int = 0, rng: np.random.Generator | None = None,
+                   contact_force: float | None = None) -> tuple[np.ndarray, ControlStep]:
         """One-step-ahead planning (Algorithm 1, Sec. IV-A.4): while ``u_t`` runs from the
         measured ``s_t``, predict s_hat_{t+1} = f_d(s_t, u_t) and plan u_{t+1} from it.
         ``refs`` (H, R): references of the states after u_{t+1} .. u_{t+H}; ``n_samples``:
-        samples collected before u_{t+1} runs. Returns (s_hat_{t+1}, the step of u_{t+1})."""
+        samples collected before u_{t+1} runs; ``contact_force`` (N): the force measured at
+        s_t (:meth:`act`). Returns (s_hat_{t+1}, the step of u_{t+1})."""
         s_hat = self.predict(s_t, u_t)
-        return s_hat, self.act(s_hat, refs, n_samples=n_samples, rng=rng)
+        return s_hat, self.act(s_hat, refs, n_samples=n_samples, rng=rng,
+                               contact_force=contact_force)
+
+    def guard(self, step: ControlStep, contact_force: float | None) -> ControlStep:
+        """``step`` under the newest force measurement, just before its control is applied.
+
+        kappa = min(step.force_factor, kappa(F)) (Eq. F1): when it is below the plan's, the
+        control is projected onto the limits of Eq. F2 at the plan's state with that kappa
+        (its bound along the velocity only falls, so the control never pushes harder along it
+        than planned); otherwise ``step`` is returned unchanged. A NaN / negative force gives
+        kappa = 0 (brake)."""
+        kappa = min(step.force_factor, force_factor(self.force_safety, contact_force))
+        if kappa >= step.force_factor:
+            return step
+        if step.state is None or step.model_limits is None:
+            raise ValueError("guard needs a step made by act / plan_ahead (its state and the "
+                             "limits of Eqs. 11-14 there)")
+        pm = self.pmpc
+        v = step.state[: self.layout.D][self.layout.vel]
+        lim = force_limits(step.model_limits, kappa, v, pm.base_u_min, pm.base_u_max,
+                           self.force_safety, self.force_safety.gamma_for(pm.config.brake_dt))
+        return replace(step, control=lim.clip(step.control), u_min=lim.u_min, u_max=lim.u_max,
+                       Ks=float(lim.Ks), Kt=np.asarray(lim.Kt, dtype=float), force_factor=kappa)
 
 
 def _n_inv(n_samples: Any) -> float:

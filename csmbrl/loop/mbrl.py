@@ -137,7 +137,8 @@ class _Loop:
              rng: np.random.Generator) -> ControlStep:
         """u_step planned from ``s_plan`` (s_1 observed, or s_hat_step). Baseline-2's N counts
         the samples collected before u_step is applied: those of the earlier trials plus
-        ``step`` of this trial (N = 0 counts as 1)."""
+        ``step`` of this trial (N = 0 counts as 1). No force is measured before the first
+        step (kappa = 1)."""
         return self.controller.act(s_plan, self.refs(env, step),
                                    n_samples=self.n_samples + step, rng=rng)
 
@@ -161,15 +162,18 @@ class _Loop:
         obs, _ = env.reset(seed=env_seed)
         s = self.state(obs)
         step = self.plan(s, 0, env, rng)  # u* from the observed s_1
+        force_at_s: float | None = None  # measured force at s (none before the first step)
         rows: list[StepRecord] = []
         for j in range(cfg.n_steps):
             u, action = self._applied(step.control, env.action_space)
             obs_next, _, terminated, truncated, info = env.step(action)
             t_next = (j + 1) * dt
             # one-step-ahead (Sec. IV-A.4): u_{j+1} from s_hat_{j+1} (none after the last step)
+            # the force measured at s_j is what a robot knows while it plans (force_at_s)
             if j + 1 < cfg.n_steps:
                 s_hat, nxt = self.controller.plan_ahead(
-                    s, u, self.refs(env, j + 1), n_samples=self.n_samples + j + 1, rng=rng)
+                    s, u, self.refs(env, j + 1), n_samples=self.n_samples + j + 1, rng=rng,
+                    contact_force=force_at_s)
             else:
                 s_hat, nxt = self.controller.predict(s, u), step
             s_next = self.state(obs_next)
@@ -183,8 +187,11 @@ class _Loop:
                 ref_position=np.asarray(m.ref_position, float).reshape(3),
                 solve_time=step.solve_time, solver_status=step.solver_status,
                 success=step.success, fallback=step.fallback,
-                solve_cpu_time=step.solve_cpu_time, iterations=step.iterations))
-            s, step = s_next, nxt
+                solve_cpu_time=step.solve_cpu_time, iterations=step.iterations,
+                force_factor=step.force_factor))
+            # the newest force, measured after u_j, acts on u_{j+1} before it is applied
+            force_at_s = float(m.contact_force)
+            s, step = s_next, self.controller.guard(nxt, force_at_s)
             if progress is not None:
                 progress.update(1)
             if (terminated or truncated) and j + 1 < cfg.n_steps:

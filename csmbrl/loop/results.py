@@ -77,6 +77,9 @@ STEP_FIELDS: dict[str, str] = {
                       "written before the field existed)",
     "iterations": "(L,) int, solver iterations of the plan that gave u_t (0 for random "
                   "controls, -1 in files written before the field existed)",
+    "force_factor": "(L,) kappa in [0, 1] of the measured force the limits of u_t include "
+                    "(csmbrl.control.force_safety, Eq. F1; 1 when off and in files written "
+                    "before the field existed)",
 }
 
 
@@ -108,6 +111,7 @@ class StepRecord:
     fallback: bool
     solve_cpu_time: float
     iterations: int
+    force_factor: float = 1.0
 
 
 #: step fields that measure time, the only ones that differ between identical runs
@@ -115,7 +119,8 @@ TIMING_FIELDS: tuple[str, ...] = ("solve_time", "solve_cpu_time")
 
 #: step fields added later: (field of the same length, fill value) for logs without them
 _LATER_FIELDS: dict[str, tuple[str, Any]] = {"solve_cpu_time": ("solve_time", np.nan),
-                                             "iterations": ("solve_time", -1)}
+                                             "iterations": ("solve_time", -1),
+                                             "force_factor": ("solve_time", 1.0)}
 
 #: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
 TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
@@ -322,6 +327,7 @@ def trial_summary(log: TrialLog) -> dict[str, Any]:
         "max_force_n": float(np.max(force)),
         "mean_force_n": float(np.mean(force)),
         "mean_Ks": float(np.mean(log["Ks"])),
+        "min_force_factor": float(np.min(log["force_factor"])),
         "mean_sigma_p_norm": float(np.mean(log["sigma_p_norm"])),
         "mean_solve_time_s": float(np.mean(log["solve_time"])),
         "max_solve_time_s": float(np.max(log["solve_time"])),

@@ -139,13 +139,16 @@ def parse_setting(text: str) -> tuple[str, float | None, float | None]:
 
 def setting_slug(config: MBRLConfig) -> str:
     """Folder name of a setting, e.g. ``contact-safe_as6_at6``, ``baseline-1``; a measure other
-    than the paper's is appended where it applies (``contact-safe_as6_at6_prior``)."""
-    lim = config.limits
+    than the paper's is appended where it applies (``contact-safe_as6_at6_prior``), the
+    force factor where it is on (``contact-safe_as6_at6_force60_gain0.05``)."""
+    lim, force = config.limits, config.force
+    suffix = "" if not force.enabled else \
+        "_force" + force.label.replace("F0=", "").replace(",", "_").replace("=", "")
     if lim.setting == "baseline-1":
-        return "baseline-1"
+        return "baseline-1" + suffix
     measure = f"_{lim.measure}" if lim.setting == "contact-safe" and lim.measure != "paper" else ""
     return (f"{lim.setting}_as{format_ln_alpha(lim.ln_alpha_s)}"
-            f"_at{format_ln_alpha(lim.ln_alpha_t)}{measure}")
+            f"_at{format_ln_alpha(lim.ln_alpha_t)}{measure}{suffix}")
 
 
 def sweep_specs(

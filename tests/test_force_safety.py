@@ -1,0 +1,254 @@
+"""The measured-force factor of the limits (csmbrl.control.force_safety, beyond the paper).
+
+Closed forms of kappa (Eq. F1) and of the limits with it (Eq. F2) on hand-computed cases, their
+properties over seeded random draws (inside the box, non-empty, moving only against the
+velocity as kappa falls), the box under every force fault, the pMPC's bounds and fallbacks
+inside the force limits, and the controller reacting to a force spike within one step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from csmbrl.control.force_safety import (
+    RECOMMENDED_MIXING,
+    ForceSafetyConfig,
+    force_factor,
+    force_limits,
+)
+from csmbrl.control.limits import ControlLimits, LimitsConfig
+from csmbrl.control.pmpc import PMPCConfig
+from csmbrl.loop.controller import ContactSafeController
+from csmbrl.model.dynamics import DynamicsModel
+from csmbrl.model.layout import StateLayout
+
+ON = ForceSafetyConfig(threshold_n=50.0, gain=0.05, beta_f=0.1)
+BOX = 0.2
+LO, HI = np.full(2, -BOX), np.full(2, BOX)
+ARM = StateLayout(2)
+M = 4  # few features: the same graph as M = 65, cheap to build and solve
+
+
+def _lim(Ks: float, Kt: np.ndarray) -> ControlLimits:
+    kt = np.asarray(Kt, dtype=float)
+    return ControlLimits(u_min=np.clip(Ks * LO - kt, LO, HI), u_max=np.clip(Ks * HI - kt, LO, HI),
+                         Ks=Ks, Kt=kt, sigma_p_norm=0.0, r=0.0)
+
+
+# ------------------------------------------------------------------ closed forms
+def test_force_factor_closed_form() -> None:
+    assert force_factor(ON, 0.0) == 1.0
+    assert force_factor(ON, 50.0) == 1.0  # at the threshold: unchanged
+    # 20 N above F_0 at alpha_F = 0.05 / N: exp(-1)
+    assert force_factor(ON, 70.0) == pytest.approx(math.exp(-1.0), rel=1e-15)
+    assert force_factor(ON, np.array([150.0])) == pytest.approx(math.exp(-5.0), rel=1e-15)
+    assert force_factor(ON, None) == 1.0  # nothing measured yet
+    assert force_factor(ForceSafetyConfig(), 1e6) == 1.0  # off
+
+
+@pytest.mark.parametrize("bad", [math.nan, -1.0, -1e-12, math.inf, -math.inf])
+def test_force_factor_of_a_failed_sensor_is_zero(bad: float) -> None:
+    assert force_factor(ON, bad) == 0.0
+
+
+def test_force_factor_of_a_huge_force_is_zero_without_overflow() -> None:
+    assert force_factor(ON, 1e300) == 0.0
+    with pytest.raises(ValueError, match="scalar"):
+        force_factor(ON, [1.0, 2.0])
+
+
+def test_force_limits_closed_form() -> None:
+    # Ks = 0.8, Kt = 0.1 v (c_m = 0.1 <= gamma_t), v = (0.2, -0.1), kappa = 0.5, beta_F = 0.1,
+    # gamma_F = 1: a = 0.1 + 0.9 * 0.5 = 0.55, Kt^F = 0.5 * 0.1 v + 0.5 * v = 0.55 v
+    v = np.array([0.2, -0.1])
+    out = force_limits(_lim(0.8, 0.1 * v), 0.5, v, LO, HI, ON, 1.0)
+    np.testing.assert_allclose(out.Kt, [0.11, -0.055], rtol=1e-14)
+    # joint 0 (v > 0): u_max^F = 0.8 * 0.55 * 0.2 - 0.11 = -0.022, u_min^F = -0.16 - 0.11 -> -0.2
+    # joint 1 (v < 0): u_max^F = 0.16 + 0.055 -> 0.2, u_min^F = -0.088 + 0.055 = -0.033
+    np.testing.assert_allclose(out.u_max, [-0.022, 0.2], rtol=1e-12)
+    np.testing.assert_allclose(out.u_min, [-0.2, -0.033], rtol=1e-12)
+    assert out.Ks == pytest.approx(0.8 * 0.55, rel=1e-15)
+
+
+def test_kappa_one_is_the_limits_of_eqs_11_14() -> None:
+    lim = _lim(0.7, np.array([0.01, -0.02]))
+    assert force_limits(lim, 1.0, np.array([0.1, -0.2]), LO, HI, ON, 1.0) is lim
+
+
+def test_kappa_zero_collapses_the_push_side_onto_braking() -> None:
+    # kappa = 0: Kt^F = gamma_F v, the bound along v is Ks beta_F u_max - v; the braking control
+    # -v (the pMPC's fallback with brake_dt = 1) lies inside
+    v = np.array([0.15, -0.05])
+    out = force_limits(_lim(1.0, np.zeros(2)), 0.0, v, LO, HI, ON, 1.0)
+    np.testing.assert_allclose(out.u_max[0], 0.1 * 0.2 - 0.15, rtol=1e-12)
+    np.testing.assert_allclose(out.u_min[1], -0.1 * 0.2 + 0.05, rtol=1e-12)
+    assert out.contains(-v)
+
+
+def test_zero_velocity_scales_both_bounds() -> None:
+    out = force_limits(_lim(0.9, np.zeros(2)), 0.0, np.zeros(2), LO, HI, ON, 1.0)
+    np.testing.assert_allclose(out.u_max, 0.9 * 0.1 * HI, rtol=1e-15)
+    np.testing.assert_allclose(out.u_min, 0.9 * 0.1 * LO, rtol=1e-15)
+
+
+# ------------------------------------------------------------------ properties (Monte Carlo)
+def test_properties_over_random_draws() -> None:
+    """2000 seeded draws: inside the box, non-empty; for kappa_2 < kappa_1 both bounds move
+    against v (nested towards 0 at v = 0), so a projection never pushes harder along v."""
+    rng = np.random.default_rng(7)
+    gamma_t, gamma_f = 0.2, 1.0
+    for _ in range(2000):
+        v = rng.uniform(-1.5, 1.5, 2) * rng.integers(0, 2, 2)  # some joints at rest
+        Ks = rng.uniform(0.3, 1.0)
+        lim = _lim(Ks, rng.uniform(0.0, gamma_t) * v)
+        k1 = rng.uniform(0.0, 1.0)
+        k2 = rng.uniform(0.0, k1)
+        cfg = dataclasses.replace(ON, beta_f=rng.uniform(0.01, 1.0))
+        a, b = (force_limits(lim, k, v, LO, HI, cfg, gamma_f) for k in (k1, k2))
+        for out in (a, b):
+            assert np.all(out.u_min <= out.u_max)
+            assert np.all(out.u_min >= LO) and np.all(out.u_max <= HI)
+        pos, neg, rest = v > 0, v < 0, v == 0
+        assert np.all(b.u_max[pos] <= a.u_max[pos] + 1e-15)
+        assert np.all(b.u_min[pos] <= a.u_min[pos] + 1e-15)
+        assert np.all(b.u_min[neg] >= a.u_min[neg] - 1e-15)
+        assert np.all(b.u_max[neg] >= a.u_max[neg] - 1e-15)
+        assert np.all(b.u_max[rest] <= a.u_max[rest] + 1e-15)
+        assert np.all(b.u_min[rest] >= a.u_min[rest] - 1e-15)
+        u = rng.uniform(a.u_min, a.u_max)
+        du = b.clip(u) - u
+        assert np.all(np.sign(v) * du <= 1e-15)
+        assert np.all(np.abs(b.clip(u)[rest]) <= np.abs(u[rest]) + 1e-15)
+
+
+def test_config_validation() -> None:
+    for bad in ({"threshold_n": -1.0}, {"threshold_n": math.nan}, {"gain": 0.0},
+                {"beta_f": 0.0}, {"beta_f": 1.5}, {"gamma_f": -0.1}, {"threshold_n": True}):
+        with pytest.raises(ValueError):
+            ForceSafetyConfig(**bad)  # type: ignore[arg-type]
+    assert not ForceSafetyConfig().enabled and RECOMMENDED_MIXING.enabled
+    assert ForceSafetyConfig(gamma_f=None).gamma_for(0.5) == 2.0
+
+
+# ------------------------------------------------------------------ pMPC and controller
+def _transitions(seed: int, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random smooth transitions of a 2-joint arm (a damped double integrator)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, 4))
+    u = rng.uniform(-BOX, BOX, (n, 2))
+    x1 = x.copy()
+    x1[:, 2:] = 0.9 * x[:, 2:] + u
+    x1[:, :2] += 0.1 * x1[:, 2:]
+    return ARM.embed(x), u, ARM.embed(x1)
+
+
+def _loss() -> ca.Function:
+    s, ref = ca.SX.sym("s", 2 * ARM.D), ca.SX.sym("ref", ARM.D)
+    return ca.Function("l", [s, ref], [ca.sumsqr(s[: ARM.D] - ref)], ["s", "ref"], ["l"])
+
+
+@functools.cache
+def _controller(fallback: str = "brake", budget: float | None = None) -> ContactSafeController:
+    model = DynamicsModel(ARM, n_features=M, seed=0).fit(*_transitions(1))
+    limits = LimitsConfig.from_log(6.0, 6.0, u_min=-BOX, u_max=BOX, gamma_t=0.2)
+    return ContactSafeController(model, _loss(), limits,
+                                 PMPCConfig(horizon=5, brake_dt=1.0, fallback=fallback,
+                                            time_budget_s=budget), force_safety=ON)
+
+
+def _state(v: np.ndarray) -> np.ndarray:
+    mu = ARM.from_angles(np.array([0.3, -0.4]), v)
+    return np.concatenate([mu, np.zeros_like(mu)])
+
+
+def _refs(c: ContactSafeController) -> np.ndarray:
+    return np.tile(ARM.from_angles(np.array([1.0, 0.5]), np.zeros(2)), (c.horizon, 1))
+
+
+@pytest.mark.parametrize("force", [0.0, 60.0, 120.0, 1e9, math.nan, -3.0, math.inf])
+def test_plan_inside_the_force_limits_and_the_box(force: float) -> None:
+    c = _controller()
+    c.reset()
+    s = _state(np.array([0.4, -0.3]))
+    step = c.act(s, _refs(c), contact_force=force)
+    kappa = force_factor(ON, force)
+    assert step.force_factor == kappa
+    expect = c.pmpc.step_limits(s, 1.0, c.var_ref, kappa)
+    np.testing.assert_array_equal(step.u_min, expect.u_min)
+    np.testing.assert_array_equal(step.u_max, expect.u_max)
+    assert np.all(step.u_min <= step.control) and np.all(step.control <= step.u_max)
+    assert np.all(np.abs(step.control) <= BOX)
+
+
+@pytest.mark.parametrize("fallback", ["brake", "shifted_plan"])
+def test_every_fallback_lies_in_the_force_limits(fallback: str) -> None:
+    # a time budget no evaluation fits in: every solve fails and falls back
+    c = _controller(fallback, budget=1e-9)
+    c.reset()
+    s = _state(np.array([0.5, 0.2]))
+    first = c.act(s, _refs(c))  # a previous plan under the limits without force
+    assert first.fallback and first.force_factor == 1.0
+    for force in (80.0, 500.0, math.nan):
+        step = c.act(s, _refs(c), contact_force=force)
+        lim = c.pmpc.step_limits(s, 1.0, c.var_ref, force_factor(ON, force))
+        assert step.fallback and lim.contains(step.control)
+        # never pushing harder along v than the limits without force allow
+        assert np.all(np.sign(s[4:6]) * (step.control - first.u_max * (s[4:6] > 0)
+                                         - first.u_min * (s[4:6] < 0)) <= 0.0)
+    # a non-finite input brakes inside the force limits as well
+    bad = _refs(c).copy()
+    bad[0, 0] = math.nan
+    res = c.pmpc.solve(s, bad, c.model_params, var_ref=c.var_ref, force_factor=0.0)
+    assert res.fallback == "brake"
+    assert c.pmpc.step_limits(s, 0.0, c.var_ref, 0.0).contains(res.u0)
+
+
+def test_guard_reacts_to_a_spike_within_one_step() -> None:
+    """A plan made at kappa = 1 and a spike measured just before it is applied: the control sent
+    is inside the braking limits of kappa(F), and not pushing harder along v than planned."""
+    c = _controller()
+    c.reset()
+    v = np.array([0.35, -0.25])
+    s = _state(v)
+    step = c.act(s, _refs(c), contact_force=10.0)
+    assert step.force_factor == 1.0
+    guarded = c.guard(step, 150.0)
+    kappa = math.exp(-0.05 * 100.0)
+    assert guarded.force_factor == pytest.approx(kappa, rel=1e-15)
+    expect = force_limits(step.model_limits, kappa, v, LO, HI, ON, 1.0)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(guarded.u_min, expect.u_min)
+    np.testing.assert_array_equal(guarded.u_max, expect.u_max)
+    assert expect.contains(guarded.control)
+    assert np.all(np.sign(v) * (guarded.control - step.control) <= 0.0)
+    # a lower force afterwards never loosens what was planned
+    assert c.guard(step, 10.0) is step
+    assert c.guard(guarded, 10.0) is guarded
+    assert c.guard(step, math.nan).force_factor == 0.0
+
+
+def test_force_off_is_the_paper_controller() -> None:
+    c = _controller()
+    off = ContactSafeController(c.model, _loss(), c.limits_config,
+                                PMPCConfig(horizon=5, brake_dt=1.0))
+    s = _state(np.array([0.3, 0.1]))
+    a = off.act(s, _refs(off), contact_force=1e6)
+    b = off.guard(a, 1e6)
+    assert b is a and a.force_factor == 1.0
+
+
+def test_force_safety_checks_its_conditions() -> None:
+    model = DynamicsModel(ARM, n_features=M, seed=0)
+    limits = LimitsConfig.from_log(6.0, 6.0, u_min=-BOX, u_max=BOX, gamma_t=0.2)
+    with pytest.raises(ValueError, match="gamma_F"):
+        ContactSafeController(model, _loss(), limits, PMPCConfig(horizon=3, brake_dt=1.0),
+                              force_safety=dataclasses.replace(ON, gamma_f=0.1))
+    shifted = LimitsConfig.from_log(6.0, 6.0, u_min=0.05, u_max=BOX, gamma_t=0.2)
+    with pytest.raises(ValueError, match="containing 0"):
+        ContactSafeController(model, _loss(), shifted, PMPCConfig(horizon=3, brake_dt=1.0),
+                              force_safety=ON)
