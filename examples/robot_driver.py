@@ -19,12 +19,18 @@ s_{t+1} early; with ``--realtime`` ``wait()`` also sleeps until the period's dea
 driver counts the periods whose planning overran (the pMPC's CPU-time limit is then set to
 80% of the period, so a late solve ends in the pMPC's safe fallback instead of blocking).
 
+The measured tool force (``info["contact_force"]`` of the simulation; a robot's force-torque
+sensor) goes to the controller each period (beyond the paper, off unless
+``--force-threshold`` is given): the force measured at s_t enters the plan of u_{t+1}, and the
+force measured when the period ends guards u_{t+1} just before it is sent
+(``ContactSafeController.guard``): above the threshold the limits shrink and brake.
+
 Two phases, as in Algorithm 1: ``--warmup`` periods with the untrained model (random controls
 inside the limits in force), a fit of the model on those samples, then ``--steps`` periods
 with the pMPC. Every control sent is within the limits in force at the state it was planned
 from (the controller's contract) and is clipped to the actuator's range before it is sent.
 
-    python examples/robot_driver.py --warmup 40 --steps 60 [--realtime]
+    python examples/robot_driver.py --warmup 40 --steps 60 [--realtime] [--force-threshold 60]
 """
 
 from __future__ import annotations
@@ -114,30 +120,36 @@ def drive(controller: ContactSafeController, arm: SimulatedArm, n_periods: int,
 
     controller.reset()
     s = controller.state(*arm.measure())
+    force: float | None = None  # the force measured at s (none before the first period)
     step = controller.act(s, refs(0), n_samples=n_samples, rng=rng)
     S, U, S_next, errors, plan_s, missed = [], [], [], [], [], 0
-    statuses, inside = [], []
+    statuses, inside, factors, forces = [], [], [], []
     for t in range(n_periods):
         u = step.control
         statuses.append(step.solver_status)
         inside.append(bool(np.all(step.u_min <= u) and np.all(u <= step.u_max)))
+        factors.append(step.force_factor)
         u = arm.send(u)
         t0 = time.perf_counter()
         if t + 1 < n_periods:  # plan u_{t+1} while u_t runs
             _, step = controller.plan_ahead(s, u, refs(t + 1), n_samples=n_samples + t + 1,
-                                            rng=rng)
+                                            rng=rng, contact_force=force)
         plan_s.append(time.perf_counter() - t0)
         if not arm.wait():
             missed += 1
         s_next = controller.state(*arm.measure())
+        force = float(arm.info.get("contact_force", np.nan))
+        step = controller.guard(step, force)  # the newest force, before u_{t+1} is sent
         S.append(s[: controller.layout.D])
         U.append(u)
         S_next.append(s_next[: controller.layout.D])
         errors.append(float(arm.info.get("tracking_error", np.nan)))
+        forces.append(force)
         s = s_next
     return {"S": np.array(S), "U": np.array(U), "S_next": np.array(S_next),
             "tracking_error_m": np.array(errors), "plan_time_s": np.array(plan_s),
-            "missed_deadlines": missed, "solver_status": statuses, "within_limits": inside}
+            "missed_deadlines": missed, "solver_status": statuses, "within_limits": inside,
+            "force_factor": np.array(factors), "contact_force_n": np.array(forces)}
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -149,11 +161,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--features", type=int, default=30, help="M, Fastfood frequencies")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--realtime", action="store_true", help="hold the period in wall-clock time")
+    p.add_argument("--force-threshold", type=float, metavar="F0_N",
+                   help="measured-force factor above F0 newtons (beyond the paper; default off)")
+    p.add_argument("--force-gain", type=float, default=0.05, metavar="ALPHA_F",
+                   help="rate alpha_F (1/N) of the force factor (default 0.05)")
     args = p.parse_args(argv)
     if args.warmup < 2 or args.steps < 1:
         p.error("need --warmup >= 2 and --steps >= 1")
     config = MBRLConfig(seed=args.seed, task=TaskSettings("mixing", args.n_particles)).override(
-        {"model.lgmff.n_features": args.features})
+        {"model.lgmff.n_features": args.features, "force.threshold_n": args.force_threshold,
+         "force.gain": args.force_gain})
     assert config.task is not None
     task = config.task.make()
     if args.realtime:  # a late solve ends in the pMPC's fallback, not in a missed period
@@ -172,7 +189,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
               f"{100 * np.mean(r['tracking_error_m']):.2f} cm, planning "
               f"{1e3 * np.mean(r['plan_time_s']):.1f} ms mean / "
               f"{1e3 * np.max(r['plan_time_s']):.1f} ms max, "
-              f"{r['missed_deadlines']} missed deadline(s), {arm.n_clipped} clipped")
+              f"{r['missed_deadlines']} missed deadline(s), {arm.n_clipped} clipped, "
+              f"max force {np.nanmax(r['contact_force_n']):.1f} N, "
+              f"least force factor {np.min(r['force_factor']):.2f}")
         if phase == "warmup":  # Algorithm 1's trainLGM on the warm-up samples
             w = results["warmup"]
             model = DynamicsModel(StateLayout(task.n_joints), seed=config.seed,

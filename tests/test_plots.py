@@ -16,6 +16,7 @@ from csmbrl.studies.plots import (
     make_figures,
     mean_ci95,
     plot_control_limits,
+    plot_force_factor,
     plot_ks_band,
     plot_reliability,
     trial_curves,
@@ -142,3 +143,18 @@ def test_bad_plot_inputs_raise(tmp_path: os.PathLike[str]) -> None:
     run = tmp_path / "baseline-1" / "seed_0"
     with pytest.raises(ValueError, match="joint 5 out of range"):
         plot_control_limits({"a": run}, tmp_path / "f", joint=5)
+
+
+def test_force_factor_figure(tmp_path: os.PathLike[str]) -> None:
+    rng = np.random.default_rng(3)
+    run = tmp_path / "forced"
+    write_json(run / "config.json", {"setting_name": "f", "dt": 0.1,
+                                     "force": {"threshold_n": 1.0, "gain": 2.0}})
+    log = _log(0, rng)
+    arrays = dict(log.arrays)
+    arrays["force_factor"] = np.exp(-2.0 * np.maximum(0.0, arrays["contact_force"] - 1.0))
+    save_trial(run, TrialLog(0, arrays))
+    (path,) = plot_force_factor({"f": run}, tmp_path / "ff", formats=["png"])
+    assert path.read_bytes()[:8].startswith(b"\x89PNG") and path.stat().st_size > 5000
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_force_factor({}, tmp_path / "none")

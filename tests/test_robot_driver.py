@@ -31,3 +31,20 @@ def test_robot_driver_runs_both_phases_within_the_limits(capsys: pytest.CaptureF
         np.testing.assert_array_equal(r["S"][1:], r["S_next"][:-1])
     out = capsys.readouterr().out
     assert "warmup: 5 periods" in out and "pmpc: 3 periods" in out
+
+
+def test_robot_driver_feeds_the_measured_force_to_the_limits() -> None:
+    """With a threshold of 0 N every contact lowers kappa = exp(-alpha_F F) (Eq. F1): the
+    factor of each period's control is the smaller of the plan's (force at s_t) and the one of
+    the force measured when the previous period ended."""
+    main = runpy.run_path(str(EXAMPLE))["main"]
+    gain = 0.5
+    res = main(["--warmup", "8", "--steps", "4", "--n-particles", "100", "--features", "6",
+                "--force-threshold", "0", "--force-gain", str(gain)])
+    for r in res.values():
+        assert all(r["within_limits"])
+        f, k = r["contact_force_n"], r["force_factor"]
+        assert k[0] == 1.0  # nothing measured before the first period
+        # period t + 1's control was guarded with the force measured at the end of period t
+        assert np.all(k[1:] <= np.exp(-gain * f[:-1]) * (1 + 1e-12))
+    assert np.min(np.concatenate([r["force_factor"] for r in res.values()])) < 1.0

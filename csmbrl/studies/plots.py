@@ -11,6 +11,9 @@ Figures
   scaling / translating (Fig. 10);
 - :func:`plot_ks_band`: per trial, the mean Ks over seeds with the band of the seeds' trial
   means and the 5-95% band of all steps;
+- :func:`plot_force_factor`: the measured contact force against the threshold F_0 and the
+  force factor kappa of the limits per step over one trial (csmbrl.control.force_safety,
+  beyond the paper; drawn by make_figures for runs with the factor on);
 - :func:`plot_reliability`: reliability diagram, predicted against observed coverage of the
   central intervals of Gaussian predictions (csmbrl.model.calibration);
 - :func:`make_figures`: all of them that the folder's runs allow (``csmbrl plot DIR``).
@@ -311,6 +314,36 @@ def plot_control_limits(
     return _save(fig, out_stem, formats)
 
 
+def plot_force_factor(
+    runs: Mapping[str, Path], out_stem: Path, trial: int = 0, *,
+    formats: Sequence[str] = FORMATS
+) -> list[Path]:
+    """Measured contact force F (N, with the run's threshold F_0 where it has one) and the
+    force factor kappa (Eq. F1) of the limits of each step's control over one trial, one
+    panel per run."""
+    if not runs:
+        raise ValueError("plot_force_factor needs at least one run")
+    fig = Figure(figsize=(7.0, 2.4 * len(runs)))
+    axes = np.atleast_1d(fig.subplots(len(runs), 1, sharex=True, squeeze=False).ravel())
+    for ax, (label, run) in zip(axes, runs.items(), strict=True):
+        (log,) = load_trials(run, [trial])
+        t = log["time"]
+        ax.plot(t, log["contact_force"], color="C3", lw=1.0, label="F")
+        f0 = (read_json(run / "config.json").get("force") or {}).get("threshold_n")
+        if f0 is not None:
+            ax.axhline(f0, color="C3", ls="--", lw=0.8, label="F_0")
+        ax.set_ylabel("force [N]")
+        ax.set_title(f"{label}, trial {trial + 1}", fontsize=8)
+        ax.grid(alpha=0.3)
+        k_ax = ax.twinx()
+        k_ax.step(t, log["force_factor"], where="post", color="C0", lw=1.0, label="kappa")
+        k_ax.set_ylim(-0.05, 1.05)
+        k_ax.set_ylabel("force factor kappa", color="C0")
+    axes[0].legend(fontsize=7, loc="upper left")
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, out_stem, formats)
+
+
 def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] | None = None,
                  trial: int = 0, formats: Sequence[str] = FORMATS) -> list[Path]:
     """Draw every figure the runs below ``root`` allow into ``out_dir`` (default root/figures),
@@ -345,5 +378,10 @@ def make_figures(root: str | os.PathLike[str], out_dir: str | os.PathLike[str] |
     paths += plot_force_velocity_map(first, out / "force_velocity_map", formats=formats)
     paths += plot_control_limits(first, out / "control_limits", trial=trial,
                                  formats=formats)
+    forced = {name: run for name, run in first.items()
+              if (read_json(run / "config.json").get("force") or {}).get("threshold_n")
+              is not None}
+    if forced:
+        paths += plot_force_factor(forced, out / "force_factor", trial=trial, formats=formats)
     logger.info("wrote %d figure files to %s", len(paths), out)
     return paths
