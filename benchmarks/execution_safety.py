@@ -19,8 +19,10 @@ The model-only runs reuse the committed ones (``benchmarks/results/paper_mixing_
 larger n_trials: their first trials are used); the others
 run under ``--runs-dir``. Rerunning the same command resumes (trial by trial); ``--seeds N``
 runs seeds 0..N-1, so a study runs in pieces; ``--collect`` runs nothing and rebuilds the JSON
-from the runs finished so far. ``--quick`` is a pipeline test (tiny sizes, 100-particle mixing
-with F_0 = 1.4 N, not the paper's; scooping not run unless ``--tasks`` names it).
+from the runs finished so far. ``--quick`` is the short pilot of docs/pmpc.md, not the paper's
+sizes: 100-particle mixing, M = 30, 8 x 50 steps, 5 seeds, F_0 = 1.4 N (the 95th percentile of
+that scene's force in its trained trials), alpha_F = 2 / N (alpha_F F_0 about 3, as 0.05 x 60);
+scooping only where ``--tasks`` names it.
 
 Writes ``--out`` (default ``benchmarks/results/execution_safety[_quick].json``): ``rows``, per
 task and setting, ``task``, ``setting``, ``seeds`` (those finished in both settings),
@@ -61,7 +63,7 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
                  "committed": "paper_scooping_full_runs"},
 }
 QUICK: dict[str, dict[str, Any]] = {
-    "mixing": {"seeds": 2, "trials": 4, "steps": 30, "particles": 100, "features": 20,
+    "mixing": {"seeds": 5, "trials": 8, "steps": 50, "particles": 100, "features": 30,
                "max_evaluations": 8, "force": {"threshold_n": 1.4, "gain": 2.0},
                "committed": None},
     "scooping": {"seeds": 1, "trials": 2, "steps": 20, "particles": 100, "features": 10,
