@@ -79,7 +79,8 @@ def test_flat_names_map_to_their_fields() -> None:
     flat = {"horizon": 4, "solver": "sqp-qpoases", "pmpc_variant": "SX", "solver_tol": 1e-4,
             "cost_scale": 100.0, "n_features": 12, "targets": "absolute", "setting": "baseline-2",
             "ln_alpha_s": 2.0, "ln_alpha_t": None, "beta_s": 0.5, "gamma_t": 0.1,
-            "time_budget_s": 0.1, "measure": "prior"}
+            "time_budget_s": 0.1, "measure": "prior", "force_threshold_n": 60.0,
+            "force_gain": 0.1}
     assert set(flat) | {"variance"} == set(FLAT_KEYS)
     cfg = MBRLConfig(**flat)
     for key, value in flat.items():

@@ -56,6 +56,7 @@ def synthetic_log(trial: int, rng: np.random.Generator, L: int = 40, k: int = 2)
         "fallback": np.arange(L) == L - 1,
         "iterations": rng.integers(0, 10, size=L),
         "solve_cpu_time": rng.uniform(0, 0.01, size=L),
+        "force_factor": rng.uniform(0, 1, size=L),
     }
     assert set(a) == set(STEP_FIELDS)
     return TrialLog(trial=trial, arrays=a)

@@ -1,7 +1,8 @@
 """The probabilistic MPC (paper Eq. 10) with its uncertainty-aware control limits.
 
 The pose loss through forward kinematics (``losses``, Eq. 15); the scaling Ks and translating
-Kt limits (``limits``, Eqs. 11-14); the horizon's predicted states and their Gauss-Newton
+Kt limits (``limits``, Eqs. 11-14) and the measured-force factor on them (``force_safety``,
+beyond the paper); the horizon's predicted states and their Gauss-Newton
 linearisation (``horizon``); the pMPC (``pmpc``) with its settings (``pmpc_config``), its NLP
 built once with parameters (``pmpc_nlp``), the acceptance of a solve's outcome and the braking
 fallback (``acceptance``) and its result (``plan``); the solver registry (``solvers``) and the

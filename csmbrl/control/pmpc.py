@@ -161,29 +161,26 @@ class PMPC:
         self.reset()
 
     def set_force_safety(self, config: ForceSafetyConfig) -> None:
-        """Use ``config`` for the force factor kappa of :meth:`solve` (csmbrl.control.force_safety;
-        step 1's limits only, so the NLP is unchanged). ValueError unless the base box contains
-        0 and gamma_F >= gamma_t."""
+        """Use ``config`` for :meth:`solve`'s force factor (csmbrl.control.force_safety; step 1's
+        limits only, the NLP is unchanged); ValueError unless the box contains 0 and gamma_F >=
+        gamma_t (when on)."""
         if not isinstance(config, ForceSafetyConfig):
             raise TypeError(f"config must be a ForceSafetyConfig, got {type(config).__name__}")
         if config.enabled:
-            self._check_force(config)
+            check_force_safety(config, self.base_u_min, self.base_u_max,
+                               self.limits_config.gamma_t, self.config.brake_dt)
         self.force_safety = config
-
-    def _check_force(self, config: ForceSafetyConfig) -> None:
-        check_force_safety(config, self.base_u_min, self.base_u_max,
-                           self.limits_config.gamma_t, self.config.brake_dt)
 
     def step_limits(self, s0: np.ndarray, n_inv: float = 0.0, var_ref: np.ndarray | None = None,
                     force_factor: float = 1.0) -> ControlLimits:
-        """Step 1's limits in force at ``s0`` (2D,): Eqs. 11-14 (:meth:`limits_at`) with the
-        measured-force factor ``force_factor`` = kappa in [0, 1] (Eq. F2 of
-        csmbrl.control.force_safety; 1: the limits of Eqs. 11-14 unchanged)."""
+        """Step 1's limits in force at ``s0`` (2D,): Eqs. 11-14 (:meth:`limits_at`) with the force
+        factor kappa = ``force_factor`` in [0, 1] (Eq. F2, csmbrl.control.force_safety; 1: none)."""
         lim = self.limits_at(s0, n_inv, var_ref)
         kappa = force_factor_checked(force_factor)
         if kappa == 1.0:
             return lim
-        self._check_force(self.force_safety)
+        check_force_safety(self.force_safety, self.base_u_min, self.base_u_max,
+                           self.limits_config.gamma_t, self.config.brake_dt)
         v = np.asarray(s0, dtype=float)[: self.D][self.layout.vel]
         return force_limits(lim, kappa, v, self.base_u_min, self.base_u_max, self.force_safety,
                             self.force_safety.gamma_for(self.config.brake_dt))
@@ -295,11 +292,9 @@ class PMPC:
         "global") and ``var_ref`` (n_pos,) = Sigma_p^0 > 0, the model's prior position
         variances (measure "prior", which needs it; ignored by the others, None: ones).
         ``u_init`` (H, U) replaces the warm start as the initial guess (its first row is clipped
-        to the limits at s0; no multipliers are passed with it). ``force_factor`` kappa in
-        [0, 1] of the measured force (:meth:`step_limits`; beyond the paper) tightens step 1's
-        limits, the solver's bounds, so u0 and every fallback lie in them. Wrong shapes, n_inv
-        < 0 or a var_ref entry <= 0 raise ValueError; non-finite values give the braking
-        fallback."""
+        to the limits at s0; no multipliers are passed with it). ``force_factor``: kappa of the
+        measured force in step 1's bounds (:meth:`step_limits`). Wrong shapes, n_inv < 0 or a
+        var_ref entry <= 0 raise ValueError; non-finite values give the braking fallback."""
         force_factor = force_factor_checked(force_factor)
         t_start, c_start = time.perf_counter(), time.thread_time()
         # weights of this model's configuration? (csmbrl.model.fingerprint)
@@ -473,8 +468,7 @@ class PMPC:
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,
-                       n_inv: float, var_ref: np.ndarray,
-                       force_factor: float = 1.0) -> PMPCResult:
+                       n_inv: float, var_ref: np.ndarray, force_factor: float = 1.0) -> PMPCResult:
         H, U = self.H, self.U
         nan_h = np.full(H, np.nan)
         nan_hu = np.full((H, U), np.nan)

@@ -77,11 +77,9 @@ STEP_FIELDS: dict[str, str] = {
                       "written before the field existed)",
     "iterations": "(L,) int, solver iterations of the plan that gave u_t (0 for random "
                   "controls, -1 in files written before the field existed)",
-    "force_factor": "(L,) kappa in [0, 1] of the measured force the limits of u_t include "
-                    "(csmbrl.control.force_safety, Eq. F1; 1 when off and in files written "
-                    "before the field existed)",
+    "force_factor": "(L,) kappa of the measured force in the limits of u_t (Eq. F1, "
+                    "csmbrl.control.force_safety; 1 when off and in files before the field)",
 }
-
 
 
 @dataclass(frozen=True)
@@ -319,15 +317,12 @@ def trial_summary(log: TrialLog) -> dict[str, Any]:
     err = log["tracking_error"].astype(float)
     force = log["contact_force"].astype(float)
     record: dict[str, Any] = {
-        "trial": log.trial,
-        "n_steps": log.n_steps,
+        "trial": log.trial, "n_steps": log.n_steps,
         "tracking_error_m": float(np.mean(err)),
         "tracking_error_cm": float(100.0 * np.mean(err)),
         "final_tracking_error_cm": float(100.0 * err[-1]),
-        "max_force_n": float(np.max(force)),
-        "mean_force_n": float(np.mean(force)),
-        "mean_Ks": float(np.mean(log["Ks"])),
-        "min_force_factor": float(np.min(log["force_factor"])),
+        "max_force_n": float(np.max(force)), "mean_force_n": float(np.mean(force)),
+        "mean_Ks": float(np.mean(log["Ks"])), "min_force_factor": float(min(log["force_factor"])),
         "mean_sigma_p_norm": float(np.mean(log["sigma_p_norm"])),
         "mean_solve_time_s": float(np.mean(log["solve_time"])),
         "max_solve_time_s": float(np.max(log["solve_time"])),
