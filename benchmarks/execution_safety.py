@@ -26,7 +26,8 @@ scooping only where ``--tasks`` names it.
 
 Writes ``--out`` (default ``benchmarks/results/execution_safety[_quick].json``): ``rows``, per
 task and setting, ``task``, ``setting``, ``seeds`` (those finished in both settings),
-``max_force_trials_2_4_n`` (mean over seeds of the largest tool force in trials 2-4),
+``max_force_trials_2_4_n`` (mean over seeds of the largest tool force in trials 2-4; also
+``top5_force_trials_2_4_n`` and ``steps_over_f0_trials_2_4``, the steps above F_0),
 ``ratio_to_model_only`` (of those means), ``diff_ci95`` (paired execution-safe minus
 model-only per seed: mean and Student-t 95 % interval, None for the model-only row),
 ``error_trial8_cm`` (mean tracking error of trial 8) and for scooping ``top5_torque_nm`` (mean
@@ -41,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -48,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.loop.results import load_trial, read_json, write_json
+from csmbrl.loop.results import load_trial, read_json, top_fraction_mean, write_json
 from csmbrl.provenance import environment
 from csmbrl.studies.study import mean_ci95
 
@@ -171,10 +173,11 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
     return todo, folders
 
 
-def run_record(run: Path, task: str, n_trials: int) -> dict[str, float] | None:
+def run_record(run: Path, task: str, n_trials: int, f0: float = math.inf
+               ) -> dict[str, float] | None:
     """Per-run metrics of a finished run (None while unfinished or, for scooping, not yet
-    replayed): max force of trials 2-4, error at trial 8, and for scooping the mean top-5 %
-    joint torque and the particles spilled over the run."""
+    replayed): max and top-5 % force of trials 2-4, their steps above ``f0`` (N), error at
+    trial 8, and for scooping the mean top-5 % joint torque and the particles spilled."""
     files = sorted(run.glob("trial_*.npz"))[:n_trials]
     if len(files) < n_trials:
         return None
@@ -182,6 +185,8 @@ def run_record(run: Path, task: str, n_trials: int) -> dict[str, float] | None:
     f24 = np.concatenate([np.asarray(lg["contact_force"], float) for lg in logs[1:4]])
     k = min(ERROR_TRIAL, n_trials) - 1
     rec = {"max_force_trials_2_4_n": float(np.max(f24)),
+           "top5_force_trials_2_4_n": top_fraction_mean(f24, 0.05),
+           "steps_over_f0_trials_2_4": float(np.sum(f24 > f0)),
            "error_trial8_cm": 100.0 * float(np.mean(logs[k]["tracking_error"]))}
     if task == "scooping":
         path = run / "outcomes.json"
@@ -198,14 +203,16 @@ def rows_for(task: str, proto: dict[str, Any], folders: dict[str, list[Path]]
     """The JSON rows of ``task``: model-only first, then execution-safe, on the seeds finished
     in both."""
     (model_name, model_runs), (exec_name, exec_runs) = folders.items()
-    recs = [(run_record(a, task, proto["trials"]), run_record(b, task, proto["trials"]))
+    f0, n = proto["force"]["threshold_n"], proto["trials"]
+    recs = [(run_record(a, task, n, f0), run_record(b, task, n, f0))
             for a, b in zip(model_runs, exec_runs, strict=True)]
     seeds = [s for s, (a, b) in enumerate(recs) if a is not None and b is not None]
     if not seeds:
         return []
     model = [recs[s][0] for s in seeds]
     execs = [recs[s][1] for s in seeds]
-    keys = ["max_force_trials_2_4_n", "error_trial8_cm"] + \
+    keys = ["max_force_trials_2_4_n", "top5_force_trials_2_4_n", "steps_over_f0_trials_2_4",
+            "error_trial8_cm"] + \
         (["top5_torque_nm", "spilled"] if task == "scooping" else [])
     base_max = float(np.mean([r["max_force_trials_2_4_n"] for r in model]))  # type: ignore[index]
     rows = []
@@ -221,7 +228,7 @@ def rows_for(task: str, proto: dict[str, Any], folders: dict[str, list[Path]]
                     for e, m in zip(execs, model, strict=True)]
             mean, ci = mean_ci95(diff)
             row["diff_ci95"] = {"mean": float(mean), "ci95": [float(c) for c in ci]}
-            row["min_force_factor"] = float(min(
+            row["min_force_factor"] = float(min(  # over every step of the seeds' runs
                 float(np.min(load_trial(f)["force_factor"]))
                 for s in seeds for f in sorted(exec_runs[s].glob("trial_*.npz"))))
         row["runs"] = [str(p) for p in (model_runs if runs is model else exec_runs)]

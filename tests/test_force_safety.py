@@ -1,8 +1,8 @@
 """The measured-force factor of the limits (csmbrl.control.force_safety, beyond the paper).
 
 Closed forms of kappa (Eq. F1) and of the limits with it (Eq. F2) on hand-computed cases, their
-properties over seeded random draws (inside the box, non-empty, moving only against the
-velocity as kappa falls), the box under every force fault, the pMPC's bounds and fallbacks
+properties over seeded random draws (inside the box, non-empty, the next speed only falling
+as kappa falls), the box under every force fault, the pMPC's bounds and fallbacks
 inside the force limits, and the controller reacting to a force spike within one step.
 """
 
@@ -65,15 +65,18 @@ def test_force_factor_of_a_huge_force_is_zero_without_overflow() -> None:
 
 def test_force_limits_closed_form() -> None:
     # Ks = 0.8, Kt = 0.1 v (c_m = 0.1 <= gamma_t), v = (0.2, -0.1), kappa = 0.5, beta_F = 0.1,
-    # gamma_F = 1: a = 0.1 + 0.9 * 0.5 = 0.55, Kt^F = 0.5 * 0.1 v + 0.5 * v = 0.55 v
+    # gamma_F = 1: Ks^F = 0.8 (0.1 + 0.9 * 0.5) = 0.44, Kt^F = 0.5 * 0.1 v + 0.5 * v = 0.55 v
     v = np.array([0.2, -0.1])
     out = force_limits(_lim(0.8, 0.1 * v), 0.5, v, LO, HI, ON, 1.0)
     np.testing.assert_allclose(out.Kt, [0.11, -0.055], rtol=1e-14)
-    # joint 0 (v > 0): u_max^F = 0.8 * 0.55 * 0.2 - 0.11 = -0.022, u_min^F = -0.16 - 0.11 -> -0.2
-    # joint 1 (v < 0): u_max^F = 0.16 + 0.055 -> 0.2, u_min^F = -0.088 + 0.055 = -0.033
-    np.testing.assert_allclose(out.u_max, [-0.022, 0.2], rtol=1e-12)
-    np.testing.assert_allclose(out.u_min, [-0.2, -0.033], rtol=1e-12)
-    assert out.Ks == pytest.approx(0.8 * 0.55, rel=1e-15)
+    assert out.Ks == pytest.approx(0.44, rel=1e-15)
+    # u_max^F = 0.44 * 0.2 - Kt^F = (-0.022, 0.143), u_min^F = -0.088 - Kt^F = (-0.198, -0.033)
+    np.testing.assert_allclose(out.u_max, [-0.022, 0.143], rtol=1e-12)
+    np.testing.assert_allclose(out.u_min, [-0.198, -0.033], rtol=1e-12)
+    # a translation past the box: clipped into it (the box bound nearest the interval)
+    fast = force_limits(_lim(1.0, np.zeros(2)), 0.0, np.array([0.5, 0.0]), LO, HI, ON, 1.0)
+    np.testing.assert_allclose(fast.u_min, [-0.2, -0.02], rtol=1e-12)
+    np.testing.assert_allclose(fast.u_max, [-0.2, 0.02], rtol=1e-12)
 
 
 def test_kappa_one_is_the_limits_of_eqs_11_14() -> None:
@@ -81,28 +84,22 @@ def test_kappa_one_is_the_limits_of_eqs_11_14() -> None:
     assert force_limits(lim, 1.0, np.array([0.1, -0.2]), LO, HI, ON, 1.0) is lim
 
 
-def test_kappa_zero_collapses_the_push_side_onto_braking() -> None:
-    # kappa = 0: Kt^F = gamma_F v, the bound along v is Ks beta_F u_max - v; the braking control
-    # -v (the pMPC's fallback with brake_dt = 1) lies inside
+def test_kappa_zero_centres_the_limits_on_braking() -> None:
+    # kappa = 0: Kt^F = gamma_F v, the limits are -v +- Ks beta_F 0.2: the braking control -v
+    # (the pMPC's fallback with brake_dt = 1) in the middle
     v = np.array([0.15, -0.05])
-    out = force_limits(_lim(1.0, np.zeros(2)), 0.0, v, LO, HI, ON, 1.0)
-    np.testing.assert_allclose(out.u_max[0], 0.1 * 0.2 - 0.15, rtol=1e-12)
-    np.testing.assert_allclose(out.u_min[1], -0.1 * 0.2 + 0.05, rtol=1e-12)
-    assert out.contains(-v)
-
-
-def test_zero_velocity_scales_both_bounds() -> None:
-    out = force_limits(_lim(0.9, np.zeros(2)), 0.0, np.zeros(2), LO, HI, ON, 1.0)
-    np.testing.assert_allclose(out.u_max, 0.9 * 0.1 * HI, rtol=1e-15)
-    np.testing.assert_allclose(out.u_min, 0.9 * 0.1 * LO, rtol=1e-15)
+    out = force_limits(_lim(0.9, np.array([0.01, -0.002])), 0.0, v, LO, HI, ON, 1.0)
+    np.testing.assert_allclose(out.u_max, -v + 0.9 * 0.1 * 0.2, rtol=1e-12)
+    np.testing.assert_allclose(out.u_min, -v - 0.9 * 0.1 * 0.2, rtol=1e-12)
 
 
 # ------------------------------------------------------------------ properties (Monte Carlo)
 def test_properties_over_random_draws() -> None:
-    """2000 seeded draws: inside the box, non-empty; for kappa_2 < kappa_1 both bounds move
-    against v (nested towards 0 at v = 0), so a projection never pushes harder along v."""
+    """2000 seeded draws, velocities up to 7.5x the box: inside the box and non-empty; for
+    kappa_2 < kappa_1 the largest next speed |v + u| allowed falls, and projecting a control of
+    the limits at kappa_1 onto those at kappa_2 never raises its next speed."""
     rng = np.random.default_rng(7)
-    gamma_t, gamma_f = 0.2, 1.0
+    gamma_t, gamma_f = 0.2, 1.0  # gamma_F = 1 / brake_dt, brake_dt = 1: v_next = v + u
     for _ in range(2000):
         v = rng.uniform(-1.5, 1.5, 2) * rng.integers(0, 2, 2)  # some joints at rest
         Ks = rng.uniform(0.3, 1.0)
@@ -114,17 +111,16 @@ def test_properties_over_random_draws() -> None:
         for out in (a, b):
             assert np.all(out.u_min <= out.u_max)
             assert np.all(out.u_min >= LO) and np.all(out.u_max <= HI)
-        pos, neg, rest = v > 0, v < 0, v == 0
-        assert np.all(b.u_max[pos] <= a.u_max[pos] + 1e-15)
-        assert np.all(b.u_min[pos] <= a.u_min[pos] + 1e-15)
-        assert np.all(b.u_min[neg] >= a.u_min[neg] - 1e-15)
-        assert np.all(b.u_max[neg] >= a.u_max[neg] - 1e-15)
-        assert np.all(b.u_max[rest] <= a.u_max[rest] + 1e-15)
-        assert np.all(b.u_min[rest] >= a.u_min[rest] - 1e-15)
+
+        def top_speed(out: ControlLimits, v: np.ndarray = v) -> np.ndarray:
+            return np.maximum(np.abs(v + out.u_min), np.abs(v + out.u_max))
+
+        assert np.all(top_speed(b) <= top_speed(a) + 1e-15)
         u = rng.uniform(a.u_min, a.u_max)
-        du = b.clip(u) - u
-        assert np.all(np.sign(v) * du <= 1e-15)
-        assert np.all(np.abs(b.clip(u)[rest]) <= np.abs(u[rest]) + 1e-15)
+        assert np.all(np.abs(v + b.clip(u)) <= np.abs(v + u) + 1e-15)
+        # the stop is reached where the limits at kappa_1 reached it
+        stops = (a.u_min <= -v) & (-v <= a.u_max)
+        assert np.all((b.u_min <= -v)[stops] & (-v <= b.u_max)[stops])
 
 
 def test_config_validation() -> None:
@@ -198,9 +194,10 @@ def test_every_fallback_lies_in_the_force_limits(fallback: str) -> None:
         step = c.act(s, _refs(c), contact_force=force)
         lim = c.pmpc.step_limits(s, 1.0, c.var_ref, force_factor(ON, force))
         assert step.fallback and lim.contains(step.control)
-        # never pushing harder along v than the limits without force allow
-        assert np.all(np.sign(s[4:6]) * (step.control - first.u_max * (s[4:6] > 0)
-                                         - first.u_min * (s[4:6] < 0)) <= 0.0)
+        # never a faster next velocity than the limits without force allow
+        v = s[4:6]
+        assert np.all(np.abs(v + step.control) <=
+                      np.maximum(np.abs(v + first.u_min), np.abs(v + first.u_max)))
     # a non-finite input brakes inside the force limits as well
     bad = _refs(c).copy()
     bad[0, 0] = math.nan
@@ -211,7 +208,7 @@ def test_every_fallback_lies_in_the_force_limits(fallback: str) -> None:
 
 def test_guard_reacts_to_a_spike_within_one_step() -> None:
     """A plan made at kappa = 1 and a spike measured just before it is applied: the control sent
-    is inside the braking limits of kappa(F), and not pushing harder along v than planned."""
+    is inside the braking limits of kappa(F), and its next speed is not above the planned one."""
     c = _controller()
     c.reset()
     v = np.array([0.35, -0.25])
@@ -225,7 +222,7 @@ def test_guard_reacts_to_a_spike_within_one_step() -> None:
     np.testing.assert_array_equal(guarded.u_min, expect.u_min)
     np.testing.assert_array_equal(guarded.u_max, expect.u_max)
     assert expect.contains(guarded.control)
-    assert np.all(np.sign(v) * (guarded.control - step.control) <= 0.0)
+    assert np.all(np.abs(v + guarded.control) <= np.abs(v + step.control))
     # a lower force afterwards never loosens what was planned
     assert c.guard(step, 10.0) is step
     assert c.guard(guarded, 10.0) is guarded
@@ -245,9 +242,10 @@ def test_force_off_is_the_paper_controller() -> None:
 def test_force_safety_checks_its_conditions() -> None:
     model = DynamicsModel(ARM, n_features=M, seed=0)
     limits = LimitsConfig.from_log(6.0, 6.0, u_min=-BOX, u_max=BOX, gamma_t=0.2)
-    with pytest.raises(ValueError, match="gamma_F"):
-        ContactSafeController(model, _loss(), limits, PMPCConfig(horizon=3, brake_dt=1.0),
-                              force_safety=dataclasses.replace(ON, gamma_f=0.1))
+    for gamma_f in (0.1, 1.5):  # weaker than gamma_t = 0.2; reversing the velocity
+        with pytest.raises(ValueError, match="gamma_F"):
+            ContactSafeController(model, _loss(), limits, PMPCConfig(horizon=3, brake_dt=1.0),
+                                  force_safety=dataclasses.replace(ON, gamma_f=gamma_f))
     shifted = LimitsConfig.from_log(6.0, 6.0, u_min=0.05, u_max=BOX, gamma_t=0.2)
     with pytest.raises(ValueError, match="containing 0"):
         ContactSafeController(model, _loss(), shifted, PMPCConfig(horizon=3, brake_dt=1.0),

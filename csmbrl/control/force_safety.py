@@ -17,24 +17,23 @@ can be trusted, so the arm stops as fast as the limits allow.
 Limits with the force factor
 ----------------------------
 For the limits of Eqs. 11-14 at the planning state (Ks, Kt (U,), the base box [u_min, u_max]
-containing 0) and the actuated velocities v (U,) of that state:
+containing 0) and the actuated velocities v (U,) of that state, Eqs. 11-12 with
 
-    a        = beta_F + (1 - beta_F) kappa                          scaling, in [beta_F, 1]
-    Kt^F     = kappa Kt + (1 - kappa) gamma_F v                     braking translation  (F2)
-    u_max^F  = clip(Ks a_hi u_max - Kt^F, u_min, u_max),  a_hi = a where v >= 0, else 1
-    u_min^F  = clip(Ks a_lo u_min - Kt^F, u_min, u_max),  a_lo = a where v <= 0, else 1
+    Ks^F = Ks a,   a = beta_F + (1 - beta_F) kappa               scaling, a in [beta_F, 1]
+    Kt^F = kappa Kt + (1 - kappa) gamma_F v                      braking translation  (F2)
+    u_max^F = clip(Ks^F u_max - Kt^F, u_min, u_max),   u_min^F = clip(Ks^F u_min - Kt^F, ...)
 
 The control is a velocity change per step (u = 0 keeps the velocity), so shrinking the box alone
 does not stop a motion into contact; the translation against v does: with gamma_F = 1 / brake_dt
 (1 for the arms) and kappa = 0 the interval is centred on -v, the control that stops the joint
-in one step (the pMPC's braking fallback). The scaling a shrinks only the bound that accelerates
-along v (both bounds at v = 0), so a stronger braking or a retreat stays allowed.
+in one step (the pMPC's braking fallback), and a few percent wide (beta_F).
 
 Properties (docs/pmpc.md): kappa = 1 gives exactly the limits of Eqs. 11-14 (A3, B2 return
-to the model's); for gamma_F >= gamma_t both bounds move against v as kappa falls (the bound
-along v only ever tightens), so projecting a control of the limits at kappa_1 onto those at
-kappa_2 < kappa_1 never pushes harder along v; u_min^F <= u_max^F (a non-empty interval inside
-the box, of width >= Ks beta_F (u_max - u_min) > 0 before the clip, A2).
+to the model's); for gamma_t <= gamma_F <= 1 / brake_dt the next velocity v + brake_dt u the
+limits allow shrinks towards 0 as kappa falls (its centre and its width), so projecting a
+control of the limits at kappa_1 onto those at kappa_2 < kappa_1 never raises the next speed;
+u_min^F <= u_max^F (a non-empty interval inside the box; width Ks^F (u_max - u_min) > 0 before
+the clip, A2).
 """
 
 from __future__ import annotations
@@ -62,7 +61,7 @@ class ForceSafetyConfig:
     threshold_n: float | None = None
     #: alpha_F (1/N), rate of kappa's fall with the excess force F - F_0, Eq. F1
     gain: float = 0.05
-    #: beta_F in (0, 1], least scaling of the bound along v at kappa = 0, Eq. F2 (keeps a range)
+    #: beta_F in (0, 1], least scaling a of Ks at kappa = 0, Eq. F2 (keeps a range around -v)
     beta_f: float = 0.1
     #: gamma_F (control units per velocity unit), braking translation at kappa = 0, Eq. F2;
     #: None: 1 / brake_dt, the control that stops the joints in one step (1 for the arms)
@@ -140,15 +139,16 @@ def force_factor(config: ForceSafetyConfig, force: object) -> float:
 
 def check_force_safety(config: ForceSafetyConfig, u_min: np.ndarray, u_max: np.ndarray,
                        gamma_t: float, brake_dt: float) -> None:
-    """ValueError unless the base box contains 0 and gamma_F >= gamma_t (the conditions under
-    which F2 keeps a non-empty interval that only moves against v as kappa falls)."""
+    """ValueError unless the base box contains 0 and gamma_t <= gamma_F <= 1 / brake_dt (the
+    conditions under which F2's next velocity shrinks towards 0 as kappa falls)."""
     if np.any(np.asarray(u_min) > 0) or np.any(np.asarray(u_max) < 0):
         raise ValueError(f"the force factor needs base limits containing 0, got u_min={u_min}, "
                          f"u_max={u_max}")
     g = config.gamma_for(brake_dt)
-    if g < gamma_t:
-        raise ValueError(f"gamma_F = {g} must be >= gamma_t = {gamma_t}: the force's braking "
-                         "must not be weaker than the model's translation (docs/pmpc.md)")
+    if not gamma_t <= g <= 1.0 / brake_dt * (1.0 + 1e-12):
+        raise ValueError(f"gamma_F = {g} must lie in [gamma_t, 1 / brake_dt] = [{gamma_t}, "
+                         f"{1.0 / brake_dt}]: braking no weaker than the model's translation, "
+                         "and never reversing the velocity (docs/pmpc.md)")
 
 
 def force_factor_checked(kappa: object) -> float:
@@ -168,18 +168,15 @@ def force_limits(lim: ControlLimits, kappa: float, v: np.ndarray, u_min: np.ndar
     """The limits in force with the force factor ``kappa`` (Eq. F2): ``lim`` those of Eqs.
     11-14 at the planning state, ``v`` (U,) its actuated velocities, ``u_min``, ``u_max`` (U,)
     the base box, ``gamma_f`` gamma_F in use. Returns ``lim`` itself at kappa = 1; else
-    ControlLimits with Ks = Ks a and Kt = Kt^F (``sigma_p_norm``, ``r`` kept). Non-finite v is
-    taken as 0 (no translation, both bounds scaled)."""
+    ControlLimits with Ks^F and Kt^F (``sigma_p_norm``, ``r`` kept). Non-finite v is taken as
+    0 (no translation)."""
     kappa = force_factor_checked(kappa)
     if kappa == 1.0:
         return lim
     v = np.asarray(v, dtype=float)
     v = np.where(np.isfinite(v), v, 0.0)
-    a = config.beta_f + (1.0 - config.beta_f) * kappa
-    a_hi = np.where(v >= 0.0, a, 1.0)
-    a_lo = np.where(v <= 0.0, a, 1.0)
+    ks = lim.Ks * (config.beta_f + (1.0 - config.beta_f) * kappa)
     kt = kappa * np.asarray(lim.Kt, dtype=float) + (1.0 - kappa) * gamma_f * v
-    hi = np.clip(lim.Ks * a_hi * u_max - kt, u_min, u_max)
-    lo = np.clip(lim.Ks * a_lo * u_min - kt, u_min, u_max)
-    return ControlLimits(u_min=lo, u_max=hi, Ks=float(lim.Ks * a), Kt=kt,
+    return ControlLimits(u_min=np.clip(ks * u_min - kt, u_min, u_max),
+                         u_max=np.clip(ks * u_max - kt, u_min, u_max), Ks=float(ks), Kt=kt,
                          sigma_p_norm=lim.sigma_p_norm, r=lim.r)

@@ -33,7 +33,7 @@ force F measured at the planning time (``contact_force`` of :meth:`act` / :meth:
 gives kappa(F) (Eq. F1), which tightens step 1's limits of the plan (Eq. F2); :meth:`guard`
 applies the newest measurement, F_{t+1} at the end of the period, to the planned u_{t+1}
 before it is sent: kappa = min(kappa of the plan, kappa(F_{t+1})) and u_{t+1} projected onto
-those limits, which only moves it against the velocity (docs/pmpc.md). Off by default.
+those limits, which never raises the next speed (docs/pmpc.md). Off by default.
 
 Safety
 ------
@@ -236,9 +236,9 @@ class ContactSafeController:
 
         kappa = min(step.force_factor, kappa(F)) (Eq. F1): when it is below the plan's, the
         control is projected onto the limits of Eq. F2 at the plan's state with that kappa
-        (its bound along the velocity only falls, so the control never pushes harder along it
-        than planned); otherwise ``step`` is returned unchanged. A NaN / negative force gives
-        kappa = 0 (brake)."""
+        (they shrink the next velocity towards 0, so the projection never raises the next
+        speed); otherwise ``step`` is returned unchanged. A NaN / negative force gives kappa =
+        0 (brake)."""
         kappa = min(step.force_factor, force_factor(self.force_safety, contact_force))
         if kappa >= step.force_factor:
             return step
