@@ -130,3 +130,21 @@ def test_parser_reads_settings_and_rejects_bad_ones(capsys: pytest.CaptureFixtur
     assert main(["sweep", "mixing", "--settings", "contact-safe:6", "--out", "x"]) == 2
     assert "contact-safe:LN_ALPHA_S:LN_ALPHA_T" in capsys.readouterr().err
     assert main(["plot", "does/not/exist"]) == 2
+
+
+def test_force_options_set_the_force_factor() -> None:
+    from csmbrl.cli import config_from_args
+
+    p = build_parser()
+    on = config_from_args(p.parse_args(["run", "mixing", "--out", "x", "--force-threshold", "60",
+                                        "--force-gain", "0.1"]))
+    assert (on.force.threshold_n, on.force.gain) == (60.0, 0.1) and on.force.enabled
+    assert on.setting_name.endswith("+force(F0=60,gain=0.1)")
+    off = config_from_args(p.parse_args(["run", "mixing", "--out", "x"]))
+    assert not off.force.enabled and "force" not in off.setting_name
+    via_set = config_from_args(p.parse_args(["run", "mixing", "--out", "x", "--set",
+                                             "force.threshold_n=45", "--set", "force.beta_f=0.2"]))
+    assert (via_set.force.threshold_n, via_set.force.beta_f) == (45.0, 0.2)
+    with pytest.raises(ValueError, match="threshold_n"):
+        config_from_args(p.parse_args(["run", "mixing", "--out", "x", "--force-threshold",
+                                       "-1"]))
