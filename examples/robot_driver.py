@@ -139,7 +139,7 @@ def drive(controller: ContactSafeController, arm: SimulatedArm, n_periods: int,
             missed += 1
         s_next = controller.state(*arm.measure())
         force = float(arm.info.get("contact_force", np.nan))
-        step = controller.guard(step, force)  # the newest force, before u_{t+1} is sent
+        step = controller.guard(step, force, s_next)  # the newest force, before u_{t+1} is sent
         S.append(s[: controller.layout.D])
         U.append(u)
         S_next.append(s_next[: controller.layout.D])

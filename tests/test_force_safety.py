@@ -125,7 +125,8 @@ def test_properties_over_random_draws() -> None:
 
 def test_config_validation() -> None:
     for bad in ({"threshold_n": -1.0}, {"threshold_n": math.nan}, {"gain": 0.0},
-                {"beta_f": 0.0}, {"beta_f": 1.5}, {"gamma_f": -0.1}, {"threshold_n": True}):
+                {"beta_f": 0.0}, {"beta_f": 1.5}, {"gamma_f": -0.1}, {"threshold_n": True},
+                {"recovery": 0.0}, {"recovery": 1.5}):
         with pytest.raises(ValueError):
             ForceSafetyConfig(**bad)  # type: ignore[arg-type]
     assert not ForceSafetyConfig().enabled and RECOMMENDED_MIXING.enabled
@@ -250,3 +251,38 @@ def test_force_safety_checks_its_conditions() -> None:
     with pytest.raises(ValueError, match="containing 0"):
         ContactSafeController(model, _loss(), shifted, PMPCConfig(horizon=3, brake_dt=1.0),
                               force_safety=ON)
+
+
+def test_guard_brakes_from_the_measured_velocity() -> None:
+    """With the measured state the braking translation uses its velocities (the young model's
+    predicted one can be far off): the control sent lies in Eq. F2's limits at the measured v,
+    and its next speed is not raised, or is the slowest those limits allow."""
+    c = _controller()
+    c.reset()
+    v_plan, v_meas = np.array([0.02, -0.01]), np.array([0.3, -0.25])
+    step = c.act(_state(v_plan), _refs(c))
+    kappa = math.exp(-0.05 * 40.0)
+    guarded = c.guard(step, 90.0, _state(v_meas))
+    expect = force_limits(step.model_limits, kappa, v_meas, LO, HI, ON, 1.0)  # type: ignore
+    np.testing.assert_array_equal(guarded.u_min, expect.u_min)
+    np.testing.assert_array_equal(guarded.u_max, expect.u_max)
+    before, after = np.abs(v_meas + step.control), np.abs(v_meas + guarded.control)
+    slowest = np.where((v_meas + expect.u_min) * (v_meas + expect.u_max) <= 0, 0.0,
+                       np.minimum(np.abs(v_meas + expect.u_min), np.abs(v_meas + expect.u_max)))
+    assert np.all((after <= before) | np.isclose(after, slowest, rtol=0, atol=1e-15))
+
+
+def test_kappa_recovers_by_rho_per_step() -> None:
+    """Eq. F3: after a spike (kappa 0) a force under F_0 reopens the limits by rho = 0.25 per
+    control step, planned or guarded; reset forgets it."""
+    c = _controller()
+    c.reset()
+    s, refs = _state(np.array([0.1, 0.0])), _refs(c)
+    assert c.act(s, refs, contact_force=1e4).force_factor < 1e-200  # exp(-0.05 x 9950)
+    seen = [c.act(s, refs, contact_force=0.0).force_factor for _ in range(5)]
+    assert seen == [0.25, 0.5, 0.75, 1.0, 1.0]
+    step = c.act(s, refs, contact_force=0.0)
+    assert c.guard(step, 1e4).force_factor < 1e-200  # the guard's kappa is remembered too
+    assert c.act(s, refs, contact_force=0.0).force_factor == 0.25
+    c.reset()
+    assert c.act(s, refs, contact_force=0.0).force_factor == 1.0

@@ -14,6 +14,13 @@ excess force at the rate alpha_F (1/N). A force that is not a finite number >= 0
 negative reading: a failed sensor) gives kappa = 0, the strongest braking: nothing measured
 can be trusted, so the arm stops as fast as the limits allow.
 
+Recovery (Eq. F3): after a spike kappa rises by at most rho per control step,
+
+    kappa_t = min(kappa(F_t), kappa_{t-1} + rho),
+
+so the limits reopen over 1 / rho steps instead of at once (a young model's plan would
+otherwise jump to the full range the moment the force falls under F_0).
+
 Limits with the force factor
 ----------------------------
 For the limits of Eqs. 11-14 at the planning state (Ks, Kt (U,), the base box [u_min, u_max]
@@ -66,6 +73,9 @@ class ForceSafetyConfig:
     #: gamma_F (control units per velocity unit), braking translation at kappa = 0, Eq. F2;
     #: None: 1 / brake_dt, the control that stops the joints in one step (1 for the arms)
     gamma_f: float | None = None
+    #: rho in (0, 1], most that kappa may rise per control step (Eq. F3): kappa_t =
+    #: min(kappa(F), kappa_{t-1} + rho); 1: no memory
+    recovery: float = 0.25
 
     def __post_init__(self) -> None:
         t = self.threshold_n
@@ -82,6 +92,10 @@ class ForceSafetyConfig:
         if not (is_real(b) and 0.0 < b <= 1.0):
             raise ValueError(f"beta_f (beta_F) must be a number in (0, 1], got {b!r}")
         object.__setattr__(self, "beta_f", float(b))
+        rho = self.recovery
+        if not (is_real(rho) and 0.0 < rho <= 1.0):
+            raise ValueError(f"recovery (rho) must be a number in (0, 1], got {rho!r}")
+        object.__setattr__(self, "recovery", float(rho))
         gf = self.gamma_f
         if gf is not None:
             if not (is_real(gf) and math.isfinite(gf) and gf >= 0):
@@ -103,6 +117,8 @@ class ForceSafetyConfig:
         text = f"F0={self.threshold_n:g},gain={self.gain:g}"
         if self.beta_f != ForceSafetyConfig.beta_f:
             text += f",beta_f={self.beta_f:g}"
+        if self.recovery != ForceSafetyConfig.recovery:
+            text += f",recovery={self.recovery:g}"
         return text if self.gamma_f is None else text + f",gamma_f={self.gamma_f:g}"
 
     def gamma_for(self, brake_dt: float) -> float:

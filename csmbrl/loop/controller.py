@@ -30,10 +30,10 @@ Measured force (beyond the paper)
 ---------------------------------
 With a :class:`csmbrl.control.force_safety.ForceSafetyConfig` that sets a threshold, the tool
 force F measured at the planning time (``contact_force`` of :meth:`act` / :meth:`plan_ahead`)
-gives kappa(F) (Eq. F1), which tightens step 1's limits of the plan (Eq. F2); :meth:`guard`
-applies the newest measurement, F_{t+1} at the end of the period, to the planned u_{t+1}
-before it is sent: kappa = min(kappa of the plan, kappa(F_{t+1})) and u_{t+1} projected onto
-those limits, which never raises the next speed (docs/pmpc.md). Off by default.
+gives kappa(F) (Eq. F1; rising by at most rho per step, Eq. F3), which tightens step 1's limits
+of the plan (Eq. F2); :meth:`guard` applies the newest measurement, F_{t+1} and s_{t+1} at the
+end of the period, to the planned u_{t+1} before it is sent: kappa = min(kappa of the plan,
+kappa(F_{t+1})) and u_{t+1} projected onto those limits (docs/pmpc.md). Off by default.
 
 Safety
 ------
@@ -117,6 +117,7 @@ class ContactSafeController:
                                     loss_hessian=loss_hessian)
         self.force_safety = force_safety if force_safety is not None else ForceSafetyConfig()
         self.pmpc.set_force_safety(self.force_safety)
+        self._kappa_applied = 1.0  # kappa of the last control handed out (Eq. F3's memory)
         self.set_model(model)
 
     @classmethod
@@ -159,8 +160,10 @@ class ContactSafeController:
         return self.pmpc.H
 
     def reset(self) -> None:
-        """Start of a trial / of a robot run: forget the previous plan (warm start)."""
+        """Start of a trial / of a robot run: forget the previous plan (warm start) and the
+        force factor's memory (Eq. F3)."""
         self.pmpc.reset()
+        self._kappa_applied = 1.0
 
     def state(self, joint_angles: np.ndarray, joint_velocities: np.ndarray) -> np.ndarray:
         """s = [sin theta; cos theta; theta_dot; 0] (2D,) of an arm's measurement (variance 0;
@@ -196,7 +199,8 @@ class ContactSafeController:
         limits (Eq. F2)."""
         n_inv = _n_inv(n_samples)
         model_lim = control_limits(self.layout, self.limits_config, s, n_inv, self.var_ref)
-        kappa = force_factor(self.force_safety, contact_force)
+        kappa = self._recovered(force_factor(self.force_safety, contact_force))
+        self._kappa_applied = kappa
         lim = model_lim if kappa == 1.0 else \
             self.pmpc.step_limits(s, n_inv, self.var_ref, kappa)
         extra = {"force_factor": kappa, "state": np.array(s, dtype=float),
@@ -231,14 +235,22 @@ class ContactSafeController:
         return s_hat, self.act(s_hat, refs, n_samples=n_samples, rng=rng,
                                contact_force=contact_force)
 
-    def guard(self, step: ControlStep, contact_force: float | None) -> ControlStep:
+    def _recovered(self, kappa: float) -> float:
+        """kappa_t = min(kappa(F), kappa_{t-1} + rho) (Eq. F3); kappa when the factor is off."""
+        if not self.force_safety.enabled:
+            return kappa
+        return min(kappa, self._kappa_applied + self.force_safety.recovery)
+
+    def guard(self, step: ControlStep, contact_force: float | None,
+              s_measured: np.ndarray | None = None) -> ControlStep:
         """``step`` under the newest force measurement, just before its control is applied.
 
         kappa = min(step.force_factor, kappa(F)) (Eq. F1): when it is below the plan's, the
-        control is projected onto the limits of Eq. F2 at the plan's state with that kappa
-        (they shrink the next velocity towards 0, so the projection never raises the next
-        speed); otherwise ``step`` is returned unchanged. A NaN / negative force gives kappa =
-        0 (brake)."""
+        control is projected onto the limits of Eq. F2 with that kappa, the braking
+        translation taken from the measured velocities of ``s_measured`` (2D,) where given
+        (else from the plan's state): the next speed is then either not raised or the slowest
+        those limits allow. Otherwise ``step`` is returned unchanged. A NaN / negative force
+        gives kappa = 0 (brake)."""
         kappa = min(step.force_factor, force_factor(self.force_safety, contact_force))
         if kappa >= step.force_factor:
             return step
@@ -246,9 +258,11 @@ class ContactSafeController:
             raise ValueError("guard needs a step made by act / plan_ahead (its state and the "
                              "limits of Eqs. 11-14 there)")
         pm = self.pmpc
-        v = step.state[: self.layout.D][self.layout.vel]
+        state = step.state if s_measured is None else np.asarray(s_measured, dtype=float)
+        v = state[: self.layout.D][self.layout.vel]
         lim = force_limits(step.model_limits, kappa, v, pm.base_u_min, pm.base_u_max,
                            self.force_safety, self.force_safety.gamma_for(pm.config.brake_dt))
+        self._kappa_applied = kappa
         return replace(step, control=lim.clip(step.control), u_min=lim.u_min, u_max=lim.u_max,
                        Ks=float(lim.Ks), Kt=np.asarray(lim.Kt, dtype=float), force_factor=kappa)
 

@@ -191,7 +191,7 @@ class _Loop:
                 force_factor=step.force_factor))
             # the newest force, measured after u_j, acts on u_{j+1} before it is applied
             force_at_s = float(m.contact_force)
-            s, step = s_next, self.controller.guard(nxt, force_at_s)
+            s, step = s_next, self.controller.guard(nxt, force_at_s, s_next)
             if progress is not None:
                 progress.update(1)
             if (terminated or truncated) and j + 1 < cfg.n_steps:
