@@ -239,7 +239,8 @@ def rows_for(task: str, proto: dict[str, Any], folders: dict[str, list[Path]]
 def force_percentiles(task: str) -> dict[str, list[float]]:
     """Percentiles 50 / 95 / 99 / 99.9 / 100 of the tool force (N) per step of the committed
     model-only runs of ``task``: in trials 2-4 and in the last 5 (mixing) / 10 (scooping)
-    trials, the learned task. F_0 of PROTOCOLS is the learned task's 99.9th percentile."""
+    trials, the learned task, and the share of those steps above F_0 of PROTOCOLS (the learned
+    task's 99.9th percentile)."""
     folder = RESULTS / str(PROTOCOLS[task]["committed"]) / "contact-safe_as6_at6"
     last = 5 if task == "mixing" else 10
     young: list[np.ndarray] = []
@@ -249,9 +250,13 @@ def force_percentiles(task: str) -> dict[str, list[float]]:
         for i, f in enumerate(files):
             if 1 <= i <= 3 or i >= len(files) - last:
                 (young if i <= 3 else learned).append(load_trial(f)["contact_force"])
-    q = [50, 95, 99, 99.9, 100]
-    return {"trials_2_4": np.percentile(np.concatenate(young), q).round(2).tolist(),
-            f"last_{last}_trials": np.percentile(np.concatenate(learned), q).round(2).tolist()}
+    q, f0 = [50, 95, 99, 99.9, 100], float(PROTOCOLS[task]["force"]["threshold_n"])
+    out: dict[str, list[float]] = {}
+    for name, parts in (("trials_2_4", young), (f"last_{last}_trials", learned)):
+        f = np.concatenate(parts)
+        out[name] = np.percentile(f, q).round(2).tolist()
+        out[f"{name}_share_over_f0"] = [round(float(np.mean(f > f0)), 4)]
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
