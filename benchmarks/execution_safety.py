@@ -16,7 +16,9 @@ seeds. Protocols:
 
 The model-only runs reuse the committed ones (``benchmarks/results/paper_mixing_full_runs``,
 ``paper_scooping_full_runs``) where their stored config equals the one asked for (but for a
-larger n_trials: their first trials are used); the others
+larger n_trials: their first trials are used) and the scene today reproduces their first step
+(``same_scene``; on 22 Dec 2026 the 900-particle mixing scene did not: seed 0's first step
+gave 7.48 N where the committed run logged 8.83 N, so those runs are rerun); the others
 run under ``--runs-dir``. Rerunning the same command resumes (trial by trial); ``--seeds N``
 runs seeds 0..N-1, so a study runs in pieces; ``--collect`` runs nothing and rebuilds the JSON
 from the runs finished so far. ``--quick`` is the short pilot of docs/pmpc.md, not the paper's
@@ -163,7 +165,8 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
                 have = json.loads(json.dumps(upgrade_run_config(
                     read_json(committed / "config.json"))))
                 have["n_trials"] = want["n_trials"]
-                if have == want and len(completed_trials(committed)) >= proto["trials"]:
+                if (have == want and len(completed_trials(committed)) >= proto["trials"]
+                        and same_scene(facts_task, committed, spec.config.seed)):
                     runs.append(committed)
                     continue
             runs.append(Path(spec.out_dir))
@@ -171,6 +174,31 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
                 todo.append(spec)  # unfinished (or, for scooping, not yet replayed)
         folders[specs[0].config.setting_name] = runs
     return todo, folders
+
+
+def same_scene(task: Any, run: Path, seed: int) -> bool:
+    """True when the scene today gives the committed run's first step: reset with trial 1's
+    env seed (from SeedSequence([seed, 0]), as csmbrl.loop.mbrl draws it) and its first
+    control applied reproduce the logged state and force. A scene changed since (MuJoCo, its
+    model) makes the runs no pair, whatever the config says."""
+    log = load_trial(run / "trial_000.npz")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0]))
+    env = task.make_env(2)
+    try:
+        env.reset(seed=int(rng.integers(2**31 - 1)))
+        action = np.clip(task.action(log["control"][0]), env.action_space.low,
+                         env.action_space.high).astype(env.action_space.dtype)
+        obs, _, _, _, info = env.step(action)
+    finally:
+        env.close()
+    mu = task.state_mean(obs)
+    D = mu.size
+    same = bool(np.allclose(mu, log["observed_next"][0][:D], rtol=0, atol=1e-9) and
+                abs(float(info["contact_force"]) - float(log["contact_force"][0])) <= 1e-9)
+    if not same:
+        print(f"{run}: the scene today does not reproduce its first step; not reused",
+              flush=True)
+    return same
 
 
 def run_record(run: Path, task: str, n_trials: int, f0: float = math.inf

@@ -68,3 +68,18 @@ def test_tiny_paired_run_writes_the_rows(tmp_path: Path) -> None:
     assert "0 runs to do" in again.stdout
     assert json.loads(out.read_text())["rows"][1]["max_force_trials_2_4_n"] == \
         forced["max_force_trials_2_4_n"]
+    # a committed run is reused only where today's scene reproduces its first step
+    import runpy
+
+    from csmbrl.loop.results import TrialLog, load_trial, save_trial
+    from csmbrl.loop.tasks import make_task
+
+    same_scene = runpy.run_path(str(SCRIPT))["same_scene"]
+    run = Path(model["runs"][0])
+    task = make_task("mixing", n_particles=20)
+    assert same_scene(task, run, 0)
+    log = load_trial(run / "trial_000.npz")
+    arrays = dict(log.arrays)
+    arrays["contact_force"] = arrays["contact_force"] + 1e-6
+    save_trial(run, TrialLog(0, arrays))
+    assert not same_scene(task, run, 0)
