@@ -10,8 +10,10 @@ import logging
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import zipfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -205,12 +207,23 @@ def test_a_second_run_fails_at_once_naming_the_owner_and_a_dead_owner_is_taken_o
     assert not (out / LOCK_FILE).exists()
 
 
+def _member_middle(path: Path) -> int:
+    """Offset of the middle of a zip archive's largest member's data (past its local header:
+    30 bytes, the name and the extra field), so a flip hits data a CRC covers, not a header
+    field such as the modification time that nothing reads."""
+    with zipfile.ZipFile(path) as z:
+        info = max(z.infolist(), key=lambda i: i.compress_size)
+    raw = path.read_bytes()
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    return info.header_offset + 30 + name_len + extra_len + info.compress_size // 2
+
+
 def _damage(path: Path, how: str) -> None:
     data = bytearray(path.read_bytes())
     if how == "truncate":
         path.write_bytes(bytes(data[: len(data) // 2]))
     elif how == "flip":  # one bit in the middle of the compressed-or-stored member data
-        data[len(data) // 3] ^= 0x10
+        data[_member_middle(path) if zipfile.is_zipfile(path) else len(data) // 3] ^= 0x10
         path.write_bytes(bytes(data))
     else:
         path.write_bytes(b"")

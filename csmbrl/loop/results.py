@@ -318,11 +318,11 @@ def trial_summary(log: TrialLog) -> dict[str, Any]:
     force = log["contact_force"].astype(float)
     record: dict[str, Any] = {
         "trial": log.trial, "n_steps": log.n_steps,
-        "tracking_error_m": float(np.mean(err)),
-        "tracking_error_cm": float(100.0 * np.mean(err)),
+        "tracking_error_m": float(np.mean(err)), "tracking_error_cm": float(100.0 * np.mean(err)),
         "final_tracking_error_cm": float(100.0 * err[-1]),
         "max_force_n": float(np.max(force)), "mean_force_n": float(np.mean(force)),
-        "mean_Ks": float(np.mean(log["Ks"])), "min_force_factor": float(min(log["force_factor"])),
+        "mean_Ks": float(np.mean(log["Ks"])),
+        "min_force_factor": float(np.min(log["force_factor"])),
         "mean_sigma_p_norm": float(np.mean(log["sigma_p_norm"])),
         "mean_solve_time_s": float(np.mean(log["solve_time"])),
         "max_solve_time_s": float(np.max(log["solve_time"])),
