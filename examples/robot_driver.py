@@ -19,6 +19,12 @@ s_{t+1} early; with ``--realtime`` ``wait()`` also sleeps until the period's dea
 driver counts the periods whose planning overran (the pMPC's CPU-time limit is then set to
 80% of the period, so a late solve ends in the pMPC's safe fallback instead of blocking).
 
+The measured tool force (``info["contact_force"]`` of the simulation; a robot's force-torque
+sensor) goes to the controller each period (beyond the paper, off unless
+``--force-threshold`` is given): the force measured at s_t enters the plan of u_{t+1}, and the
+force measured when the period ends guards u_{t+1} just before it is sent
+(``ContactSafeController.guard``): above the threshold the limits shrink and brake.
+
 Two phases, as in Algorithm 1: ``--warmup`` periods with the untrained model (random controls
 inside the limits in force), a fit of the model on those samples, then ``--steps`` periods
 with the pMPC. Every control sent is within the limits in force at the state it was planned
@@ -31,7 +37,7 @@ the limits on its gravity torque g(theta), the URDF's RNEA at rest
 ``for_task`` builds from ``Task.compensation``): while Ks < 1 the limits then still contain the
 torque that holds the arm.
 
-    python examples/robot_driver.py --warmup 40 --steps 60 [--realtime]
+    python examples/robot_driver.py --warmup 40 --steps 60 [--realtime] [--force-threshold 60]
     python examples/robot_driver.py --task vertical_arm --compensation --warmup 60 --steps 60
 """
 
@@ -123,30 +129,36 @@ def drive(controller: ContactSafeController, arm: SimulatedArm, n_periods: int,
 
     controller.reset()
     s = controller.state(*arm.measure())
+    force: float | None = None  # the force measured at s (none before the first period)
     step = controller.act(s, refs(0), n_samples=n_samples, rng=rng)
     S, U, S_next, errors, plan_s, missed = [], [], [], [], [], 0
-    statuses, inside = [], []
+    statuses, inside, factors, forces = [], [], [], []
     for t in range(n_periods):
         u = step.control
         statuses.append(step.solver_status)
         inside.append(bool(np.all(step.u_min <= u) and np.all(u <= step.u_max)))
+        factors.append(step.force_factor)
         u = arm.send(u)
         t0 = time.perf_counter()
         if t + 1 < n_periods:  # plan u_{t+1} while u_t runs
             _, step = controller.plan_ahead(s, u, refs(t + 1), n_samples=n_samples + t + 1,
-                                            rng=rng)
+                                            rng=rng, contact_force=force)
         plan_s.append(time.perf_counter() - t0)
         if not arm.wait():
             missed += 1
         s_next = controller.state(*arm.measure())
+        force = float(arm.info.get("contact_force", np.nan))
+        step = controller.guard(step, force, s_next)  # the newest force, before u_{t+1} is sent
         S.append(s[: controller.layout.D])
         U.append(u)
         S_next.append(s_next[: controller.layout.D])
         errors.append(float(arm.info.get("tracking_error", np.nan)))
+        forces.append(force)
         s = s_next
     return {"S": np.array(S), "U": np.array(U), "S_next": np.array(S_next),
             "tracking_error_m": np.array(errors), "plan_time_s": np.array(plan_s),
-            "missed_deadlines": missed, "solver_status": statuses, "within_limits": inside}
+            "missed_deadlines": missed, "solver_status": statuses, "within_limits": inside,
+            "force_factor": np.array(factors), "contact_force_n": np.array(forces)}
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -162,12 +174,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                    help="mixing (velocity control) or vertical_arm (torque control)")
     p.add_argument("--compensation", action="store_true",
                    help="centre the limits on the task's compensation (vertical_arm: gravity)")
+    p.add_argument("--force-threshold", type=float, metavar="F0_N",
+                   help="measured-force factor above F0 newtons (beyond the paper; default off)")
+    p.add_argument("--force-gain", type=float, default=0.05, metavar="ALPHA_F",
+                   help="rate alpha_F (1/N) of the force factor (default 0.05)")
     args = p.parse_args(argv)
     if args.warmup < 2 or args.steps < 1:
         p.error("need --warmup >= 2 and --steps >= 1")
     n_particles = args.n_particles if args.task == "mixing" else None
     config = MBRLConfig(seed=args.seed, task=TaskSettings(args.task, n_particles)).override(
-        {"model.lgmff.n_features": args.features, "compensation": args.compensation})
+        {"model.lgmff.n_features": args.features, "compensation": args.compensation,
+         "force.threshold_n": args.force_threshold, "force.gain": args.force_gain})
     assert config.task is not None
     task = config.task.make()
     if args.realtime:  # a late solve ends in the pMPC's fallback, not in a missed period
@@ -195,7 +212,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
               f"{sum(not x for x in r['within_limits'])} outside the limits, planning "
               f"{1e3 * np.mean(r['plan_time_s']):.1f} ms mean / "
               f"{1e3 * np.max(r['plan_time_s']):.1f} ms max, "
-              f"{r['missed_deadlines']} missed deadline(s), {arm.n_clipped} clipped")
+              f"{r['missed_deadlines']} missed deadline(s), {arm.n_clipped} clipped, "
+              f"max force {np.nanmax(r['contact_force_n']):.1f} N, "
+              f"least force factor {np.min(r['force_factor']):.2f}")
         if phase == "warmup":  # Algorithm 1's trainLGM on the warm-up samples
             w = results["warmup"]
             model = DynamicsModel(StateLayout(task.n_joints), seed=config.seed,

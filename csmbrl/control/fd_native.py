@@ -27,7 +27,7 @@ import functools
 import logging
 import os
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 
@@ -96,3 +96,19 @@ def _cached_native(lay: int | StateLayout, n_features: int, targets: Targets,
                            name)
     lib = str(compile_source(src, name, flags))
     return NativeFd(ca.external(name, lib), ca.external(f"{name}_lin", lib), True)
+
+
+def model_fd(model: Any, native: bool, variant: str) -> tuple[ca.Function, ca.Function]:
+    """(f_d, f_d_lin) of a ``DynamicsModel`` for the pMPC: its own CasADi functions
+    (``fd_function(theta_derivatives=False)``, ``fd_linearization()``) or, with ``native``,
+    :func:`build_native_fd`'s (falling back to CasADi's, logged, without a C compiler); native
+    needs ``variant`` "MX" (an external has no SX expansion nor generated NLP code)."""
+    if not isinstance(native, bool):
+        raise TypeError(f"native_fd must be a bool, got {type(native).__name__}")
+    if not native:
+        return model.fd_function(theta_derivatives=False), model.fd_linearization()
+    if variant != "MX":
+        raise ValueError(f"native_fd needs variant 'MX', got {variant!r}")
+    built = build_native_fd(model.layout, model.config.n_features, model.config.targets,
+                            model.config.include_noise, fallback=True)
+    return built.f_d, built.f_d_lin

@@ -16,19 +16,16 @@ Solvers (csmbrl.control.solvers): the default ``"sqp-gn"`` is csmbrl's Gauss-New
 (csmbrl.control.sqp) with a wall-clock deadline; the casadi plugins (Ipopt with its exact or the
 same Gauss-Newton Hessian, casadi's SQP) remain available.
 
-Safety of the output:
-    ``PMPCResult.u0`` always lies in the limits at the state it is planned from (numpy).
-    A converged solve, or one stopped by its budget at a usable iterate
-    (csmbrl.control.acceptance; ``result.converged`` False), gives the plan; otherwise
-    ``PMPCConfig.fallback`` does (``result.fallback`` names it):
-    ``"brake"`` (default): u0 = clip(-v / dt, limits at s_t), the joints slow down as fast as
-    the limits in force allow, so a braking arm does not push harder into what it touches
-    (docs/pmpc.md); ``"shifted_plan"``: the previous plan shifted by one step, clipped
-    (``"clipped_iterate"`` without one: the solver's last iterate; ``"zero_plan"`` if nothing
-    is finite).
-    Non-finite state, weights, references, n_inv or var_ref always brake: clip(-v / dt,
-    beta_s u_min, beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can
-    be evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
+Safety of the output (docs/pmpc.md): ``PMPCResult.u0`` always lies in the limits at the
+state it is planned from. A converged solve, or one stopped by its budget at a usable iterate
+(csmbrl.control.acceptance; ``result.converged`` False), gives the plan; otherwise
+``PMPCConfig.fallback`` does (``result.fallback`` names it): ``"brake"`` (default) u0 =
+clip(-v / dt, limits at s_t), slowing the joints as fast as the limits allow, so a braking arm
+does not push harder into what it touches; ``"shifted_plan"`` the previous plan shifted by one
+step, clipped (``"clipped_iterate"`` without one; ``"zero_plan"`` if nothing is finite).
+Non-finite state, weights, references, n_inv or var_ref always brake: clip(-v / dt, beta_s
+u_min, beta_s u_max) (v = 0 where not finite), within the limits at s_t when they can be
+evaluated, else within beta_s times the base limits, the tightest scaling Eq. 13 allows.
 """
 
 from __future__ import annotations
@@ -44,7 +41,13 @@ import numpy as np
 
 from csmbrl.control.acceptance import accept_outcome, brake_plan
 from csmbrl.control.backends import NLPParameters, SolverOutcome
-from csmbrl.control.fd_native import build_native_fd
+from csmbrl.control.fd_native import model_fd
+from csmbrl.control.force_safety import (
+    ForceSafetyConfig,
+    check_force_safety,
+    force_factor_checked,
+    force_step_limits,
+)
 from csmbrl.control.horizon import check_function
 from csmbrl.control.limits import (
     ControlLimits,
@@ -72,17 +75,13 @@ class PMPC:
     settings ``limits_config`` (Eqs. 11-14; default ``LimitsConfig()``) and the solver / horizon
     settings ``config``.
 
-    ``layout`` gives the position / velocity index sets (``csmbrl.model.layout.StateLayout``); by
-    default the design.md layout for U = f_d's control size joints. ``loss_hessian(s, ref) ->
-    (2D, 2D)``, optional, is a PSD curvature model of the loss for the Gauss-Newton solvers (e.g.
-    :func:`csmbrl.control.losses.pose_loss_hessian`; default the loss's exact Hessian, lifted to
-    PSD).
-    ``f_d_lin`` / ``f_d_mean_lin``, optional, are fused value-and-Jacobian functions of f_d
-    (:func:`csmbrl.model.fd.build_fd_linearization`); ``first_step``, optional, the same f_d's
-    step 1 from per-solve constants (:class:`csmbrl.model.first_step.FirstStep`, used with
-    ``PMPCConfig.first_step_constants_after``). :meth:`from_model` supplies all three from a
-    ``DynamicsModel``. ``solve`` plans from a state, ``plan_ahead`` implements Algorithm 1's
-    one-step-ahead planning.
+    ``layout``: the position / velocity index sets (``StateLayout``; default design.md's for U
+    joints). Optional: ``loss_hessian(s, ref) -> (2D, 2D)`` a PSD curvature of the loss for the
+    Gauss-Newton solvers (``losses.pose_loss_hessian``; default the exact Hessian, lifted to
+    PSD); ``f_d_lin`` / ``f_d_mean_lin`` fused value-and-Jacobian functions of f_d
+    (``build_fd_linearization``); ``first_step`` f_d's step 1 from per-solve constants
+    (``FirstStep``, with ``PMPCConfig.first_step_constants_after``); :meth:`from_model` gives
+    all three. ``solve`` plans from a state, ``plan_ahead`` is Algorithm 1's one-step-ahead.
     """
 
     def __init__(
@@ -150,12 +149,29 @@ class PMPC:
         self._p_theta: ca.DM | None = None
         self._p_np: np.ndarray | None = None  # the same for the buffered sqp-gn
         self._p_np_key: np.ndarray | None = None  # the _params_key that _p_np holds
-        # the model_params array of the solve in progress, compared once (_sync_params), not
-        # at each of a solve's uses (docs/pmpc.md)
-        self._params_checked: np.ndarray | None = None
+        self._params_checked: np.ndarray | None = None  # this solve's theta, checked once
         #: fingerprint of the model configuration theta must come from (set by from_model)
         self.model_fingerprint: Any = None
+        #: the measured-force factor's settings (beyond the paper; off: set_force_safety)
+        self.force_safety = ForceSafetyConfig()
         self.reset()
+
+    def set_force_safety(self, config: ForceSafetyConfig) -> None:
+        """Use ``config`` for :meth:`solve`'s force factor (step 1's limits; checked when on)."""
+        if not isinstance(config, ForceSafetyConfig):
+            raise TypeError(f"config must be a ForceSafetyConfig, got {type(config).__name__}")
+        if config.enabled:
+            check_force_safety(config, self.base_u_min, self.base_u_max,
+                               self.limits_config.gamma_t, self.config.brake_dt)
+        self.force_safety = config
+
+    def step_limits(self, s0: np.ndarray, n_inv: float = 0.0, var_ref: np.ndarray | None = None,
+                    force_factor: float = 1.0) -> ControlLimits:
+        """Step 1's limits in force at ``s0`` (2D,): Eqs. 11-14 (:meth:`limits_at`) with the force
+        factor kappa = ``force_factor`` in [0, 1] (Eq. F2, csmbrl.control.force_safety; 1: none)."""
+        return force_step_limits(self.limits_at(s0, n_inv, var_ref), force_factor, s0, self.layout,
+                                 self.base_u_min, self.base_u_max, self.force_safety,
+                                 self.limits_config.gamma_t, self.config.brake_dt)
 
     @classmethod
     def from_model(
@@ -185,17 +201,8 @@ class PMPC:
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
                                 f"layout), got {type(model).__name__}")
-        if not isinstance(native_fd, bool):
-            raise TypeError(f"native_fd must be a bool, got {type(native_fd).__name__}")
-        f_d, f_d_lin = model.fd_function(theta_derivatives=False), model.fd_linearization()
-        if native_fd:
-            variant = (config if config is not None else PMPCConfig()).variant
-            if variant != "MX":
-                raise ValueError(f"native_fd needs variant 'MX', got {variant!r}")
-            native = build_native_fd(model.layout, model.config.n_features,
-                                     model.config.targets, model.config.include_noise,
-                                     fallback=True)
-            f_d, f_d_lin = native.f_d, native.f_d_lin
+        f_d, f_d_lin = model_fd(model, native_fd,
+                                (config if config is not None else PMPCConfig()).variant)
         pmpc = cls(f_d, loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
                    f_d_lin=f_d_lin, f_d_mean_lin=model.fd_linearization(True),
@@ -278,14 +285,17 @@ class PMPC:
     def solve(
         self, s0: np.ndarray, refs: np.ndarray, model_params: np.ndarray, n_inv: float = 0.0,
         u_init: np.ndarray | None = None, var_ref: np.ndarray | None = None,
+        force_factor: float = 1.0,
     ) -> PMPCResult:
         """Plan u_1..u_H from state ``s0`` (2D,) for references ``refs`` (H, R) (row k-2 is the
         reference of s_hat_k) with model weights ``model_params`` (P,), ``n_inv`` = 1/N (mode
         "global") and ``var_ref`` (n_pos,) = Sigma_p^0 > 0, the model's prior position
         variances (measure "prior", which needs it; ignored by the others, None: ones).
         ``u_init`` (H, U) replaces the warm start as the initial guess (its first row is clipped
-        to the limits at s0; no multipliers are passed with it). Wrong shapes, n_inv < 0 or a
+        to the limits at s0; no multipliers are passed with it). ``force_factor``: kappa of the
+        measured force in step 1's bounds (:meth:`step_limits`). Wrong shapes, n_inv < 0 or a
         var_ref entry <= 0 raise ValueError; non-finite values give the braking fallback."""
+        force_factor = force_factor_checked(force_factor)
         t_start, c_start = time.perf_counter(), time.thread_time()
         # weights of this model's configuration? (csmbrl.model.fingerprint)
         check_parameters(model_params, self.model_fingerprint)
@@ -294,11 +304,11 @@ class PMPC:
         if not (np.all(np.isfinite(s0)) and np.all(np.isfinite(refs)) and
                 np.all(np.isfinite(model_params)) and math.isfinite(n_inv) and
                 np.all(np.isfinite(var_ref))):
-            return self._brake_invalid(s0, model_params, refs, n_inv, var_ref)
+            return self._brake_invalid(s0, model_params, refs, n_inv, var_ref, force_factor)
         self._sync_params(model_params)
         self._params_checked = model_params  # unchanged until the solve returns
         try:
-            lim0 = self.limits_at(s0, n_inv, var_ref)
+            lim0 = self.step_limits(s0, n_inv, var_ref, force_factor)
             x0, lam_x0, lam_g0 = self._warm_start(lim0, u_init)
             q = np.concatenate([s0, refs.ravel(), [n_inv], var_ref])
             p = self._parameters(model_params, q)
@@ -458,7 +468,7 @@ class PMPC:
             trajectory_fn=lambda: traj(u=args[0], theta=th, q=args[1]))
 
     def _brake_invalid(self, s0: np.ndarray, model_params: np.ndarray, refs: np.ndarray,
-                       n_inv: float, var_ref: np.ndarray) -> PMPCResult:
+                       n_inv: float, var_ref: np.ndarray, force_factor: float = 1.0) -> PMPCResult:
         H, U = self.H, self.U
         nan_h = np.full(H, np.nan)
         nan_hu = np.full((H, U), np.nan)
@@ -470,7 +480,7 @@ class PMPC:
         hi = np.clip(beta * self.base_u_max, self.base_u_min, self.base_u_max)
         u = self._brake_plan(s0, lo, hi)
         if np.all(np.isfinite(s0)) and math.isfinite(n_inv) and np.all(np.isfinite(var_ref)):
-            lim0 = self.limits_at(s0, n_inv, var_ref)
+            lim0 = self.step_limits(s0, n_inv, var_ref, force_factor)
             u[0] = lim0.clip(u[0])
             u_min[0], u_max[0], Ks[0], Kt[0] = lim0.u_min, lim0.u_max, lim0.Ks, lim0.Kt
         else:

@@ -73,11 +73,11 @@ STEP_FIELDS: dict[str, str] = {
     "solver_status": "(L,) str, solver return status ('random' for untrained-model controls)",
     "success": "(L,) bool, solver reported success",
     "fallback": "(L,) bool, u_t is the pMPC's safe fallback rather than a converged plan",
-    "solve_cpu_time": "(L,) s, CPU time of that solve on the planning thread (NaN in files "
-                      "written before the field existed)",
-    "iterations": "(L,) int, solver iterations of the plan that gave u_t (0 for random "
-                  "controls, -1 in files written before the field existed)",
+    "solve_cpu_time": "(L,) s, CPU time of that solve on the planning thread (NaN in older files)",
+    "iterations": "(L,) int, solver iterations of that plan (0 random controls, -1 older files)",
     "u_c": "(L, U) centre u_c* of those limits, the clipped compensation (0 without one)",
+    "force_factor": "(L,) kappa of the measured force in the limits of u_t (Eq. F1, "
+                    "csmbrl.control.force_safety; 1 when off and in files before the field)",
 }
 
 
@@ -109,6 +109,7 @@ class StepRecord:
     solve_cpu_time: float
     iterations: int
     u_c: np.ndarray
+    force_factor: float = 1.0
 
 
 #: step fields that measure time, the only ones that differ between identical runs
@@ -116,7 +117,8 @@ TIMING_FIELDS: tuple[str, ...] = ("solve_time", "solve_cpu_time")
 
 #: step fields added later: (field of the same length, fill value) for logs without them
 _LATER_FIELDS: dict[str, tuple[str, Any]] = {"solve_cpu_time": ("solve_time", np.nan),
-                                             "iterations": ("solve_time", -1), "u_c": ("u_min", 0)}
+                                             "iterations": ("solve_time", -1), "u_c": ("u_min", 0),
+                                             "force_factor": ("solve_time", 1.0)}
 
 #: Top fractions of the per-trial contact force the paper averages (Sec. V-B.2).
 TOP_FRACTIONS: tuple[float, ...] = (0.03, 0.05, 0.10)
@@ -315,14 +317,12 @@ def trial_summary(log: TrialLog) -> dict[str, Any]:
     err = log["tracking_error"].astype(float)
     force = log["contact_force"].astype(float)
     record: dict[str, Any] = {
-        "trial": log.trial,
-        "n_steps": log.n_steps,
-        "tracking_error_m": float(np.mean(err)),
-        "tracking_error_cm": float(100.0 * np.mean(err)),
+        "trial": log.trial, "n_steps": log.n_steps,
+        "tracking_error_m": float(np.mean(err)), "tracking_error_cm": float(100.0 * np.mean(err)),
         "final_tracking_error_cm": float(100.0 * err[-1]),
-        "max_force_n": float(np.max(force)),
-        "mean_force_n": float(np.mean(force)),
+        "max_force_n": float(np.max(force)), "mean_force_n": float(np.mean(force)),
         "mean_Ks": float(np.mean(log["Ks"])),
+        "min_force_factor": float(np.min(log["force_factor"])),
         "mean_sigma_p_norm": float(np.mean(log["sigma_p_norm"])),
         "mean_solve_time_s": float(np.mean(log["solve_time"])),
         "max_solve_time_s": float(np.max(log["solve_time"])),
