@@ -79,6 +79,21 @@ def test_force_limits_closed_form() -> None:
     np.testing.assert_allclose(fast.u_max, [-0.2, 0.02], rtol=1e-12)
 
 
+def test_force_limits_keep_the_compensation_centre() -> None:
+    # limits centred on u_c* = (0.05, -0.1) (docs/pmpc.md): Ks^F u + (1 - Ks^F) u_c* - Kt^F with
+    # the same Ks^F = 0.44 and Kt^F = 0.55 v as above; at Ks^F = 1 (kappa = 1) lim itself
+    v, u_c = np.array([0.2, -0.1]), np.array([0.05, -0.1])
+    lim = dataclasses.replace(_lim(0.8, 0.1 * v), u_c=u_c)
+    out = force_limits(lim, 0.5, v, LO, HI, ON, 1.0)
+    shift = 0.56 * u_c  # (1 - 0.44) u_c*
+    np.testing.assert_allclose(out.u_max, np.clip(np.array([-0.022, 0.143]) + shift, LO, HI),
+                               rtol=1e-12)
+    np.testing.assert_allclose(out.u_min, np.clip(np.array([-0.198, -0.033]) + shift, LO, HI),
+                               rtol=1e-12)
+    np.testing.assert_array_equal(out.u_c, u_c)
+    assert np.all(out.u_min <= out.u_max) and np.all(out.u_min >= LO) and np.all(out.u_max <= HI)
+
+
 def test_kappa_one_is_the_limits_of_eqs_11_14() -> None:
     lim = _lim(0.7, np.array([0.01, -0.02]))
     assert force_limits(lim, 1.0, np.array([0.1, -0.2]), LO, HI, ON, 1.0) is lim
