@@ -236,11 +236,20 @@ def test_pmpc_on_the_native_f_d_plans_as_the_default() -> None:
     cfg = LimitsConfig.from_log(6.0, 6.0)
     ref = PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig())
     nat = PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig(), native_fd=True)
+    # the same through the config, as the loop builds it (MBRLConfig's pmpc.native_fd)
+    by_config = PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig(native_fd=True))
     theta = model.parameters()
     refs = np.array([[0.45, 0.35]] * ref.config.horizon)
     for s, _ in _states(np.random.default_rng(8), 3):
-        a, b = ref.solve(s, refs, theta), nat.solve(s, refs, theta)
+        a, b, c = (p.solve(s, refs, theta) for p in (ref, nat, by_config))
         assert (a.status, a.iterations, a.fallback) == (b.status, b.iterations, b.fallback)
         np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(c.u, b.u)
     with pytest.raises(ValueError, match="variant 'MX'"):
         PMPC.from_model(model, _planar_loss(), cfg, PMPCConfig(variant="SX"), native_fd=True)
+    with pytest.raises(ValueError, match="native_fd needs"):
+        PMPCConfig(native_fd=True, variant="compiled")
+    with pytest.raises(ValueError, match="native_fd needs"):
+        PMPCConfig(native_fd=True, solver="ipopt")
+    with pytest.raises(ValueError, match="must be a bool"):
+        PMPCConfig(native_fd=1)  # type: ignore[arg-type]

@@ -201,8 +201,8 @@ class PMPC:
             if not hasattr(model, attr):
                 raise TypeError(f"model must be a DynamicsModel (fd_function, fd_linearization, "
                                 f"layout), got {type(model).__name__}")
-        f_d, f_d_lin = model_fd(model, native_fd,
-                                (config if config is not None else PMPCConfig()).variant)
+        cfg = config if config is not None else PMPCConfig()
+        f_d, f_d_lin = model_fd(model, native_fd or cfg.native_fd, cfg.variant)
         pmpc = cls(f_d, loss, limits_config, config,
                    layout=model.layout, loss_hessian=loss_hessian,
                    f_d_lin=f_d_lin, f_d_mean_lin=model.fd_linearization(True),

@@ -45,6 +45,10 @@ class PMPCConfig:
     #: round-off); 2: a warm solve that converges in 2 does not pay for them; 0: at once; None:
     #: never ("ipopt-gn": at once whenever not None; docs/pmpc.md)
     first_step_constants_after: int | None = 2
+    #: f_d and its linearisation as hand-structured C (csmbrl.control.fd_native: the same
+    #: numbers to round-off, CasADi's f_d without a C compiler); needs variant "MX" and a
+    #: solver without the exact Hessian (no second derivatives); off: CasADi's (docs/model.md)
+    native_fd: bool = False
     #: iteration limit of one solve (SQP: QPs; Ipopt: its iterations)
     max_iter: int = 100
     #: "sqp-gn": at most this many evaluations of ``lin`` per solve, a deterministic budget;
@@ -103,6 +107,12 @@ class PMPCConfig:
             raise TypeError("solver_options must be a mapping")
         if self.variant not in _VARIANTS:
             raise ValueError(f"variant must be one of {_VARIANTS}, got {self.variant!r}")
+        if not isinstance(self.native_fd, bool):
+            raise ValueError(f"native_fd must be a bool, got {self.native_fd!r}")
+        if self.native_fd and (self.variant != "MX" or SOLVERS[self.solver].exact_hessian):
+            raise ValueError("native_fd needs variant 'MX' and a solver without the exact "
+                             f"Hessian (no second derivatives of f_d), got {self.variant!r} / "
+                             f"{self.solver!r}")
         if not is_int(self.max_iter) or self.max_iter < 1:
             raise ValueError(f"max_iter must be an int >= 1, got {self.max_iter!r}")
         if self.max_evaluations is not None and (not is_int(self.max_evaluations) or
