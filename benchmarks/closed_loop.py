@@ -88,6 +88,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # many evaluations per control step (the next step goes on from the shifted plan)
     "sqp-gn-budget4": {"solver": "sqp-gn", "max_evaluations": 4},
     "sqp-gn-budget8": {"solver": "sqp-gn", "max_evaluations": 8},
+    # the default with f_d and its linearisation as hand-structured C (csmbrl.control.fd_native,
+    # PMPCConfig.native_fd): the same plans to round-off
+    "sqp-gn-native": {"solver": "sqp-gn", "native_fd": True},
 }
 #: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
 #: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with
