@@ -8,7 +8,9 @@ every step of trial 1 (the model extrapolates there), trial 2's max contact forc
 median ||Sigma_p||_2. ``--extra NAME=DIR`` adds the runs of another folder (e.g. the
 prior-measure runs, whose model config is the grid's); every setting is also paired, seed by
 seed, with baseline-1 and contact-safe (6, 6) of the grid on the seeds both have: the mean
-difference of trial 2's max force and its Student-t 95 % interval. Runs nothing; writes
+difference of trial 2's max force and its Student-t 95 % interval (``--pair-with NAME`` pairs
+with other settings instead, e.g. a baseline-1 of the same code as the extra runs). Runs
+nothing; writes
 ``benchmarks/results/trial2_spike.json``.
 
     python benchmarks/trial2_spike.py --extra prior_as1_at1=benchmarks/results/\
@@ -61,6 +63,10 @@ def main(argv: list[str] | None = None) -> None:
                     default=ROOT / "benchmarks" / "results" / "paper_mixing_full_runs")
     ap.add_argument("--extra", action="append", default=[], metavar="NAME=DIR",
                     help="another setting's run folder (its seed_* folders), paired with the grid")
+    ap.add_argument("--pair-with", action="append", default=None, metavar="NAME",
+                    help="settings every other is paired with (default: the grid's baseline-1 "
+                         "and contact-safe_as6_at6; e.g. an --extra baseline-1 rerun by the "
+                         "code of the --extra runs)")
     ap.add_argument("--out", type=Path,
                     default=ROOT / "benchmarks" / "results" / "trial2_spike.json")
     args = ap.parse_args(argv)
@@ -74,6 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, folder in folders.items():
         by_seed[name] = {int(r.name.split("_")[1]): run_record(r)
                          for r in sorted(folder.glob("seed_*")) if (r / "trial_001.npz").exists()}
+    refs = args.pair_with or ["baseline-1", "contact-safe_as6_at6"]
     rows = []
     for name, recs in by_seed.items():
         if not recs:
@@ -81,8 +88,7 @@ def main(argv: list[str] | None = None) -> None:
         first = next(iter(recs.values()))
         mean = {k: float(np.mean([r[k] for r in recs.values()])) for k in first}
         paired = {f"max_force_trial2_minus_{ref}": _paired(recs, by_seed[ref], "max_force_trial2_n")
-                  for ref in ("baseline-1", "contact-safe_as6_at6")
-                  if ref != name and by_seed.get(ref)}
+                  for ref in refs if ref != name and by_seed.get(ref)}
         rows.append({"setting": name, "seeds": len(recs), "folder": _rel(folders[name]), **mean,
                      **paired})
         print(name, json.dumps({k: round(v, 4) for k, v in mean.items()}))
