@@ -11,7 +11,8 @@ Mixing rows: the max and top-5 % stick force of trials
 (csmbrl.studies.tune), the ratio of the mean maxima, the error at trial 8 and Ks per trial.
 Scooping rows carry the largest |joint torque| per step instead (N m): top-5 % and max of trials
 2-4, and the scooping study's top-5 % (mean over all trials). One row per gymnasium example
-(examples/results/*.json) with the final error it holds. Prints a markdown table of the rows.
+(``--examples``: their ``--json`` files per setting) with the final error, paired with baseline-1.
+Prints a markdown table of the rows.
 
     python benchmarks/contact_safety.py [--grid DIR] [--paper-model DIR] [--prior DIR] \
         [--scooping DIR] [--examples DIR] [--out JSON] [--figures DIR]
@@ -109,33 +110,51 @@ def rows_of(groups: dict[str, Any], base: dict[str, Any], base_dir: Path, task: 
     return out
 
 
-def example_rows(folder: Path) -> list[dict[str, Any]]:
-    """A row per gymnasium example result: the final error of contact-safe (the examples'
-    default setting, LimitsSettings' defaults) over its seeds; baseline-1 is not in the files."""
-    keys = {"reacher": ("Reacher-v5", "final_cm", "final fingertip distance, last trial [cm]"),
-            "pendulum": ("Pendulum-v1", "mean_err_rad",
-                         "mean angle error, last trial [rad]"),
+#: gymnasium examples: file stem -> (env id, per-trial key, what it is)
+EXAMPLES = {"reacher": ("Reacher-v5", "final_cm", "final fingertip distance, last trial [cm]"),
+            "pendulum": ("Pendulum-v1", "mean_err_rad", "mean angle error, last trial [rad]"),
             "inverted_pendulum": ("InvertedPendulum-v5", "mean_abs_theta",
                                   "mean |pole angle|, last trial [rad]")}
+#: the examples' settings (file tag -> row fields and the options that ran them)
+EXAMPLE_SETTINGS = {
+    "baseline-1": ("baseline-1", "paper", None, None, "--setting baseline-1"),
+    "paper66": ("contact-safe(ln_as=6,ln_at=6)", "paper", 6.0, 6.0, "--setting contact-safe"),
+    "prior22": ("contact-safe(ln_as=2,ln_at=2,measure=prior)", "prior", 2.0, 2.0,
+                "--setting contact-safe --set measure=prior --set ln_alpha_s=2 "
+                "--set ln_alpha_t=2")}
+
+
+def example_rows(folder: Path) -> list[dict[str, Any]]:
+    """A row per gymnasium example and setting from ``folder/{stem}_{tag}.json`` (the examples'
+    ``--json``, tags of :data:`EXAMPLE_SETTINGS`): the last trial's error per seed, its mean and
+    95 % interval, paired with baseline-1 on the same seeds (the difference's interval)."""
     rows = []
-    for stem, (env, key, what) in keys.items():
-        path = folder / f"{stem}.json"
-        if not path.exists():
-            continue
-        seeds = json.loads(path.read_text())
-        final = [s["trials"][-1][key] for s in seeds]
-        m, ci = mean_ci95(final)
-        row = {"task": env, "setting": DEFAULT, "measure": "paper", "ln_alpha_s": 6.0,
-               "ln_alpha_t": 6.0, "seeds": [s["seed"] for s in seeds], "source": _rel(path),
-               "final_error": float(m), "final_error_ci95": [float(v) for v in ci],
-               "final_error_is": what, "trials": len(seeds[0]["trials"]),
-               "setting_source": "the example's default (--setting contact-safe, LimitsSettings' "
-                                 "defaults); the file does not record it",
-               "final_error_baseline_1": None,
-               "baseline_1": "not in the file (the example ran contact-safe only)"}
-        if stem == "inverted_pendulum":
-            row["steps_balanced_last_trial"] = [s["trials"][-1]["steps"] for s in seeds]
-        rows.append(row)
+    for stem, (env, key, what) in EXAMPLES.items():
+        base_path = folder / f"{stem}_baseline-1.json"
+        base = {s["seed"]: s["trials"][-1][key] for s in json.loads(base_path.read_text())} \
+            if base_path.exists() else {}
+        for tag, (setting, measure, las, lat, opts) in EXAMPLE_SETTINGS.items():
+            path = folder / f"{stem}_{tag}.json"
+            if not path.exists():
+                continue
+            final = {s["seed"]: s["trials"][-1][key] for s in json.loads(path.read_text())}
+            seeds = sorted(final)
+            m, ci = mean_ci95([final[k] for k in seeds])
+            row: dict[str, Any] = {
+                "task": env, "setting": setting, "measure": measure, "ln_alpha_s": las,
+                "ln_alpha_t": lat, "seeds": seeds, "source": _rel(path),
+                "command": f"python examples/{stem}_mbrl.py --seeds {' '.join(map(str, seeds))} "
+                           f"{opts} --json {_rel(path)}",
+                "final_error": float(m), "final_error_ci95": [float(v) for v in ci],
+                "final_error_is": what, "trials": len(json.loads(path.read_text())[0]["trials"])}
+            common = [k for k in seeds if k in base]
+            if tag != "baseline-1" and len(common) >= 2:
+                dm, dci = mean_ci95([final[k] - base[k] for k in common])
+                row.update({"final_error_baseline_1": float(np.mean([base[k] for k in common])),
+                            "final_error_diff": float(dm),
+                            "final_error_diff_ci95": [float(v) for v in dci],
+                            "not_worse_than_baseline_1": bool(dci[0] <= 0.0)})
+            rows.append(row)
     return rows
 
 
@@ -161,6 +180,22 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def example_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of the gymnasium rows: final error and its paired difference."""
+    out = ["| task | setting | seeds | final error (95 %) | minus baseline-1 (95 %) | error is |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        if "final_error" not in r:
+            continue
+        ci = r["final_error_ci95"]
+        diff = "-" if "final_error_diff" not in r else \
+            f"{r['final_error_diff']:+.3f} [{r['final_error_diff_ci95'][0]:+.3f}, " \
+            f"{r['final_error_diff_ci95'][1]:+.3f}]"
+        out.append(f"| {r['task']} | {r['setting']} | {len(r['seeds'])} | {r['final_error']:.3f} "
+                   f"[{ci[0]:.3f}, {ci[1]:.3f}] | {diff} | {r['final_error_is']} |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", type=Path, default=RESULTS / "paper_mixing_full_runs")
@@ -168,7 +203,8 @@ def main(argv: list[str] | None = None) -> None:
                     default=RESULTS / "paper_mixing_full_paper_model_runs")
     ap.add_argument("--prior", type=Path, default=RESULTS / "paper_mixing_full_prior_measure_runs")
     ap.add_argument("--scooping", type=Path, default=RESULTS / "paper_scooping_full_runs")
-    ap.add_argument("--examples", type=Path, default=ROOT / "examples" / "results")
+    ap.add_argument("--examples", type=Path, default=RESULTS / "contact_safety_examples",
+                    help="the gymnasium examples' --json files, {stem}_{setting tag}.json")
     ap.add_argument("--out", type=Path, default=RESULTS / "contact_safety.json")
     ap.add_argument("--figures", type=Path, default=RESULTS / "figures")
     args = ap.parse_args(argv)
@@ -184,7 +220,7 @@ def main(argv: list[str] | None = None) -> None:
             + rows_of(scoop, scoop, args.scooping, "scooping", True)
             + example_rows(args.examples))
     checks = {r["setting"]: r["config_differences_to_baseline_1"] for r in rows
-              if r.get("measure") == "prior"}
+              if r.get("measure") == "prior" and r["task"] == "mixing"}
     write_json(args.out, {
         "default": DEFAULT, "rows": rows, "environment": environment(),
         "force_window": "trials 2-4 (1-based), steps pooled; top-5 % = mean of the largest "
@@ -197,6 +233,7 @@ def main(argv: list[str] | None = None) -> None:
             "config_differences": checks,
             "same_config": all(not v for v in checks.values())}})
     print(table(rows))
+    print(example_table(rows))
     print(f"prior-measure rows against {_rel(prior_base_dir / 'baseline-1')}: config differences "
           f"{checks}")
 

@@ -30,6 +30,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from csmbrl.cli import parse_assignment
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
 from csmbrl.model.layout import StateLayout
@@ -75,11 +76,12 @@ def inverted_pendulum_task() -> Task:
 
 
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
-        out: str | None) -> dict[str, Any]:
-    """One MBRL run and the random-action reference on as many episodes; JSON-able summary."""
+        out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
+    ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=prior``)."""
     task = inverted_pendulum_task()
     config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
-                        seed=seed)
+                        seed=seed).override(dict(overrides or {}))
     result = run_mbrl(task, config, out_dir=None if out is None else f"{out}/seed{seed}")
     rows = [{"trial": lg.trial + 1, "steps": int(len(lg["tracking_error"])),
              "mean_abs_theta": float(np.mean(lg["tracking_error"])),
@@ -98,10 +100,14 @@ def main() -> None:
     parser.add_argument("--setting", default="contact-safe")
     parser.add_argument("--out", default=None, help="run folders (default: none written)")
     parser.add_argument("--json", default=None, help="write the table as JSON here")
+    parser.add_argument("--set", type=parse_assignment, action="append", default=[],
+                        metavar="PATH=VALUE", help="any MBRLConfig path or flat key, e.g. "
+                        "measure=prior (repeatable; `csmbrl paths` lists them)")
     args = parser.parse_args()
     results = []
     for seed in args.seeds:
-        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out)
+        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out,
+                  dict(args.set))
         results.append(res)
         print(f"seed {seed}: steps balanced of {args.steps}, random actions: "
               f"{res['random']['steps']:.1f}")

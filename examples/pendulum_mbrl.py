@@ -32,6 +32,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from csmbrl.cli import parse_assignment
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
 from csmbrl.studies.plots import make_figures
@@ -87,11 +88,12 @@ def pendulum_task() -> Task:
 
 
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
-        out: str | None) -> dict[str, Any]:
-    """One MBRL run and the random-action reference on as many episodes; JSON-able summary."""
+        out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
+    ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=prior``)."""
     task = pendulum_task()
     config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
-                        seed=seed)
+                        seed=seed).override(dict(overrides or {}))
     out_dir = None if out is None else f"{out}/seed{seed}"
     result = run_mbrl(task, config, out_dir=out_dir)
     if out_dir is not None:
@@ -112,10 +114,14 @@ def main() -> None:
     parser.add_argument("--setting", default="contact-safe")
     parser.add_argument("--out", default=None, help="run folders and figures (default: none)")
     parser.add_argument("--json", default=None, help="write the table as JSON here")
+    parser.add_argument("--set", type=parse_assignment, action="append", default=[],
+                        metavar="PATH=VALUE", help="any MBRLConfig path or flat key, e.g. "
+                        "measure=prior (repeatable; `csmbrl paths` lists them)")
     args = parser.parse_args()
     results = []
     for seed in args.seeds:
-        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out)
+        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out,
+                  dict(args.set))
         results.append(res)
         print(f"seed {seed}: mean |theta - ref| (rad), random actions: "
               f"{res['random']['mean_err_rad']:.3f}")

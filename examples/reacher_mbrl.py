@@ -30,6 +30,7 @@ import casadi as ca
 import gymnasium as gym
 import numpy as np
 
+from csmbrl.cli import parse_assignment
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
 
@@ -91,11 +92,13 @@ def reacher_config(**fields: Any) -> MBRLConfig:
 
 
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
-        out: str | None) -> dict[str, Any]:
-    """One MBRL run and the random-action reference on as many episodes; JSON-able summary."""
+        out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
+    ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=prior``)."""
     task = reacher_task()
     config = reacher_config(n_trials=trials, n_steps=steps, n_features=features,
                             setting=setting, seed=seed)
+    config = config.override(dict(overrides or {}))
     result = run_mbrl(task, config, out_dir=None if out is None else f"{out}/seed{seed}")
     rows = [{"trial": lg.trial + 1, "mean_cm": 100 * float(np.mean(lg["tracking_error"])),
              "final_cm": 100 * float(lg["tracking_error"][-1]),
@@ -115,10 +118,14 @@ def main() -> None:
     parser.add_argument("--setting", default="contact-safe")
     parser.add_argument("--out", default=None, help="run folders (default: none written)")
     parser.add_argument("--json", default=None, help="write the table as JSON here")
+    parser.add_argument("--set", type=parse_assignment, action="append", default=[],
+                        metavar="PATH=VALUE", help="any MBRLConfig path or flat key, e.g. "
+                        "measure=prior (repeatable; `csmbrl paths` lists them)")
     args = parser.parse_args()
     results = []
     for seed in args.seeds:
-        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out)
+        res = run(seed, args.trials, args.steps, args.features, args.setting, args.out,
+                  dict(args.set))
         results.append(res)
         print(f"seed {seed}: fingertip-target distance (cm), random actions: mean "
               f"{res['random']['mean_cm']:.1f}, final {res['random']['final_cm']:.1f}")

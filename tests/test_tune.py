@@ -310,8 +310,11 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
                        _config(setting, ls, ls, seed), _forces(rng, 1.0), [5.0] * T, [1.0] * T,
                        torques=[rng.normal(0, 2, (L, 2)) for _ in range(T)])
     (tmp_path / "ex").mkdir()
-    (tmp_path / "ex" / "reacher.json").write_text(json.dumps(
-        [{"seed": s, "trials": [{"final_cm": 9.0}, {"final_cm": 1.0 + s}]} for s in (0, 1)]))
+    # the examples' --json per setting: final error 1 + s (baseline-1) and 1.5 + 2 s (prior)
+    for tag, final in (("baseline-1", lambda s: 1.0 + s), ("prior22", lambda s: 1.5 + 2 * s)):
+        (tmp_path / "ex" / f"reacher_{tag}.json").write_text(json.dumps(
+            [{"seed": s, "trials": [{"final_cm": 9.0}, {"final_cm": final(s)}]}
+             for s in (0, 1, 2)]))
     out = tmp_path / "cs.json"
     script["main"](["--grid", str(tmp_path / "grid"), "--paper-model", str(tmp_path / "paper"),
                     "--prior", str(tmp_path / "prior"), "--scooping", str(tmp_path / "scoop"),
@@ -337,8 +340,16 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
     scoop = rows[("scooping", "scoop", "contact-safe(ln_as=6,ln_at=6)")]
     assert "top5_torque_nm" in scoop and "top5_torque_diff_ci95" in scoop
     assert not any(k.endswith("force_trials_2_4_n") for k in scoop)
-    (ex,) = [r for r in data["rows"] if r["task"] == "Reacher-v5"]
-    assert ex["final_error"] == pytest.approx(1.5) and ex["final_error_baseline_1"] is None
+    ex = {r["setting"]: r for r in data["rows"] if r["task"] == "Reacher-v5"}
+    assert set(ex) == {"baseline-1", "contact-safe(ln_as=2,ln_at=2,measure=prior)"}
+    pr = ex["contact-safe(ln_as=2,ln_at=2,measure=prior)"]
+    # finals 1.5 / 3.5 / 5.5 against 1 / 2 / 3: differences 0.5 / 1.5 / 2.5
+    assert pr["final_error"] == pytest.approx(3.5) and pr["final_error_baseline_1"] == 2.0
+    assert pr["final_error_diff"] == pytest.approx(1.5)
+    assert pr["final_error_diff_ci95"] == pytest.approx(
+        list(mean_ci95(np.array([0.5, 1.5, 2.5]))[1]))
+    assert pr["not_worse_than_baseline_1"] is (pr["final_error_diff_ci95"][0] <= 0.0)
+    assert "final_error_diff" not in ex["baseline-1"]
     assert len(list((tmp_path / "fig").glob("contact_safety_*.png"))) == 5
     assert script["preset"]({"model": {"targets": "absolute"}}) == "paper-literal"
     assert script["preset"]({"model": {"targets": "delta"}}) == "delta"
