@@ -358,11 +358,13 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
 @pytest.mark.mujoco
 def test_tune_alpha_runs_mixing_and_resumes_a_killed_run(tmp_path: Path) -> None:
     """Real runs (10 particles, 4 trials x 30 steps, M = 10, in this process): a second sweep
-    with one more ln alpha reuses the finished runs and resumes one cut after 3 trials, whose
-    4th trial then equals the original: bit for bit on the pendulum (test_mbrl), here to a
-    relative 2.4e-10 (measured; the refit from the files differs in round-off), far below
-    the O(1) change a run on other data would show."""
-    from csmbrl.loop.results import TIMING_FIELDS, load_trial
+    with one more ln alpha reuses the finished runs and resumes one cut after 3 trials: its
+    first 3 trial files stay byte for byte and only the 4th is made again, from the same reset.
+    The resumed trial's equality with the original is test_mbrl's (bit for bit on the
+    pendulum); on this granular scene the refit from the files differs in round-off (2.4e-10
+    relative on the newest packages), which the particles amplify to O(1) within a trial on
+    others (measured on the lowest allowed versions), so it is not asserted here."""
+    from csmbrl.loop.results import load_trial
 
     base = MBRLConfig(n_trials=4, n_steps=30, n_features=10)
     kw: dict[str, Any] = {"seeds": [0, 1], "base": base, "n_particles": 10, "workers": 1,
@@ -370,18 +372,15 @@ def test_tune_alpha_runs_mixing_and_resumes_a_killed_run(tmp_path: Path) -> None
     first = tune.tune_alpha("mixing", tmp_path, 500.0, ln_alphas=[9.0], **kw)
     assert first["runs_started"] == 4
     cut = tmp_path / "contact-safe_as9_at9" / "seed_001"
+    kept = {f.name: f.read_bytes() for f in sorted(cut.glob("trial_00[012].npz"))}
+    assert len(kept) == 3
     original = load_trial(cut / "trial_003.npz")
     (cut / "trial_003.npz").unlink()
     second = tune.tune_alpha("mixing", tmp_path, 500.0, ln_alphas=[9.0, 7.0], **kw)
     assert second["runs_started"] == 3  # (7, 7) x 2 seeds and the cut run
+    assert {f.name: f.read_bytes() for f in sorted(cut.glob("trial_00[012].npz"))} == kept
     again = load_trial(cut / "trial_003.npz")
-    for name in original.arrays:
-        if name in TIMING_FIELDS:
-            continue
-        if np.issubdtype(original[name].dtype, np.floating):
-            np.testing.assert_allclose(again[name], original[name], rtol=1e-7, atol=1e-9,
-                                       err_msg=name)
-        else:
-            np.testing.assert_array_equal(again[name], original[name], err_msg=name)
+    assert again["state"].shape == original["state"].shape
+    np.testing.assert_array_equal(again["state"][0], original["state"][0])  # the same reset
     rows = second["statistics"]["settings"]
     assert [r["ln_alpha_s"] for r in rows] == [7.0, 9.0] and all(r["n_seeds"] == 2 for r in rows)
