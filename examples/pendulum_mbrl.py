@@ -28,13 +28,17 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import casadi as ca
 import gymnasium as gym
 import numpy as np
 
 from csmbrl.cli import parse_assignment
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
-from csmbrl.loop.tasks import StepMetrics, Task, gym_task, random_actions
+from csmbrl.loop.tasks import Task, gym_task, random_actions
+from csmbrl.loop.torque_tasks import (
+    PendulumHangingStart,
+    pendulum_angle_loss,
+    pendulum_angle_metrics,
+)
 from csmbrl.studies.plots import make_figures
 
 SWING_RAD = 0.3  # amplitude of the reference swing around the hanging position (rad)
@@ -53,38 +57,12 @@ def observe(obs: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(obs[1], obs[0]), float(obs[2])])
 
 
-def pendulum_loss() -> ca.Function:
-    """l(s (6,), ref (1,)) = 1 - cos(theta - theta_ref) = 1 - (cos th cos r + sin th sin r)."""
-    s = ca.SX.sym("s", 6)
-    ref = ca.SX.sym("ref", 1)
-    loss = 1.0 - (s[1] * ca.cos(ref) + s[0] * ca.sin(ref))
-    return ca.Function("pendulum_loss", [s, ref], [loss], ["s", "ref"], ["l"])
-
-
-def metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepMetrics:
-    """Angle error (rad), zero contact force, tip and reference tip positions (m, unit length)."""
-    theta = math.atan2(obs[1], obs[0])
-    err = abs(math.remainder(theta - float(ref[0]), 2.0 * math.pi))
-    tip = np.array([math.sin(theta), math.cos(theta), 0.0])
-    ref_tip = np.array([math.sin(ref[0]), math.cos(ref[0]), 0.0])
-    return StepMetrics(err, 0.0, tip, ref_tip)
-
-
-class HangingStart(gym.Wrapper):
-    """Reset to theta = pi +- 0.2 rad (hanging), at rest, drawn from the env's seeded generator."""
-
-    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(**kwargs)
-        theta = math.pi + self.unwrapped.np_random.uniform(-0.2, 0.2)
-        self.unwrapped.state = np.array([theta, 0.0])  # type: ignore[attr-defined]
-        return np.array([math.cos(theta), math.sin(theta), 0.0], dtype=np.float32), {}
-
-
 def pendulum_task() -> Task:
     """The Task: torque box +-2 N m, dt = the env's 0.05 s, gamma_t = 2 / 8 by the paper's rule
     (the env's speed bound 8 rad/s, its observation space), braking = damping -0.25 theta_dot."""
-    return gym_task("Pendulum-v1", pendulum_loss(), reference, observe, metrics,
-                    name="pendulum", wrapper=HangingStart, velocity_bound=VELOCITY_BOUND)
+    return gym_task("Pendulum-v1", pendulum_angle_loss(), reference, observe,
+                    pendulum_angle_metrics, name="pendulum", wrapper=PendulumHangingStart,
+                    velocity_bound=VELOCITY_BOUND)
 
 
 def run(seed: int, trials: int, steps: int, features: int, setting: str,

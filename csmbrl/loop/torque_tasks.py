@@ -35,7 +35,8 @@ from csmbrl.control.limits import PAPER_U_MAX, paper_gamma_t
 from csmbrl.loop.tasks import StepMetrics, Task, gym_task, index_observer
 from csmbrl.model.layout import StateLayout
 
-__all__ = ["pendulum_hold_task", "torque_arm_task", "scooping_scene_task", "TORQUE_TASKS",
+__all__ = ["pendulum_hold_task", "pendulum_angle_loss", "pendulum_angle_metrics",
+           "PendulumHangingStart", "torque_arm_task", "scooping_scene_task", "TORQUE_TASKS",
            "PENDULUM_HOLD_OFFSET",
            "PENDULUM_MGL_2"]
 
@@ -58,15 +59,18 @@ def _observe(obs: np.ndarray) -> np.ndarray:
     return np.array([math.atan2(obs[1], obs[0]), float(obs[2])])
 
 
-def _loss() -> ca.Function:
-    """l(s (6,), ref (1,)) = 1 - cos(theta - theta_ref)."""
+def pendulum_angle_loss() -> ca.Function:
+    """l(s (6,), ref (1,)) = 1 - cos(theta - theta_ref) = 1 - (cos th cos r + sin th sin r), a
+    1-joint state [sin; cos; theta_dot; variances]."""
     s, ref = ca.SX.sym("s", 6), ca.SX.sym("ref", 1)
     return ca.Function("hold_loss", [s, ref], [1.0 - (s[1] * ca.cos(ref) + s[0] * ca.sin(ref))],
                        ["s", "ref"], ["l"])
 
 
-def _metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepMetrics:
-    """|theta - theta_ref| (rad), no contact force, tip positions (unit length)."""
+def pendulum_angle_metrics(obs: np.ndarray, info: Mapping[str, Any],
+                           ref: np.ndarray) -> StepMetrics:
+    """Pendulum-v1's obs [cos, sin, theta_dot]: |theta - theta_ref| (rad), no contact force, tip
+    and reference tip positions (m, unit length)."""
     theta = math.atan2(obs[1], obs[0])
     err = abs(math.remainder(theta - float(ref[0]), 2.0 * math.pi))
     tip = np.array([math.sin(theta), math.cos(theta), 0.0])
@@ -74,8 +78,9 @@ def _metrics(obs: np.ndarray, info: Mapping[str, Any], ref: np.ndarray) -> StepM
     return StepMetrics(err, 0.0, tip, ref_tip)
 
 
-class _HangingStart(gym.Wrapper):
-    """Reset to theta = pi +- 0.2 rad at rest, from the env's seeded generator."""
+class PendulumHangingStart(gym.Wrapper):
+    """Pendulum-v1 reset to theta = pi +- 0.2 rad (hanging) at rest, drawn from the env's seeded
+    generator (the env itself resets anywhere on the circle)."""
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(**kwargs)
@@ -90,9 +95,9 @@ def pendulum_hold_task() -> Task:
     layout = StateLayout(1)
     comp = feedforward_compensation(layout, lambda mu: -PENDULUM_MGL_2 * mu[layout.sin],
                                     name="pendulum_holding_torque")
-    return gym_task("Pendulum-v1", _loss(), _reference, _observe, _metrics,
-                    name="pendulum_hold", wrapper=_HangingStart, layout=layout,
-                    velocity_bound=_VELOCITY_BOUND, compensation=comp)
+    return gym_task("Pendulum-v1", pendulum_angle_loss(), _reference, _observe,
+                    pendulum_angle_metrics, name="pendulum_hold", wrapper=PendulumHangingStart,
+                    layout=layout, velocity_bound=_VELOCITY_BOUND, compensation=comp)
 
 
 @dataclass(frozen=True)
