@@ -2,7 +2,8 @@
 contact-safe (ln alpha_s, ln alpha_t) = (5, 5) and (6, 6) on ``csmbrl/Scooping-v0``.
 
 Default, the paper's protocol: 40 trials x 65 steps x 0.2 s, M = 65, 5 seeds, the scene's 300
-particles. ``--quick`` is a laptop size (see QUICK). Runs go to local processes
+particles. ``--quick`` is a laptop size (see QUICK); ``--measure prior`` the unit-free
+uncertainty measure of the limits (LimitsConfig.measure, docs/model.md). Runs go to local processes
 (``--workers``) or to a running cluster (``--address`` / ``--engine``, docs/mbrl.md); each run
 writes its trials under ``--runs-dir`` and rerunning the same command resumes. After each run
 its trials are replayed (csmbrl.loop.replay.scooping_outcomes, in the worker) for the scene outcomes
@@ -75,6 +76,16 @@ def _max_evaluations(text: str) -> int | None:
 def pmpc_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The study's changes to the default pMPC (MBRLConfig.override keys)."""
     return {"pmpc.max_evaluations": args.max_evaluations}
+
+
+def base_config(proto: dict[str, Any], args: argparse.Namespace) -> Any:
+    """The MBRLConfig every run starts from (its setting and seed added by
+    csmbrl.studies.sweep.sweep_specs): the protocol's sizes, the pMPC overrides, the measure."""
+    from csmbrl.loop.mbrl import MBRLConfig
+
+    return MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
+                      n_features=proto["features"]).override(
+                          {**pmpc_overrides(args), "limits.measure": args.measure})
 
 
 UNSTABLE_FILE = "unstable.json"  # per run folder: the trials lost to an unstable scene
@@ -152,6 +163,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-evaluations", type=_max_evaluations, default=None, metavar="N|none",
                    help="pmpc.max_evaluations of every run (default none: solve to "
                         "convergence within pmpc.max_iter; the PMPCConfig default is 8)")
+    p.add_argument("--measure", choices=("paper", "prior"), default="paper",
+                   help="r of the contact-safe settings (LimitsConfig.measure): paper "
+                        "||Sigma_p||_2 (default), prior RMS of Sigma_p / Sigma_p^0 (docs/model.md)")
     p.add_argument("--retry-unstable", type=int, default=3, metavar="K",
                    help="resume a run whose scene became unstable up to K times (default 3)")
     p.add_argument("--step-cost", type=int, metavar="STEPS",
@@ -287,7 +301,8 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
 
     task = make_task(task_name, n_particles=proto["particles"])
     cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=5.0,
-                     ln_alpha_t=5.0).override(pmpc_overrides(args))
+                     ln_alpha_t=5.0).override(
+                         {**pmpc_overrides(args), "limits.measure": args.measure})
     with tempfile.TemporaryDirectory() as tmp:
         cost = measure_step_cost(task, cfg, args.step_cost, tmp)
     cores = args.workers or os.cpu_count() or 1
@@ -320,11 +335,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.step_cost:
         step_cost(args, proto, "scooping", len(args.settings) * proto["seeds"])
         return
-    from csmbrl.loop.mbrl import MBRLConfig
     from csmbrl.studies.sweep import sweep_specs
 
-    base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
-                      n_features=proto["features"]).override(pmpc_overrides(args))
+    base = base_config(proto, args)
     specs = sweep_specs("scooping", args.settings, list(range(proto["seeds"])), base,
                         args.runs_dir, n_particles=proto["particles"], resume=True,
                         after_run="csmbrl.loop.replay:scooping_outcomes")
@@ -338,7 +351,8 @@ def main(argv: list[str] | None = None) -> None:
     steps = sum(len(r["trials"]) for r in results) * proto["steps"]
     report(args, proto, {"sweep_wall_s": wall, "load_avg_1min": os.getloadavg()[0],
                          "run_wall_s": [r["wall_time_s"] for r in results],
-                         "steps_in_sweep": steps, "pmpc": pmpc_overrides(args)})
+                         "steps_in_sweep": steps, "pmpc": pmpc_overrides(args),
+                         "measure": args.measure})
     print(f"wall time {wall:.1f} s for {len(specs)} runs (load {os.getloadavg()[0]:.1f})")
 
 

@@ -307,3 +307,42 @@ def test_paper_mixing_runs_the_paper_literal_model_and_the_prior_measure_on_requ
     prior = pm.parse_args(["--measure", "prior"])
     assert pm.base_config(pm.protocol(prior), prior).limits.measure == "prior"
     assert prior.out.endswith("paper_mixing_full_prior_measure.json")
+
+
+def _paper_scooping_script() -> types.ModuleType:
+    import importlib.util
+
+    spec_ = importlib.util.spec_from_file_location("paper_scooping",
+                                                   ROOT / "benchmarks" / "paper_scooping.py")
+    assert spec_ is not None and spec_.loader is not None
+    ps = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(ps)
+    return ps
+
+
+@pytest.mark.mujoco  # the task facts of a run's config come from the scooping scene
+def test_the_committed_scooping_study_resumes_and_the_prior_measure_has_its_own_folders() -> None:
+    # --measure prior only changes limits.measure; with the default measure every committed
+    # run's configuration is the stored one, so the same command resumes the study
+    from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
+    from csmbrl.loop.tasks import make_task
+    from csmbrl.studies.sweep import sweep_specs
+
+    ps = _paper_scooping_script()
+    proto = dict(ps.FULL) | {"quick": False}
+    default = ps.parse_args([])
+    runs = ROOT / "benchmarks" / "results" / "paper_scooping_full_runs"
+    task = make_task("scooping", n_particles=proto["particles"])
+    specs = sweep_specs("scooping", ps.SETTINGS, [0], ps.base_config(proto, default), runs,
+                        n_particles=proto["particles"], resume=True)
+    for spec in specs:
+        stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
+        asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
+        assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
+    prior = ps.parse_args(["--measure", "prior", "--settings", "contact-safe:2:2"])
+    cfg = ps.base_config(proto, prior)
+    assert cfg.limits.measure == "prior" and cfg.pmpc.max_evaluations is None
+    (spec,) = sweep_specs("scooping", prior.settings, [0], cfg, runs, resume=True)
+    assert Path(spec.out_dir).parent.name == "contact-safe_as2_at2_prior"
+    with pytest.raises(SystemExit):
+        ps.parse_args(["--measure", "other"])
