@@ -10,12 +10,14 @@ Mixing rows: the max and top-5 % stick force of trials
 2-4 (the young model), their paired differences to baseline-1 with Student-t 95 % intervals
 (csmbrl.studies.tune), the ratio of the mean maxima, the error at trial 8 and Ks per trial.
 Scooping rows carry the largest |joint torque| per step instead (N m): top-5 % and max of trials
-2-4, and the scooping study's top-5 % (mean over all trials). One row per gymnasium example
+2-4, the scooping study's top-5 % (mean over all trials), and the successful scoops and
+particles spilled per seed (the runs' replayed outcomes); ``--scooping-prior`` holds runs under
+the prior measure, paired with ``--scooping``'s baseline-1. One row per gymnasium example
 (``--examples``: their ``--json`` files per setting) with the final error, paired with baseline-1.
 Prints a markdown table of the rows.
 
     python benchmarks/contact_safety.py [--grid DIR] [--paper-model DIR] [--prior DIR] \
-        [--scooping DIR] [--examples DIR] [--out JSON] [--figures DIR]
+        [--scooping DIR] [--scooping-prior DIR] [--examples DIR] [--out JSON] [--figures DIR]
 """
 
 from __future__ import annotations
@@ -75,6 +77,13 @@ def all_trials_top5_torque(run_dir: str) -> float:
                           for lg in load_trials(run_dir)]))
 
 
+def scooping_outcomes(run_dir: str) -> tuple[float, float]:
+    """(successful scoops, particles spilled) of a scooping run over its trials, from the
+    after-run replay's ``outcomes.json`` (csmbrl.loop.replay.scooping_outcomes)."""
+    trials = json.loads((Path(run_dir) / "outcomes.json").read_text())["trials"]
+    return float(sum(bool(t["scoop"]) for t in trials)), float(sum(t["spilled"] for t in trials))
+
+
 def rows_of(groups: dict[str, Any], base: dict[str, Any], base_dir: Path, task: str,
             torque: bool) -> list[dict[str, Any]]:
     """Rows of every setting in ``groups`` paired with ``base``'s baseline-1."""
@@ -106,6 +115,14 @@ def rows_of(groups: dict[str, Any], base: dict[str, Any], base_dir: Path, task: 
             row["top5_torque_nm"] = float(np.mean(a))
             row["top5_torque_diff_ci95"] = None if is_b1 else \
                 [float(v) for v in mean_ci95(np.subtract(a, b))[1]]
+            oa = np.array([scooping_outcomes(g["runs"][s]["run_dir"]) for s in st["seeds"]])
+            ob = np.array([scooping_outcomes(b1["runs"][s]["run_dir"]) for s in st["seeds"]])
+            row["scoops_per_seed"] = float(oa[:, 0].mean())
+            row["spilled_per_seed"] = float(oa[:, 1].mean())
+            row["scoops_diff_ci95"] = None if is_b1 else \
+                [float(v) for v in mean_ci95(oa[:, 0] - ob[:, 0])[1]]
+            row["spilled_diff_ci95"] = None if is_b1 else \
+                [float(v) for v in mean_ci95(oa[:, 1] - ob[:, 1])[1]]
         out.append(row)
     return out
 
@@ -203,6 +220,9 @@ def main(argv: list[str] | None = None) -> None:
                     default=RESULTS / "paper_mixing_full_paper_model_runs")
     ap.add_argument("--prior", type=Path, default=RESULTS / "paper_mixing_full_prior_measure_runs")
     ap.add_argument("--scooping", type=Path, default=RESULTS / "paper_scooping_full_runs")
+    ap.add_argument("--scooping-prior", type=Path,
+                    default=RESULTS / "paper_scooping_full_prior_measure_runs",
+                    help="scooping runs under measure prior, paired with --scooping's baseline-1")
     ap.add_argument("--examples", type=Path, default=RESULTS / "contact_safety_examples",
                     help="the gymnasium examples' --json files, {stem}_{setting tag}.json")
     ap.add_argument("--out", type=Path, default=RESULTS / "contact_safety.json")
@@ -213,11 +233,14 @@ def main(argv: list[str] | None = None) -> None:
     paper = collect_records(args.paper_model)
     prior = collect_records(args.prior)
     scoop = collect_records(args.scooping, metric="torque")
+    scoop_prior = collect_records(args.scooping_prior, metric="torque") \
+        if args.scooping_prior.is_dir() else {}
     prior_base, prior_base_dir = (prior, args.prior) if "baseline-1" in prior else (grid, args.grid)
     rows = (rows_of(grid, grid, args.grid, "mixing", False)
             + rows_of(paper, paper, args.paper_model, "mixing", False)
             + rows_of(prior, prior_base, prior_base_dir, "mixing", False)
             + rows_of(scoop, scoop, args.scooping, "scooping", True)
+            + rows_of(scoop_prior, scoop, args.scooping, "scooping", True)
             + example_rows(args.examples))
     checks = {r["setting"]: r["config_differences_to_baseline_1"] for r in rows
               if r.get("measure") == "prior" and r["task"] == "mixing"}
@@ -252,7 +275,10 @@ def main(argv: list[str] | None = None) -> None:
             ("paper", grid, grid, "paper", "force"),
             ("paper_literal", paper, paper, "paper", "force"),
             ("prior", prior, prior_base, "prior", "force"),
-            ("scooping", scoop, scoop, "paper", "torque")):
+            ("scooping", scoop, scoop, "paper", "torque"),
+            ("scooping_prior", scoop_prior, scoop, "prior", "torque")):
+        if not groups:
+            continue
         st = tradeoff_stats(groups, base, measure, metric, 2.0)
         paths += plot_tradeoff(st, args.figures / f"contact_safety_tradeoff_{stem}",
                                formats=["png"])

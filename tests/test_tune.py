@@ -304,11 +304,20 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
         _write_run(tmp_path / "prior" / "cs" / f"seed_{seed:03d}",
                    _config("contact-safe", 1.0, 1.0, seed, "prior"), _forces(rng, 3.0),
                    [5, 3, 1, 1, 1], [0.5] * T)
-    for slug, setting, ls in (("b1", "baseline-1", None), ("cs", "contact-safe", 6.0)):
+    # scooping runs with their replayed outcomes: seed s of a setting scoops in `scoops[s]`
+    # trials and spills `spill[s]` particles in each trial
+    outcomes = {"b1": ((1, 0), (2, 3)), "cs": ((2, 2), (1, 1)), "csp": ((3, 4), (0, 2))}
+    for root, slug, setting, ls, measure in (
+            ("scoop", "b1", "baseline-1", None, "paper"), ("scoop", "cs", "contact-safe", 6.0,
+                                                           "paper"),
+            ("scoop_prior", "csp", "contact-safe", 2.0, "prior")):
         for seed in (0, 1):
-            _write_run(tmp_path / "scoop" / slug / f"seed_{seed:03d}",
-                       _config(setting, ls, ls, seed), _forces(rng, 1.0), [5.0] * T, [1.0] * T,
-                       torques=[rng.normal(0, 2, (L, 2)) for _ in range(T)])
+            run = tmp_path / root / slug / f"seed_{seed:03d}"
+            _write_run(run, _config(setting, ls, ls, seed, measure), _forces(rng, 1.0),
+                       [5.0] * T, [1.0] * T, torques=[rng.normal(0, 2, (L, 2)) for _ in range(T)])
+            scoops, spill = outcomes[slug][0][seed], outcomes[slug][1][seed]
+            (run / "outcomes.json").write_text(json.dumps({"trials": [
+                {"scoop": t < scoops, "spilled": spill} for t in range(T)]}))
     (tmp_path / "ex").mkdir()
     # the examples' --json per setting: final error 1 + s (baseline-1) and 1.5 + 2 s (prior)
     for tag, final in (("baseline-1", lambda s: 1.0 + s), ("prior22", lambda s: 1.5 + 2 * s)):
@@ -318,6 +327,7 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
     out = tmp_path / "cs.json"
     script["main"](["--grid", str(tmp_path / "grid"), "--paper-model", str(tmp_path / "paper"),
                     "--prior", str(tmp_path / "prior"), "--scooping", str(tmp_path / "scoop"),
+                    "--scooping-prior", str(tmp_path / "scoop_prior"),
                     "--examples", str(tmp_path / "ex"), "--out", str(out),
                     "--figures", str(tmp_path / "fig")])
     data = json.loads(out.read_text())
@@ -340,6 +350,14 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
     scoop = rows[("scooping", "scoop", "contact-safe(ln_as=6,ln_at=6)")]
     assert "top5_torque_nm" in scoop and "top5_torque_diff_ci95" in scoop
     assert not any(k.endswith("force_trials_2_4_n") for k in scoop)
+    sp = rows[("scooping", "scoop_prior", "contact-safe(ln_as=2,ln_at=2,measure=prior)")]
+    assert sp["baseline_1_folder"].endswith("scoop/b1") and sp["seeds"] == [0, 1]
+    # scoops 3, 4 against baseline-1's 1, 0; spilled T * (0, 2) against T * (2, 3)
+    assert sp["scoops_per_seed"] == 3.5 and sp["spilled_per_seed"] == T * 1.0
+    assert sp["scoops_diff_ci95"] == pytest.approx(list(mean_ci95(np.array([2.0, 4.0]))[1]))
+    assert sp["spilled_diff_ci95"] == pytest.approx(
+        list(mean_ci95(np.array([-2.0 * T, -1.0 * T]))[1]))
+    assert rows[("scooping", "scoop", "baseline-1")]["scoops_diff_ci95"] is None
     ex = {r["setting"]: r for r in data["rows"] if r["task"] == "Reacher-v5"}
     assert set(ex) == {"baseline-1", "contact-safe(ln_as=2,ln_at=2,measure=prior)"}
     pr = ex["contact-safe(ln_as=2,ln_at=2,measure=prior)"]
@@ -350,7 +368,7 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
         list(mean_ci95(np.array([0.5, 1.5, 2.5]))[1]))
     assert pr["not_worse_than_baseline_1"] is (pr["final_error_diff_ci95"][0] <= 0.0)
     assert "final_error_diff" not in ex["baseline-1"]
-    assert len(list((tmp_path / "fig").glob("contact_safety_*.png"))) == 5
+    assert len(list((tmp_path / "fig").glob("contact_safety_*.png"))) == 6
     assert script["preset"]({"model": {"targets": "absolute"}}) == "paper-literal"
     assert script["preset"]({"model": {"targets": "delta"}}) == "delta"
 
