@@ -269,7 +269,10 @@ def main(argv: list[str] | None = None) -> None:
     paths = plot_ks_by_measure({
         "paper, delta model": runs(grid, ["baseline-1", "baseline-2(ln_as=6,ln_at=6)", *cs]),
         "paper, paper-literal model": runs(paper, list(paper)),
-        "prior, delta model": {**runs(prior_base, ["baseline-1"]), **runs(prior, list(prior))}},
+        "prior, delta model": {**runs(prior_base, ["baseline-1"]), **runs(prior, list(prior))},
+        **({"scooping, paper and prior": {**runs(scoop, list(scoop)),
+                                          **runs(scoop_prior, list(scoop_prior))}}
+           if scoop_prior else {})},
         args.figures / "contact_safety_ks_by_trial", formats=["png"])
     for stem, groups, base, measure, metric in (
             ("paper", grid, grid, "paper", "force"),
