@@ -178,7 +178,11 @@ def example_rows(folder: Path) -> list[dict[str, Any]]:
 def table(rows: list[dict[str, Any]]) -> str:
     """Markdown table of the arm rows: max / top-5 % of trials 2-4 and paired intervals."""
     def ci(c: list[float | None] | None) -> str:
-        return "-" if c is None else "[" + ", ".join(f"{v:+.1f}" for v in c) + "]"
+        if c is None:
+            return "-"
+        if any(v is None or not np.isfinite(v) for v in c):
+            return "n/a (one seed)"
+        return "[" + ", ".join(f"{v:+.1f}" for v in c) + "]"
 
     out = ["| task | preset | setting | seeds | Ks, trials 2 / 3 / 5 | max, trials 2-4 | ratio | "
            "paired (95 %) | top-5 %, trials 2-4 | paired (95 %) | error at trial 8 [cm] |",
