@@ -81,6 +81,10 @@ def scooping_outcomes(run_dir: str) -> tuple[float, float]:
     """(successful scoops, particles spilled) of a scooping run over its trials, from the
     after-run replay's ``outcomes.json`` (csmbrl.loop.replay.scooping_outcomes)."""
     trials = json.loads((Path(run_dir) / "outcomes.json").read_text())["trials"]
+    n_run = len(list(Path(run_dir).glob("trial_*.npz")))
+    if len(trials) != n_run:  # a replay cut short (or still running) would undercount
+        raise ValueError(f"{run_dir}: outcomes.json holds {len(trials)} replayed trials of "
+                         f"{n_run}; rerun benchmarks/paper_scooping.py on it to finish the replay")
     return float(sum(bool(t["scoop"]) for t in trials)), float(sum(t["spilled"] for t in trials))
 
 

@@ -358,6 +358,14 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
     assert sp["spilled_diff_ci95"] == pytest.approx(
         list(mean_ci95(np.array([-2.0 * T, -1.0 * T]))[1]))
     assert rows[("scooping", "scoop", "baseline-1")]["scoops_diff_ci95"] is None
+    cut = tmp_path / "scoop_prior" / "csp" / "seed_001" / "outcomes.json"
+    cut.write_text(json.dumps({"trials": [{"scoop": True, "spilled": 0}]}))  # replay cut short
+    with pytest.raises(ValueError, match="holds 1 replayed trials of 5"):
+        script["main"](["--grid", str(tmp_path / "grid"), "--paper-model", str(tmp_path / "paper"),
+                        "--prior", str(tmp_path / "prior"), "--scooping", str(tmp_path / "scoop"),
+                        "--scooping-prior", str(tmp_path / "scoop_prior"),
+                        "--examples", str(tmp_path / "ex"), "--out", str(out),
+                        "--figures", str(tmp_path / "fig")])
     ex = {r["setting"]: r for r in data["rows"] if r["task"] == "Reacher-v5"}
     assert set(ex) == {"baseline-1", "contact-safe(ln_as=2,ln_at=2,measure=prior)"}
     pr = ex["contact-safe(ln_as=2,ln_at=2,measure=prior)"]
