@@ -43,7 +43,7 @@ import numpy as np
 
 from csmbrl.loop.results import read_json, write_json
 from csmbrl.provenance import environment
-from csmbrl.studies.study import mixing_findings_table, mixing_statistics
+from csmbrl.studies.study import CS66, mixing_findings_table, mixing_statistics
 
 # the run path imports csmbrl.studies.sweep / csmbrl.loop.mbrl (CasADi, MuJoCo) only when it runs
 ENGINES = ("auto", "local", "ray", "dask")  # csmbrl.studies.sweep.ENGINES
@@ -171,7 +171,10 @@ def write_table(out: Path, stats: dict[str, Any]) -> Path:
             f" {pr['particles']} particles, M = {pr['features']}, {pr['trials']} trials x "
             f"{pr['steps']} steps, {pr['seeds']} seeds asked; `{out}`")
     path = out.with_suffix(".md")
-    path.write_text(head + "\n\n" + mixing_findings_table(stats) + "\n")
+    # the findings judge the paper's (6, 6) where the study has it, else its first contact-safe
+    cs = [n for n in stats if n.startswith("contact-safe")]
+    judged = CS66 if CS66 in stats or not cs else cs[0]
+    path.write_text(head + "\n\n" + mixing_findings_table(stats, contact_safe=judged) + "\n")
     return path
 
 

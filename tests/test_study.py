@@ -185,6 +185,15 @@ def test_records_and_findings_table(study: tuple[Path, dict]) -> None:
     d, ci = diff_ci95(cs, b1)
     assert f"difference {d:.2f} N" in lines[3] or f"difference {d:.2g} N" in lines[3]
     assert "settings missing" in mixing_findings_table({})
+    # another contact-safe setting judged by name: the same numbers under its own label
+    other = {("contact-safe(ln_as=2,ln_at=2,measure=prior)"
+              if k == "contact-safe(ln_as=6,ln_at=6)" else k): v for k, v in st.items()}
+    assert "settings missing" in mixing_findings_table(other).splitlines()[2]
+    renamed = mixing_findings_table(other, contact_safe="contact-safe(ln_as=2,ln_at=2,"
+                                    "measure=prior)")
+    assert renamed == table.replace("contact-safe (6, 6)",
+                                    "contact-safe(ln_as=2,ln_at=2,measure=prior)").replace(
+        "contact-safe(ln_as=6,ln_at=6)", "contact-safe(ln_as=2,ln_at=2,measure=prior)")
 
 
 @pytest.mark.slow

@@ -239,41 +239,46 @@ def _ci(c: Sequence[float]) -> str:
 CS66, B1, B2 = "contact-safe(ln_as=6,ln_at=6)", "baseline-1", "baseline-2(ln_as=6,ln_at=6)"
 
 
-def mixing_findings_table(stats: Mapping[str, Any], later_trials: Sequence[int] = (8, 9, 11)
-                          ) -> str:
+def mixing_findings_table(stats: Mapping[str, Any], later_trials: Sequence[int] = (8, 9, 11),
+                          contact_safe: str = CS66) -> str:
     """Markdown table: the paper's simulated findings (a)-(e) (Sec. V-A, Figs. 7-8) against
     ``stats`` (:func:`mixing_statistics` / the paper_mixing JSON), each with its 95% interval
-    over seeds. Rows whose settings are missing say so. ``later_trials`` are 1-based."""
+    over seeds. Rows whose settings are missing say so. ``later_trials`` are 1-based;
+    ``contact_safe`` names the contact-safe setting that (a), (b), (d) and (e) judge (default
+    the paper's (6, 6))."""
     rows = ["| finding (paper) | ours (mean, 95% interval over seeds) | holds here? |",
             "| --- | --- | --- |"]
+
+    cs = contact_safe
+    label = "contact-safe (6, 6)" if cs == CS66 else cs  # the paper's wording for its setting
 
     def have(*names: str) -> bool:
         return all(n in stats for n in names)
 
     # (a) < 2 cm within 8 trials
-    if have(B1, CS66):
+    if have(B1, cs):
         parts, ok = [], []
-        for n in (B1, CS66):
+        for n in (B1, cs):
             r = stats[n]
             e, c = r["error_trial8_cm"], r["error_trial8_cm_ci95"]
             parts.append(f"{n}: {_fmt(e)} cm {_ci(c)} at trial {r['error_trial']} "
                          f"({r['n_seeds']} seeds)")
             ok.append("yes" if c[1] < 2 else "mean only" if e < 2 else "no")
-        rows.append("| (a) baseline-1 and contact-safe (6, 6) reach < 2 cm within 8 trials | "
+        rows.append(f"| (a) baseline-1 and {label} reach < 2 cm within 8 trials | "
                     + "; ".join(parts) + f" | {' / '.join(ok)} |")
     else:
         rows.append("| (a) < 2 cm within 8 trials | settings missing | - |")
     # (b) top-q% forces lower, significantly
-    if have(B1, CS66):
+    if have(B1, cs):
         parts, ok = [], []
         for q in (3, 5, 10):
-            a = np.mean(stats[CS66]["per_seed"][f"top{q}_force_n"], axis=1)
+            a = np.mean(stats[cs]["per_seed"][f"top{q}_force_n"], axis=1)
             b = np.mean(stats[B1]["per_seed"][f"top{q}_force_n"], axis=1)
             d, c = diff_ci95(a, b)
             parts.append(f"top-{q}%: {_fmt(float(a.mean()))} vs {_fmt(float(b.mean()))} N, "
                          f"difference {_fmt(d)} N {_ci(c)}")
             ok.append("yes" if c[1] < 0 else "lower, n.s." if d < 0 else "no")
-        rows.append("| (b) contact-safe (6, 6) lowers the top-3/5/10% stick forces "
+        rows.append(f"| (b) {label} lowers the top-3/5/10% stick forces "
                     "significantly against baseline-1 | " + "; ".join(parts)
                     + f" | {' / '.join(ok)} |")
     else:
@@ -296,25 +301,25 @@ def mixing_findings_table(stats: Mapping[str, Any], later_trials: Sequence[int] 
         rows.append("| (c) ln alpha_s = 9 fails the acquisition | not run (no ln alpha_s = 9 "
                     "setting in this JSON) | - |")
     # (d) baseline-2's spread larger in later trials
-    if have(B2, CS66):
-        t_max = min(stats[B2]["n_trials"], stats[CS66]["n_trials"])
+    if have(B2, cs):
+        t_max = min(stats[B2]["n_trials"], stats[cs]["n_trials"])
         trials = [t for t in later_trials if t <= t_max] or [t_max]
         parts, ok = [], []
         for t in trials:
             sb = stats[B2]["top5_force_by_trial_n_sd"][t - 1]
-            sc = stats[CS66]["top5_force_by_trial_n_sd"][t - 1]
+            sc = stats[cs]["top5_force_by_trial_n_sd"][t - 1]
             cb = stats[B2]["top5_force_by_trial_n_sd_ci95"][t - 1]
-            cc = stats[CS66]["top5_force_by_trial_n_sd_ci95"][t - 1]
+            cc = stats[cs]["top5_force_by_trial_n_sd_ci95"][t - 1]
             parts.append(f"trial {t}: sd of top-5% force {_fmt(sb)} N {_ci(cb)} vs "
                          f"{_fmt(sc)} N {_ci(cc)}")
             ok.append("yes" if cb[0] > cc[1] else "larger, n.s." if sb > sc else "no")
-        rows.append("| (d) baseline-2's forces spread more than contact-safe's in later trials "
+        rows.append(f"| (d) baseline-2's forces spread more than {label}'s in later trials "
                     "(8, 9, 11) | " + "; ".join(parts) + f" | {' / '.join(ok)} |")
     else:
         rows.append("| (d) baseline-2's spread | settings missing | - |")
     # (e) Ks clearly below 1 with variance
-    if CS66 in stats:
-        r = stats[CS66]
+    if cs in stats:
+        r = stats[cs]
         m, c = np.asarray(r["mean_Ks_by_trial"]), np.asarray(r["mean_Ks_by_trial_ci95"])
         sd_in = np.asarray(r["Ks_sd_by_trial"])
         trained = slice(1, None) if m.size > 1 else slice(None)
@@ -325,7 +330,7 @@ def mixing_findings_table(stats: Mapping[str, Any], later_trials: Sequence[int] 
                  f"within-trial sd {_fmt(float(sd_in[trained].min()))}-"
                  f"{_fmt(float(sd_in[trained].max()))}"]
         ok = "yes" if hi < 1 and float(sd_in[trained].min()) > 0 else "no"
-        rows.append("| (e) contact-safe's Ks stays clearly below 1, with variance, across the "
+        rows.append(f"| (e) {label}'s Ks stays clearly below 1, with variance, across the "
                     "trials | " + "; ".join(parts) + f" | {ok} |")
     else:
         rows.append("| (e) Ks below 1 | settings missing | - |")
