@@ -100,7 +100,8 @@ class RunSpec:
         extra: dict[str, Any] = {"gamma_t": 0.25} if self.task == "pendulum" else {}
         return MBRLConfig(n_trials=self.trials, n_steps=self.steps, n_features=self.features,
                           seed=self.seed, setting="contact-safe", ln_alpha_s=self.ln_alpha,
-                          ln_alpha_t=self.ln_alpha, variance=self.variance, **extra)
+                          ln_alpha_t=self.ln_alpha, measure="paper", variance=self.variance,
+                          **extra)
 
 
 def ensure_run(spec: RunSpec, root: Path, progress: bool = True) -> list[TrialLog]:

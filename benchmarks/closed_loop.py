@@ -104,7 +104,7 @@ TASKS: dict[str, dict[str, Any]] = {
 }
 KEPT_START = "(start kept)"  # the status suffix of a solve that kept its warm start
 SETTINGS = {"contact-safe(6,6)": {"setting": "contact-safe", "ln_alpha_s": 6.0,
-                                  "ln_alpha_t": 6.0},
+                                  "ln_alpha_t": 6.0, "measure": "paper"},
             "baseline-1": {"setting": "baseline-1", "ln_alpha_s": None, "ln_alpha_t": None}}
 # Student t quantile t_{0.975, n-1} for small n (scipy-free); n >= 31 uses the normal 1.96
 _T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,

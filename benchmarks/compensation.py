@@ -63,8 +63,10 @@ ERROR_UNIT = {"pendulum_hold": "rad", "vertical_arm": "m", "scooping_torque": "m
 
 def settings(beta_young: float) -> dict[str, dict[str, Any]]:
     """Limit settings by name (module docstring) as MBRLConfig overrides."""
-    return {"contact-safe": {"setting": "contact-safe"},
-            "young-model": {"setting": "baseline-2", "beta_s": beta_young}}
+    # the paper's limits, as the committed compensation runs used (made before the default moved)
+    paper = {"ln_alpha_s": 6.0, "ln_alpha_t": 6.0}
+    return {"contact-safe": {"setting": "contact-safe", "measure": "paper", **paper},
+            "young-model": {"setting": "baseline-2", "beta_s": beta_young, **paper}}
 
 
 def sag_error(task: Task, seed: int = 0) -> float:

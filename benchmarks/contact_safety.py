@@ -139,7 +139,9 @@ EXAMPLES = {"reacher": ("Reacher-v5", "final_cm", "final fingertip distance, las
 #: the examples' settings (file tag -> row fields and the options that ran them)
 EXAMPLE_SETTINGS = {
     "baseline-1": ("baseline-1", "paper", None, None, "--setting baseline-1"),
-    "paper66": ("contact-safe(ln_as=6,ln_at=6)", "paper", 6.0, 6.0, "--setting contact-safe"),
+    "paper66": ("contact-safe(ln_as=6,ln_at=6)", "paper", 6.0, 6.0,
+                "--setting contact-safe --set measure=paper --set ln_alpha_s=6 "
+                "--set ln_alpha_t=6"),
     "prior22": ("contact-safe(ln_as=2,ln_at=2,measure=prior)", "prior", 2.0, 2.0,
                 "--setting contact-safe --set measure=prior --set ln_alpha_s=2 "
                 "--set ln_alpha_t=2")}

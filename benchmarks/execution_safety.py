@@ -142,7 +142,10 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
 
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(
-                          {"pmpc.max_evaluations": proto["max_evaluations"]})
+                          {"pmpc.max_evaluations": proto["max_evaluations"],
+                           # the model-only setting is the paper's (6, 6), as its committed runs
+                           "limits.setting": "contact-safe", "limits.measure": "paper",
+                           "limits.ln_alpha_s": 6.0, "limits.ln_alpha_t": 6.0})
     forced = base.override({"force.threshold_n": proto["force"]["threshold_n"],
                             "force.gain": proto["force"]["gain"]})
     seeds = list(range(proto["seeds"]))

@@ -218,7 +218,8 @@ def run_limits(n_cases: int, progress: Any) -> LimitsProperty:
 
 
 # ---------------------------------------------------------------- run folders
-RUN = MBRLConfig(n_trials=3, n_steps=8, n_features=6, seed=3, gamma_t=0.25)
+RUN = MBRLConfig(n_trials=3, n_steps=8, n_features=6, seed=3, gamma_t=0.25, measure="paper",
+                 ln_alpha_s=6.0, ln_alpha_t=6.0)
 
 
 def _reference_fn(env: gym.Env, t: float) -> np.ndarray:

@@ -190,7 +190,7 @@ def step_cost(args: argparse.Namespace, proto: dict[str, Any], task_name: str,
 
     task = make_task(task_name, n_particles=proto["particles"])
     cfg = MBRLConfig(n_features=proto["features"], setting="contact-safe", ln_alpha_s=6.0,
-                     ln_alpha_t=6.0)
+                     ln_alpha_t=6.0, measure="paper")
     with tempfile.TemporaryDirectory() as tmp:
         cost = measure_step_cost(task, cfg, args.step_cost, tmp)
     cores = args.workers or os.cpu_count() or 1

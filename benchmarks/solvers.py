@@ -108,8 +108,8 @@ SETTINGS = {"contact-safe(6,6)": ("contact-safe", 6.0, 6.0), "baseline-1": ("bas
 
 def limits_of(setting: str, task: Task) -> LimitsConfig:
     name, ls, lt = SETTINGS[setting]
-    return MBRLConfig(setting=name, ln_alpha_s=ls, ln_alpha_t=lt).limits_config(task.u_min,
-                                                                               task.u_max)
+    return MBRLConfig(setting=name, ln_alpha_s=ls, ln_alpha_t=lt,
+                      measure="paper").limits_config(task.u_min, task.u_max)
 
 
 def corner_problems(task: Task, n_train: int, n_problems: int, seed: int, horizon: int = 3,
@@ -142,7 +142,7 @@ def closed_loop_runs(task: Task, runs: Path, trials: int, steps: int, seed: int,
             out.append(folder)  # a finished run (e.g. of benchmarks/closed_loop.py): reused
             continue
         cfg = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, seed=seed,
-                         setting=name, ln_alpha_s=ls, ln_alpha_t=lt)
+                         setting=name, ln_alpha_s=ls, ln_alpha_t=lt, measure="paper")
         t0 = time.perf_counter()
         run_mbrl(task, cfg, out_dir=folder, resume=(folder / "config.json").exists())
         print(f"  run {folder}: {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f})",

@@ -22,7 +22,8 @@ from csmbrl.loop.tasks import StepMetrics, Task, gym_task
 from csmbrl.model.dynamics import DynamicsModel
 
 #: 3 trials (an untrained one, then trained ones), 8 steps, M = 6: seconds per run
-CONFIG = MBRLConfig(n_trials=3, n_steps=8, n_features=6, seed=3, gamma_t=0.25)
+CONFIG = MBRLConfig(n_trials=3, n_steps=8, n_features=6, seed=3, gamma_t=0.25, measure="paper",
+                    ln_alpha_s=6.0, ln_alpha_t=6.0)  # the configuration these checks were made on
 
 
 def _reference(env: gym.Env, t: float) -> np.ndarray:

@@ -40,7 +40,8 @@ def test_run_writes_trials_and_summary(tiny_run: Path, capsys: pytest.CaptureFix
     (session,) = json.loads((tiny_run / "environment.json").read_text())["sessions"]
     assert session["first_trial"] == 0 and session["environment"] == environment()
     assert session["environment"]["packages"]["mujoco"] == importlib.metadata.version("mujoco")
-    assert summary["config"]["setting_name"] == "contact-safe(ln_as=6,ln_at=6)"
+    # ln alpha 6 under the run's default measure, "prior" (issue 34)
+    assert summary["config"]["setting_name"] == "contact-safe(ln_as=6,ln_at=6,measure=prior)"
     logs = load_trials(tiny_run)
     for rec, log in zip(summary["trials"], logs, strict=True):
         assert log.n_steps == 8
@@ -93,8 +94,9 @@ def test_sweep_runs_settings_by_seeds_in_processes(tmp_path: Path,
             "--workers", "2", "--out", str(tmp_path)]
     assert main(args) == 0
     agg = json.loads((tmp_path / "sweep_summary.json").read_text())
-    assert sorted(agg) == ["baseline-1", "contact-safe(ln_as=6,ln_at=off)"]
-    assert (tmp_path / "contact-safe_as6_atoff" / "seed_000" / "trial_000.npz").exists()
+    # a setting's ln alpha under the run's measure (the default "prior"), named and foldered so
+    assert sorted(agg) == ["baseline-1", "contact-safe(ln_as=6,ln_at=off,measure=prior)"]
+    assert (tmp_path / "contact-safe_as6_atoff_prior" / "seed_000" / "trial_000.npz").exists()
     assert "error@trial8" in capsys.readouterr().out
 
 

@@ -79,8 +79,8 @@ def _assert_same_runs(reference: Path, other: Path) -> None:
 def local_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("local")
     res = run_sweep(_specs(root), engine="local", workers=1, progress=False)
-    assert sorted(r["setting_name"] for r in res) == ["baseline-1",
-                                                      "contact-safe(ln_as=6,ln_at=6)"]
+    assert sorted(r["setting_name"] for r in res) == [
+        "baseline-1", "contact-safe(ln_as=6,ln_at=6,measure=prior)"]
     return root
 
 

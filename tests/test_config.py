@@ -15,7 +15,14 @@ import pytest
 from csmbrl.cli import build_parser, config_from_args, main, parse_assignment
 from csmbrl.control.limits import LimitsConfig
 from csmbrl.control.pmpc import PMPCConfig
-from csmbrl.loop.config import FLAT_KEYS, LimitsSettings, MBRLConfig, TaskSettings
+from csmbrl.loop.config import (
+    DEFAULT_LN_ALPHA,
+    DEFAULT_MEASURE,
+    FLAT_KEYS,
+    LimitsSettings,
+    MBRLConfig,
+    TaskSettings,
+)
 from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
 from csmbrl.loop.results import prepare_run_dir, read_json
 from csmbrl.loop.tasks import PAPER_U_MAX, StepMetrics, Task
@@ -50,9 +57,18 @@ def test_groups_hold_the_component_defaults() -> None:
     # a run predicts var f + sigma_n^2 (variance="latent+noise", the calibrated choice)
     assert cfg.model == DynamicsConfig(include_noise=True) and cfg.variance == "latent+noise"
     assert cfg.model.lgmff == LGMFFConfig() and cfg.model.n_features == 65  # paper Sec. V
+    # a run's default: the prior measure at ln alpha 2 (chosen from issue 34's studies)
     lim = cfg.limits_config(-PAPER_U_MAX, PAPER_U_MAX)
-    assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX)  # the paper's best setting
-    assert cfg.limits.ln_alpha_s == 6.0 and cfg.setting_name == "contact-safe(ln_as=6,ln_at=6)"
+    assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX, alpha_s=math.exp(2.0),
+                               alpha_t=math.exp(2.0), measure="prior")
+    assert cfg.limits.ln_alpha_s == DEFAULT_LN_ALPHA == 2.0 and cfg.measure == DEFAULT_MEASURE
+    assert cfg.setting_name == "contact-safe(ln_as=2,ln_at=2,measure=prior)"
+    # the paper's best setting is LimitsConfig's own default, and LimitsSettings.paper()
+    paper = MBRLConfig(limits=LimitsSettings.paper())
+    assert paper.limits_config(-PAPER_U_MAX, PAPER_U_MAX) == LimitsConfig(u_min=-PAPER_U_MAX,
+                                                                          u_max=PAPER_U_MAX)
+    assert paper.setting_name == "contact-safe(ln_as=6,ln_at=6)"
+    assert LimitsSettings.paper(beta_s=0.5).beta_s == 0.5
 
 
 def test_override_reaches_every_path_and_refuses_unknown_ones() -> None:
@@ -109,7 +125,8 @@ def test_old_flat_config_json_upgrades_to_the_current_form(tmp_path: Path) -> No
     task = _pendulum_like_task()
     # the file predates the variance option: its run predicted var f only ("latent")
     cfg = MBRLConfig(n_trials=2, n_steps=6, n_features=10, seed=3, gamma_t=0.25,
-                     variance="latent", solver="ipopt")  # the solver of that time
+                     variance="latent", solver="ipopt",  # the solver of that time
+                     limits=LimitsSettings.paper())  # ln alpha 6 in the file, paper measure
     new = json.loads(json.dumps(run_config_dict(task, cfg)))
     assert "pmpc" in new and "horizon" not in new  # nested form
     assert json.loads(json.dumps(upgrade_run_config(old))) == new
@@ -145,7 +162,7 @@ def test_cli_set_reaches_nested_fields(tmp_path: Path,
     assert cfg.pmpc.solver_options == {"ipopt": {"mu_init": 0.001}}
     assert cfg.model.lgmff.n_restarts == 2 and cfg.model.n_features == 10
     assert cfg.limits.beta_s == 0.5 and cfg.limits.ln_alpha_t is None
-    assert cfg.limits.ln_alpha_s == 6.0  # not given: the default
+    assert cfg.limits.ln_alpha_s == DEFAULT_LN_ALPHA  # not given: the default
     assert cfg.task == TaskSettings("scooping", 30, PAPER_U_MAX)
     # --set comes last: it wins over the option
     args = p.parse_args(["run", "mixing", "--out", "x", "--horizon", "2",
@@ -188,11 +205,13 @@ def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
     before the option read as the paper's measure, so those runs resume."""
     from csmbrl.studies.sweep import setting_slug
 
-    cfg = MBRLConfig()
+    cfg = MBRLConfig(limits=LimitsSettings.paper())
     assert cfg.limits.measure == "paper" and cfg.measure == "paper"
     assert cfg.limits_config(-0.2, 0.2).measure == "paper"
+    assert MBRLConfig().measure == "prior"  # a run's default (issue 34)
     prior = cfg.override({"measure": "prior"})
-    assert prior == cfg.override({"limits.measure": "prior"}) == MBRLConfig(measure="prior")
+    assert prior == cfg.override({"limits.measure": "prior"}) == MBRLConfig(
+        measure="prior", ln_alpha_s=6.0, ln_alpha_t=6.0)
     assert prior.limits_config(-0.2, 0.2) == LimitsConfig(measure="prior")
     assert prior.setting_name == "contact-safe(ln_as=6,ln_at=6,measure=prior)"
     assert setting_slug(prior) == "contact-safe_as6_at6_prior"
@@ -204,10 +223,10 @@ def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="measure"):
         LimitsSettings(measure="relative")
     p = build_parser()
-    for argv in (["--measure", "prior"], ["--set", "measure=prior"],
-                 ["--set", "limits.measure=prior"]):
+    for argv, want in ((["--measure", "paper"], "paper"), (["--set", "measure=paper"], "paper"),
+                       (["--set", "limits.measure=paper"], "paper"), ([], "prior")):
         args = p.parse_args(["run", "mixing", "--out", "x", *argv])
-        assert config_from_args(args).limits.measure == "prior"
+        assert config_from_args(args).limits.measure == want
     with pytest.raises(SystemExit):
         p.parse_args(["run", "mixing", "--out", "x", "--measure", "relative"])
     assert main(["run", "mixing", "--out", str(tmp_path / "no"), "--set", "measure=x"]) == 2
@@ -228,8 +247,8 @@ def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
 
 
 def test_compensation_is_off_by_default_and_named_when_on() -> None:
-    cfg = MBRLConfig()
-    assert cfg.limits.compensation is False
+    cfg = MBRLConfig(limits=LimitsSettings.paper())
+    assert MBRLConfig().limits.compensation is False
     assert cfg.setting_name == "contact-safe(ln_as=6,ln_at=6)"  # as before the option
     on = cfg.override({"compensation": True})
     assert on.limits.compensation is True

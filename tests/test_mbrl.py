@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from csmbrl.control.limits import control_limits
+from csmbrl.loop.config import LimitsSettings
 from csmbrl.loop.controller import ContactSafeController
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
@@ -61,7 +62,9 @@ def pendulum_task() -> Task:
                     _pendulum_metrics, name="pendulum", wrapper=HangingStart)
 
 
-PEND = MBRLConfig(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25)
+# the paper's limits (||Sigma_p||_2, ln alpha 6): the checks below rebuild them from the logs
+PEND = MBRLConfig(n_trials=3, n_steps=40, n_features=20, seed=3, gamma_t=0.25, measure="paper",
+                  ln_alpha_s=6.0, ln_alpha_t=6.0)
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +202,9 @@ def test_resume_after_interrupt_equals_uninterrupted(
 def test_settings_give_the_paper_limits() -> None:
     b1 = MBRLConfig(setting="baseline-1").limits_config(-0.2, 0.2)
     assert b1.mode == "unsafe" and b1.alpha_s == b1.alpha_t == 0.0
-    b2 = MBRLConfig(setting="baseline-2").limits_config(-0.2, 0.2)
+    b2 = MBRLConfig(setting="baseline-2").limits_config(-0.2, 0.2)  # the run default's alpha
+    assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(2.0), rel=1e-15)
+    b2 = MBRLConfig(limits=LimitsSettings.paper(setting="baseline-2")).limits_config(-0.2, 0.2)
     assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(6.0), rel=1e-15)
     off = MBRLConfig(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)
     assert off.mode == "model" and off.alpha_s == 0.0

@@ -38,7 +38,7 @@ N_PARTICLES, STEPS = 20, 4
 def study(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """baseline-1 and contact-safe (5, 5), seed 0, 2 trials (random, then pMPC) with the hook."""
     root = tmp_path_factory.mktemp("scoop")
-    base = MBRLConfig(n_trials=2, n_steps=STEPS, n_features=10)
+    base = MBRLConfig(n_trials=2, n_steps=STEPS, n_features=10, measure="paper")  # the study's
     for spec in sweep_specs("scooping", ["baseline-1", "contact-safe:5:5"], [0], base, root,
                             n_particles=N_PARTICLES, resume=True,
                             after_run="csmbrl.loop.replay:scooping_outcomes"):

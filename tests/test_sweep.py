@@ -24,7 +24,7 @@ def test_parse_setting_forms() -> None:
 
 
 def test_sweep_specs_grid_and_folders(tmp_path: Path) -> None:
-    base = MBRLConfig(n_trials=2, n_steps=5)
+    base = MBRLConfig(n_trials=2, n_steps=5, measure="paper")
     specs = sweep_specs("mixing", ["baseline-1", "contact-safe:9:off"], [3, 1], base, tmp_path,
                         n_particles=50)
     assert len(specs) == 4
@@ -35,7 +35,7 @@ def test_sweep_specs_grid_and_folders(tmp_path: Path) -> None:
     assert Path(specs[2].out_dir) == tmp_path / "contact-safe_as9_atoff" / "seed_003"
     assert all(s.config.n_trials == 2 and s.n_particles == 50 for s in specs)
     assert setting_slug(MBRLConfig(setting="baseline-2", ln_alpha_s=6.5)) == \
-        "baseline-2_as6.5_at6"
+        "baseline-2_as6.5_at2"  # ln alpha_t not given: the run default
     with pytest.raises(ValueError, match="distinct"):
         sweep_specs("mixing", ["baseline-1"], [1, 1], base, tmp_path)
     with pytest.raises(ValueError, match="at least one setting"):

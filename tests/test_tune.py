@@ -271,8 +271,12 @@ def test_figures_render_png(tmp_path: Path) -> None:
 
 def test_cli_collect_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _make_study(tmp_path)
+    # the study's runs use the paper's measure; the run default (prior) finds none of them
     assert main(["tune-alpha", "mixing", "--collect", "--force-cap", "30", "--out",
-                 str(tmp_path)]) == 0
+                 str(tmp_path)]) == 2
+    assert "no contact-safe setting with finished runs" in capsys.readouterr().err
+    assert main(["tune-alpha", "mixing", "--collect", "--force-cap", "30", "--measure", "paper",
+                 "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "contact-safe(ln_as=9,ln_at=9)" in out and "recommended:" in out
     rec = json.loads((tmp_path / "tune_alpha.json").read_text())["recommendation"]
@@ -331,7 +335,8 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
                     "--examples", str(tmp_path / "ex"), "--out", str(out),
                     "--figures", str(tmp_path / "fig")])
     data = json.loads(out.read_text())
-    assert data["default"] == "contact-safe(ln_as=6,ln_at=6)" and "packages" in data["environment"]
+    assert data["default"] == "contact-safe(ln_as=2,ln_at=2,measure=prior)"
+    assert "packages" in data["environment"]
     rows = {(r["task"], Path(r.get("run_folder", "ex/x")).parent.name, r["setting"]): r
             for r in data["rows"]}
     prior = rows[("mixing", "prior", "contact-safe(ln_as=1,ln_at=1,measure=prior)")]

@@ -46,15 +46,20 @@ from csmbrl.control.pmpc import PMPCConfig
 from csmbrl.loop.tasks import TASKS, Task, make_task
 from csmbrl.model.dynamics import DynamicsConfig
 
-__all__ = ["FLAT_KEYS", "SETTINGS", "LimitsSettings", "MBRLConfig", "TaskSettings",
-           "format_ln_alpha"]
+__all__ = ["FLAT_KEYS", "SETTINGS", "DEFAULT_LN_ALPHA", "DEFAULT_MEASURE", "LimitsSettings",
+           "MBRLConfig", "TaskSettings", "format_ln_alpha"]
 
 #: the paper's three settings (Sec. V-B.2)
 SETTINGS = ("baseline-1", "baseline-2", "contact-safe")
 #: uncertainty measure r of each setting (csmbrl.control.limits modes)
 _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model"}
-#: ln alpha of the paper's best setting, the default of both mechanisms (LimitsConfig's default)
-_PAPER_LN_ALPHA = LimitsConfig().ln_alpha_s
+#: ln alpha of both mechanisms in a run by default, under the measure "prior" (dimensionless):
+#: chosen from the 20-seed mixing, 5-seed scooping and gymnasium studies of issue 34
+#: (docs/mbrl.md). The paper's best, ln alpha 6 under "paper", is LimitsSettings.paper().
+DEFAULT_LN_ALPHA = 2.0
+#: r of contact-safe in a run by default (LimitsConfig.measure; LimitsConfig itself keeps the
+#: paper's Eqs. 13-14 as published)
+DEFAULT_MEASURE = "prior"
 
 #: top-level key of the flat config (and old config.json files) -> dotted path of the field
 FLAT_KEYS: dict[str, str] = {
@@ -104,24 +109,30 @@ def format_ln_alpha(v: float | None) -> str:
 
 @dataclass(frozen=True)
 class LimitsSettings:
-    """Which limits (Eqs. 11-14) a run uses; :meth:`build` adds the task's base limits."""
+    """Which limits (Eqs. 11-14) a run uses; :meth:`build` adds the task's base limits.
+
+    The default is contact-safe under the unit-free measure "prior" with ln alpha_s =
+    ln alpha_t = 2 (Ks = 0.40 where the model keeps all its prior uncertainty, r = 1), chosen
+    from measurements (docs/mbrl.md, issue 34); :meth:`paper` is the paper's best setting."""
 
     #: the paper's setting (Sec. V-B.2): "baseline-1" (alpha = 0) | "baseline-2" (r = 1/N) |
-    #: "contact-safe" (r = ||Sigma_p||_2)
+    #: "contact-safe" (r from Sigma_p, by ``measure``)
     setting: str = "contact-safe"
-    #: ln alpha_s of Eq. 13 (alpha in 1/variance); None: alpha_s = 0, scaling off
-    ln_alpha_s: float | None = _PAPER_LN_ALPHA
-    #: ln alpha_t of Eq. 14 (alpha in 1/variance); None: alpha_t = 0, translating off
-    ln_alpha_t: float | None = _PAPER_LN_ALPHA
+    #: ln alpha_s of Eq. 13 (alpha dimensionless under measure "prior", in 1/variance under
+    #: "paper", in samples for baseline-2, whose paper value is 6); None: alpha_s = 0
+    ln_alpha_s: float | None = DEFAULT_LN_ALPHA
+    #: ln alpha_t of Eq. 14 (units as ln_alpha_s); None: alpha_t = 0, translating off
+    ln_alpha_t: float | None = DEFAULT_LN_ALPHA
     #: beta_s, minimum scaling (dimensionless), Eq. 13
     beta_s: float = LimitsConfig.beta_s
     #: gamma_t, velocity sensitivity (control units per velocity unit; dimensionless for the
     #: arms, whose control is the velocity change per step), Eq. 14; None: the task's
     #: (``Task.gamma_t``: 0.2 for the arms, derived from the env by gym_task)
     gamma_t: float | None = None
-    #: r of "contact-safe" in Eqs. 13-14 (LimitsConfig.measure): "paper" ||Sigma_p||_2 (as
-    #: published) | "prior" RMS of Sigma_p / Sigma_p^0 (unit-free, beyond the paper)
-    measure: str = LimitsConfig.measure
+    #: r of "contact-safe" in Eqs. 13-14 (LimitsConfig.measure): "prior" RMS of
+    #: Sigma_p / Sigma_p^0 (unit-free, beyond the paper; the default) | "paper" ||Sigma_p||_2
+    #: (as published)
+    measure: str = DEFAULT_MEASURE
     #: centre Eqs. 11-12 on the task's compensation u_c(mu) (``Task.compensation``: gravity by
     #: RNEA for the torque arms, m g l / 2 sin theta for Pendulum-v1; csmbrl.control.limits,
     #: beyond the paper); False: on 0, as published
@@ -140,6 +151,14 @@ class LimitsSettings:
                 raise ValueError(f"{name} must be a finite number or None (off), got {v!r}")
         _normalise_numbers(self)
         self.build(-1.0, 1.0)  # beta_s, gamma_t (and ln alpha's range) are checked by LimitsConfig
+
+    @classmethod
+    def paper(cls, **kwargs: Any) -> LimitsSettings:
+        """The paper's best setting (Sec. V): contact-safe, r = ||Sigma_p||_2 (measure "paper"),
+        ln alpha_s = ln alpha_t = 6 (LimitsConfig's defaults); ``kwargs`` set other fields."""
+        lim = LimitsConfig()
+        return cls(**{"setting": "contact-safe", "ln_alpha_s": lim.ln_alpha_s,
+                      "ln_alpha_t": lim.ln_alpha_t, "measure": lim.measure, **kwargs})
 
     @property
     def setting_name(self) -> str:
@@ -289,9 +308,13 @@ class MBRLConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> MBRLConfig:
         """Read :meth:`to_dict`'s form, or the flat form of old config.json files; keys that
         are no field (the task facts stored next to the config) are ignored, missing fields
-        take their defaults."""
+        take their defaults, except ``limits.measure``: a file without it is older than the
+        option and used the paper's measure, whatever today's default."""
         known = {f.name for f in dataclasses.fields(cls)} | set(FLAT_KEYS)
         changes = {k: v for k, v in data.items() if k in known}
+        lim = data.get("limits")
+        if "measure" not in data and not (isinstance(lim, Mapping) and "measure" in lim):
+            changes["limits.measure"] = "paper"
         if "model" not in data and "n_features" in data and "variance" not in data:
             changes["variance"] = "latent"  # flat files from before the option: var f only
         if isinstance(changes.get("task"), str):  # config.json: the task's name among its facts

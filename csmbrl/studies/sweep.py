@@ -130,7 +130,7 @@ def parse_setting(text: str) -> tuple[str, float | None, float | None]:
             raise ValueError(f"baseline-1 takes no ln alpha values, got {text!r}")
         return name, None, None
     if len(parts) == 1 and name == "baseline-2":
-        paper = LimitsSettings()
+        paper = LimitsSettings.paper()
         return name, paper.ln_alpha_s, paper.ln_alpha_t
     if len(parts) != 3:
         raise ValueError(f"setting {text!r} needs the form {name}:LN_ALPHA_S:LN_ALPHA_T")

@@ -317,7 +317,7 @@ def tune_specs(task: str, ln_alphas: Sequence[float | None], seeds: Sequence[int
     measure), so one baseline-1 folder serves both measures."""
     settings = [f"contact-safe:{format_ln_alpha(a)}:{format_ln_alpha(b)}"
                 for a, b in _grid(ln_alphas, ln_alphas_t)]
-    paper = base.override({"limits.measure": MBRLConfig().limits.measure})
+    paper = base.override({"limits.measure": "paper"})
     return (sweep_specs(task, ["baseline-1"], seeds, paper, out_dir, n_particles, True, u_max)
             + sweep_specs(task, settings, seeds, base.override({"limits.measure": measure}),
                           out_dir, n_particles, True, u_max))
