@@ -3,16 +3,19 @@ and a short demo.
 
 Commands
 --------
-    csmbrl run mixing --setting contact-safe --ln-alpha-s 6 --ln-alpha-t 6 --trials 12 \\
-        --steps 100 --seed 0 --out runs/cs6 [--resume | --overwrite] [--n-particles 900]
-    csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --seeds 0 1 2 \\
-        --out runs/sweep [--workers 2] [--address ray://host:10001 | tcp://host:8786]
+    csmbrl run mixing --trials 12 --steps 100 --seed 0 --out runs/cs \\
+        [--resume | --overwrite] [--n-particles 900]       # the default: prior measure, (2, 2)
+    csmbrl run mixing --measure paper --ln-alpha-s 6 --ln-alpha-t 6 --out runs/cs6  # the paper's
+    csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --measure paper \\
+        --seeds 0 1 2 --out runs/sweep [--workers 2] [--address ray://host:10001 | tcp://host:8786]
     csmbrl plot runs/sweep
     csmbrl tune-alpha mixing --ln-alphas 9 8 7 6 --seeds 0 1 2 --force-cap 80 --out runs/tune \\
         [--measure prior] [--ln-alphas-t 6 9] [--target-cm 2] [--collect]
     csmbrl demo
 
-``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0).
+``--ln-alpha-s off`` (or ``-inf``) switches that mechanism off (alpha = 0). A setting's ln alpha
+is read under the run's measure (``--measure``, default "prior": unit-free); baseline-2 without
+ln alpha values is the paper's, ln alpha 6.
 ``--force-threshold 60 [--force-gain 0.05]`` lets the measured tool force shrink and brake the
 limits above 60 N (csmbrl.control.force_safety, beyond the paper; off by default).
 
@@ -38,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from csmbrl.control.limits import MEASURES
-from csmbrl.loop.config import SETTINGS, MBRLConfig, TaskSettings
+from csmbrl.loop.config import SETTINGS, LimitsSettings, MBRLConfig, TaskSettings
 from csmbrl.loop.results import aggregate_settings, write_json
 
 #: paper protocol per task (Sec. V): trials x steps (dt is the environment's)
@@ -46,8 +49,8 @@ TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65),
                  # the torque tasks (csmbrl.loop.torque_tasks): benchmarks/compensation.py's
                  "pendulum_hold": (6, 60), "vertical_arm": (5, 60), "scooping_torque": (4, 40),
                  "scooping_scene_torque": (4, 30)}
-#: the README's demo (embedded default): contact-safe with the paper's best setting (the
-#: defaults of LimitsSettings: ln alpha_s = ln alpha_t = 6) on a small bowl, the paper's base
+#: the README's demo (embedded default): contact-safe with the run default (LimitsSettings:
+#: the prior measure, ln alpha_s = ln alpha_t = 2, docs/mbrl.md) on a small bowl, the paper's base
 #: limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env
 #: acceleration, docs/design.md); keys are MBRLConfig paths
 DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
@@ -133,6 +136,12 @@ def config_from_args(args: argparse.Namespace) -> MBRLConfig:
     for dest, path in (("ln_alpha_s", "limits.ln_alpha_s"), ("ln_alpha_t", "limits.ln_alpha_t")):
         if getattr(args, dest, _UNSET) is not _UNSET:
             changes[path] = getattr(args, dest)
+    if changes.get("limits.setting") == "baseline-2":
+        # baseline-2 by name is the paper's, ln alpha 6 (as in sweep settings): its r = 1/N is
+        # no variance, so the run default's alpha (of the prior measure) does not carry over
+        paper = LimitsSettings.paper()
+        changes.setdefault("limits.ln_alpha_s", paper.ln_alpha_s)
+        changes.setdefault("limits.ln_alpha_t", paper.ln_alpha_t)
     changes.update(dict(args.set or []))
     try:
         return MBRLConfig().override(changes)

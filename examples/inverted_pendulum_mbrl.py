@@ -78,7 +78,7 @@ def inverted_pendulum_task() -> Task:
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
         out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
-    ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=prior``)."""
+    ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=paper``)."""
     task = inverted_pendulum_task()
     config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
                         seed=seed).override(dict(overrides or {}))
@@ -102,7 +102,7 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="write the table as JSON here")
     parser.add_argument("--set", type=parse_assignment, action="append", default=[],
                         metavar="PATH=VALUE", help="any MBRLConfig path or flat key, e.g. "
-                        "measure=prior (repeatable; `csmbrl paths` lists them)")
+                        "measure=paper (repeatable; `csmbrl paths` lists them)")
     args = parser.parse_args()
     results = []
     for seed in args.seeds:

@@ -229,6 +229,13 @@ def test_the_limits_measure_is_a_setting_of_runs(tmp_path: Path) -> None:
         assert config_from_args(args).limits.measure == want
     with pytest.raises(SystemExit):
         p.parse_args(["run", "mixing", "--out", "x", "--measure", "relative"])
+    # baseline-2 by name is the paper's ln alpha 6 (r = 1/N is no variance); given values win
+    for argv, want in (([], (6.0, 6.0)), (["--ln-alpha-s", "3"], (3.0, 6.0)),
+                       (["--set", "ln_alpha_t=1"], (6.0, 1.0)),
+                       (["--set", "limits.ln_alpha_s=4"], (4.0, 6.0))):
+        b2 = config_from_args(p.parse_args(["run", "mixing", "--out", "x", "--setting",
+                                            "baseline-2", *argv])).limits
+        assert (b2.ln_alpha_s, b2.ln_alpha_t) == want, argv
     assert main(["run", "mixing", "--out", str(tmp_path / "no"), "--set", "measure=x"]) == 2
     # config.json holds it; a file without it (older runs) upgrades to "paper" and resumes
     task = _pendulum_like_task()
