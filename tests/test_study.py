@@ -10,6 +10,7 @@ import subprocess
 import sys
 import types
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -261,45 +262,50 @@ def test_time_estimate_and_step_cost(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["trials1", "trials2"]
 
 
-def _paper_mixing_script() -> types.ModuleType:
-    """benchmarks/paper_mixing.py as a module (it is a script, not part of the package)."""
+def _script(name: str) -> types.ModuleType:
+    """benchmarks/<name>.py as a module (a script, not part of the package)."""
     import importlib.util
 
-    spec_ = importlib.util.spec_from_file_location("paper_mixing",
-                                                   ROOT / "benchmarks" / "paper_mixing.py")
+    spec_ = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     assert spec_ is not None and spec_.loader is not None
-    pm = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(pm)
-    return pm
+    module = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(module)
+    return module
+
+
+def _paper_mixing_script() -> types.ModuleType:
+    return _script("paper_mixing")
+
+
+def _assert_stored_configs_are_asked(task_name: str, specs: list[Any], n_particles: int,
+                                     **task_kw: Any) -> None:
+    """Every spec's committed config.json, read in today's form, is the config it asks for:
+    the study resumes (csmbrl.loop.results refuses a differing configuration)."""
+    from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
+    from csmbrl.loop.tasks import make_task
+
+    task = make_task(task_name, n_particles=n_particles, **task_kw)
+    for spec in specs:
+        stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
+        asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
+        assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
 
 
 @pytest.mark.mujoco  # the task facts of a run's config come from the mixing scene
 def test_the_committed_mixing_study_resumes_with_the_scripts_defaults() -> None:
     # paper_mixing.py pins the budget its committed runs were made with (PMPCConfig's default
-    # changed since): with its default arguments every run's configuration is the stored one,
-    # so rerunning the study resumes (csmbrl.loop.results refuses a differing configuration)
-    import importlib.util
-
-    from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
-    from csmbrl.loop.tasks import make_task
+    # changed since) and the paper's measure: with its default arguments every run's
+    # configuration is the stored one, so rerunning the study resumes
     from csmbrl.studies.sweep import sweep_specs
 
-    spec_ = importlib.util.spec_from_file_location("paper_mixing",
-                                                   ROOT / "benchmarks" / "paper_mixing.py")
-    assert spec_ is not None and spec_.loader is not None
-    pm = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(pm)
+    pm = _paper_mixing_script()
     args = pm.parse_args([])
     proto = pm.protocol(args)
     runs = ROOT / "benchmarks" / "results" / "paper_mixing_full_runs"
     settings = ["baseline-1", "contact-safe:6:6", "baseline-2:6:6"]
     specs = sweep_specs("mixing", settings, [0], pm.base_config(proto, args), runs,
                         n_particles=proto["particles"], resume=True, u_max=args.u_max)
-    task = make_task("mixing", n_particles=proto["particles"], u_max=args.u_max)
-    for spec in specs:
-        stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
-        asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
-        assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
+    _assert_stored_configs_are_asked("mixing", specs, proto["particles"], u_max=args.u_max)
 
 
 def test_paper_mixing_runs_the_paper_literal_model_and_the_prior_measure_on_request() -> None:
@@ -318,36 +324,19 @@ def test_paper_mixing_runs_the_paper_literal_model_and_the_prior_measure_on_requ
     assert prior.out.endswith("paper_mixing_full_prior_measure.json")
 
 
-def _paper_scooping_script() -> types.ModuleType:
-    import importlib.util
-
-    spec_ = importlib.util.spec_from_file_location("paper_scooping",
-                                                   ROOT / "benchmarks" / "paper_scooping.py")
-    assert spec_ is not None and spec_.loader is not None
-    ps = importlib.util.module_from_spec(spec_)
-    spec_.loader.exec_module(ps)
-    return ps
-
-
 @pytest.mark.mujoco  # the task facts of a run's config come from the scooping scene
 def test_the_committed_scooping_study_resumes_and_the_prior_measure_has_its_own_folders() -> None:
     # --measure prior only changes limits.measure; with the default measure every committed
     # run's configuration is the stored one, so the same command resumes the study
-    from csmbrl.loop.mbrl import run_config_dict, upgrade_run_config
-    from csmbrl.loop.tasks import make_task
     from csmbrl.studies.sweep import sweep_specs
 
-    ps = _paper_scooping_script()
+    ps = _script("paper_scooping")
     proto = dict(ps.FULL) | {"quick": False}
     default = ps.parse_args([])
     runs = ROOT / "benchmarks" / "results" / "paper_scooping_full_runs"
-    task = make_task("scooping", n_particles=proto["particles"])
     specs = sweep_specs("scooping", ps.SETTINGS, [0], ps.base_config(proto, default), runs,
                         n_particles=proto["particles"], resume=True)
-    for spec in specs:
-        stored = json.loads((Path(spec.out_dir) / "config.json").read_text())
-        asked = json.loads(json.dumps(run_config_dict(task, spec.config)))
-        assert json.loads(json.dumps(upgrade_run_config(stored))) == asked, spec.out_dir
+    _assert_stored_configs_are_asked("scooping", specs, proto["particles"])
     prior = ps.parse_args(["--measure", "prior", "--settings", "contact-safe:2:2"])
     cfg = ps.base_config(proto, prior)
     assert cfg.limits.measure == "prior" and cfg.pmpc.max_evaluations is None
