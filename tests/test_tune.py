@@ -15,7 +15,7 @@ import pytest
 from scipy import stats as sps
 
 from csmbrl.cli import main
-from csmbrl.loop.config import MBRLConfig
+from csmbrl.loop.config import DEFAULT_MEASURE, MBRLConfig
 from csmbrl.loop.results import TrialLog, save_trial, write_json
 from csmbrl.studies import safety_plots, tune
 from csmbrl.studies.study import mean_ci95
@@ -80,7 +80,9 @@ def _make_study(root: Path, seeds: tuple[int, ...] = (0, 1, 2)) -> dict[str, Any
 
 def test_statistics_match_a_hand_computation(tmp_path: Path) -> None:
     truth = _make_study(tmp_path)
-    st = tune.tune_statistics(tmp_path)
+    # the study's runs use the paper's measure; the default (the run default's) finds none
+    assert tune.tune_statistics(tmp_path)["settings"] == []
+    st = tune.tune_statistics(tmp_path, measure="paper")
     assert [r["setting_name"] for r in st["settings"]] == [
         "contact-safe(ln_as=6,ln_at=6)", "contact-safe(ln_as=9,ln_at=9)"]
     b = truth["baseline-1"]
@@ -252,9 +254,28 @@ def test_tune_alpha_reuses_finished_runs_and_resumes_the_rest(
     assert other["runs_started"] == 6
 
 
+def test_the_measure_defaults_to_the_base_configs_as_the_cli(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[list[RunSpec]] = []
+    monkeypatch.setattr(tune, "run_sweep", _fake_sweep(calls))
+    base = MBRLConfig(n_trials=T, n_steps=L)
+    assert base.limits.measure == DEFAULT_MEASURE == "prior"
+    specs = tune.tune_specs("mixing", [2.0], [0], base, tmp_path, n_particles=10)
+    assert [s.config.limits.measure for s in specs] == ["paper", "prior"]  # baseline-1 first
+    paper = base.override({"limits.measure": "paper"})
+    specs = tune.tune_specs("mixing", [2.0], [0], paper, tmp_path, n_particles=10)
+    assert [s.config.limits.measure for s in specs] == ["paper", "paper"]
+    res = tune.tune_alpha("mixing", tmp_path, 100.0, ln_alphas=[2.0], seeds=[0, 1], base=base,
+                          n_particles=10)
+    assert res["statistics"]["measure"] == "prior"
+    assert [r["setting_name"] for r in res["statistics"]["settings"]] == [
+        "contact-safe(ln_as=2,ln_at=2,measure=prior)"]
+    assert {s.config.limits.measure for s in calls[0]} == {"paper", "prior"}
+
+
 def test_figures_render_png(tmp_path: Path) -> None:
     _make_study(tmp_path / "runs")
-    res = tune.tune_alpha("mixing", tmp_path / "runs", 30.0, collect=True,
+    res = tune.tune_alpha("mixing", tmp_path / "runs", 30.0, collect=True, measure="paper",
                           report_dir=tmp_path / "rep")
     assert sorted(Path(p).name for p in res["figures"]) == ["ks_by_trial.png", "tradeoff.png"]
     for p in res["figures"]:
@@ -399,7 +420,7 @@ def test_tune_alpha_runs_mixing_and_resumes_a_killed_run(tmp_path: Path) -> None
 
     base = MBRLConfig(n_trials=4, n_steps=30, n_features=10)
     kw: dict[str, Any] = {"seeds": [0, 1], "base": base, "n_particles": 10, "workers": 1,
-                          "progress": False}
+                          "progress": False, "measure": "paper"}
     first = tune.tune_alpha("mixing", tmp_path, 500.0, ln_alphas=[9.0], **kw)
     assert first["runs_started"] == 4
     cut = tmp_path / "contact-safe_as9_at9" / "seed_001"

@@ -112,8 +112,9 @@ class LimitsSettings:
     """Which limits (Eqs. 11-14) a run uses; :meth:`build` adds the task's base limits.
 
     The default is contact-safe under the unit-free measure "prior" with ln alpha_s =
-    ln alpha_t = 2 (Ks = 0.40 where the model keeps all its prior uncertainty, r = 1), chosen
-    from measurements (docs/mbrl.md, issue 34); :meth:`paper` is the paper's best setting."""
+    ln alpha_t = 2 (Eq. 13: Ks = 0.30 where the model keeps all its prior uncertainty, r = 1;
+    0.41 at r = 1/4, 0.63 at r = 1/10), chosen from measurements (docs/mbrl.md, issue 34);
+    :meth:`paper` is the paper's best setting."""
 
     #: the paper's setting (Sec. V-B.2): "baseline-1" (alpha = 0) | "baseline-2" (r = 1/N) |
     #: "contact-safe" (r from Sigma_p, by ``measure``)

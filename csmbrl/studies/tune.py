@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from csmbrl.loop.config import MBRLConfig, format_ln_alpha
+from csmbrl.loop.config import DEFAULT_MEASURE, MBRLConfig, format_ln_alpha
 from csmbrl.loop.results import (
     completed_trials,
     find_runs,
@@ -247,13 +247,15 @@ def recommend(stats: Mapping[str, Any], cap: float) -> dict[str, Any]:
     return out
 
 
-def tune_statistics(root: str | os.PathLike[str], measure: str = "paper", metric: str = "force",
-                    target_cm: float = 2.0, baseline_root: str | os.PathLike[str] | None = None,
+def tune_statistics(root: str | os.PathLike[str], measure: str = DEFAULT_MEASURE,
+                    metric: str = "force", target_cm: float = 2.0,
+                    baseline_root: str | os.PathLike[str] | None = None,
                     window: tuple[int, int] = WINDOW) -> dict[str, Any]:
-    """:func:`paired_statistics` of every contact-safe setting of ``measure`` below ``root``
-    against the baseline-1 runs below ``baseline_root`` (default ``root``), and baseline-1's
-    own (``baseline_1``); each setting row adds ``setting_name``, ``ln_alpha_s``,
-    ``ln_alpha_t`` (:func:`statistics_from_records` on :func:`collect_records`)."""
+    """:func:`paired_statistics` of every contact-safe setting of ``measure`` (default: the
+    run default's, as the CLI) below ``root`` against the baseline-1 runs below
+    ``baseline_root`` (default ``root``), and baseline-1's own (``baseline_1``); each setting
+    row adds ``setting_name``, ``ln_alpha_s``, ``ln_alpha_t`` (:func:`statistics_from_records`
+    on :func:`collect_records`)."""
     if metric not in METRICS:
         raise ValueError(f"metric must be one of {tuple(METRICS)}, got {metric!r}")
     if not (math.isfinite(target_cm) and target_cm > 0):
@@ -308,18 +310,20 @@ def _grid(ln_alphas: Sequence[float | None], ln_alphas_t: Sequence[float | None]
 
 
 def tune_specs(task: str, ln_alphas: Sequence[float | None], seeds: Sequence[int],
-               base: MBRLConfig, out_dir: str | os.PathLike[str], measure: str = "paper",
+               base: MBRLConfig, out_dir: str | os.PathLike[str], measure: str | None = None,
                ln_alphas_t: Sequence[float | None] | None = None, n_particles: int | None = None,
                u_max: float = PAPER_U_MAX) -> list[RunSpec]:
     """baseline-1 and contact-safe at each (ln alpha_s, ln alpha_t) (the diagonal, or the grid
     ``ln_alphas`` x ``ln_alphas_t``) on ``seeds``, as resumable RunSpecs in
-    ``out_dir/<setting>/seed_XXX``. baseline-1 keeps the default measure (it has no limits to
-    measure), so one baseline-1 folder serves both measures."""
+    ``out_dir/<setting>/seed_XXX``; contact-safe under ``measure`` (None: ``base``'s). baseline-1
+    is stored under the paper's measure (it has no limits to measure), so one baseline-1
+    folder serves both measures."""
     settings = [f"contact-safe:{format_ln_alpha(a)}:{format_ln_alpha(b)}"
                 for a, b in _grid(ln_alphas, ln_alphas_t)]
     paper = base.override({"limits.measure": "paper"})
     return (sweep_specs(task, ["baseline-1"], seeds, paper, out_dir, n_particles, True, u_max)
-            + sweep_specs(task, settings, seeds, base.override({"limits.measure": measure}),
+            + sweep_specs(task, settings, seeds,
+                          base.override({"limits.measure": measure or base.limits.measure}),
                           out_dir, n_particles, True, u_max))
 
 
@@ -341,7 +345,7 @@ def is_finished(spec: RunSpec) -> bool:
 def tune_alpha(task: str, out_dir: str | os.PathLike[str], cap: float,
                ln_alphas: Sequence[float | None] | None = None,
                seeds: Sequence[int] | None = None,
-               base: MBRLConfig | None = None, measure: str = "paper",
+               base: MBRLConfig | None = None, measure: str | None = None,
                ln_alphas_t: Sequence[float | None] | None = None, metric: str | None = None,
                target_cm: float = 2.0, collect: bool = False, n_particles: int | None = None,
                u_max: float = PAPER_U_MAX, workers: int | None = None, engine: str = "auto",
@@ -356,7 +360,11 @@ def tune_alpha(task: str, out_dir: str | os.PathLike[str], cap: float,
     ({``task``, ``statistics``, ``recommendation``, ``figures``, ``runs_started``}) in
     ``report_dir`` (default ``out_dir``). ``collect`` runs nothing and uses the finished runs
     below ``out_dir`` (those of ``ln_alphas`` and ``seeds`` when given; a sweep needs both).
-    ``metric`` defaults to :data:`TASK_METRICS`."""
+    ``measure`` (r of the contact-safe settings) defaults to ``base``'s, i.e. the run default
+    ``"prior"`` when no base is given, as ``csmbrl tune-alpha``; pass ``"paper"`` for runs under
+    the paper's ||Sigma_p||_2. ``metric`` defaults to :data:`TASK_METRICS`."""
+    base = base or MBRLConfig()
+    measure = measure or base.limits.measure
     metric = metric or TASK_METRICS.get(task)
     if metric not in METRICS:
         raise ValueError(f"no peak signal known for task {task!r}; pass metric 'force' or "
@@ -367,7 +375,7 @@ def tune_alpha(task: str, out_dir: str | os.PathLike[str], cap: float,
     if not collect:
         if ln_alphas is None or not seeds:
             raise ValueError("tune-alpha needs ln alpha values and seeds to sweep (or collect)")
-        specs = tune_specs(task, ln_alphas, seeds, base or MBRLConfig(), out_dir, measure,
+        specs = tune_specs(task, ln_alphas, seeds, base, out_dir, measure,
                            ln_alphas_t, n_particles, u_max)
         todo = [s for s in specs if not is_finished(s)]
         logger.info("tune-alpha: %d of %d runs to do", len(todo), len(specs))
