@@ -144,7 +144,10 @@ EXAMPLE_SETTINGS = {
                 "--set ln_alpha_t=6"),
     "prior22": ("contact-safe(ln_as=2,ln_at=2,measure=prior)", "prior", 2.0, 2.0,
                 "--setting contact-safe --set measure=prior --set ln_alpha_s=2 "
-                "--set ln_alpha_t=2")}
+                "--set ln_alpha_t=2"),
+    "prior15": ("contact-safe(ln_as=1.5,ln_at=1.5,measure=prior)", "prior", 1.5, 1.5,
+                "--setting contact-safe --set measure=prior --set ln_alpha_s=1.5 "
+                "--set ln_alpha_t=1.5")}
 
 
 def example_rows(folder: Path) -> list[dict[str, Any]]:
