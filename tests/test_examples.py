@@ -82,7 +82,9 @@ def test_pendulum_example_task_and_short_run(tmp_path: Path) -> None:
     ex = _example("pendulum_mbrl")
     task = ex.pendulum_task()
     assert task.gamma_t == pytest.approx(2.0 / 8.0) and task.brake_dt == pytest.approx(4.0)
-    cfg = MBRLConfig(n_trials=3, n_steps=30, n_features=10, seed=0)
+    # 4 trials, as the example: after 3 short ones baseline-1's seed 0 is still at 0.12 rad, over
+    # half the random error (0.20 rad); after 4, baseline-1 and ln alpha 1.5 are below on seeds 0-3
+    cfg = MBRLConfig(n_trials=4, n_steps=30, n_features=10, seed=0)
     result = run_mbrl(task, cfg, out_dir=tmp_path)
     err = [float(np.mean(lg["tracking_error"])) for lg in result.logs]
     rand = float(np.mean([r.mean_error for r in random_actions(task, cfg.n_steps, 4, seed=1)]))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from csmbrl.control.limits import control_limits
-from csmbrl.loop.config import LimitsSettings
+from csmbrl.loop.config import DEFAULT_LN_ALPHA, LimitsSettings
 from csmbrl.loop.controller import ContactSafeController
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import STEP_FIELDS, TIMING_FIELDS, load_trials, read_json
@@ -203,7 +203,8 @@ def test_settings_give_the_paper_limits() -> None:
     b1 = MBRLConfig(setting="baseline-1").limits_config(-0.2, 0.2)
     assert b1.mode == "unsafe" and b1.alpha_s == b1.alpha_t == 0.0
     b2 = MBRLConfig(setting="baseline-2").limits_config(-0.2, 0.2)  # the run default's alpha
-    assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(2.0), rel=1e-15)
+    assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(DEFAULT_LN_ALPHA),
+                                                               rel=1e-15)
     b2 = MBRLConfig(limits=LimitsSettings.paper(setting="baseline-2")).limits_config(-0.2, 0.2)
     assert b2.mode == "global" and b2.alpha_s == pytest.approx(math.exp(6.0), rel=1e-15)
     off = MBRLConfig(ln_alpha_s=None, ln_alpha_t=9.0).limits_config(-0.2, 0.2)

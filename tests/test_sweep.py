@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from csmbrl.loop.config import DEFAULT_LN_ALPHA, format_ln_alpha
 from csmbrl.loop.mbrl import MBRLConfig
 from csmbrl.studies.sweep import RunSpec, parse_setting, run_sweep, setting_slug, sweep_specs
 
@@ -35,7 +36,7 @@ def test_sweep_specs_grid_and_folders(tmp_path: Path) -> None:
     assert Path(specs[2].out_dir) == tmp_path / "contact-safe_as9_atoff" / "seed_003"
     assert all(s.config.n_trials == 2 and s.n_particles == 50 for s in specs)
     assert setting_slug(MBRLConfig(setting="baseline-2", ln_alpha_s=6.5)) == \
-        "baseline-2_as6.5_at2"  # ln alpha_t not given: the run default
+        f"baseline-2_as6.5_at{format_ln_alpha(DEFAULT_LN_ALPHA)}"  # ln alpha_t: the run default
     with pytest.raises(ValueError, match="distinct"):
         sweep_specs("mixing", ["baseline-1"], [1, 1], base, tmp_path)
     with pytest.raises(ValueError, match="at least one setting"):
