@@ -147,7 +147,10 @@ EXAMPLE_SETTINGS = {
                 "--set ln_alpha_t=2"),
     "prior15": ("contact-safe(ln_as=1.5,ln_at=1.5,measure=prior)", "prior", 1.5, 1.5,
                 "--setting contact-safe --set measure=prior --set ln_alpha_s=1.5 "
-                "--set ln_alpha_t=1.5")}
+                "--set ln_alpha_t=1.5"),
+    "prior175": ("contact-safe(ln_as=1.75,ln_at=1.75,measure=prior)", "prior", 1.75, 1.75,
+                 "--setting contact-safe --set measure=prior --set ln_alpha_s=1.75 "
+                 "--set ln_alpha_t=1.75")}
 
 
 def example_rows(folder: Path) -> list[dict[str, Any]]:
