@@ -4,7 +4,7 @@ and a short demo.
 Commands
 --------
     csmbrl run mixing --trials 12 --steps 100 --seed 0 --out runs/cs \\
-        [--resume | --overwrite] [--n-particles 900]       # the default: prior measure, (1.5, 1.5)
+        [--resume | --overwrite] [--n-particles 900]   # the default: prior measure, (1.75, 1.75)
     csmbrl run mixing --measure paper --ln-alpha-s 6 --ln-alpha-t 6 --out runs/cs6  # the paper's
     csmbrl sweep mixing --settings baseline-1 baseline-2 contact-safe:6:6 --measure paper \\
         --seeds 0 1 2 --out runs/sweep [--workers 2] [--address ray://host:10001 | tcp://host:8786]
@@ -50,8 +50,8 @@ TASK_DEFAULTS = {"mixing": (12, 100), "scooping": (40, 65),
                  "pendulum_hold": (6, 60), "vertical_arm": (5, 60), "scooping_torque": (4, 40),
                  "scooping_scene_torque": (4, 30)}
 #: the README's demo (embedded default): contact-safe with the run default (LimitsSettings:
-#: the prior measure, ln alpha_s = ln alpha_t = 1.5, docs/mbrl.md) on a small bowl, the paper's base
-#: limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env
+#: the prior measure, ln alpha_s = ln alpha_t = 1.75, docs/mbrl.md) on a small bowl, the
+#: paper's base limits (TaskSettings' default |u| <= 0.2 rad/s per 0.1 s step = 2 rad/s^2 of env
 #: acceleration, docs/design.md); keys are MBRLConfig paths
 DEMO: dict[str, Any] = {"n_trials": 5, "n_steps": 50, "task.n_particles": 100,
                         "model.lgmff.n_features": 30, "seed": 0, "limits.setting": "contact-safe"}

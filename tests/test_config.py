@@ -57,12 +57,12 @@ def test_groups_hold_the_component_defaults() -> None:
     # a run predicts var f + sigma_n^2 (variance="latent+noise", the calibrated choice)
     assert cfg.model == DynamicsConfig(include_noise=True) and cfg.variance == "latent+noise"
     assert cfg.model.lgmff == LGMFFConfig() and cfg.model.n_features == 65  # paper Sec. V
-    # a run's default: the prior measure at ln alpha 1.5 (chosen from issue 34's studies)
+    # a run's default: the prior measure at ln alpha 1.75 (chosen from issue 34's studies)
     lim = cfg.limits_config(-PAPER_U_MAX, PAPER_U_MAX)
-    assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX, alpha_s=math.exp(1.5),
-                               alpha_t=math.exp(1.5), measure="prior")
-    assert cfg.limits.ln_alpha_s == DEFAULT_LN_ALPHA == 1.5 and cfg.measure == DEFAULT_MEASURE
-    assert cfg.setting_name == "contact-safe(ln_as=1.5,ln_at=1.5,measure=prior)"
+    assert lim == LimitsConfig(u_min=-PAPER_U_MAX, u_max=PAPER_U_MAX, alpha_s=math.exp(1.75),
+                               alpha_t=math.exp(1.75), measure="prior")
+    assert cfg.limits.ln_alpha_s == DEFAULT_LN_ALPHA == 1.75 and cfg.measure == DEFAULT_MEASURE
+    assert cfg.setting_name == "contact-safe(ln_as=1.75,ln_at=1.75,measure=prior)"
     # the paper's best setting is LimitsConfig's own default, and LimitsSettings.paper()
     paper = MBRLConfig(limits=LimitsSettings.paper())
     assert paper.limits_config(-PAPER_U_MAX, PAPER_U_MAX) == LimitsConfig(u_min=-PAPER_U_MAX,

@@ -356,7 +356,7 @@ def test_contact_safety_script_pairs_by_preset_and_seed(tmp_path: Path) -> None:
                     "--examples", str(tmp_path / "ex"), "--out", str(out),
                     "--figures", str(tmp_path / "fig")])
     data = json.loads(out.read_text())
-    assert data["default"] == "contact-safe(ln_as=1.5,ln_at=1.5,measure=prior)"
+    assert data["default"] == "contact-safe(ln_as=1.75,ln_at=1.75,measure=prior)"
     assert "packages" in data["environment"]
     rows = {(r["task"], Path(r.get("run_folder", "ex/x")).parent.name, r["setting"]): r
             for r in data["rows"]}

@@ -56,7 +56,7 @@ _MODES = {"baseline-1": "unsafe", "baseline-2": "global", "contact-safe": "model
 #: ln alpha of both mechanisms in a run by default, under the measure "prior" (dimensionless):
 #: chosen from the 20-seed mixing, 5-seed scooping and gymnasium studies of issue 34
 #: (docs/mbrl.md). The paper's best, ln alpha 6 under "paper", is LimitsSettings.paper().
-DEFAULT_LN_ALPHA = 1.5
+DEFAULT_LN_ALPHA = 1.75
 #: r of contact-safe in a run by default (LimitsConfig.measure; LimitsConfig itself keeps the
 #: paper's Eqs. 13-14 as published)
 DEFAULT_MEASURE = "prior"
@@ -112,8 +112,9 @@ class LimitsSettings:
     """Which limits (Eqs. 11-14) a run uses; :meth:`build` adds the task's base limits.
 
     The default is contact-safe under the unit-free measure "prior" with ln alpha_s =
-    ln alpha_t = 1.5 (Eq. 13: Ks = 0.31 where the model keeps all its prior uncertainty, r = 1;
-    0.53 at r = 1/4, 0.75 at r = 1/10), chosen from measurements (docs/mbrl.md, issue 34);
+    ln alpha_t = 1.75 (Eq. 13: Ks = 0.30 where the model keeps all its prior uncertainty, r = 1;
+    0.34 at r = 1/2, 0.47 at r = 1/4, 0.69 at r = 1/10), chosen from measurements (docs/mbrl.md,
+    issue 34);
     :meth:`paper` is the paper's best setting."""
 
     #: the paper's setting (Sec. V-B.2): "baseline-1" (alpha = 0) | "baseline-2" (r = 1/N) |
