@@ -1,10 +1,11 @@
 """Contact safety during execution (issue 35 item 2; beyond the paper): the measured-force
 factor of the limits (csmbrl.control.force_safety) against the model-only contact-safe setting.
 
-Per task, contact-safe (ln alpha_s, ln alpha_t) = (6, 6) ("model-only": the limits of Eqs.
-11-14) and the same setting with the force factor ("execution-safe": kappa(F) of the measured
-tool force shrinks and brakes the limits above F_0, Eqs. F1-F2, docs/pmpc.md) on the same
-seeds. Protocols:
+Per task, the run default's contact-safe setting ("model-only": the limits of Eqs. 11-14 on
+the prior measure, ln alpha_s = ln alpha_t = csmbrl.loop.config.DEFAULT_LN_ALPHA) and the same
+setting with the force factor ("execution-safe": kappa(F) of the measured tool force shrinks
+and brakes the limits above F_0, Eqs. F1-F2, docs/pmpc.md) on the same seeds. ``--measure
+paper --ln-alpha 6`` pairs the paper's (6, 6) instead. Protocols:
 
 - mixing, the paper's (as benchmarks/paper_mixing.py): 900 particles, M = 65, 12 x 100 steps,
   20 seeds, pmpc.max_evaluations 8 (the committed study's budget), F_0 = 60 N, alpha_F = 0.05
@@ -14,27 +15,30 @@ seeds. Protocols:
   trials of the committed (6, 6) runs), alpha_F = 0.05 / N; each run's trials are replayed for
   the particles spilled and the joint torques (csmbrl.loop.replay.scooping_outcomes).
 
-The model-only runs reuse the committed ones (``benchmarks/results/paper_mixing_full_runs``,
+The model-only runs reuse the committed ones (the prior measure's
+``benchmarks/results/paper_mixing_full_prior_measure_runs`` and
+``paper_scooping_full_prior_measure_runs``, the paper measure's ``paper_mixing_full_runs`` and
 ``paper_scooping_full_runs``) where their stored config equals the one asked for (but for a
 larger n_trials: their first trials are used) and the scene today reproduces their first step
-(``same_scene``; on 22 Dec 2026 the 900-particle mixing scene did not: seed 0's first step
-gave 7.48 N where the committed run logged 8.83 N, so those runs are rerun); the others
-run under ``--runs-dir``. Rerunning the same command resumes (trial by trial); ``--seeds N``
-runs seeds 0..N-1, so a study runs in pieces; ``--collect`` runs nothing and rebuilds the JSON
-from the runs finished so far. ``--quick`` is the short pilot of docs/pmpc.md, not the paper's
-sizes: 100-particle mixing, M = 30, 8 x 50 steps, 5 seeds, F_0 = 1.4 N (the 95th percentile of
-that scene's force in its trained trials), alpha_F = 2 / N (alpha_F F_0 about 3, as 0.05 x 60);
-scooping only where ``--tasks`` names it.
+(``same_scene``; on 22 Dec 2026 the 900-particle mixing scene did not for
+``paper_mixing_full_runs``: seed 0's first step gave 7.48 N where the committed run logged 8.83
+N, so those runs are rerun); the others run under ``--runs-dir``. Rerunning the same command
+resumes (trial by trial); ``--seeds N`` runs seeds 0..N-1, so a study runs in pieces;
+``--collect`` runs nothing and rebuilds the JSON from the runs finished so far. ``--quick`` is
+the short pilot of docs/pmpc.md, not the paper's sizes: 100-particle mixing, M = 30, 8 x 50
+steps, 5 seeds, F_0 = 1.4 N (the 95th percentile of that scene's force in its trained trials),
+alpha_F = 2 / N (alpha_F F_0 about 3, as 0.05 x 60); scooping only where ``--tasks`` names it.
 
 Writes ``--out`` (default ``benchmarks/results/execution_safety[_quick].json``): ``rows``, per
 task and setting, ``task``, ``setting``, ``seeds`` (those finished in both settings),
 ``max_force_trials_2_4_n`` (mean over seeds of the largest tool force in trials 2-4; also
 ``top5_force_trials_2_4_n`` and ``steps_over_f0_trials_2_4``, the steps above F_0),
-``ratio_to_model_only`` (of those means), ``diff_ci95`` (paired execution-safe minus
-model-only per seed: mean and Student-t 95 % interval, None for the model-only row),
-``error_trial8_cm`` (mean tracking error of trial 8) and for scooping ``top5_torque_nm`` (mean
-over trials of the top-5 % joint torque) and ``spilled`` (particles spilled per run, summed
-over its trials); ``protocol`` and ``environment`` (csmbrl.provenance.environment()).
+``ratio_to_model_only`` (of those means; None where the model-only mean is 0 N), ``diff_ci95``
+(paired execution-safe minus model-only per seed: mean and Student-t 95 % interval, None for
+the model-only row), ``error_trial8_cm`` (mean tracking error of trial 8) and for scooping
+``top5_torque_nm`` (mean over trials of the top-5 % joint torque) and ``spilled`` (particles
+spilled per run, summed over its trials); ``protocol`` and ``environment``
+(csmbrl.provenance.environment()).
 
     python benchmarks/execution_safety.py --quick --workers 2
     python benchmarks/execution_safety.py --tasks mixing --seeds 4 --workers 2
@@ -52,19 +56,26 @@ from typing import Any
 
 import numpy as np
 
+from csmbrl.loop.config import DEFAULT_LN_ALPHA
 from csmbrl.loop.results import load_trial, read_json, top_fraction_mean, write_json
 from csmbrl.provenance import environment
 from csmbrl.studies.study import mean_ci95
 
 RESULTS = Path(__file__).resolve().parent / "results"
-SETTING = "contact-safe:6:6"  # the model-only setting, and the one the force factor is added to
+#: committed model-only runs per task and measure (the folders of benchmarks/paper_*.py)
+COMMITTED: dict[str, dict[str, str]] = {
+    "mixing": {"prior": "paper_mixing_full_prior_measure_runs",
+               "paper": "paper_mixing_full_runs"},
+    "scooping": {"prior": "paper_scooping_full_prior_measure_runs",
+                 "paper": "paper_scooping_full_runs"},
+}
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "mixing": {"seeds": 20, "trials": 12, "steps": 100, "particles": 900, "features": 65,
                "max_evaluations": 8, "force": {"threshold_n": 60.0, "gain": 0.05},
-               "committed": "paper_mixing_full_runs"},
+               "committed": "mixing"},
     "scooping": {"seeds": 5, "trials": 40, "steps": 65, "particles": 300, "features": 65,
                  "max_evaluations": None, "force": {"threshold_n": 56.0, "gain": 0.05},
-                 "committed": "paper_scooping_full_runs"},
+                 "committed": "scooping"},
 }
 QUICK: dict[str, dict[str, Any]] = {
     "mixing": {"seeds": 5, "trials": 8, "steps": 50, "particles": 100, "features": 30,
@@ -90,6 +101,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="F_0 of the execution-safe runs of every task (default: per task)")
     p.add_argument("--force-gain", type=float, metavar="ALPHA_F",
                    help="alpha_F (1/N) of the execution-safe runs (default: per task)")
+    p.add_argument("--measure", choices=["prior", "paper"], default="prior",
+                   help="uncertainty measure of the model-only setting (default: the run "
+                        "default's, prior)")
+    p.add_argument("--ln-alpha", type=float, default=DEFAULT_LN_ALPHA, metavar="LN_ALPHA",
+                   help="ln alpha_s = ln alpha_t of the model-only setting (default: the run "
+                        f"default's, {DEFAULT_LN_ALPHA:g})")
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
     p.add_argument("--runs-dir", help="run folders (default runs/execution_safety[_quick])")
     p.add_argument("--out", help="JSON (default benchmarks/results/execution_safety"
@@ -128,6 +145,9 @@ def protocol(task: str, args: argparse.Namespace) -> dict[str, Any]:
     if args.force_gain is not None:
         proto["force"]["gain"] = args.force_gain
     proto["quick"] = bool(args.quick)
+    proto["measure"], proto["ln_alpha"] = args.measure, float(args.ln_alpha)
+    if proto["committed"] is not None:
+        proto["committed"] = COMMITTED[task][args.measure]
     return proto
 
 
@@ -143,9 +163,11 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
     base = MBRLConfig(n_trials=proto["trials"], n_steps=proto["steps"],
                       n_features=proto["features"]).override(
                           {"pmpc.max_evaluations": proto["max_evaluations"],
-                           # the model-only setting is the paper's (6, 6), as its committed runs
-                           "limits.setting": "contact-safe", "limits.measure": "paper",
-                           "limits.ln_alpha_s": 6.0, "limits.ln_alpha_t": 6.0})
+                           "limits.setting": "contact-safe",
+                           "limits.measure": proto["measure"],
+                           "limits.ln_alpha_s": proto["ln_alpha"],
+                           "limits.ln_alpha_t": proto["ln_alpha"]})
+    setting = f"contact-safe:{proto['ln_alpha']:g}:{proto['ln_alpha']:g}"
     forced = base.override({"force.threshold_n": proto["force"]["threshold_n"],
                             "force.gain": proto["force"]["gain"]})
     seeds = list(range(proto["seeds"]))
@@ -154,7 +176,7 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
     todo, folders = [], {}
     facts_task = make_task(task, n_particles=proto["particles"])
     for cfg in (base, forced):
-        specs = sweep_specs(task, [SETTING], seeds, cfg, root, n_particles=proto["particles"],
+        specs = sweep_specs(task, [setting], seeds, cfg, root, n_particles=proto["particles"],
                             resume=True, after_run=after)
         runs = []
         for spec in specs:
@@ -251,7 +273,9 @@ def rows_for(task: str, proto: dict[str, Any], folders: dict[str, list[Path]]
         row: dict[str, Any] = {"task": task, "setting": name, "seeds": seeds}
         for key in keys:
             row[key] = float(np.mean([r[key] for r in runs]))  # type: ignore[index]
-        row["ratio_to_model_only"] = row["max_force_trials_2_4_n"] / base_max
+        # no ratio to a model-only side that never touched anything in trials 2-4
+        row["ratio_to_model_only"] = (row["max_force_trials_2_4_n"] / base_max
+                                      if base_max > 0 else None)
         if runs is model:
             row["diff_ci95"] = None
         else:
@@ -267,12 +291,20 @@ def rows_for(task: str, proto: dict[str, Any], folders: dict[str, list[Path]]
     return rows
 
 
-def force_percentiles(task: str) -> dict[str, list[float]]:
+def force_percentiles(task: str, measure: str = "prior", ln_alpha: float = DEFAULT_LN_ALPHA
+                      ) -> dict[str, list[float]]:
     """Percentiles 50 / 95 / 99 / 99.9 / 100 of the tool force (N) per step of the committed
-    model-only runs of ``task``: in trials 2-4 and in the last 5 (mixing) / 10 (scooping)
-    trials, the learned task, and the share of those steps above F_0 of PROTOCOLS (the learned
-    task's 99.9th percentile)."""
-    folder = RESULTS / str(PROTOCOLS[task]["committed"]) / "contact-safe_as6_at6"
+    model-only runs of ``task`` (contact-safe at ``measure`` and ``ln_alpha``): in trials 2-4
+    and in the last 5 (mixing) / 10 (scooping) trials, the learned task, and the share of
+    those steps above F_0 of PROTOCOLS (the learned task's 99.9th percentile)."""
+    from csmbrl.loop.mbrl import MBRLConfig
+    from csmbrl.studies.sweep import setting_slug
+
+    config = MBRLConfig().override({"limits.setting": "contact-safe", "limits.measure": measure,
+                                    "limits.ln_alpha_s": ln_alpha, "limits.ln_alpha_t": ln_alpha})
+    folder = RESULTS / COMMITTED[task][measure] / setting_slug(config)
+    if not folder.is_dir():
+        raise SystemExit(f"no committed model-only runs in {folder}")
     last = 5 if task == "mixing" else 10
     young: list[np.ndarray] = []
     learned: list[np.ndarray] = []
@@ -295,7 +327,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.percentiles:
         for task in args.tasks:
             print(task, "force percentiles 50 / 95 / 99 / 99.9 / 100 [N]:",
-                  force_percentiles(task))
+                  force_percentiles(task, args.measure, args.ln_alpha))
         return
     from csmbrl.studies.sweep import run_sweep
 
@@ -317,7 +349,8 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         diff = r["diff_ci95"]
         print(f"{r['task']:<8} {r['setting']:<55} seeds {len(r['seeds']):>2}  max F 2-4 "
-              f"{r['max_force_trials_2_4_n']:7.2f} N  x{r['ratio_to_model_only']:.2f}  "
+              f"{r['max_force_trials_2_4_n']:7.2f} N  "
+              + ("" if r["ratio_to_model_only"] is None else f"x{r['ratio_to_model_only']:.2f}  ")
               + ("" if diff is None else f"diff {diff['mean']:+.2f} {np.round(diff['ci95'], 2)}"
                  " N  ")
               + f"error@8 {r['error_trial8_cm']:.2f} cm")

@@ -26,25 +26,45 @@ def test_help_names_the_protocol_options() -> None:
     out = subprocess.run([sys.executable, str(SCRIPT), "--help"], capture_output=True,
                          text=True, env=_env(), check=True).stdout
     for option in ("--quick", "--tasks", "--seeds", "--collect", "--force-threshold",
-                   "--percentiles", "--runs-dir"):
+                   "--percentiles", "--runs-dir", "--measure", "--ln-alpha"):
         assert option in out
+
+
+@pytest.mark.mujoco
+def test_model_only_side_is_the_run_default_or_the_named_setting(tmp_path: Path) -> None:
+    import runpy
+
+    from csmbrl.loop.mbrl import MBRLConfig
+
+    script = runpy.run_path(str(SCRIPT))
+    default = MBRLConfig().setting_name
+    for extra, model_only in (([], default),
+                              (["--measure", "paper", "--ln-alpha", "6"],
+                               "contact-safe(ln_as=6,ln_at=6)")):
+        args = script["parse_args"](["--quick", "--seeds", "1", "--collect", "--runs-dir",
+                                     str(tmp_path)] + extra)
+        proto = script["protocol"]("mixing", args)
+        todo, folders = script["specs_for"]("mixing", proto, args)
+        assert todo == [] and list(folders) == [model_only, model_only + "+force(F0=1.4,gain=2)"]
 
 
 @pytest.mark.mujoco
 @pytest.mark.slow
 def test_tiny_paired_run_writes_the_rows(tmp_path: Path) -> None:
     out, runs = tmp_path / "es.json", tmp_path / "runs"
-    subprocess.run([sys.executable, str(SCRIPT), "--quick", "--seeds", "2", "--trials", "4",
-                    "--steps", "6", "--particles", "20", "--force-threshold", "0",
-                    "--workers", "1", "--out", str(out), "--runs-dir", str(runs)],
-                   capture_output=True, text=True, env=_env(), cwd=tmp_path, check=True)
+    # the paper's (6, 6) pairing: its young limits touch the 20-particle pile in 6 steps, where
+    # the run default's (prior measure) stay clear of it and the force ratio has no base
+    cmd = [sys.executable, str(SCRIPT), "--quick", "--seeds", "2", "--trials", "4", "--steps",
+           "6", "--particles", "20", "--force-threshold", "0", "--measure", "paper",
+           "--ln-alpha", "6", "--workers", "1", "--out", str(out), "--runs-dir", str(runs)]
+    subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=tmp_path, check=True)
     res = json.loads(out.read_text())
     assert "environment" in res and res["protocol"]["mixing"]["force"]["threshold_n"] == 0.0
     model, forced = res["rows"]
     assert model["task"] == forced["task"] == "mixing"
     assert model["seeds"] == forced["seeds"] == [0, 1]
     assert model["ratio_to_model_only"] == 1.0 and model["diff_ci95"] is None
-    assert "+force(F0=0" in forced["setting"]
+    assert forced["setting"].startswith("contact-safe(ln_as=6,ln_at=6)+force(F0=0")
 
     def max24(run: str) -> float:
         logs = load_trials(run)
@@ -60,10 +80,7 @@ def test_tiny_paired_run_writes_the_rows(tmp_path: Path) -> None:
     err8 = [100 * float(np.mean(load_trials(r)[3]["tracking_error"])) for r in model["runs"]]
     assert model["error_trial8_cm"] == pytest.approx(np.mean(err8), rel=1e-12)
     # rerunning resumes: nothing left to run, the same rows
-    again = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--seeds", "2", "--trials",
-                            "4", "--steps", "6", "--particles", "20", "--force-threshold", "0",
-                            "--workers", "1", "--out", str(out), "--runs-dir", str(runs)],
-                           capture_output=True, text=True, env=_env(), cwd=tmp_path,
+    again = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=tmp_path,
                            check=True)
     assert "0 runs to do" in again.stdout
     assert json.loads(out.read_text())["rows"][1]["max_force_trials_2_4_n"] == \
