@@ -94,6 +94,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--tasks", nargs="+", choices=sorted(PROTOCOLS),
                    help="tasks to run (default: mixing and scooping; --quick: mixing)")
     p.add_argument("--seeds", type=int, help="seeds 0..N-1 (default: the protocol's)")
+    p.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="run only the seeds K..N-1 (the JSON still holds every seed of 0..N-1 "
+                        "finished in both settings): two processes can share one study")
     p.add_argument("--trials", type=int, help="override the trials per run")
     p.add_argument("--steps", type=int, help="override the steps per trial")
     p.add_argument("--particles", type=int, help="override the particles in the scene")
@@ -123,6 +126,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         v = getattr(args, name)
         if v is not None and v < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.first_seed < 0:
+        p.error("--first-seed must be >= 0")
     if args.force_threshold is not None and not args.force_threshold >= 0:
         p.error("--force-threshold must be >= 0")
     if args.force_gain is not None and not args.force_gain > 0:
@@ -195,7 +200,8 @@ def specs_for(task: str, proto: dict[str, Any], args: argparse.Namespace
                     runs.append(committed)
                     continue
             runs.append(Path(spec.out_dir))
-            if not (args.collect or run_record(Path(spec.out_dir), task, proto["trials"])):
+            if not (args.collect or spec.config.seed < args.first_seed
+                    or run_record(Path(spec.out_dir), task, proto["trials"])):
                 todo.append(spec)  # unfinished (or, for scooping, not yet replayed)
         folders[specs[0].config.setting_name] = runs
     return todo, folders

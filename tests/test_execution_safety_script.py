@@ -46,6 +46,12 @@ def test_model_only_side_is_the_run_default_or_the_named_setting(tmp_path: Path)
         proto = script["protocol"]("mixing", args)
         todo, folders = script["specs_for"]("mixing", proto, args)
         assert todo == [] and list(folders) == [model_only, model_only + "+force(F0=1.4,gain=2)"]
+    # --first-seed K runs seeds K..N-1 only; the folders (and so the rows) keep every seed
+    args = script["parse_args"](["--quick", "--seeds", "3", "--first-seed", "1", "--runs-dir",
+                                 str(tmp_path)])
+    todo, folders = script["specs_for"]("mixing", script["protocol"]("mixing", args), args)
+    assert sorted(spec.config.seed for spec in todo) == [1, 1, 2, 2]
+    assert [len(runs) for runs in folders.values()] == [3, 3]
 
 
 @pytest.mark.mujoco
