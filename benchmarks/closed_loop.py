@@ -13,8 +13,11 @@ real-time budget of 2 evaluations: real-time iteration), ``sqp-gn-budget4`` /
 ``sqp-gn-budget8`` (budgets of 4 and 8; 8 was the default before 20 Dec 2026),
 ``sqp-gn-uncapped`` (no budget), ``ipopt-gn`` (Ipopt with the same Gauss-Newton Hessian),
 ``ipopt-gn-compiled`` (the same with its linearisation compiled by gcc -O3: Ipopt's real-time
-configuration, docs/pmpc.md; needs a C compiler), optionally ``ipopt`` (the paper's Ipopt
-with the exact Hessian; about 0.5 s a solve at M = 65, so over the budget on most steps).
+configuration, docs/pmpc.md; needs a C compiler), ``ipopt-gn-rti`` (that build as a real-time
+iteration, at most 4 Ipopt iterations), ``sqp-gn-native`` / ``ipopt-gn-rti-native`` (the
+default and Ipopt's real-time iteration on f_d as hand-structured C, csmbrl.control.fd_native),
+optionally ``ipopt`` (the paper's Ipopt with the exact Hessian; about 0.5 s a solve at M = 65,
+so over the budget on most steps).
 
 Same seeds, same scene: the configurations differ only by the solver, so tracking error and force
 are compared per (setting, seed, trial) pair: mean difference and its 95% interval (t over the
@@ -91,6 +94,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # the default with f_d and its linearisation as hand-structured C (csmbrl.control.fd_native,
     # PMPCConfig.native_fd): the same plans to round-off
     "sqp-gn-native": {"solver": "sqp-gn", "native_fd": True},
+    # Ipopt's real-time iteration on the same native f_d (the MX variant: the NLP's f_d calls
+    # are the compiled C, its linearisation the fused native one)
+    "ipopt-gn-rti-native": {"solver": "ipopt-gn", "native_fd": True, "max_iter": 4},
 }
 #: per task: defaults of --particles, --trials, --steps (full, quick) and the output file. The
 #: scooping run is the paper's protocol (65 steps of 0.2 s) on fewer trials than its 40, with
