@@ -253,3 +253,25 @@ def test_pmpc_on_the_native_f_d_plans_as_the_default() -> None:
         PMPCConfig(native_fd=True, solver="ipopt")
     with pytest.raises(ValueError, match="must be a bool"):
         PMPCConfig(native_fd=1)  # type: ignore[arg-type]
+
+
+def test_ipopt_real_time_iteration_on_the_native_f_d_plans_as_on_casadis() -> None:
+    """Ipopt's real-time iteration (``ipopt-gn``, at most 4 iterations: closed_loop.py's
+    ``ipopt-gn-rti-native``) on the native f_d and on CasADi's: the same status and
+    iterations, the plans to round-off (4 interior-point steps amplify the linearisations'
+    ~1e-15 differences by little)."""
+    from csmbrl.control.limits import LimitsConfig
+    from csmbrl.control.pmpc import PMPC
+    from csmbrl.control.pmpc_config import PMPCConfig
+
+    model = _trained(16, "delta", True)
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    pcfg = PMPCConfig(solver="ipopt-gn", max_iter=4)
+    ref = PMPC.from_model(model, _planar_loss(), cfg, pcfg)
+    nat = PMPC.from_model(model, _planar_loss(), cfg, pcfg, native_fd=True)
+    theta = model.parameters()
+    refs = np.array([[0.45, 0.35]] * ref.config.horizon)
+    for s, _ in _states(np.random.default_rng(9), 3):
+        a, b = ref.solve(s, refs, theta), nat.solve(s, refs, theta)
+        assert (a.status, a.iterations, a.fallback) == (b.status, b.iterations, b.fallback)
+        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-10)
