@@ -81,23 +81,16 @@ def reacher_task() -> Task:
                     velocity_bound=VELOCITY_BOUND)
 
 
-def reacher_config(**fields: Any) -> MBRLConfig:
-    """MBRLConfig(**fields) with the pMPC budget this task needs: 8 evaluations per solve
-    (``pmpc.max_evaluations``), not the default real-time iteration's 2. The fingertip's
-    optimum moves far between steps of 0.02 s while the model is poor, and one QP step per
-    control step lags it: 5 seeds x 3 trials x 30 steps (M = 20), third-trial final distance
-    7.9 / 1.2 / 3.9 / 3.2 / 3.6 cm with 2 against 1.6 / 0.6 / 0.8 / 4.4 / 0.6 cm with 8
-    (measured 20 Dec 2026)."""
-    return MBRLConfig(**fields).override({"pmpc.max_evaluations": 8})
-
-
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
         out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
     ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=paper``)."""
     task = reacher_task()
-    config = reacher_config(n_trials=trials, n_steps=steps, n_features=features,
-                            setting=setting, seed=seed)
+    # the pMPC's default budget (real-time iteration): on this task's protocol it tracks as
+    # well as 8 evaluations or a converged solve, within the 20 ms period
+    # (benchmarks/results/budget.json, docs/pmpc.md)
+    config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
+                        seed=seed)
     config = config.override(dict(overrides or {}))
     result = run_mbrl(task, config, out_dir=None if out is None else f"{out}/seed{seed}")
     rows = [{"trial": lg.trial + 1, "mean_cm": 100 * float(np.mean(lg["tracking_error"])),

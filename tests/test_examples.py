@@ -12,6 +12,7 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from csmbrl.control.pmpc_config import PMPCConfig
 from csmbrl.loop.mbrl import MBRLConfig, run_mbrl
 from csmbrl.loop.results import load_trials
 from csmbrl.loop.tasks import Task, random_actions
@@ -46,16 +47,16 @@ def test_reacher_learns_to_reach(tmp_path: Path) -> None:
     task = ex.reacher_task()
     # the paper's rule: torque bound 1 / velocity bound 10 rad/s; braking = damping -0.1 v
     assert task.gamma_t == pytest.approx(0.1) and task.brake_dt == pytest.approx(10.0)
-    # M = 20: with M = 10 the third trial's final distance varied from 0.5 to 33 cm between
-    # the variance options (measured); M = 20 ended at 0.7 cm with both
-    cfg = ex.reacher_config(n_trials=3, n_steps=30, n_features=20, seed=0)
-    assert cfg.pmpc.max_evaluations == 8
+    # the example's protocol and config (6 x 50 steps, M = 30, the default pMPC budget): seed 0
+    # ends its trials at 4.8 / 1.5 / 1.0 / 0.2 / 0.0 / 0.1 cm (benchmarks/results/budget_runs)
+    cfg = MBRLConfig(n_trials=6, n_steps=50, n_features=30, seed=0)
+    assert cfg.pmpc.max_evaluations == PMPCConfig().max_evaluations  # no budget set by hand
     result = run_mbrl(task, cfg, out_dir=tmp_path)
     final = [float(lg["tracking_error"][-1]) for lg in result.logs]
     rand = random_actions(task, cfg.n_steps, 4, seed=1)
     rand_final = float(np.mean([r.final_error for r in rand]))
-    # random torques leave the fingertip ~10 cm from the target; the learned controller,
-    # after two trials of data, ends within half of that
+    # random torques leave the fingertip ~10 cm from the target; the learned controller ends
+    # within half of that
     assert final[-1] < 0.5 * rand_final, (final, rand_final)
     _check_controls_applied(task, tmp_path)
 
