@@ -71,11 +71,9 @@ COMMITTED: dict[str, dict[str, str]] = {
 }
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "mixing": {"seeds": 20, "trials": 12, "steps": 100, "particles": 900, "features": 65,
-               "max_evaluations": 8, "force": {"threshold_n": 60.0, "gain": 0.05},
-               "committed": "mixing"},
+               "max_evaluations": 8, "force": {"threshold_n": 60.0, "gain": 0.05}},
     "scooping": {"seeds": 5, "trials": 40, "steps": 65, "particles": 300, "features": 65,
-                 "max_evaluations": None, "force": {"threshold_n": 56.0, "gain": 0.05},
-                 "committed": "scooping"},
+                 "max_evaluations": None, "force": {"threshold_n": 56.0, "gain": 0.05}},
 }
 QUICK: dict[str, dict[str, Any]] = {
     "mixing": {"seeds": 5, "trials": 8, "steps": 50, "particles": 100, "features": 30,
@@ -151,7 +149,7 @@ def protocol(task: str, args: argparse.Namespace) -> dict[str, Any]:
         proto["force"]["gain"] = args.force_gain
     proto["quick"] = bool(args.quick)
     proto["measure"], proto["ln_alpha"] = args.measure, float(args.ln_alpha)
-    if proto["committed"] is not None:
+    if not args.quick:  # the quick pilot has no committed runs to reuse
         proto["committed"] = COMMITTED[task][args.measure]
     return proto
 
