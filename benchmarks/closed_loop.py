@@ -86,6 +86,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # 5: 0.72, 8.5e-4), where the default's one Gauss-Newton step is 1.1e-2 above (docs/pmpc.md)
     "ipopt-gn-rti": {"solver": "ipopt-gn", "variant": "compiled", "compile_flags": ("-O3",),
                      "max_iter": 4},
+    # the same with a hard budget: a refused 4-iteration iterate brakes instead of running on
+    # (PMPCConfig.extra_solver_runs = 0, the behaviour before 22 Dec 2026)
+    "ipopt-gn-rti-hard": {"solver": "ipopt-gn", "variant": "compiled", "compile_flags": ("-O3",),
+                          "max_iter": 4, "extra_solver_runs": 0},
     "ipopt": {"solver": "ipopt"},
     # larger real-time budgets than the default's 2 (the default before it, 8): at most that
     # many evaluations per control step (the next step goes on from the shifted plan)

@@ -761,9 +761,50 @@ def test_ipopt_stopped_iterate_more_feasible_than_its_start_is_used(known_model,
     # adaptive mu follows to 1e-9): the limits carry no weight in Ipopt's first direction, the
     # cost's own Newton step toward REFS beyond them; the slacks absorb it and the fraction-to-
     # the-boundary rule there lets ~2 % of it through: cheaper, but less feasible than the start
-    one = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver="ipopt", max_iter=1)).solve(
-        s0, REFS, theta, u_init=u_start)
+    one = PMPC.from_model(known_model, loss, cfg, PMPCConfig(
+        solver="ipopt", max_iter=1, extra_solver_runs=0)).solve(s0, REFS, theta, u_init=u_start)
     assert one.status == "Maximum_Iterations_Exceeded" and one.fallback == "brake"
+
+
+# from that start with a hard budget (extra_solver_runs 0): "ipopt" braked after 1 and after 2
+# iterations, "ipopt-gn" after 1 (casadi 3.7.2; 3 and 2 are used)
+@pytest.mark.parametrize(("solver", "max_iter"), [("ipopt", 2), ("ipopt-gn", 1)])
+def test_ipopts_soft_budget_runs_on_from_a_refused_iterate(known_model, loss, solver,
+                                                           max_iter) -> None:
+    """The start of the test above: a stopped iterate less feasible than the start brakes under
+    a hard budget; with the soft one (the default ``extra_solver_runs``) Ipopt runs on from it
+    and its multipliers, ``max_iter`` iterations a run, until an iterate is no less feasible
+    than the first start, and that is used."""
+    cfg = LimitsConfig.from_log(6.0, 6.0)
+    theta = _known_theta(LAYOUT, M)
+    s0 = _s0(theta=(0.2, 0.5), v=(0.1, -0.2), var=5e-3)
+    lim = control_limits(LAYOUT, cfg, s0)
+    best = PMPC.from_model(known_model, loss, cfg, PMPCConfig(solver="ipopt", tol=1e-9)).solve(
+        s0, REFS, theta)
+    u_start = np.clip(1.2 * best.u, -0.2, 0.2)
+    u_start[0] = lim.clip(u_start[0])
+
+    def planned_violation(u: np.ndarray) -> float:
+        return float(np.max(np.maximum(u[1:] - best.u_max[1:], best.u_min[1:] - u[1:])))
+
+    hard = PMPC.from_model(known_model, loss, cfg, PMPCConfig(
+        solver=solver, max_iter=max_iter, extra_solver_runs=0)).solve(s0, REFS, theta,
+                                                                      u_init=u_start)
+    assert hard.status == "Maximum_Iterations_Exceeded" and hard.fallback == "brake"
+    assert hard.iterations == max_iter
+    res = PMPC.from_model(known_model, loss, cfg, PMPCConfig(
+        solver=solver, max_iter=max_iter)).solve(s0, REFS, theta, u_init=u_start)
+    assert res.success and res.fallback is None, res.status
+    runs = res.iterations // max_iter - 1
+    assert 1 <= runs <= PMPCConfig().extra_solver_runs
+    assert res.iterations == (runs + 1) * max_iter
+    assert res.status == f"Maximum_Iterations_Exceeded (+{runs} runs)"
+    assert planned_violation(res.u) < planned_violation(u_start)
+    assert lim.contains(res.u0)
+    # the plan is Ipopt's own: none of its rows is the braking plan's
+    assert not np.allclose(res.u, hard.u)
+    with pytest.raises(ValueError, match="extra_solver_runs"):
+        PMPCConfig(extra_solver_runs=-1)
 
 
 def test_ipopt_stopped_from_a_better_start_keeps_the_start(model, loss) -> None:

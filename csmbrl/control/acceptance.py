@@ -9,6 +9,10 @@ Acceptance (``accept_outcome``; None: the fallback applies):
     ``filter_acceptable`` holds against the warm start x0; else x0 itself where it meets the
     limits (status "... (start kept)").
 
+Soft budget of the casadi plugins (``continue_rejected``): a stopped iterate refused above is
+run on from itself (and its multipliers) up to ``PMPCConfig.extra_solver_runs`` more times
+while the deadline allows; each result is checked as above against the first warm start x0.
+
 Fallback plan (``brake_plan``): u_k = clip(-v_k / dt, lo, hi), v_{k+1} = v_k + dt u_k.
 
 Contract: step 1's limits always hold, since the pMPC projects u_1 onto them; measurements
@@ -18,6 +22,7 @@ behind these rules: docs/pmpc.md ("Safety of the output").
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -28,8 +33,9 @@ from csmbrl.control.limits import ControlLimits
 from csmbrl.control.pmpc_config import PMPCConfig
 from csmbrl.control.solvers import SolverSpec
 
-__all__ = ["FILTER_GAMMA_PHI", "FILTER_GAMMA_THETA", "accept_outcome", "brake_plan",
-           "filter_acceptable", "plan_violation", "planned_violation"]
+__all__ = ["FILTER_GAMMA_PHI", "FILTER_GAMMA_THETA", "accept_outcome", "accept_with_reruns",
+           "brake_plan", "continue_rejected", "filter_acceptable", "plan_violation",
+           "planned_violation"]
 
 #: (u (H U,)) -> the trajectory dict of a plan (``trajectory_split`` at this solve's theta, q)
 Rollout = Callable[[np.ndarray], Mapping[str, Any]]
@@ -117,6 +123,50 @@ def accept_outcome(out: SolverOutcome, spec: SolverSpec, config: PMPCConfig, x0:
         return out._replace(u=u_start.copy(), lam_x=None, lam_g=None,
                             status=f"{out.status} (start kept)", violation=start_violation)
     return None
+
+
+def continue_rejected(
+    first: SolverOutcome, accept: Callable[[SolverOutcome], SolverOutcome | None],
+    rerun: Callable[[SolverOutcome], SolverOutcome], spec: SolverSpec, max_runs: int,
+    deadline: float | None,
+) -> tuple[SolverOutcome, SolverOutcome | None]:
+    """(last outcome, the one used or None) of a solve whose first run is ``first``: while
+    ``accept`` refuses a run stopped at its limit (``spec.limit_status``, finite u), fewer than
+    ``max_runs`` reruns were made and the slowest run so far would still end before
+    ``deadline`` (``time.perf_counter`` s; None: no deadline), ``rerun`` continues from it. A
+    rerun's iterations, wall and CPU times add to the previous runs' and its start values are
+    the first run's (the check stays against the first warm start); a used rerun's status gets
+    the suffix `` (+k runs)``."""
+    out, used, runs, slowest = first, accept(first), 0, first.time_s
+    while (used is None and runs < max_runs and out.status in spec.limit_status
+           and np.all(np.isfinite(out.u))
+           and (deadline is None or time.perf_counter() + slowest < deadline)):
+        nxt = rerun(out)
+        runs += 1
+        slowest = max(slowest, nxt.time_s)
+        out = nxt._replace(iterations=out.iterations + max(nxt.iterations, 0),
+                           time_s=out.time_s + nxt.time_s, cpu_s=out.cpu_s + nxt.cpu_s,
+                           start_violation=first.start_violation, start_cost=first.start_cost)
+        used = accept(out)
+    if used is not None and runs:
+        used = used._replace(status=f"{used.status} (+{runs} runs)")
+    return out, used
+
+
+def accept_with_reruns(
+    out: SolverOutcome, spec: SolverSpec, config: PMPCConfig, x0: np.ndarray,
+    lim0: ControlLimits, rollout: Rollout, rerun: Callable[[SolverOutcome], SolverOutcome],
+    t_start: float,
+) -> tuple[SolverOutcome, SolverOutcome | None]:
+    """``continue_rejected`` of ``accept_outcome`` for a solve started at ``t_start``
+    (``time.perf_counter`` s): ``config.extra_solver_runs`` reruns for the casadi plugins
+    with ``accept_iterate`` ("sqp-gn" has its own soft budget), before the solve's deadline
+    (``config.time_budget_s`` after ``t_start``)."""
+    runs = config.extra_solver_runs if (config.accept_iterate
+                                        and spec.plugin != "csmbrl-sqp") else 0
+    budget = config.time_budget_s
+    return continue_rejected(out, lambda o: accept_outcome(o, spec, config, x0, lim0, rollout),
+                             rerun, spec, runs, None if budget is None else t_start + budget)
 
 
 def brake_plan(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, dt: float,

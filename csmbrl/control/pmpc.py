@@ -33,13 +33,12 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from csmbrl.control.acceptance import accept_outcome, brake_plan
+from csmbrl.control.acceptance import accept_with_reruns, brake_plan
 from csmbrl.control.backends import NLPParameters, SolverOutcome
 from csmbrl.control.fd_native import model_fd
 from csmbrl.control.force_safety import (
@@ -110,9 +109,8 @@ class PMPC:
         self.P = int(f_d.numel_in(2))
         n_s = int(f_d.numel_in(0))
         if n_s % 2 or f_d.numel_out(0) != n_s:
-            raise ValueError(
-                f"f_d must map s (2D,) to s_next (2D,), got {n_s} -> {f_d.numel_out(0)}"
-            )
+            raise ValueError(f"f_d must map s (2D,) to s_next (2D,), got {n_s} -> "
+                             f"{f_d.numel_out(0)}")
         self.D = n_s // 2
         if layout is None:
             from csmbrl.model.layout import StateLayout  # the maths core's layout owner
@@ -203,9 +201,9 @@ class PMPC:
                                 f"layout), got {type(model).__name__}")
         cfg = config if config is not None else PMPCConfig()
         f_d, f_d_lin = model_fd(model, native_fd or cfg.native_fd, cfg.variant)
-        pmpc = cls(f_d, loss, limits_config, config,
-                   layout=model.layout, loss_hessian=loss_hessian,
-                   f_d_lin=f_d_lin, f_d_mean_lin=model.fd_linearization(True),
+        pmpc = cls(f_d, loss, limits_config, config, layout=model.layout,
+                   loss_hessian=loss_hessian, f_d_lin=f_d_lin,
+                   f_d_mean_lin=model.fd_linearization(True),
                    first_step=model.fd_first_step(), compensation=compensation)
         pmpc.model_fingerprint = getattr(model, "fingerprint", None)  # checked by solve
         return pmpc
@@ -313,7 +311,7 @@ class PMPC:
             q = np.concatenate([s0, refs.ravel(), [n_inv], var_ref])
             p = self._parameters(model_params, q)
             out = self._run(x0, lam_x0, lam_g0, p, lim0, t_start)
-            used = self._accept(out, model_params, q, x0, lim0)
+            out, used = self._accept(out, model_params, q, x0, lim0, p, t_start)
             success = used is not None
             out = out if used is None else used
             u, fallback = (out.u, None) if success else self._fallback(out, s0, lim0)
@@ -387,8 +385,7 @@ class PMPC:
              p: NLPParameters, lim0: ControlLimits, t_start: float) -> SolverOutcome:
         """The solver on the NLP: step 1's limits as bounds, steps 2..H's as g >= 0."""
         H, U = self.H, self.U
-        lbx = np.full(H * U, -np.inf)
-        ubx = np.full(H * U, np.inf)
+        lbx, ubx = np.full(H * U, -np.inf), np.full(H * U, np.inf)
         lbx[:U], ubx[:U] = lim0.u_min, lim0.u_max
         budget = self.config.time_budget_s
         deadline = None if budget is None else t_start + budget
@@ -396,15 +393,18 @@ class PMPC:
         return out._replace(u=out.u.reshape(H, U))
 
     def _accept(self, out: SolverOutcome, model_params: np.ndarray, q: np.ndarray,
-                x0: np.ndarray, lim0: ControlLimits) -> SolverOutcome | None:
-        """The outcome used (None: the fallback): ``csmbrl.control.acceptance.accept_outcome``,
-        its roll-outs at this solve's theta and q."""
-        traj = self._trajectory_split
+                x0: np.ndarray, lim0: ControlLimits, p: NLPParameters,
+                t_start: float) -> tuple[SolverOutcome, SolverOutcome | None]:
+        """(last outcome, the used one or None: the fallback) by ``accept_with_reruns``."""
+        traj, th = self._trajectory_split, self._params_dm(model_params)
 
-        def rollout(u: np.ndarray) -> Mapping[str, Any]:
-            return traj(u=u, theta=self._params_dm(model_params), q=q)
+        def rerun(o: SolverOutcome) -> SolverOutcome:
+            duals = self.spec.dual_warm_start and o.lam_x is not None and o.lam_g is not None
+            return self._run(o.u.ravel(), o.lam_x if duals else None,
+                             o.lam_g if duals else None, p, lim0, t_start)
 
-        return accept_outcome(out, self.spec, self.config, x0, lim0, rollout)
+        return accept_with_reruns(out, self.spec, self.config, x0, lim0,
+                                  lambda u: traj(u=u, theta=th, q=q), rerun, t_start)
 
     def _fallback(self, out: SolverOutcome, s0: np.ndarray,
                   lim0: ControlLimits) -> tuple[np.ndarray, str]:
@@ -422,10 +422,8 @@ class PMPC:
         return u, name
 
     def _remember(self, u: np.ndarray, out: SolverOutcome, fallback: str | None) -> None:
-        if fallback is None:
-            self._prev_lam_x, self._prev_lam_g = out.lam_x, out.lam_g
-        else:
-            self._prev_lam_x = self._prev_lam_g = None
+        kept = fallback is None  # a fallback's plan has no multipliers of its own
+        self._prev_lam_x, self._prev_lam_g = (out.lam_x, out.lam_g) if kept else (None, None)
         self._prev_u = u.copy()
 
     def plan_ahead(

@@ -60,6 +60,12 @@ class PMPCConfig:
     #: goes on for up to this many more evaluations, stopping as soon as it can (soft budget,
     #: deterministic, csmbrl.control.sqp); 0: a hard budget (docs/pmpc.md)
     extra_evaluations: int = 16
+    #: the casadi plugins (Ipopt) with ``accept_iterate``: a solve stopped by its limit
+    #: (``max_iter``) whose iterate cannot be used yet runs again from that iterate and its
+    #: multipliers, up to this many more times, until the deadline, stopping as soon as it can
+    #: (their soft budget; the iterate is still checked against the first warm start,
+    #: csmbrl.control.acceptance); 0: a hard budget ("sqp-gn" has ``extra_evaluations``)
+    extra_solver_runs: int = 3
     #: CPU-time limit of one solve (s), for the plugins that bound it (Ipopt); catches runaways
     max_cpu_time: float = 30.0
     #: wall-clock budget of one solve (s), e.g. the control period; None: none. "sqp-gn" stops
@@ -119,9 +125,9 @@ class PMPCConfig:
                                                  self.max_evaluations < 1):
             raise ValueError(f"max_evaluations must be None or an int >= 1, got "
                              f"{self.max_evaluations!r}")
-        if not is_int(self.extra_evaluations) or self.extra_evaluations < 0:
-            raise ValueError(f"extra_evaluations must be an int >= 0, got "
-                             f"{self.extra_evaluations!r}")
+        for name in ("extra_evaluations", "extra_solver_runs"):
+            if not is_int(getattr(self, name)) or getattr(self, name) < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {getattr(self, name)!r}")
         for name in ("max_cpu_time", "brake_dt", "cost_scale"):
             if not _positive(getattr(self, name)):
                 raise ValueError(f"{name} must be a finite number > 0, got "
@@ -150,7 +156,7 @@ class PMPCConfig:
         if self.fallback not in _FALLBACKS:
             raise ValueError(f"fallback must be one of {_FALLBACKS}, got {self.fallback!r}")
         # numpy scalars accepted, stored as Python numbers (casadi's options and JSON need them)
-        for name in ("horizon", "max_iter", "extra_evaluations"):
+        for name in ("horizon", "max_iter", "extra_evaluations", "extra_solver_runs"):
             object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("max_evaluations", "first_step_constants_after"):
             if getattr(self, name) is not None:
