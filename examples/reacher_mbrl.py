@@ -81,17 +81,23 @@ def reacher_task() -> Task:
                     velocity_bound=VELOCITY_BOUND)
 
 
+def reacher_config(seed: int, trials: int, steps: int, features: int, setting: str,
+                   overrides: Mapping[str, Any] | None = None) -> MBRLConfig:
+    """The run's MBRLConfig: the sizes given, ``overrides`` (MBRLConfig paths or flat keys,
+    ``--set``) on top. The pMPC keeps its default budget (real-time iteration): on this task's
+    protocol it tracks as well as 8 evaluations or a converged solve, within the 20 ms period
+    (benchmarks/results/budget.json, docs/pmpc.md)."""
+    config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
+                        seed=seed)
+    return config.override(dict(overrides or {}))
+
+
 def run(seed: int, trials: int, steps: int, features: int, setting: str,
         out: str | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One MBRL run and the random-action reference on as many episodes; JSON-able summary.
     ``overrides``: MBRLConfig paths or flat keys (``--set``, e.g. ``measure=paper``)."""
     task = reacher_task()
-    # the pMPC's default budget (real-time iteration): on this task's protocol it tracks as
-    # well as 8 evaluations or a converged solve, within the 20 ms period
-    # (benchmarks/results/budget.json, docs/pmpc.md)
-    config = MBRLConfig(n_trials=trials, n_steps=steps, n_features=features, setting=setting,
-                        seed=seed)
-    config = config.override(dict(overrides or {}))
+    config = reacher_config(seed, trials, steps, features, setting, overrides)
     result = run_mbrl(task, config, out_dir=None if out is None else f"{out}/seed{seed}")
     rows = [{"trial": lg.trial + 1, "mean_cm": 100 * float(np.mean(lg["tracking_error"])),
              "final_cm": 100 * float(lg["tracking_error"][-1]),

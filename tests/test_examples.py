@@ -49,7 +49,7 @@ def test_reacher_learns_to_reach(tmp_path: Path) -> None:
     assert task.gamma_t == pytest.approx(0.1) and task.brake_dt == pytest.approx(10.0)
     # the example's protocol and config (6 x 50 steps, M = 30, the default pMPC budget): seed 0
     # ends its trials at 4.8 / 1.5 / 1.0 / 0.2 / 0.0 / 0.1 cm (benchmarks/results/budget_runs)
-    cfg = MBRLConfig(n_trials=6, n_steps=50, n_features=30, seed=0)
+    cfg = ex.reacher_config(seed=0, trials=6, steps=50, features=30, setting="contact-safe")
     assert cfg.pmpc.max_evaluations == PMPCConfig().max_evaluations  # no budget set by hand
     result = run_mbrl(task, cfg, out_dir=tmp_path)
     final = [float(lg["tracking_error"][-1]) for lg in result.logs]
